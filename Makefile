@@ -1,0 +1,38 @@
+# kinlearn: the two entry points are `make demo` (main job) and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.kinlearn-installed
+DEMO_DIR ?= runs/demo
+export MUJOCO_GL ?= egl
+
+.PHONY: setup system-deps demo test lint format bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	# torch pinned here: a looser requirement with no torch installed pulls a multi-GB CUDA build.
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+system-deps:
+	bash tools/install_system_deps.sh
+
+# Main job on the embedded default robot (simulated iiwa14): collect -> fit -> execute.
+demo: setup
+	bash tools/demo.sh $(DEMO_DIR)
+
+test: setup system-deps
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info runs

@@ -1,0 +1,59 @@
+"""Ground-truth kinematics of a simulated robot: for evaluation and tests only.
+
+Reached through ``SimulatedRobot.ground_truth()`` and nothing else; learning code
+(model, train, ik) never imports it. It satisfies :class:`~kinlearn.pose_model.PoseModel`,
+so the IK can be run on the exact model to show it adds no error of its own.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from kinlearn.rotations import rpy_from_matrix, rpy_jacobian_from_angular
+
+
+class GroundTruth(ABC):
+    """Exact forward kinematics and geometric Jacobian, batched."""
+
+    def __init__(self, robot_identity: dict) -> None:
+        self._identity = dict(robot_identity)
+
+    @property
+    def robot_identity(self) -> dict:
+        return dict(self._identity)
+
+    @abstractmethod
+    def fk(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, n)`` → tip positions ``(N, 3)`` (m) and rotations ``(N, 3, 3)``."""
+
+    @abstractmethod
+    def geometric_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, n)`` → ``J_p (N, 3, n)`` and ``J_ω (N, 3, n)`` in the base frame."""
+
+    # -- PoseModel --------------------------------------------------------------
+    def pose(self, theta: np.ndarray) -> np.ndarray:
+        theta = np.asarray(theta, dtype=np.float64)
+        single = theta.ndim == 1
+        P, R = self.fk(np.atleast_2d(theta))
+        out = np.concatenate([P, rpy_from_matrix(R)], axis=-1)
+        return out[0] if single else out
+
+    def pose_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        theta = np.asarray(theta, dtype=np.float64)
+        single = theta.ndim == 1
+        th = np.atleast_2d(theta)
+        P, R = self.fk(th)
+        rpy = rpy_from_matrix(R)
+        Jp, Jw = self.geometric_jacobian(th)
+        J = np.concatenate([Jp, rpy_jacobian_from_angular(rpy, Jw)], axis=-2)
+        pose = np.concatenate([P, rpy], axis=-1)
+        return (pose[0], J[0]) if single else (pose, J)
+
+
+class SimulatedRobot:
+    """Mixin for simulated backends: the one, clearly named door to ground truth."""
+
+    def ground_truth(self) -> GroundTruth:  # pragma: no cover - implemented by backends
+        raise NotImplementedError
