@@ -88,6 +88,12 @@ class RobotConfig(StrictModel):
     excitation: ExcitationDefaults = ExcitationDefaults()
     backend_options: dict[str, Any] = Field(default_factory=dict)
     pose_sensor: PoseSensorConfig | None = None
+    collision_model: str | None = Field(
+        None, description="MJCF (relative to this file) used to keep excitation free of contacts"
+    )
+    workspace_box: list[list[float]] | None = Field(
+        None, description="[[xmin, ymin, zmin], [xmax, ymax, zmax]] box for the tip, m"
+    )
     summary: str = ""
 
     # set by the loader, not by the file
