@@ -1,5 +1,225 @@
-"""Placeholder: the sub-commands of this module are being written."""
+"""``kinlearn collect``, ``kinlearn calibrate`` and ``kinlearn info``.
+
+- ``collect --robot NAME|FILE -o DIR``: excitation motions → dataset (progress bar,
+  summary, ``--plot`` PNG of a few motions raw vs smoothed, like the paper's Fig. 3).
+- ``calibrate --robot NAME|FILE -o FILE``: hold still, estimate σ per channel, write YAML.
+- ``info DATASET``: summary of a dataset folder.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kinlearn.errors import ConfigError, DatasetError
 
 
 def register(sub) -> None:
-    pass
+    p = sub.add_parser("collect", help="record a training dataset with random excitation motions")
+    p.add_argument("--robot", required=True, help="shipped robot name or robot config .yaml")
+    p.add_argument("-o", "--output", required=True, type=Path, help="dataset folder to write")
+    p.add_argument("--motions", type=int, default=None, help="number of motions (config default)")
+    p.add_argument("--samples", type=int, default=None, help="samples per motion (config default)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the motions and simulated noise")
+    p.add_argument("--calibration", type=Path, default=None, help="noise calibration YAML (R)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted dataset")
+    p.add_argument("--force", action="store_true", help="replace an existing dataset")
+    p.add_argument(
+        "--plot",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="PNG",
+        help="write a PNG of the first motions, raw vs smoothed (default DIR/collect.png)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_collect)
+
+    c = sub.add_parser("calibrate", help="estimate measurement noise from a stationary hold")
+    c.add_argument("--robot", required=True, help="shipped robot name or robot config .yaml")
+    c.add_argument("-o", "--output", required=True, type=Path, help="calibration YAML to write")
+    c.add_argument("--samples", type=int, default=400, help="readings to take (default 400)")
+    c.add_argument("--force", action="store_true", help="overwrite an existing file")
+    c.set_defaults(func=run_calibrate)
+
+    i = sub.add_parser("info", help="summarise a dataset folder")
+    i.add_argument("dataset", type=Path)
+    i.set_defaults(func=run_info)
+
+
+# -- collect ------------------------------------------------------------------------------
+def run_collect(args) -> int:
+    from tqdm import tqdm
+
+    from kinlearn.collect import CollectProgress, collect
+    from kinlearn.registry import load_robot_config
+
+    config = load_robot_config(args.robot)
+    motions = args.motions or config.excitation.motions
+    samples = args.samples or config.excitation.samples_per_motion
+    bar = None
+    if not args.no_progress:
+        bar = tqdm(
+            total=motions * samples, unit="sample", desc="collect", dynamic_ncols=True, leave=True
+        )
+    last = {"samples": 0}
+
+    def progress(p: CollectProgress) -> None:
+        if bar is None:
+            return
+        if p.event == "skipped":
+            bar.update(p.samples_per_motion)
+            bar.set_postfix_str(f"motion {p.motion + 1}/{p.motions_total} kept")
+        elif p.event == "start":
+            last["samples"] = 0
+            bar.set_postfix_str(f"motion {p.motion + 1}/{p.motions_total}")
+        elif p.event == "sample":
+            bar.update(p.samples_done - last["samples"])
+            last["samples"] = p.samples_done
+
+    start = time.perf_counter()
+    try:
+        dataset = collect(
+            config,
+            args.output,
+            motions=args.motions,
+            samples_per_motion=args.samples,
+            seed=args.seed,
+            calibration=args.calibration,
+            resume=args.resume,
+            force=args.force,
+            progress=progress,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - start
+    print(summary_text(dataset, elapsed=elapsed))
+    if args.plot is not None:
+        png = Path(args.plot) if args.plot else args.output / "collect.png"
+        plot_motions(dataset, png)
+        print(f"plot: {png}")
+    return 0
+
+
+def summary_text(dataset, *, elapsed: float | None = None) -> str:
+    meta = dataset.meta
+    n_samples = sum(m["samples"] for m in meta["motions"])
+    n_valid = sum(m["valid"] for m in meta["motions"])
+    cov = dataset.coverage() if dataset.num_motions else np.zeros(len(dataset.control_names))
+    aligns = [
+        v
+        for m in meta["motions"]
+        for v in (m["max_align_error"]["theta"], m["max_align_error"]["pose"])
+        if v is not None
+    ]
+    lines = [
+        f"dataset:     {dataset.path}",
+        f"robot:       {meta['robot_identity']['name']} ({meta['robot_config']['backend']}), "
+        f"{len(dataset.control_names)} controls",
+        f"motions:     {meta['motions_finished']}/{meta['motions_planned']} finished"
+        + ("" if meta["complete"] else "  (incomplete: --resume continues)"),
+        f"samples:     {n_samples} ({n_valid} valid, {n_samples - n_valid} invalid kept and "
+        f"marked), {meta['sample_period'] * 1000:g} ms apart, seed {meta['seed']}",
+        "coverage:    "
+        + ", ".join(f"{n} {c:.0%}" for n, c in zip(dataset.control_names, cov, strict=True)),
+        f"alignment:   max |reading time - sample instant| = "
+        f"{(max(aligns) if aligns else 0) * 1000:.3g} ms",
+        f"smoother:    KF+RTS {meta['smoother']['model']}, Q by {meta['smoother']['q_method']},"
+        f" R from {meta['calibration_file']}",
+        f"checksum:    {dataset.checksum[:16]}",
+    ]
+    if elapsed is not None and n_samples:
+        robot_time = n_samples * meta["sample_period"]
+        lines.append(
+            f"time:        {elapsed:.1f} s wall for {robot_time:.0f} s of robot time "
+            f"({n_samples / max(elapsed, 1e-9):.0f} samples/s)"
+        )
+    return "\n".join(lines)
+
+
+def plot_motions(dataset, png: Path, *, count: int = 3) -> None:
+    """Raw (dots) vs smoothed (lines) θ, tip position and RPY of the first motions."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    indices = dataset.motion_indices[:count]
+    if not indices:
+        raise DatasetError("no finished motion to plot", file=dataset.path)
+    rows = (("theta", "theta_raw", "θ (rad)"), ("position", "position_raw", "P (m)"))
+    rows += (("rpy", "rpy_raw", "RPY (rad)"),)
+    fig, axes = plt.subplots(
+        len(rows), len(indices), figsize=(5 * len(indices), 8), squeeze=False, sharex=True
+    )
+    for col, idx in enumerate(indices):
+        rec = dataset.motion(idx)
+        for row, (smooth_key, raw_key, label) in enumerate(rows):
+            ax = axes[row, col]
+            smooth, raw = getattr(rec, smooth_key), getattr(rec, raw_key)
+            for c in range(raw.shape[1]):
+                (line,) = ax.plot(rec.t, smooth[:, c], lw=1.2)
+                ax.plot(rec.t, raw[:, c], ".", ms=1.5, color=line.get_color(), alpha=0.6)
+            if col == 0:
+                ax.set_ylabel(label)
+            if row == 0:
+                ax.set_title(f"motion {idx}")
+            if row == len(rows) - 1:
+                ax.set_xlabel("t (s)")
+            ax.grid(alpha=0.3)
+    fig.suptitle(
+        f"{dataset.meta['robot_identity']['name']}: excitation motions, raw (dots) vs "
+        "RTS-smoothed (lines)"
+    )
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+# -- calibrate ------------------------------------------------------------------------------
+def run_calibrate(args) -> int:
+    from kinlearn.calibration.noise_estimate import estimate_noise
+    from kinlearn.dataset_writer import write_atomic
+    from kinlearn.registry import load_robot_config, open_robot
+
+    if args.samples < 10:
+        raise ConfigError("must be at least 10", field="--samples")
+    out: Path = args.output
+    if out.exists() and not args.force:
+        raise ConfigError("exists: use --force to overwrite", file=out)
+    if not out.parent.is_dir():
+        raise ConfigError("folder does not exist", file=out.parent)
+    config = load_robot_config(args.robot)
+    with open_robot(config) as handle:
+        calib = estimate_noise(handle, samples=args.samples)
+    try:
+        write_atomic(out, calib.to_yaml().encode())
+    except OSError as err:
+        raise ConfigError(f"cannot write: {err.strerror}", file=out) from None
+    print(f"calibration of {calib.robot} from {calib.samples} readings -> {out}")
+    print("  theta σ:    " + " ".join(f"{v:.3g}" for v in calib.theta_sigma))
+    print("  position σ: " + " ".join(f"{v:.3g}" for v in calib.position_sigma) + " m")
+    print("  RPY σ:      " + " ".join(f"{v:.3g}" for v in calib.rpy_sigma) + " rad")
+    print(f"  dropped:    {calib.drop_fraction:.2%}")
+    return 0
+
+
+# -- info -------------------------------------------------------------------------------------
+def run_info(args) -> int:
+    from kinlearn.dataset import Dataset
+
+    dataset = Dataset.open(args.dataset)
+    print(summary_text(dataset))
+    meta = dataset.meta
+    print(f"software:    kinlearn {meta['software_version']}, schema {meta['schema_version']}")
+    print(f"rpy:         {meta['rpy_convention']} (R = Rz(yaw) Ry(pitch) Rx(roll))")
+    print(f"controls:    {', '.join(dataset.control_names)} ({', '.join(meta['controls']['units'])})")
+    sys.stdout.flush()
+    return 0

@@ -1,5 +1,204 @@
-"""Placeholder: the sub-commands of this module are being written."""
+"""``kinlearn fit`` and ``kinlearn eval``.
+
+- ``fit DATASET -o MODEL_DIR [--method augnet|ffnet] [--preset default|paper] [--seeds N]
+  [--epochs N] [--set key=value ...]``: trains, saves one model folder per seed (plus
+  ``summary.json`` for several seeds) and prints the test-set report, against the
+  simulator's ground truth when the dataset's robot is a shipped simulated one.
+- ``eval MODEL DATASET [--json]``: the same report for any model on any dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+from kinlearn.errors import ConfigError, ModelError
+
+log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
-    pass
+    p = sub.add_parser("fit", help="train AugNet (or the FFNet baseline) on a dataset")
+    p.add_argument("dataset", type=Path, help="dataset folder from `kinlearn collect`")
+    p.add_argument("-o", "--output", required=True, type=Path, help="model folder to write")
+    p.add_argument("--method", choices=("augnet", "ffnet"), default="augnet")
+    p.add_argument("--preset", choices=("default", "paper"), default="default")
+    p.add_argument("--seeds", type=int, default=1, help="independent trainings (seed 0..N-1)")
+    p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a training setting (repeatable), e.g. --set lr=1e-3",
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing model folder")
+    p.add_argument("--json", action="store_true", help="print the final report as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_fit)
+
+    e = sub.add_parser("eval", help="report a model's accuracy on a dataset")
+    e.add_argument("model", type=Path, help="model folder")
+    e.add_argument("dataset", type=Path, help="dataset folder")
+    e.add_argument("--json", action="store_true", help="print the report as JSON")
+    e.set_defaults(func=run_eval)
+
+
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"expected KEY=VALUE, got {item!r}", field="--set")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def ground_truth_for(dataset):
+    """``(ground truth, handle)`` when the dataset's robot is a shipped simulated one."""
+    from kinlearn.registry import open_robot, shipped_robots
+
+    identity = dataset.robot_identity
+    name = identity.get("name")
+    if name not in shipped_robots():
+        return None, None
+    try:
+        handle = open_robot(name)
+    except Exception as err:  # noqa: BLE001 - the report then goes without ground truth
+        log.warning("cannot open robot %r for ground truth: %s", name, err)
+        return None, None
+    gt_fn = getattr(handle.robot, "ground_truth", None)
+    if gt_fn is None:
+        handle.close()
+        return None, None
+    gt = gt_fn()
+    if dict(gt.robot_identity) != dict(identity):
+        log.warning("shipped robot %r differs from the dataset's: no ground truth", name)
+        handle.close()
+        return None, None
+    return gt, handle
+
+
+def _fmt(summary: dict, unit: str, digits: int = 3) -> str:
+    keys = ("mean", "median", "p95", "max")
+    return "  ".join(f"{k} {summary[k]:.{digits}g}" for k in keys if k in summary) + f"  {unit}"
+
+
+def format_report(report: dict, *, title: str) -> str:
+    lines = [f"{title}: {report['n_samples']} samples, reference: {report['reference']}"]
+    if report["n_samples"] == 0:
+        return lines[0]
+    lines.append(f"  tip position error     {_fmt(report['tip_error_mm'], 'mm')}")
+    lines.append(f"  orientation (geodesic) {_fmt(report['orientation_deg'], 'deg')}")
+    lines.append(f"  eps_RPY (paper)        {_fmt(report['eps_rpy'], '')}")
+    lines.append(
+        f"  rate error (J·Δθ)      {_fmt(report['rate_error_mm'], 'mm/step')}"
+        f"  (relative {100 * report['rate_rel_error']:.2f}%)"
+    )
+    if "jacobian_rel_error" in report:
+        lines.append(
+            "  Jacobian rel. error    median: position "
+            f"{100 * report['jacobian_position_rel_error']['median']:.2f}%, RPY "
+            f"{100 * report['jacobian_rpy_rel_error']['median']:.2f}%, all 6 rows "
+            f"{100 * report['jacobian_rel_error']['median']:.2f}%"
+        )
+    return "\n".join(lines)
+
+
+def run_fit(args) -> int:
+    from tqdm import tqdm
+
+    from kinlearn.dataset import Dataset
+    from kinlearn.evaluate import evaluate
+    from kinlearn.model_io import METADATA, save_model
+    from kinlearn.train import fit_dataset, write_summary
+
+    overrides = parse_overrides(args.set)
+    if args.epochs is not None:
+        overrides["epochs"] = str(args.epochs)
+    if args.seeds < 1:
+        raise ConfigError("must be >= 1", field="--seeds")
+    out = args.output
+    if out.exists() and any(out.iterdir()) and not args.force:
+        if (out / METADATA).exists() or (out / "summary.json").exists():
+            raise ModelError("exists already (use --force to replace it)", file=out)
+        raise ModelError("exists and is not empty", file=out)
+    dataset = Dataset.open(args.dataset)  # fail early on a bad dataset
+
+    bars: dict[int, tqdm] = {}
+
+    def progress(seed, epoch, epochs, train_loss, val_loss):
+        if args.no_progress:
+            return
+        bar = bars.get(seed)
+        if bar is None:
+            bar = bars[seed] = tqdm(
+                total=epochs, desc=f"fit seed {seed}", unit="epoch", file=sys.stderr
+            )
+        bar.update(epoch - bar.n)
+        bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}", refresh=False)
+        if epoch == epochs:
+            bar.close()
+
+    saved = fit_dataset(
+        args.dataset,
+        out,
+        method=args.method,
+        preset=args.preset,
+        seeds=args.seeds,
+        overrides=overrides,
+        progress=progress,
+    )
+    gt, handle = ground_truth_for(dataset)
+    reports = []
+    try:
+        ts = dataset.training_set(smoothed=True)
+        for s in saved:
+            test = ts.subset(s.result.split["test"])
+            if gt is not None:
+                rep = evaluate(s.result.model, test, ground_truth=gt)
+                s.result.meta["metrics"]["test_ground_truth"] = rep
+                save_model(s.folder, s.result.model, meta=s.result.meta)
+            else:
+                rep = s.result.test_metrics
+            reports.append((s, rep))
+    finally:
+        if handle is not None:
+            handle.close()
+    if len(saved) > 1:
+        write_summary(out, saved)
+    if args.json:
+        print(json.dumps({str(s.folder): rep for s, rep in reports}, indent=2))
+        return 0
+    for s, rep in reports:
+        r = s.result
+        print(
+            f"{r.method} seed {r.seed}: {r.settings.epochs} epochs in {r.train_seconds:.1f} s"
+            f" -> {s.folder}"
+        )
+        print(format_report(rep, title="  test set"))
+    if len(saved) > 1:
+        print(f"summary: {out / 'summary.json'}")
+    return 0
+
+
+def run_eval(args) -> int:
+    from kinlearn.dataset import Dataset
+    from kinlearn.evaluate import evaluate
+    from kinlearn.model_io import load_model
+
+    model = load_model(args.model)
+    dataset = Dataset.open(args.dataset)
+    gt, handle = ground_truth_for(dataset)
+    try:
+        report = evaluate(model, dataset, ground_truth=gt)
+    finally:
+        if handle is not None:
+            handle.close()
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(format_report(report, title=f"{args.model} on {args.dataset}"))
+    return 0

@@ -1,0 +1,31 @@
+robot: iiwa14
+robot_identity:
+  name: iiwa14
+  controls:
+  - joint1
+  - joint2
+  - joint3
+  - joint4
+  - joint5
+  - joint6
+  - joint7
+  limits_hash: 6c8b666e27b3b7e2
+theta_sigma:
+- 9.61608504576839e-05
+- 0.0001020611473605917
+- 9.546213858613743e-05
+- 9.521397604735677e-05
+- 9.54077576129457e-05
+- 9.693013502472757e-05
+- 0.0001003818472952378
+position_sigma:
+- 0.0005193605439738457
+- 0.0005154439965218224
+- 0.0004976066692092881
+rpy_sigma:
+- 0.0071349115963957165
+- 0.00514440392765936
+- 0.007078494006618777
+samples: 400
+drop_fraction: 0.008750000000000036
+method: stationary hold at the activation pose, sample standard deviation

@@ -1,0 +1,228 @@
+"""The CAN driver stub: one emulated motor controller (CAN node) per joint of a simulated robot.
+
+Each control cycle (on the :class:`JointServer` clock) the controllers send one
+``Sync`` (cycle number, robot time) and one ``Status`` per node (position, cycle
+counter, state bits, last command counter applied); every 100 ms, and on each
+enable/disable, one ``Heartbeat`` per node (NMT state, owner, error counters).
+They take ``Enable`` (per node or all, with the master's id) and ``Command`` frames
+(position target, rolling counter, master id). Stale counters are dropped, malformed
+frames rejected and counted, commands of a master that did not enable the node are
+refused; the joint server's watchdog halts a node its master stopped commanding.
+
+The tip tracker is a separate device: the driver publishes the simulated tracker on
+Zenoh (``kinlearn/<robot>/pose``, see :mod:`zenoh_driver`), not on the bus.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import threading
+import time
+
+import can
+
+from kinlearn.drivers import codec
+from kinlearn.drivers.can_protocol import (
+    HEARTBEAT_PERIOD,
+    NMT_OPERATIONAL,
+    NMT_PRE_OPERATIONAL,
+    CanProtocol,
+    StateBit,
+    newer,
+    open_bus,
+)
+from kinlearn.drivers.codec import CodecError
+from kinlearn.drivers.joint_server import Cycle, JointServer
+from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
+
+log = logging.getLogger(__name__)
+
+
+class CanDriver:
+    def __init__(
+        self,
+        server: JointServer,
+        *,
+        interface: str = "socketcan",
+        channel: str = "can0",
+        bitrate: int = 1_000_000,
+        fd: bool = False,
+        data_bitrate: int = 5_000_000,
+        node_ids: list[int] | None = None,
+        tracker: LinkOptions | None = None,
+        prefix: str = "kinlearn",
+        bus: can.BusABC | None = None,
+    ) -> None:
+        self.server = server
+        dof = server.description.dof
+        self.node_ids = list(node_ids or range(1, dof + 1))
+        if len(self.node_ids) != dof or len(set(self.node_ids)) != dof:
+            raise ValueError(f"need {dof} distinct node ids, got {self.node_ids}")
+        self.joint_of = {node: j for j, node in enumerate(self.node_ids)}
+        self.proto = CanProtocol()
+        self.bus = bus or open_bus(
+            interface, channel, bitrate=bitrate, fd=fd, data_bitrate=data_bitrate
+        )
+        self._own_bus = bus is None
+        self._tx_lock = threading.Lock()
+        self.tx_errors = 0
+        self._last_counter: list[int | None] = [None] * dof
+        self._ack = [0] * dof
+        self._cycle = 0
+        self._next_heartbeat = 0.0
+        self._last = None
+        self._stop = threading.Event()
+        self._rx_failures = 0
+        self._tracker = None
+        if tracker is not None:
+            self._tracker = open_session(tracker, listen=True)
+            self._pose_pub = self._tracker.declare_publisher(
+                keys(server.description.name, prefix)["pose"], express=True
+            )
+        self._rx = threading.Thread(target=self._rx_loop, name="can-rx", daemon=True)
+        self._rx.start()
+
+    # -- receive ------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.05)
+            except (can.CanError, ValueError, TypeError, struct.error) as err:
+                # a garbled serial frame, say: count it, go on
+                self.server.count_malformed()
+                log.debug("bus receive error: %s", err)
+                continue
+            except Exception:
+                if self._stop.is_set():
+                    break
+                self._rx_failures += 1
+                if self._rx_failures == 1:  # log once: a broken bus repeats itself
+                    log.exception("CAN receive failed")
+                time.sleep(0.01)
+                continue
+            if msg is not None:
+                try:
+                    self.handle(msg)
+                except Exception:  # never let a frame kill the driver
+                    log.exception("frame handler failed")
+
+    def handle(self, msg: can.Message) -> None:
+        now = time.monotonic()
+        try:
+            frame = self.proto.decode(msg)
+        except CodecError as err:
+            self.server.count_malformed()
+            log.debug("rejected frame: %s", err)
+            return
+        f = frame.fields
+        if frame.name == "Enable":
+            joints = (
+                list(range(len(self.node_ids)))
+                if frame.node == 0
+                else [self.joint_of[frame.node]]
+                if frame.node in self.joint_of
+                else []
+            )
+            if not joints:
+                return
+            if f["Command"] == 1:
+                if self.server.activate(f["MasterId"], joints):
+                    for j in joints:
+                        self._last_counter[j] = None
+            else:
+                self.server.deactivate(f["MasterId"], joints)
+            for j in joints:
+                self._send_heartbeat(j)
+        elif frame.name == "Command":
+            j = self.joint_of.get(frame.node)
+            if j is None:
+                return  # another node's frame
+            if self.server.owner_of(j) != f["MasterId"]:
+                self.server.submit(f["MasterId"], [0.0], [j])  # counted as rejected
+                return
+            if not newer(f["Counter"], self._last_counter[j]):
+                self.server.count_stale()
+                return
+            self._last_counter[j] = f["Counter"]
+            if j == 0:
+                self.server.record_rtt(f["Ref"], now)
+            reason = self.server.submit(
+                f["MasterId"], [self.proto.position(f["Position"])], [j], ack=f["Counter"]
+            )
+            if reason is None:
+                self._ack[j] = f["Counter"]
+            else:
+                log.debug("node %d: command refused: %s", frame.node, reason)
+        # Sync/Status/Heartbeat are ours (or another controller's): nothing to do.
+
+    # -- transmit -----------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        with self._tx_lock:
+            try:
+                self.bus.send(msg)
+            except (can.CanError, OSError, ValueError) as err:
+                self.tx_errors += 1
+                log.debug("transmit failed: %s", err)
+
+    def _send_heartbeat(self, j: int) -> None:
+        s = self.server.stats
+        owner = self.server.owner_of(j)
+        self._send(
+            self.proto.encode_heartbeat(
+                self.node_ids[j],
+                nmt=NMT_OPERATIONAL if owner else NMT_PRE_OPERATIONAL,
+                owner=owner,
+                rejected=s.rejected,
+                malformed=s.malformed,
+            )
+        )
+
+    def publish(self, cycle: Cycle) -> None:
+        self._cycle += 1
+        counter = self._cycle & 0xFF
+        joints = cycle.joints
+        if self._tracker is not None and cycle.pose is not None:
+            p = cycle.pose
+            self._pose_pub.put(codec.pose(self._cycle, p.t, p.position, p.rotation, valid=p.valid))
+        self.server.publish_times[counter] = time.monotonic()
+        self._send(self.proto.encode_sync(self._cycle, joints.t))
+        for j, node in enumerate(self.node_ids):
+            state = 0
+            if cycle.owner[j]:
+                state |= StateBit.ENABLED
+            if cycle.watchdog[j]:
+                state |= StateBit.WATCHDOG
+            if cycle.fault:
+                state |= StateBit.FAULT
+            value = float(joints.theta[j])
+            if joints.valid and not cycle.fault and value == value:
+                state |= StateBit.VALID
+            else:
+                value = float("nan")
+            self._send(
+                self.proto.encode_status(
+                    node, value, counter=counter, state=int(state), ack=self._ack[j]
+                )
+            )
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + HEARTBEAT_PERIOD
+            for j in range(len(self.node_ids)):
+                self._send_heartbeat(j)
+
+    def serve(self, *, duration: float | None = None) -> None:
+        self.server.run(self.publish, duration=duration)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.server.stop()
+        self._rx.join(timeout=1.0)
+        try:
+            if self._own_bus:
+                self.bus.shutdown()
+            if self._tracker is not None:
+                self._pose_pub.undeclare()
+                self._tracker.close()
+        finally:
+            self.server.close()

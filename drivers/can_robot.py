@@ -1,0 +1,332 @@
+"""``CanRobot``: the HAL backend for per-joint motor controllers on a CAN bus (python-can).
+
+``interface``/``channel`` come from the config's ``backend_options``: ``socketcan`` +
+``can0`` on real hardware; on a machine without SocketCAN, python-can's ``serial``
+interface over one end of a socat pty pair (the driver on the other end), or
+``virtual`` within one process. The frames are those of ``kinlearn.dbc``
+(:mod:`kinlearn.drivers.can_protocol`).
+
+- ``configure()`` opens the bus and waits until every configured node's heartbeat
+  and one complete cycle (``Sync`` + a ``Status`` per node) arrived, else
+  ``LinkLostError``. CAN carries no robot description: the check is that exactly the
+  configured nodes answer; limits come from this config (and the nodes enforce their own).
+- ``activate()`` sends ``Enable`` (all nodes) with this master's id and waits for every
+  node's heartbeat naming it; a node owned by another master refuses (``LifecycleError``).
+- ``write()`` waits for the next complete cycle, then sends one ``Command`` per node;
+  ``LinkLostError`` when no cycle completes within ``timeout`` or a node stopped
+  following (watchdog, another master).
+- ``read()`` returns the newest complete cycle as a ``JointSample`` (robot time from
+  the ``Sync`` frame, ``seq`` = cycle number).
+
+The tip pose is not on the bus: ``pose_sensor()`` is the Zenoh tracker at
+``tracker_endpoint`` (or the config's ``pose_sensor`` section, see the registry).
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import struct
+import threading
+import time
+
+import can
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from kinlearn.config import RobotConfig, validate_model
+from kinlearn.drivers.can_protocol import HEARTBEAT_PERIOD, CanProtocol, StateBit, open_bus
+from kinlearn.drivers.codec import CodecError
+from kinlearn.errors import LifecycleError, LinkLostError
+from kinlearn.hal.description import RobotDescription
+from kinlearn.hal.pose_sensor import PoseSensor
+from kinlearn.hal.robot import Robot
+from kinlearn.hal.samples import JointSample
+
+log = logging.getLogger(__name__)
+
+
+class _CycleState:
+    """One complete cycle assembled from a Sync and a Status per node."""
+
+    __slots__ = ("seq", "t", "theta", "state", "received")
+
+    def __init__(self, seq: int, t: float, theta: np.ndarray, state: np.ndarray):
+        self.seq, self.t, self.theta, self.state = seq, t, theta, state
+        self.received = time.monotonic()
+
+
+class CanRobot(Robot):
+    realtime = True
+
+    class Options(BaseModel):
+        model_config = ConfigDict(extra="forbid", frozen=True)
+
+        interface: str = Field("socketcan", description="python-can interface")
+        channel: str = Field("can0", description="can0, /dev/pts/N (serial), a virtual name")
+        bitrate: int = Field(1_000_000, gt=0, description="nominal bit rate, bit/s")
+        fd: bool = False
+        data_bitrate: int = Field(5_000_000, gt=0, description="CAN FD data bit rate")
+        node_ids: list[int] | None = Field(None, description="node id per joint; default 1..n")
+        master_id: int | None = Field(None, ge=1, le=255, description="default: random")
+        timeout: float = Field(0.25, gt=0, description="s without a cycle before LinkLostError")
+        connect_timeout: float = Field(5.0, gt=0)
+        keepalive_period: float = Field(0.05, gt=0, description="s idle before holding")
+        tracker_endpoint: str = Field("tcp/127.0.0.1:7448", description="Zenoh tip tracker")
+
+    def __init__(self, config: RobotConfig, options: Options | None = None, *, bus=None) -> None:
+        super().__init__()
+        self.config = config
+        self.options = o = options or self.Options()
+        n = len(config.controls)
+        self.node_ids = list(o.node_ids or range(1, n + 1))
+        if len(self.node_ids) != n or len(set(self.node_ids)) != n:
+            raise ValueError(f"backend_options.node_ids: need {n} distinct ids")
+        self.joint_of = {node: j for j, node in enumerate(self.node_ids)}
+        self.master_id = o.master_id or random.randint(1, 254)
+        self.proto = CanProtocol()
+        self._bus = bus
+        self._own_bus = bus is None
+        self._stop = threading.Event()
+        self._rx_failures = 0
+        self._cond = threading.Condition()
+        self._latest: _CycleState | None = None
+        self._sync: tuple[int, float] | None = None
+        self._positions = np.full(n, np.nan)
+        self._states = np.zeros(n, dtype=int)
+        self._seen = np.zeros(n, dtype=bool)
+        self._beat_time = np.zeros(n)
+        self._beat_owner = np.zeros(n, dtype=int)
+        self._time_offset = 0.0
+        self._last_ticks: int | None = None
+        self.malformed = 0
+        self._tx_lock = threading.Lock()
+        self._counter = 0
+        self._answered = 0
+        self._hold: np.ndarray | None = None
+        self._last_sent = 0.0
+        self._active = threading.Event()
+        self._keepalive: threading.Thread | None = None
+        self._rx: threading.Thread | None = None
+
+    @classmethod
+    def from_config(cls, config: RobotConfig) -> CanRobot:
+        options = validate_model(
+            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
+        )
+        return cls(config, options)
+
+    def pose_sensor(self) -> PoseSensor:
+        from kinlearn.drivers.zenoh_pose_sensor import ZenohPoseSensor
+
+        return ZenohPoseSensor(
+            self.config,
+            ZenohPoseSensor.Options(
+                endpoint=self.options.tracker_endpoint,
+                timeout=self.options.timeout,
+                connect_timeout=self.options.connect_timeout,
+            ),
+        )
+
+    # -- receive ------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._bus.recv(timeout=0.05)
+            except (can.CanError, ValueError, TypeError, struct.error):
+                self.malformed += 1
+                continue
+            except Exception:
+                if self._stop.is_set():
+                    break
+                self._rx_failures += 1
+                if self._rx_failures == 1:  # log once: a broken bus repeats itself
+                    log.exception("CAN receive failed")
+                time.sleep(0.01)
+                continue
+            if msg is None:
+                continue
+            try:
+                frame = self.proto.decode(msg)
+            except CodecError:
+                self.malformed += 1
+                continue
+            self._on_frame(frame)
+
+    def _robot_time(self, ticks: int) -> float:
+        if self._last_ticks is not None and ticks < self._last_ticks:
+            self._time_offset += 2**32 * self.proto.time_scale  # the 32-bit time wrapped
+        self._last_ticks = ticks
+        return self._time_offset + self.proto.time(ticks)
+
+    def _on_frame(self, frame) -> None:
+        f = frame.fields
+        if frame.name == "Sync":
+            self._sync = (f["Cycle"], self._robot_time(f["Time"]))
+            self._seen[:] = False
+        elif frame.name == "Status":
+            j = self.joint_of.get(frame.node)
+            if j is None or self._sync is None or f["Counter"] != self._sync[0] & 0xFF:
+                return
+            self._positions[j] = self.proto.position(f["Position"])
+            self._states[j] = f["State"]
+            self._seen[j] = True
+            if self._seen.all():
+                cycle, t = self._sync
+                valid = self._states & StateBit.VALID
+                theta = np.where(valid, self._positions, np.nan)
+                with self._cond:
+                    if self._latest is None or cycle > self._latest.seq or cycle < 16:
+                        self._latest = _CycleState(cycle, t, theta, self._states.copy())
+                        self._cond.notify_all()
+                self._seen[:] = False
+        elif frame.name == "Heartbeat":
+            j = self.joint_of.get(frame.node)
+            if j is not None:
+                with self._cond:
+                    self._beat_time[j] = time.monotonic()
+                    self._beat_owner[j] = f["Owner"]
+                    self._cond.notify_all()
+
+    def _check_heartbeats(self) -> None:
+        age = time.monotonic() - self._beat_time
+        limit = max(self.options.timeout, 3 * HEARTBEAT_PERIOD)
+        late = [self.node_ids[j] for j in np.flatnonzero(age > limit)]
+        if late:
+            raise LinkLostError(f"CAN nodes {late}: no heartbeat for {limit:g} s (link lost)")
+
+    def _latest_cycle(self) -> _CycleState:
+        with self._cond:
+            c = self._latest
+        if c is None or time.monotonic() - c.received > self.options.timeout:
+            raise LinkLostError(
+                f"CAN {self.options.channel}: no complete cycle for {self.options.timeout:g} s"
+            )
+        return c
+
+    def _wait_newer(self, seq: int, timeout: float) -> _CycleState:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._latest is None or self._latest.seq <= seq:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkLostError(
+                        f"CAN {self.options.channel}: no new cycle for {timeout:g} s (link lost)"
+                    )
+                self._cond.wait(left)
+            return self._latest
+
+    # -- hooks --------------------------------------------------------------------
+    def _configure(self) -> RobotDescription:
+        o = self.options
+        if self._bus is None:
+            self._bus = open_bus(
+                o.interface, o.channel, bitrate=o.bitrate, fd=o.fd, data_bitrate=o.data_bitrate
+            )
+        self._rx = threading.Thread(target=self._rx_loop, name="can-robot-rx", daemon=True)
+        self._rx.start()
+        deadline = time.monotonic() + o.connect_timeout
+        while time.monotonic() < deadline:
+            if self._latest is not None and np.all(self._beat_time > 0):
+                break
+            time.sleep(0.01)
+        else:
+            missing = [self.node_ids[j] for j in np.flatnonzero(self._beat_time == 0)]
+            raise LinkLostError(
+                f"CAN {o.interface}:{o.channel}: nodes {missing or self.node_ids} do not answer"
+            )
+        return self.config.robot_description()
+
+    def _read(self) -> JointSample:
+        self._check_heartbeats()
+        c = self._latest_cycle()
+        valid = bool(np.all(c.state & StateBit.VALID))
+        return JointSample(t=c.t, theta=c.theta, valid=valid, seq=c.seq)
+
+    def _send_enable(self, enable: bool) -> None:
+        with self._tx_lock:
+            self._bus.send(self.proto.encode_enable(0, master=self.master_id, enable=enable))
+
+    def _activate(self, hold: np.ndarray) -> None:
+        self._send_enable(True)
+        deadline = time.monotonic() + min(self.options.connect_timeout, 1.0)
+        sent = time.monotonic()
+        while True:
+            with self._cond:
+                fresh = self._beat_time > sent
+                owners = self._beat_owner.copy()
+                if np.all(fresh & (owners == self.master_id)):
+                    break
+                if np.any(fresh & (owners != self.master_id) & (owners != 0)):
+                    raise LifecycleError(
+                        f"CAN nodes are enabled by another master (ids {sorted({int(o) for o in owners})})"
+                    )
+                if time.monotonic() > deadline:
+                    raise LinkLostError("CAN nodes did not confirm the enable")
+                self._cond.wait(0.01)
+        self._answered = self._latest_cycle().seq
+        self._hold = np.array(hold, dtype=np.float64)
+        self._last_sent = time.monotonic()
+        self._active.set()
+        self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
+        self._keepalive.start()
+
+    def _send_commands(self, theta: np.ndarray, ref: int) -> None:
+        with self._tx_lock:
+            self._counter = (self._counter + 1) & 0xFF
+            for j, node in enumerate(self.node_ids):
+                self._bus.send(
+                    self.proto.encode_command(
+                        node, float(theta[j]), counter=self._counter, master=self.master_id, ref=ref
+                    )
+                )
+            self._last_sent = time.monotonic()
+
+    def _write(self, theta: np.ndarray) -> None:
+        c = self._wait_newer(self._answered, self.options.timeout)
+        self._check_heartbeats()
+        if not np.all(c.state & StateBit.ENABLED):
+            self._active.clear()
+            tripped = bool(np.any(c.state & StateBit.WATCHDOG))
+            why = "their watchdog stopped the robot" if tripped else "they were disabled"
+            raise LinkLostError(f"CAN nodes no longer take our commands: {why}")
+        if np.any(self._beat_owner != self.master_id):
+            self._active.clear()
+            raise LinkLostError("CAN nodes report another owner")
+        self._answered = c.seq
+        self._hold = np.array(theta, dtype=np.float64)
+        try:
+            self._send_commands(self._hold, c.seq)
+        except (can.CanError, OSError) as err:
+            self._active.clear()
+            raise LinkLostError(f"CAN {self.options.channel}: cannot send: {err}") from None
+
+    def _keep_alive(self) -> None:
+        period = self.options.keepalive_period
+        while self._active.is_set():
+            time.sleep(period / 2)
+            if not self._active.is_set() or time.monotonic() - self._last_sent < period:
+                continue
+            try:
+                c = self._latest_cycle()
+                self._send_commands(self._hold, c.seq)
+            except (LinkLostError, can.CanError, OSError):
+                continue
+
+    def _deactivate(self) -> None:
+        self._active.clear()
+        if self._keepalive is not None:
+            self._keepalive.join(timeout=1.0)
+        try:
+            self._send_enable(False)
+        except (can.CanError, OSError) as err:
+            log.warning("could not send disable: %s", err)
+
+    def _close(self) -> None:
+        self._active.clear()
+        self._stop.set()
+        if self._rx is not None:
+            self._rx.join(timeout=1.0)
+        if self._bus is not None and self._own_bus:
+            self._bus.shutdown()
+        self._bus = None

@@ -1,0 +1,82 @@
+"""``ZenohPoseSensor``: a tip tracker whose samples arrive on ``kinlearn/<robot>/pose``.
+
+The kinlearn drivers publish their simulated tracker there, once per control period,
+*before* the cycle's state, stamped with the same cycle ``seq`` and time as the
+joints: a ``read()`` right after a robot ``read()`` returns the pose of the same
+cycle. ``read_seq(seq)`` returns a given cycle's pose exactly, from a short history.
+``read()`` raises ``LinkLostError`` when no pose arrived for ``timeout`` s.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from pydantic import Field
+
+from kinlearn.config import RobotConfig
+from kinlearn.drivers import codec
+from kinlearn.drivers.codec import Flag, Kind
+from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
+from kinlearn.drivers.zenoh_link import LatestMessage
+from kinlearn.errors import LinkLostError
+from kinlearn.hal.pose_sensor import PoseSensor
+from kinlearn.hal.samples import PoseSample
+
+log = logging.getLogger(__name__)
+
+
+class ZenohPoseSensor(PoseSensor):
+    class Options(LinkOptions):
+        prefix: str = "kinlearn"
+        robot: str | None = Field(None, description="key name; default: the config's name")
+        timeout: float = Field(0.25, gt=0, description="s without a pose before LinkLostError")
+        connect_timeout: float = Field(5.0, gt=0)
+        history: int = Field(64, ge=1, description="poses kept for read_seq()")
+
+    def __init__(self, config: RobotConfig, options: Options | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.options = options or self.Options()
+        self.key = keys(self.options.robot or config.name, self.options.prefix)["pose"]
+        self._session = None
+        self._sub = None
+        self._latest = LatestMessage(Kind.POSE, dof=None, what=self.key, history=self.options.history)
+
+    @classmethod
+    def from_config(cls, config: RobotConfig, options: Options) -> ZenohPoseSensor:
+        return cls(config, options)
+
+    def _configure(self) -> None:
+        self._session = open_session(self.options, listen=False)
+        self._sub = self._session.declare_subscriber(self.key, self._latest.on_sample)
+        try:
+            self._latest.wait_newer(0, timeout=self.options.connect_timeout)
+        except LinkLostError:
+            self._close()
+            raise LinkLostError(
+                f"no tracker publishes {self.key} at {self.options.endpoint}"
+            ) from None
+
+    @staticmethod
+    def _sample(msg: codec.Message) -> PoseSample:
+        position, rotation = codec.pose_parts(msg)
+        return PoseSample(
+            t=msg.t, position=position, rotation=rotation, valid=msg.has(Flag.VALID), seq=msg.seq
+        )
+
+    def _read(self) -> PoseSample:
+        return self._sample(self._latest.latest(timeout=self.options.timeout))
+
+    def read_seq(self, seq: int) -> PoseSample | None:
+        """The pose of driver cycle ``seq`` if still in the history, else None."""
+        msg = self._latest.find(seq)
+        return None if msg is None else self._sample(msg)
+
+    def _close(self) -> None:
+        if self._session is not None:
+            try:
+                if self._sub is not None:
+                    self._sub.undeclare()
+            finally:
+                self._session.close()
+                self._session = None

@@ -1,0 +1,237 @@
+"""``ZenohRobot``: the HAL backend for a robot behind a kinlearn Zenoh driver.
+
+Lifecycle on the wire:
+
+- ``configure()`` opens a client session to ``endpoint`` (loopback unless
+  ``allow_remote``), subscribes to the state, queries the driver's description and
+  checks it against this config (identity = name + controls + limits hash, control
+  period, units): a mismatch is a ``ConfigError``, no answer a ``LinkLostError``;
+- ``activate()`` sends ``activate`` with this client's random 63-bit id and waits for
+  a state naming it as owner; a driver owned by another client refuses
+  (``LifecycleError``);
+- ``write()`` is paced by the driver's clock: it waits for a state newer than the
+  one the previous command answered, then publishes one command referring to it, so a
+  loop of ``write()`` calls runs at the driver's control period. It raises
+  ``LinkLostError`` when no state arrived for ``timeout`` s or the driver released
+  this client (watchdog);
+- ``read()`` returns the newest state (``LinkLostError`` if older than ``timeout``).
+
+While active and idle (the caller computes, saves files, …) a keep-alive thread
+re-sends the last command, a hold, every ``keepalive_period``; if this process dies
+the driver's watchdog stops the robot.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+
+import numpy as np
+from pydantic import Field
+
+from kinlearn.config import RobotConfig, validate_model
+from kinlearn.drivers import codec
+from kinlearn.drivers.codec import CodecError, Flag, Kind
+from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
+from kinlearn.drivers.zenoh_link import LatestMessage
+from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
+from kinlearn.hal.description import RobotDescription, check_identity
+from kinlearn.hal.pose_sensor import PoseSensor
+from kinlearn.hal.robot import Robot
+from kinlearn.hal.samples import JointSample
+
+log = logging.getLogger(__name__)
+
+
+def check_description(config: RobotConfig, actual: RobotDescription) -> None:
+    """Raise ``ConfigError`` unless the driver serves the robot this config describes."""
+    expected = config.robot_description()
+    try:
+        check_identity(expected.identity(), actual.identity(), what="config", against="driver")
+    except Exception as err:
+        raise ConfigError(str(err), file=config.source, field="robot identity") from None
+    if abs(expected.control_period - actual.control_period) > 1e-9:
+        raise ConfigError(
+            f"driver runs at a {actual.control_period:g} s control period, the config "
+            f"says {expected.control_period:g} s",
+            file=config.source,
+            field="control_period",
+        )
+    if expected.units != actual.units:
+        raise ConfigError(
+            f"driver units {actual.units} differ from {expected.units}",
+            file=config.source,
+            field="units",
+        )
+
+
+class ZenohRobot(Robot):
+    realtime = True
+
+    class Options(LinkOptions):
+        prefix: str = Field("kinlearn", description="key expression prefix")
+        timeout: float = Field(0.25, gt=0, description="s without state before LinkLostError")
+        connect_timeout: float = Field(5.0, gt=0, description="s to wait for the driver")
+        keepalive_period: float = Field(0.05, gt=0, description="s idle before holding")
+        pose_sensor: bool = Field(True, description="pose_sensor() uses the driver's tracker")
+
+    def __init__(self, config: RobotConfig, options: Options | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.options = options or self.Options()
+        self.client_id = secrets.randbits(63) | 1
+        self.keys = keys(config.name, self.options.prefix)
+        self._session = None
+        self._handles: list = []
+        self._rx: LatestMessage | None = None
+        self._cmd_seq = 0
+        self._ctl_seq = 0
+        self._answered = 0  # state seq the last command answered
+        self._send_lock = threading.Lock()
+        self._last_sent = 0.0
+        self._keepalive: threading.Thread | None = None
+        self._active = threading.Event()
+        self._theta_hold: np.ndarray | None = None
+        self.driver_info: dict = {}
+
+    @classmethod
+    def from_config(cls, config: RobotConfig) -> ZenohRobot:
+        options = validate_model(
+            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
+        )
+        return cls(config, options)
+
+    def pose_sensor(self) -> PoseSensor:
+        from kinlearn.drivers.zenoh_pose_sensor import ZenohPoseSensor
+
+        o = self.options
+        return ZenohPoseSensor(
+            self.config,
+            ZenohPoseSensor.Options(
+                **o.model_dump(include={"endpoint", "allow_remote", "tls", "auth", "prefix"}),
+                timeout=o.timeout,
+                connect_timeout=o.connect_timeout,
+            ),
+        )
+
+    # -- hooks --------------------------------------------------------------------
+    def _configure(self) -> RobotDescription:
+        o = self.options
+        dof = len(self.config.controls)
+        self._session = open_session(o, listen=False)
+        self._rx = LatestMessage(Kind.STATE, dof=dof, what=f"{self.keys['state']}")
+        self._handles.append(self._session.declare_subscriber(self.keys["state"], self._rx.on_sample))
+        self._command_pub = self._session.declare_publisher(self.keys["command"], express=True)
+        self._control_pub = self._session.declare_publisher(self.keys["control"])
+        self._handles += [self._command_pub, self._control_pub]
+        description = self._query_description()
+        check_description(self.config, description)
+        # A state must flow before we call the driver alive.
+        self._rx.wait_newer(0, timeout=o.connect_timeout)
+        return self.config.robot_description()
+
+    def _query_description(self) -> RobotDescription:
+        deadline = time.monotonic() + self.options.connect_timeout
+        last_error = "no answer"
+        while time.monotonic() < deadline:
+            for reply in self._session.get(self.keys["description"], timeout=0.5):
+                if reply.ok is None:
+                    continue
+                try:
+                    description, self.driver_info = codec.decode_description(
+                        reply.ok.payload.to_bytes()
+                    )
+                    return description
+                except CodecError as err:
+                    last_error = str(err)
+            time.sleep(0.05)
+        raise LinkLostError(
+            f"no kinlearn driver answers {self.keys['description']} at "
+            f"{self.options.endpoint} ({last_error})"
+        )
+
+    def _read(self) -> JointSample:
+        msg = self._rx.latest(timeout=self.options.timeout)
+        return JointSample(t=msg.t, theta=msg.values, valid=msg.has(Flag.VALID), seq=msg.seq)
+
+    def _send_control(self, activate: bool) -> None:
+        with self._send_lock:
+            self._ctl_seq += 1
+            self._control_pub.put(
+                codec.control(self._ctl_seq, time.monotonic(), client=self.client_id, activate=activate)
+            )
+
+    def _activate(self, hold: np.ndarray) -> None:
+        self._send_control(True)
+        deadline = time.monotonic() + self.options.connect_timeout
+        seq = self._rx.latest(timeout=self.options.timeout).seq
+        seen = 0
+        while True:
+            msg = self._rx.wait_newer(seq, timeout=self.options.timeout)
+            seq, seen = msg.seq, seen + 1
+            if msg.has(Flag.ACTIVE) and msg.client == self.client_id:
+                break
+            # States sent before our request arrived may show the old owner: wait 3.
+            if msg.has(Flag.ACTIVE) and seen >= 3:
+                raise LifecycleError(
+                    f"driver {self.keys['state']} is activated by another client"
+                )
+            if time.monotonic() > deadline:
+                raise LinkLostError("driver did not confirm activation")
+        self._answered = seq
+        self._theta_hold = np.array(hold, dtype=np.float64)
+        self._last_sent = time.monotonic()
+        self._active.set()
+        self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
+        self._keepalive.start()
+
+    def _send_command(self, theta: np.ndarray, ref: int) -> None:
+        with self._send_lock:
+            self._cmd_seq += 1
+            self._command_pub.put(
+                codec.command(self._cmd_seq, time.monotonic(), theta, client=self.client_id, ref=ref)
+            )
+            self._last_sent = time.monotonic()
+
+    def _write(self, theta: np.ndarray) -> None:
+        msg = self._rx.wait_newer(self._answered, timeout=self.options.timeout)
+        if not (msg.has(Flag.ACTIVE) and msg.client == self.client_id):
+            why = "its watchdog stopped the robot" if msg.has(Flag.WATCHDOG) else "it released us"
+            self._active.clear()
+            raise LinkLostError(f"driver {self.keys['state']} no longer takes our commands: {why}")
+        self._answered = msg.seq
+        self._theta_hold = np.array(theta, dtype=np.float64)
+        self._send_command(self._theta_hold, msg.seq)
+
+    def _keep_alive(self) -> None:
+        period = self.options.keepalive_period
+        while self._active.is_set():
+            time.sleep(period / 2)
+            if not self._active.is_set():
+                break
+            if time.monotonic() - self._last_sent < period:
+                continue
+            try:
+                latest = self._rx.latest(timeout=self.options.timeout)
+            except LinkLostError:
+                continue  # nothing to hold against; the caller's next call raises
+            self._send_command(self._theta_hold, latest.seq)
+
+    def _deactivate(self) -> None:
+        self._active.clear()
+        if self._keepalive is not None:
+            self._keepalive.join(timeout=1.0)
+        self._send_control(False)
+
+    def _close(self) -> None:
+        self._active.clear()
+        if self._session is not None:
+            for handle in self._handles:
+                try:
+                    handle.undeclare()
+                except Exception:
+                    pass
+            self._session.close()
+            self._session = None

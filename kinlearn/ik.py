@@ -1,0 +1,259 @@
+"""Inverse kinematics on a :class:`~kinlearn.pose_model.PoseModel` (the learned one).
+
+Nothing here touches a simulator: the IK sees only the model's pose ``P̂(θ)`` and
+its 6×n Jacobian ``Ĵ(θ)`` (eq. 6), so the commands it makes are open loop with
+respect to the robot.
+
+**Path tracking** (velocity level, the paper's section II-D), at step ``dt``::
+
+    θ_{k+1} = θ_k + dt · Ĵ⁺ (Ṗ_d,k + K · (P_d(t_k) − P̂(θ_k)))
+
+with ``Ṗ_d,k = (P_d(t_{k+1}) − P_d(t_k)) / dt`` (angles differenced on the circle).
+``K = 0`` is the paper's scheme; ``K > 0`` (default) feeds back the error of the
+*model's own* prediction, which removes the integration drift and is still open
+loop for the robot. ``K·dt`` is capped at 1 (a full Newton step).
+
+**Regulation** (eq. 1): ``θ* = argmin ½‖W (P_d − P̂(θ))‖²`` from home, by damped
+Gauss-Newton (Levenberg-Marquardt) iterations, for a whole batch of targets at once.
+
+Details shared by both:
+
+- Errors on roll, pitch and yaw are wrapped to (−π, π]: never raw differences across ±π.
+- Only the controlled components (the path's mask) enter; angle rows are weighted
+  by ``angle_weight`` (m per rad) so that metres and radians are comparable.
+- ``Ĵ⁺`` is the damped least-squares inverse ``Ĵᵀ(ĴĴᵀ + λ²I)⁻¹`` with
+  ``λ² = λ0² + λ1²·(1 − σ²_min/ε²)`` when the smallest singular value ``σ_min < ε``
+  (Nakamura–Maciejewski): the step stays bounded near singularities, including the
+  RPY map's gimbal lock at pitch ±90° (``det E = cos β``), where the RPY rows blow up.
+- Joint limits: a step that would leave ``[lower + margin, upper − margin]``
+  puts the offending joints on their bound and re-solves the task with the rest
+  (a saturation-in-the-null-space step); regulation clips and bounds each step.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinlearn.pose_model import PoseModel
+from kinlearn.rotations import wrap_angle
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class IKSettings:
+    """Tuning of the IK (all have working defaults)."""
+
+    gain: float = 100.0  # K, 1/s: feedback on the model's own pose error; 0 = the paper
+    damping: float = 1e-4  # λ0, always-on damping (weighted task units)
+    max_damping: float = 0.05  # λ1, added as σ_min → 0
+    singular_value: float = 0.02  # ε: σ_min below which the damping grows
+    angle_weight: float = 0.3  # m per rad for the angle rows
+    limit_margin: float = 0.01  # kept from the position limits (control units)
+    gimbal_deg: float = 5.0  # |pitch| within this of 90° counts as gimbal lock
+    max_iterations: int = 300  # regulation
+    max_step: float = 0.2  # regulation: largest change of one control per iteration
+    tolerance: float = 1e-7  # regulation: stop when the weighted error is below (m)
+
+
+def pose_error(desired: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """``desired − predicted`` with the three angles wrapped to (−π, π]."""
+    e = np.asarray(desired, dtype=np.float64) - np.asarray(predicted, dtype=np.float64)
+    e[..., 3:] = wrap_angle(e[..., 3:])
+    return e
+
+
+def gimbal_lock(rpy: np.ndarray, *, within_deg: float = 5.0) -> np.ndarray:
+    """True where pitch is within ``within_deg`` of ±90° (RPY singular there)."""
+    pitch = np.asarray(rpy, dtype=np.float64)[..., 1]
+    return np.abs(pitch) > np.radians(90.0 - within_deg)
+
+
+def row_weights(mask: np.ndarray, angle_weight: float) -> np.ndarray:
+    """Weights of the controlled rows, in the order of ``COMPONENTS``."""
+    w = np.array([1.0, 1.0, 1.0, angle_weight, angle_weight, angle_weight])
+    return w[np.asarray(mask, dtype=bool)]
+
+
+def damped_pinv_solve(J: np.ndarray, e: np.ndarray, settings: IKSettings) -> np.ndarray:
+    """``Jᵀ(JJᵀ + λ²I)⁻¹ e`` for ``J (..., m, n)``, ``e (..., m)``, adaptive ``λ``."""
+    A = J @ np.swapaxes(J, -1, -2)
+    m = A.shape[-1]
+    s2 = np.linalg.eigvalsh(A)[..., 0]  # σ²_min
+    eps2 = settings.singular_value**2
+    ramp = np.clip(1.0 - np.maximum(s2, 0.0) / eps2, 0.0, 1.0)
+    lam2 = settings.damping**2 + settings.max_damping**2 * ramp
+    A = A + lam2[..., None, None] * np.eye(m)
+    y = np.linalg.solve(A, e[..., None])[..., 0]
+    return (np.swapaxes(J, -1, -2) @ y[..., None])[..., 0]
+
+
+def limit_aware_step(
+    theta: np.ndarray,
+    J: np.ndarray,
+    v: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    settings: IKSettings,
+) -> tuple[np.ndarray, bool]:
+    """One DLS step ``Δθ ≈ J⁺v`` that keeps ``θ + Δθ`` in ``[lower, upper]``.
+
+    Joints that would leave the box are set onto their bound and the remaining task
+    ``v − J_fixed Δθ_fixed`` is re-solved with the other joints. Returns ``(Δθ, hit)``.
+    """
+    n = theta.shape[0]
+    free = np.ones(n, dtype=bool)
+    step = np.zeros(n)
+    hit = False
+    for _ in range(n):
+        rest = v - J[:, ~free] @ step[~free]
+        step[free] = damped_pinv_solve(J[:, free], rest, settings)
+        new = theta + step
+        over = free & ((new > upper) | (new < lower))
+        if not over.any():
+            break
+        hit = True
+        step[over] = np.clip(new, lower, upper)[over] - theta[over]
+        free &= ~over
+        if not free.any():
+            break
+    return step, hit
+
+
+@dataclass
+class TrackingResult:
+    """Joint solution of a tracked path on the model (before any time scaling)."""
+
+    times: np.ndarray  # (M,) s, IK steps, path time
+    theta: np.ndarray  # (M, n)
+    predicted: np.ndarray  # (M, 6) model pose P̂(θ_k)
+    error: np.ndarray  # (M, 6) P_d(t_k) − P̂(θ_k), angles wrapped (model space)
+    limit_steps: int = 0  # steps in which a joint was held on its limit margin
+    gimbal_desired: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    gimbal_predicted: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+
+
+@dataclass
+class RegulationResult:
+    theta: np.ndarray  # (N, n)
+    predicted: np.ndarray  # (N, 6)
+    position_error: np.ndarray  # (N,) m, over controlled position components (model space)
+    angle_error: np.ndarray  # (N,) rad, largest controlled angle error (model space)
+    iterations: int
+    converged: np.ndarray  # (N,) bool: weighted error below tolerance
+
+
+class Regulator:
+    """Batched regulation: every target solved from the same start, as one batch."""
+
+    def __init__(
+        self,
+        model: PoseModel,
+        *,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        settings: IKSettings | None = None,
+    ) -> None:
+        self.model = model
+        self.settings = settings or IKSettings()
+        margin = self.settings.limit_margin
+        self.lower = np.asarray(lower, dtype=np.float64) + margin
+        self.upper = np.asarray(upper, dtype=np.float64) - margin
+
+    def solve(self, targets: np.ndarray, mask: np.ndarray, theta0: np.ndarray) -> RegulationResult:
+        s = self.settings
+        targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
+        mask = np.asarray(mask, dtype=bool)
+        w = row_weights(mask, s.angle_weight)
+        N = targets.shape[0]
+        theta = np.tile(np.clip(np.asarray(theta0, dtype=np.float64), self.lower, self.upper), (N, 1))
+        active = np.ones(N, dtype=bool)
+        it = 0
+        for it in range(1, s.max_iterations + 1):
+            idx = np.flatnonzero(active)
+            P, J = self.model.pose_and_jacobian(theta[idx])
+            e = pose_error(targets[idx], P)[:, mask] * w
+            done = np.linalg.norm(e, axis=1) < s.tolerance
+            active[idx[done]] = False
+            idx, e, J = idx[~done], e[~done], J[~done]
+            if idx.size == 0:
+                break
+            Jw = J[:, mask, :] * w[None, :, None]
+            step = damped_pinv_solve(Jw, e, s)
+            big = np.max(np.abs(step), axis=1, keepdims=True)
+            step *= np.minimum(1.0, s.max_step / np.maximum(big, 1e-300))
+            theta[idx] = np.clip(theta[idx] + step, self.lower, self.upper)
+        P = self.model.pose(theta)
+        e = pose_error(targets, P)
+        pos_rows = mask[:3]
+        ang_rows = mask[3:]
+        pos_err = np.linalg.norm(e[:, :3][:, pos_rows], axis=1) if pos_rows.any() else np.zeros(N)
+        ang_err = np.max(np.abs(e[:, 3:][:, ang_rows]), axis=1) if ang_rows.any() else np.zeros(N)
+        converged = np.linalg.norm(e[:, mask] * w, axis=1) < max(s.tolerance, 1e-6)
+        return RegulationResult(theta, P, pos_err, ang_err, it, converged)
+
+
+class PathTracker:
+    """Velocity-level path tracking on the model (see the module docstring)."""
+
+    def __init__(
+        self,
+        model: PoseModel,
+        *,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        settings: IKSettings | None = None,
+    ) -> None:
+        self.model = model
+        self.settings = settings or IKSettings()
+        margin = self.settings.limit_margin
+        self.lower = np.asarray(lower, dtype=np.float64) + margin
+        self.upper = np.asarray(upper, dtype=np.float64) - margin
+
+    def step(
+        self, theta: np.ndarray, desired: np.ndarray, desired_next: np.ndarray, mask: np.ndarray, dt: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """One IK step: ``(θ_next, P̂(θ), error, limit hit)`` for one sample."""
+        s = self.settings
+        P, J = self.model.pose_and_jacobian(theta)
+        w = row_weights(mask, s.angle_weight)
+        err = pose_error(desired, P)
+        rate = pose_error(desired_next, desired) / dt
+        k = min(s.gain, 1.0 / dt)
+        v = (rate + k * err)[mask] * w * dt
+        Jw = J[mask] * w[:, None]
+        step, hit = limit_aware_step(theta, Jw, v, self.lower, self.upper, s)
+        return theta + step, P, err, hit
+
+    def track(self, path, theta0: np.ndarray, *, dt: float) -> TrackingResult:
+        """Track ``path`` (a :class:`~kinlearn.paths.DesiredPath`) from ``θ0`` at step ``dt``."""
+        steps = max(1, int(np.ceil(path.duration / dt - 1e-9)))
+        times = np.linspace(0.0, path.duration, steps + 1)
+        h = times[1] - times[0]
+        desired = path.pose_at(times)
+        mask = np.asarray(path.mask, dtype=bool)
+        n = len(theta0)
+        theta = np.empty((steps + 1, n))
+        predicted = np.empty((steps + 1, 6))
+        error = np.empty((steps + 1, 6))
+        theta[0] = np.asarray(theta0, dtype=np.float64)
+        limit_steps = 0
+        for k in range(steps):
+            theta[k + 1], predicted[k], error[k], hit = self.step(
+                theta[k], desired[k], desired[k + 1], mask, h
+            )
+            limit_steps += int(hit)
+        predicted[-1] = self.model.pose(theta[-1])
+        error[-1] = pose_error(desired[-1], predicted[-1])
+        result = TrackingResult(times, theta, predicted, error, limit_steps)
+        if mask[3:].any():
+            result.gimbal_desired = np.flatnonzero(
+                gimbal_lock(path.poses[:, 3:], within_deg=self.settings.gimbal_deg)
+            )
+            result.gimbal_predicted = np.flatnonzero(
+                gimbal_lock(predicted[:, 3:], within_deg=self.settings.gimbal_deg)
+            )
+        return result

@@ -1,0 +1,118 @@
+"""One recorded motion: raw and smoothed columns side by side, stored as safetensors.
+
+Per sample ``k`` (``N`` samples, ``n`` controls), arrays are float64 unless noted:
+
+===================  ========  ==========================================================
+``t``                (N,)      sample instant, s from the motion's first sample
+``theta_raw``        (N, n)    measured controls (NaN where ``theta_valid`` is False)
+``theta_valid``      (N,)      bool: a valid joint reading was merged onto this sample
+``position_raw``     (N, 3)    measured tip position, m (NaN where ``pose_valid`` False)
+``rpy_raw``          (N, 3)    measured roll, pitch, yaw (ZYX), rad
+``pose_valid``       (N,)      bool
+``align_theta``      (N,)      reading time − sample instant, s (NaN: no reading)
+``align_pose``       (N,)      same for the pose reading
+``theta_cmd``        (N, n)    commanded controls at the sample instant
+``dtheta_cmd``       (N, n)    commanded velocity × sample period (exact, from Ruckig)
+``theta``            (N, n)    RTS-smoothed controls
+``position``         (N, 3)    smoothed tip position
+``rpy``              (N, 3)    smoothed angles, wrapped to (−π, π]
+``dtheta``           (N, n)    smoothed rate × sample period (the paper's Δθ)
+``dposition``        (N, 3)    smoothed ΔP
+``drpy``             (N, 3)    smoothed ΔRPY
+``q_theta``          (n,)      white-jerk spectral density the smoother used per channel
+``q_pose``           (6,)      same for x, y, z, roll, pitch, yaw
+===================  ========  ==========================================================
+
+The file is safetensors (no pickle; deterministic bytes for the same content, so a
+resumed collection reproduces an uninterrupted one byte for byte).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import safetensors.numpy
+from safetensors import SafetensorError
+
+from kinlearn.errors import DatasetError
+
+RECORD_FORMAT = "kinlearn-motion/1"
+
+_PER_SAMPLE_N = ("theta_raw", "theta_cmd", "dtheta_cmd", "theta", "dtheta")
+_PER_SAMPLE_3 = ("position_raw", "rpy_raw", "position", "rpy", "dposition", "drpy")
+_PER_SAMPLE_1 = ("t", "align_theta", "align_pose")
+_BOOL = ("theta_valid", "pose_valid")
+
+
+@dataclass(frozen=True)
+class MotionRecord:
+    index: int
+    t: np.ndarray
+    theta_raw: np.ndarray
+    theta_valid: np.ndarray
+    position_raw: np.ndarray
+    rpy_raw: np.ndarray
+    pose_valid: np.ndarray
+    align_theta: np.ndarray
+    align_pose: np.ndarray
+    theta_cmd: np.ndarray
+    dtheta_cmd: np.ndarray
+    theta: np.ndarray
+    position: np.ndarray
+    rpy: np.ndarray
+    dtheta: np.ndarray
+    dposition: np.ndarray
+    drpy: np.ndarray
+    q_theta: np.ndarray
+    q_pose: np.ndarray
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Both the joint and the pose reading of the sample are valid."""
+        return self.theta_valid & self.pose_valid
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "index"}
+
+    def to_bytes(self) -> bytes:
+        tensors = {k: np.ascontiguousarray(v) for k, v in self.arrays().items()}
+        meta = {"format": RECORD_FORMAT, "index": str(self.index)}
+        return safetensors.numpy.save(tensors, metadata=meta)
+
+    @classmethod
+    def from_bytes(cls, data: bytes, *, file: str | Path) -> MotionRecord:
+        try:
+            tensors = safetensors.numpy.load(data)
+            # the metadata is read separately: load() drops it
+            (size,) = struct.unpack("<Q", data[:8])
+            header = json.loads(data[8 : 8 + size])
+            meta = header.get("__metadata__", {})
+        except (SafetensorError, ValueError, struct.error, UnicodeDecodeError) as err:
+            raise DatasetError(f"not a readable motion file ({err})", file=file) from None
+        if meta.get("format") != RECORD_FORMAT:
+            raise DatasetError(f"unknown motion format {meta.get('format')!r}", file=file)
+        names = [f.name for f in fields(cls) if f.name != "index"]
+        missing = [k for k in names if k not in tensors]
+        if missing:
+            raise DatasetError(f"missing arrays {missing}", file=file)
+        N = tensors["t"].shape[0]
+        n = tensors["theta_raw"].shape[1] if tensors["theta_raw"].ndim == 2 else -1
+        expect = {k: (N, n) for k in _PER_SAMPLE_N}
+        expect |= {k: (N, 3) for k in _PER_SAMPLE_3}
+        expect |= {k: (N,) for k in _PER_SAMPLE_1 + _BOOL}
+        expect |= {"q_theta": (n,), "q_pose": (6,)}
+        for key, shape in expect.items():
+            if tensors[key].shape != shape:
+                raise DatasetError(f"array {key} has shape {tensors[key].shape}, expected {shape}", file=file)
+            want = np.bool_ if key in _BOOL else np.float64
+            if tensors[key].dtype != want:
+                raise DatasetError(f"array {key} has dtype {tensors[key].dtype}", file=file)
+        return cls(index=int(meta.get("index", -1)), **tensors)

@@ -1,0 +1,182 @@
+"""``TrainSettings`` and the two presets, ``default`` and ``paper``.
+
+``paper`` is the paper's recipe (FACTS.md): layer sizes by robot (7-DOF arm:
+position [100, 50, 50], angles [100, 50]; smaller robots such as the soft one:
+[100, 50] and [100]), sigmoid, raw θ inputs, Adam lr 1e-3, 2,000 epochs (the
+authors' code; the paper states none), a seeded 70/30 random split of samples
+and no validation set (the last epoch is kept).
+
+``default`` is the same AugNet method (same losses and weights) with the
+settings that trained most accurately and fastest here (tools/bench_fit.py):
+[sin θ, cos θ] inputs for revolute controls, SiLU, Adam with a cosine schedule,
+batch 512; whole motions are held out for the test set and a separate
+validation set picks the checkpoint.
+
+Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
+unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+
+from kinlearn.cell import ACTIVATIONS
+from kinlearn.errors import ConfigError
+
+METHODS = ("augnet", "ffnet")
+METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Every training setting. ``None`` layer sizes are chosen by the robot (see module)."""
+
+    position_layers: tuple[int, ...] | None = None
+    angle_layers: tuple[int, ...] | None = None
+    activation: str = "silu"
+    sincos_inputs: bool = True
+    w1: float | None = None  # None: by method (METHOD_WEIGHTS)
+    w2: float | None = None
+    w3: float = 1e-2
+    rate_gain: float = 1.0  # Δθ and Δy both × this (keeps Δy = JΔθ); balances the two terms
+    rate_mode: str = "tangent"  # forward mode: "tangent" (per layer) or "jvp" (torch.func)
+    epochs: int = 2000
+    batch_size: int = 512
+    lr: float = 3e-3
+    lr_final: float = 0.0  # cosine schedule ends here
+    schedule: str = "cosine"  # "cosine" | "constant"
+    split: str = "motion"  # "motion": whole motions held out; "random": samples
+    test_fraction: float = 0.2
+    val_fraction: float = 0.1
+    eval_every: int = 10  # epochs between validation checks (checkpointing)
+    threads: int = 2  # torch intra-op threads; 0 leaves torch's setting alone
+
+    def __post_init__(self):
+        problems = []
+        if self.activation not in ACTIVATIONS:
+            problems.append(f"activation: {self.activation!r} not in {ACTIVATIONS}")
+        if self.schedule not in ("cosine", "constant"):
+            problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
+        if self.rate_mode not in ("tangent", "jvp"):
+            problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
+        if self.split not in ("motion", "random"):
+            problems.append(f"split: {self.split!r} not in ('motion', 'random')")
+        for key in ("epochs", "batch_size", "eval_every"):
+            if getattr(self, key) < 1:
+                problems.append(f"{key}: must be >= 1")
+        if self.lr <= 0 or self.lr_final < 0:
+            problems.append("lr: must be > 0 (lr_final >= 0)")
+        if not 0 < self.test_fraction < 1 or not 0 <= self.val_fraction < 1:
+            problems.append("test_fraction must be in (0, 1) and val_fraction in [0, 1)")
+        if self.test_fraction + self.val_fraction >= 0.9:
+            problems.append("test_fraction + val_fraction must leave training data")
+        if self.rate_gain <= 0:
+            problems.append("rate_gain: must be > 0")
+        for key in ("position_layers", "angle_layers"):
+            v = getattr(self, key)
+            if v is not None and (len(v) == 0 or min(v) < 1):
+                problems.append(f"{key}: needs at least one positive layer size")
+        if problems:
+            raise ConfigError("; ".join(problems), field="settings")
+
+    def loss_weights(self, method: str) -> tuple[float, float, float]:
+        if method not in METHODS:
+            raise ConfigError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+        w1, w2 = METHOD_WEIGHTS[method]
+        return (
+            w1 if self.w1 is None else self.w1,
+            w2 if self.w2 is None else self.w2,
+            self.w3,
+        )
+
+    def layers_for(self, dof: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Layer sizes, the paper's by number of controls when not set."""
+        arm = dof >= 7
+        pos = self.position_layers or ((100, 50, 50) if arm else (100, 50))
+        ang = self.angle_layers or ((100, 50) if arm else (100,))
+        return tuple(pos), tuple(ang)
+
+    def to_dict(self) -> dict:
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainSettings:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ConfigError(f"unknown settings {sorted(unknown)}", field="settings")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+PRESETS: dict[str, TrainSettings] = {
+    "default": TrainSettings(
+        position_layers=(128, 128, 128),
+        angle_layers=(128, 128, 128),
+        activation="silu",
+        sincos_inputs=True,
+        epochs=2000,
+        batch_size=512,
+        lr=3e-3,
+        schedule="cosine",
+        split="motion",
+        test_fraction=0.2,
+        val_fraction=0.1,
+    ),
+    "paper": TrainSettings(
+        position_layers=None,
+        angle_layers=None,
+        activation="sigmoid",
+        sincos_inputs=False,
+        epochs=2000,
+        batch_size=512,
+        lr=1e-3,
+        schedule="constant",
+        split="random",
+        test_fraction=0.3,
+        val_fraction=0.0,
+    ),
+}
+
+
+def preset(name: str) -> TrainSettings:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})", field="preset")
+    return PRESETS[name]
+
+
+def _parse_value(name: str, text: str, current):
+    kind = type(current)
+    try:
+        if name in ("position_layers", "angle_layers"):
+            return tuple(int(v) for v in text.replace(" ", "").strip("[]()").split(",") if v)
+        if isinstance(current, bool) or name == "sincos_inputs":
+            low = text.lower()
+            if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                raise ValueError(text)
+            return low in ("true", "1", "yes", "on")
+        if name in ("w1", "w2") or kind is float:
+            return None if text.lower() == "none" else float(text)
+        if kind is int:
+            return int(text)
+        return text
+    except ValueError:
+        raise ConfigError(f"bad value {text!r}", field=f"settings.{name}") from None
+
+
+def with_overrides(settings: TrainSettings, overrides: dict[str, object] | None) -> TrainSettings:
+    """``settings`` with ``overrides`` applied; strings (``--set key=value``) are parsed."""
+    if not overrides:
+        return settings
+    known = {f.name for f in fields(TrainSettings)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in known:
+            raise ConfigError(
+                f"unknown setting {key!r} (known: {', '.join(sorted(known))})", field="--set"
+            )
+        current = getattr(settings, key)
+        changes[key] = _parse_value(key, value, current) if isinstance(value, str) else value
+    return dataclasses.replace(settings, **changes)

@@ -1,0 +1,243 @@
+"""Write a MuJoCo MJCF of a serial arm from its standard-DH table.
+
+Standard DH (Craig's "distal" convention as in Spong): the transform from frame
+``i-1`` to frame ``i`` is
+
+    A_i(q_i) = Rz(q_i + θ_i) · Tz(d_i) · Tx(a_i) · Rx(α_i)
+
+and joint ``i`` turns about the z axis of frame ``i-1``. The MJCF nests one body
+per joint: body ``link<i>`` sits in frame ``i-1`` and carries hinge ``joint<i>``
+about its local z, so after the hinge the body frame is ``frame_{i-1}·Rz(q_i)``.
+Its child ``link<i+1>`` is placed at the fixed remainder
+``Rz(θ_i)·Tz(d_i)·Tx(a_i)·Rx(α_i)``; the ``tip`` site (the flange) sits at that
+remainder of the last joint inside the last link.
+
+Geometry: a capsule per link with a non-zero translation (collision), visual-only
+cylinders at the joints, a floor plane at z = 0. Every collision geom has
+``contype = conaffinity = 1``, so MuJoCo reports contacts between any two links
+and between a link and the floor, except:
+
+- parent/child bodies (MuJoCo's own filter, repeated as explicit ``exclude``),
+- links whose capsules meet by construction because only zero-length links lie
+  between them (e.g. iiwa14 links 1 and 3 share the shoulder point),
+- the world and link 1 (link 1 stands on the floor and only spins about z).
+
+Re-run with ``python -m kinlearn.robots.mjcf_generator`` to rewrite the shipped
+``robots/iiwa14/iiwa14.xml`` and ``robots/paper7dof/paper7dof.xml`` (and the soft
+robot's scene ``robots/soft3cc/soft3cc.xml``, from :mod:`kinlearn.robots.soft_scene`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DHRow:
+    """One standard-DH row: ``d`` (m), ``theta`` offset (rad), ``a`` (m), ``alpha`` (rad)."""
+
+    d: float
+    theta: float
+    a: float
+    alpha: float
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """What the generator needs: DH rows, joint limits (rad) and a link radius (m)."""
+
+    name: str
+    rows: tuple[DHRow, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    radius: float
+    comment: str = ""
+
+
+_D = math.radians
+
+#: KUKA LBR iiwa 14 R820 (FACTS.md): a = 0, no joint offsets; flange at (0, 0, 1.306) m at q = 0.
+IIWA14 = ArmSpec(
+    name="iiwa14",
+    rows=tuple(
+        DHRow(d, 0.0, 0.0, alpha)
+        for d, alpha in zip(
+            (0.36, 0.0, 0.42, 0.0, 0.40, 0.0, 0.126),
+            (-math.pi / 2, math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, math.pi / 2, 0.0),
+            strict=True,
+        )
+    ),
+    lower=tuple(-_D(v) for v in (170, 120, 170, 120, 170, 120, 175)),
+    upper=tuple(_D(v) for v in (170, 120, 170, 120, 170, 120, 175)),
+    radius=0.06,
+    comment="KUKA LBR iiwa 14 R820 from its standard-DH table (no meshes)",
+)
+
+#: The generic 7-DOF arm of the AugNet authors' code (FACTS.md), 1.625 m long.
+PAPER7DOF = ArmSpec(
+    name="paper7dof",
+    rows=tuple(
+        DHRow(d, th, 0.0, alpha)
+        for d, th, alpha in zip(
+            (0.5, 0.0, 0.5, 0.0, 0.5, 0.0, 0.125),
+            (math.pi, math.pi, 0.0, math.pi, 0.0, math.pi, 0.0),
+            (math.pi / 2,) * 6 + (0.0,),
+            strict=True,
+        )
+    ),
+    lower=(-_D(180),) + (-_D(120),) * 6,
+    upper=(_D(180),) + (_D(120),) * 6,
+    radius=0.05,
+    comment="the generic 7-DOF arm of the AugNet authors' code (standard DH, no meshes)",
+)
+
+ARMS: dict[str, ArmSpec] = {IIWA14.name: IIWA14, PAPER7DOF.name: PAPER7DOF}
+
+
+def _quat_z(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)])
+
+
+def _quat_x(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0])
+
+
+def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = p
+    w2, x2, y2, z2 = q
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+def _fmt(values) -> str:
+    # repr keeps all 17 significant digits: the DH tests ask for 1e-9 m.
+    return " ".join(repr(float(v) + 0.0) for v in values)
+
+
+def _remainder(row: DHRow) -> tuple[np.ndarray, np.ndarray]:
+    """Position and quaternion of ``Rz(θ)·Tz(d)·Tx(a)·Rx(α)``."""
+    pos = np.array([row.a * math.cos(row.theta), row.a * math.sin(row.theta), row.d])
+    quat = _quat_mul(_quat_z(row.theta), _quat_x(row.alpha))
+    pos[np.abs(pos) < 1e-15] = 0.0
+    quat[np.abs(quat) < 1e-15] = 0.0
+    return pos, quat
+
+
+def mjcf_from_dh(spec: ArmSpec) -> str:
+    """The MJCF text of ``spec`` (see the module docstring for its layout)."""
+    n = len(spec.rows)
+    r = spec.radius
+    lengths = [math.hypot(row.a, row.d) for row in spec.rows]
+    remainders = [_remainder(row) for row in spec.rows]
+    total = sum(lengths)
+
+    lines = [
+        f'<mujoco model="{spec.name}">',
+        f"  <!-- {spec.comment}. Generated by kinlearn.robots.mjcf_generator: do not edit. -->",
+        "  <!-- Standard DH: A_i = Rz(q_i + theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i); joint i turns",
+        "       about z of frame i-1; site 'tip' is the flange (frame n). -->",
+        '  <compiler angle="radian" autolimits="true"/>',
+        '  <option timestep="0.005" gravity="0 0 -9.81"/>',
+        "  <visual>",
+        '    <global offwidth="1280" offheight="960"/>',
+        '    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/>',
+        "  </visual>",
+        "  <asset>",
+        '    <texture name="grid" type="2d" builtin="checker" rgb1="0.85 0.85 0.85"'
+        ' rgb2="0.7 0.7 0.72" width="256" height="256"/>',
+        '    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.65 0.78"'
+        ' rgb2="0.12 0.12 0.16" width="256" height="256"/>',
+        '    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0"/>',
+        '    <material name="link" rgba="0.92 0.48 0.12 1"/>',
+        '    <material name="joint" rgba="0.25 0.25 0.28 1"/>',
+        "  </asset>",
+        "  <default>",
+        '    <geom contype="1" conaffinity="1" condim="3"/>',
+        '    <joint type="hinge" axis="0 0 1" damping="0"/>',
+        '    <default class="visual">',
+        '      <geom contype="0" conaffinity="0" group="1" material="joint"/>',
+        "    </default>",
+        "  </default>",
+        "  <worldbody>",
+        f'    <light name="key" pos="{_fmt([1.5 * total, -1.5 * total, 2.5 * total])}"'
+        ' dir="-0.5 0.5 -1" diffuse="0.6 0.6 0.6"/>',
+        f'    <geom name="floor" type="plane" size="{_fmt([2 * total, 2 * total, 0.05])}"'
+        ' material="floor"/>',
+        f'    <geom name="base" class="visual" type="cylinder" size="{_fmt([1.6 * r, 0.01])}"'
+        f' pos="0 0 0.01"/>',
+    ]
+    indent = "    "
+    for i in range(n):
+        k = i + 1
+        if i == 0:
+            pos_q = ""
+        else:
+            pos, quat = remainders[i - 1]
+            pos_q = f' pos="{_fmt(pos)}" quat="{_fmt(quat)}"'
+        lines.append(f'{indent}<body name="link{k}"{pos_q}>')
+        indent += "  "
+        lines.append(
+            f'{indent}<joint name="joint{k}" range="{_fmt([spec.lower[i], spec.upper[i]])}"/>'
+        )
+        lines.append(
+            f'{indent}<geom name="housing{k}" class="visual" type="cylinder"'
+            f' size="{_fmt([1.1 * r, 0.9 * r])}"/>'
+        )
+        if lengths[i] > 0:
+            end, _ = remainders[i]
+            lines.append(
+                f'{indent}<geom name="link{k}" type="capsule" size="{_fmt([r])}"'
+                f' fromto="0 0 0 {_fmt(end)}" material="link"/>'
+            )
+    pos, quat = remainders[-1]
+    lines.append(f'{indent}<site name="tip" pos="{_fmt(pos)}" quat="{_fmt(quat)}" size="0.01"/>')
+    for _ in range(n):
+        indent = indent[:-2]
+        lines.append(f"{indent}</body>")
+    lines.append("  </worldbody>")
+    lines.append("  <contact>")
+    lines.append('    <exclude body1="world" body2="link1"/>')
+    for i in range(n):
+        for j in range(i + 1, n):
+            between = sum(lengths[i + 1 : j])
+            if j == i + 1 or between < 2 * r + 0.01:
+                lines.append(f'    <exclude body1="link{i + 1}" body2="link{j + 1}"/>')
+    lines.append("  </contact>")
+    lines.append("</mujoco>")
+    return "\n".join(lines) + "\n"
+
+
+#: The soft robot's scene as shipped: 3 segments of 80/3 mm, 8 links each.
+SOFT3CC_LENGTHS = (0.08 / 3,) * 3
+SOFT3CC_PIECES = 8
+
+
+def write_shipped(root: Path | None = None) -> list[Path]:
+    """Rewrite ``robots/<name>/<name>.xml`` for every arm in :data:`ARMS`, and soft3cc's scene."""
+    from kinlearn.robots.soft_scene import soft_mjcf
+
+    root = Path(__file__).resolve().parent if root is None else Path(root)
+    texts = {spec.name: mjcf_from_dh(spec) for spec in ARMS.values()}
+    texts["soft3cc"] = soft_mjcf(SOFT3CC_LENGTHS, pieces=SOFT3CC_PIECES)
+    written = []
+    for name, text in texts.items():
+        path = root / name / f"{name}.xml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        written.append(path)
+    return written
+
+
+if __name__ == "__main__":
+    for p in write_shipped():
+        print(p)

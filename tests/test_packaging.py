@@ -1,0 +1,96 @@
+"""Build the wheel, install it into a fresh venv outside the repo, run the CLI from there."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dist")
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(REPO),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(out),
+        ],
+        check=True,
+        cwd=out,
+    )
+    (whl,) = out.glob("kinlearn-*.whl")
+    return whl
+
+
+def test_wheel_maps_everything_under_kinlearn(wheel: Path):
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert tops == {"kinlearn"}, tops
+    # robot descriptions and calibration defaults ship as package data
+    assert any(n.startswith("kinlearn/robots/iiwa14/") and n.endswith(".xml") for n in names)
+    assert any(n.startswith("kinlearn/robots/") and n.endswith("robot.yaml") for n in names)
+    assert any(n.startswith("kinlearn/calibration/defaults/") for n in names)
+
+
+@pytest.mark.slow
+def test_wheel_installs_and_runs_outside_the_repo(wheel: Path, tmp_path: Path):
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "-q"]
+    subprocess.run([*pip, "torch==2.13.0"], check=True)
+    subprocess.run([*pip, str(wheel)], check=True)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    exe = venv / "bin" / "kinlearn"
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    help_ = subprocess.run([str(exe), "--help"], cwd=work, env=env, capture_output=True, text=True)
+    assert help_.returncode == 0, help_.stderr
+    assert "collect" in help_.stdout and "fit" in help_.stdout and "execute" in help_.stdout
+    robots = subprocess.run([str(exe), "robots"], cwd=work, env=env, capture_output=True, text=True)
+    assert robots.returncode == 0, robots.stderr
+    for name in ("iiwa14", "paper7dof", "soft3cc"):
+        assert name in robots.stdout
+    # the installed package resolves its data inside the venv, not in this repo
+    where = subprocess.run(
+        [
+            str(venv / "bin" / "python"),
+            "-c",
+            "import kinlearn.robots as r, kinlearn.calibration as c;"
+            "print(r.__file__); print(c.__file__)",
+        ],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    for line in where.stdout.split():
+        assert str(venv) in line and str(REPO) not in line
+    site = Path(
+        subprocess.run(
+            [
+                str(venv / "bin" / "python"),
+                "-c",
+                "import sysconfig; print(sysconfig.get_paths()['purelib'])",
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    )
+    for generic in ("robots", "drivers", "calibration", "tools", "tests"):
+        assert not (site / generic).exists(), f"{generic} leaked into site-packages"
