@@ -103,6 +103,8 @@ class CanRobot(Robot):
         self._tx_lock = threading.Lock()
         self._counter = 0
         self._answered = 0
+        self._last_read_seq = -1
+        self._last_read_invalid = False
         self._hold: np.ndarray | None = None
         self._last_sent = 0.0
         self._active = threading.Event()
@@ -235,11 +237,18 @@ class CanRobot(Robot):
             raise LinkLostError(
                 f"CAN {o.interface}:{o.channel}: nodes {missing or self.node_ids} do not answer"
             )
+        # A pty keeps what the driver sent before we opened it: let that backlog drain.
+        time.sleep(0.1)
+        self._wait_newer(self._latest.seq, o.timeout)
         return self.config.robot_description()
 
     def _read(self) -> JointSample:
         self._check_heartbeats()
         c = self._latest_cycle()
+        if c.seq == self._last_read_seq and self._last_read_invalid:
+            c = self._wait_newer(c.seq, self.options.timeout)  # retry on the next cycle
+        self._last_read_seq = c.seq
+        self._last_read_invalid = not bool(np.all(c.state & StateBit.VALID))
         valid = bool(np.all(c.state & StateBit.VALID))
         return JointSample(t=c.t, theta=c.theta, valid=valid, seq=c.seq)
 
@@ -264,7 +273,13 @@ class CanRobot(Robot):
                 if time.monotonic() > deadline:
                     raise LinkLostError("CAN nodes did not confirm the enable")
                 self._cond.wait(0.01)
-        self._answered = self._latest_cycle().seq
+        # Statuses already on the wire predate the enable: wait for one that shows it.
+        c = self._latest_cycle()
+        while not np.all(c.state & StateBit.ENABLED):
+            if time.monotonic() > deadline:
+                raise LinkLostError("CAN nodes did not report enabled")
+            c = self._wait_newer(c.seq, self.options.timeout)
+        self._answered = c.seq
         self._hold = np.array(hold, dtype=np.float64)
         self._last_sent = time.monotonic()
         self._active.set()

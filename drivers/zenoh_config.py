@@ -32,7 +32,7 @@ from pathlib import Path
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from kinlearn.errors import ConfigError
+from kinlearn.errors import ConfigError, LinkLostError
 
 LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "[::1]", "::1"}
 _ENDPOINT = re.compile(r"^(tcp|tls|udp|quic)/(\[[^\]]+\]|[^:/]+):(\d{1,5})$")
@@ -133,8 +133,14 @@ def session_config(link: LinkOptions, *, listen: bool) -> zenoh.Config:
 
 
 def open_session(link: LinkOptions, *, listen: bool) -> zenoh.Session:
+    """Open a session; ``LinkLostError`` if a client cannot reach, or a driver cannot bind."""
     zenoh.init_log_from_env_or("error")
-    return zenoh.open(session_config(link, listen=listen))
+    config = session_config(link, listen=listen)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as err:
+        what = "listen on" if listen else "connect to"
+        raise LinkLostError(f"zenoh cannot {what} {link.endpoint}: {err}") from None
 
 
 def keys(robot: str, prefix: str = "kinlearn") -> dict[str, str]:

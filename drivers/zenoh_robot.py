@@ -88,6 +88,7 @@ class ZenohRobot(Robot):
         self._rx: LatestMessage | None = None
         self._cmd_seq = 0
         self._ctl_seq = 0
+        self._last_read_seq = -1
         self._answered = 0  # state seq the last command answered
         self._send_lock = threading.Lock()
         self._last_sent = 0.0
@@ -154,6 +155,9 @@ class ZenohRobot(Robot):
 
     def _read(self) -> JointSample:
         msg = self._rx.latest(timeout=self.options.timeout)
+        if msg.seq == self._last_read_seq and not msg.has(Flag.VALID):
+            msg = self._rx.wait_newer(msg.seq, timeout=self.options.timeout)  # next cycle
+        self._last_read_seq = msg.seq
         return JointSample(t=msg.t, theta=msg.values, valid=msg.has(Flag.VALID), seq=msg.seq)
 
     def _send_control(self, activate: bool) -> None:

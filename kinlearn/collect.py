@@ -109,7 +109,7 @@ class Collector:
         calibration: NoiseCalibration,
         calibration_source: str,
         smoother: SmootherSettings | None = None,
-        max_readings_per_sample: int = 5,
+        max_readings_per_sample: int = 10,
     ) -> None:
         if motions < 1:
             raise ConfigError("must be at least 1", field="motions")
@@ -134,7 +134,7 @@ class Collector:
         )
         self.ticks_per_sample = r = self.excitation.ticks_per_sample
         # Readings per sample period the smoother sees: the largest divisor of the ticks
-        # per sample up to max_readings_per_sample (iiwa14: 20 ticks -> 5, every 20 ms).
+        # per sample up to max_readings_per_sample (iiwa14: 20 ticks -> 10, every 10 ms).
         self.readings_per_sample = max(
             d for d in range(1, min(r, max(1, max_readings_per_sample)) + 1) if r % d == 0
         )
@@ -264,16 +264,20 @@ class Collector:
         m = self.readings_per_sample
         h = self.config.sample_period
         cal = self.calibration
-        th = self.smoother.smooth(
-            fine.theta, fine.theta_valid, np.asarray(cal.theta_sigma), q_stride=m
+        n = self.description.dof
+        # One call for all channels (joint and pose readings have their own validity).
+        valid = np.concatenate(
+            [np.repeat(fine.theta_valid[:, None], n, 1), np.repeat(fine.pose_valid[:, None], 6, 1)],
+            axis=1,
         )
-        pose = self.smoother.smooth(
-            np.concatenate([fine.position, fine.rpy], axis=1),
-            fine.pose_valid,
-            cal.pose_sigma,
-            angular=np.array([False, False, False, True, True, True]),
+        out = self.smoother.smooth(
+            np.concatenate([fine.theta, fine.position, fine.rpy], axis=1),
+            valid,
+            np.concatenate([np.asarray(cal.theta_sigma), cal.pose_sigma]),
+            angular=np.array([False] * (n + 3) + [True] * 3),
             q_stride=m,
         )
+        value, rate = out.value, out.rate
         N = self.samples_per_motion
         at = slice(None, None, m)  # the sample instants on the reading grid
         return MotionRecord(
@@ -288,14 +292,14 @@ class Collector:
             align_pose=fine.align_pose[at].copy(),
             theta_cmd=np.ascontiguousarray(motion.sample_theta),
             dtheta_cmd=np.ascontiguousarray(motion.sample_velocity * h),
-            theta=th.value[at].copy(),
-            position=pose.value[at, :3].copy(),
-            rpy=pose.value[at, 3:].copy(),
-            dtheta=th.rate[at] * h,
-            dposition=pose.rate[at, :3] * h,
-            drpy=pose.rate[at, 3:] * h,
-            q_theta=th.q,
-            q_pose=pose.q,
+            theta=value[at, :n].copy(),
+            position=value[at, n : n + 3].copy(),
+            rpy=value[at, n + 3 :].copy(),
+            dtheta=rate[at, :n] * h,
+            dposition=rate[at, n : n + 3] * h,
+            drpy=rate[at, n + 3 :] * h,
+            q_theta=out.q[:n].copy(),
+            q_pose=out.q[n:].copy(),
         )
 
     def _summary(self, motion: ExcitationMotion, record: MotionRecord) -> dict:

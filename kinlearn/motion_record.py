@@ -84,7 +84,9 @@ class MotionRecord:
 
     def to_bytes(self) -> bytes:
         tensors = {k: np.ascontiguousarray(v) for k, v in self.arrays().items()}
-        meta = {"format": RECORD_FORMAT, "index": str(self.index)}
+        # One metadata key: safetensors keeps metadata in a hash map whose key order
+        # changes between processes, and the bytes must not (resume == uninterrupted).
+        meta = {"kinlearn": json.dumps({"format": RECORD_FORMAT, "index": self.index})}
         return safetensors.numpy.save(tensors, metadata=meta)
 
     @classmethod
@@ -94,8 +96,8 @@ class MotionRecord:
             # the metadata is read separately: load() drops it
             (size,) = struct.unpack("<Q", data[:8])
             header = json.loads(data[8 : 8 + size])
-            meta = header.get("__metadata__", {})
-        except (SafetensorError, ValueError, struct.error, UnicodeDecodeError) as err:
+            meta = json.loads(header.get("__metadata__", {}).get("kinlearn", "{}"))
+        except (SafetensorError, ValueError, struct.error, UnicodeDecodeError, AttributeError) as err:
             raise DatasetError(f"not a readable motion file ({err})", file=file) from None
         if meta.get("format") != RECORD_FORMAT:
             raise DatasetError(f"unknown motion format {meta.get('format')!r}", file=file)

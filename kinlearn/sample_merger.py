@@ -66,9 +66,11 @@ class SampleMerger:
         err = t - (self.t0 + k * self.h)
         if abs(err) > self.tol + 1e-12:
             return None
-        if have_valid[k] and not valid:
+        had_valid = bool(have_valid[k])
+        if had_valid and not valid:
             return None  # a valid reading is already there
-        if not np.isnan(align[k]) and have_valid[k] == valid and abs(err) >= abs(align[k]):
+        old = float(align[k])
+        if old == old and had_valid == valid and abs(err) >= abs(old):
             return None  # an equally valid reading closer in time is already there
         align[k] = err
         return k
@@ -76,7 +78,7 @@ class SampleMerger:
     def add_joint(self, sample: JointSample) -> int | None:
         """Merge one joint reading; returns the sample index it went to (or None)."""
         valid = bool(sample.valid)
-        if valid and not np.all(np.isfinite(sample.theta)):
+        if valid and not np.isfinite(sample.theta).all():
             raise MeasurementError(
                 f"{self.context}joint reading at t={sample.t:.6g} s is marked valid but holds "
                 f"NaN or inf: {np.array2string(np.asarray(sample.theta), precision=4)}"
@@ -89,9 +91,7 @@ class SampleMerger:
 
     def add_pose(self, sample: PoseSample) -> int | None:
         valid = bool(sample.valid)
-        if valid and not (
-            np.all(np.isfinite(sample.position)) and np.all(np.isfinite(sample.rotation))
-        ):
+        if valid and not (np.isfinite(sample.position).all() and np.isfinite(sample.rotation).all()):
             raise MeasurementError(
                 f"{self.context}pose reading at t={sample.t:.6g} s is marked valid but holds "
                 "NaN or inf"

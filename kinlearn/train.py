@@ -289,7 +289,7 @@ def fit(
                 training_set.subset(split["val"]), spec, rate_gain=settings.rate_gain
             )
         rate_mode = "none" if weights[1] == 0 else settings.rate_mode
-        opt = torch.optim.Adam(net.parameters(), lr=settings.lr)
+        opt = torch.optim.Adam(net.parameters(), lr=settings.lr, foreach=True)
         N = len(train_ts)
         bs = min(settings.batch_size, N)
         steps_per_epoch = math.ceil(N / bs)
@@ -311,6 +311,7 @@ def fit(
             cell_slices.append((names, ids))
 
         history: list[dict] = []
+        last_val = math.nan
         step = 0
         t0 = time.perf_counter()
         for epoch in range(1, settings.epochs + 1):
@@ -345,8 +346,9 @@ def fit(
                                     best_params[j][i] = params[j].detach()[i]
                 entry["seconds"] = time.perf_counter() - t0
                 history.append(entry)
-                if progress is not None:
-                    progress(epoch, settings.epochs, train_loss, entry.get("val_loss", math.nan))
+                last_val = entry.get("val_loss", math.nan)
+            if progress is not None:
+                progress(epoch, settings.epochs, train_loss, last_val)
         train_seconds = time.perf_counter() - t0
         if val is not None:
             with torch.no_grad():

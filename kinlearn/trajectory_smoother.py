@@ -27,7 +27,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError
 from scipy.interpolate import CubicSpline
 
 from kinlearn.errors import IKError
@@ -102,7 +102,15 @@ class TrajectorySmoother:
         A = [np.array(inp.current_acceleration)]
         for j in range(max_cycles):
             more = targets(j, inp)
-            result = otg.update(inp, out)
+            try:
+                result = otg.update(inp, out)
+            except RuckigError:
+                # an inconsistent target state: fall back to a target at zero acceleration
+                inp.target_acceleration = [0.0] * self.n
+                try:
+                    result = otg.update(inp, out)
+                except RuckigError as err:
+                    raise IKError(f"trajectory smoothing failed: {err}".strip()) from None
             if result not in (Result.Working, Result.Finished):
                 raise IKError(f"trajectory smoothing failed: Ruckig returned {result.name}")
             P.append(np.array(out.new_position))
@@ -143,6 +151,18 @@ class TrajectorySmoother:
         return JointTrajectory(np.arange(cycles + 1) * self.dt, p, zero, zero.copy())
 
     # -- following an IK path ------------------------------------------------------------
+    def _consistent_acceleration(self, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Clip a target acceleration so the velocity it leads to stays within the limit.
+
+        With jerk limit ``j``, acceleration ``a`` (same sign as ``v``) still raises the
+        velocity by ``a²/(2j)``: require ``|v| + a²/(2j) ≤ v_max``.
+        """
+        vmax = self.vmax * 0.999
+        a = np.clip(a, -self.amax * 0.999, self.amax * 0.999)
+        room = np.sqrt(2.0 * self.jmax * np.maximum(vmax - np.abs(v), 0.0))
+        same = np.sign(a) == np.sign(v)
+        return np.where(same, np.clip(a, -room, room), a)
+
     def time_scale(self, times: np.ndarray, theta: np.ndarray, *, coarse_period: float) -> float:
         """Smallest ``λ ≥ 1`` putting the path within ``margin`` × the limits (see module)."""
         times = np.asarray(times, dtype=float)
@@ -171,14 +191,15 @@ class TrajectorySmoother:
         cycles = int(np.ceil(T / self.dt - 1e-9))
         final = theta[-1]
         zero = np.zeros(self.n)
-        vlim, alim = self.vmax * 0.999, self.amax * 0.999
+        vlim = self.vmax * 0.999
 
         def targets(j, inp) -> bool:
             if j < cycles:
                 t = min((j + 1) * self.dt, T)
+                v = np.clip(dref(t), -vlim, vlim)
                 inp.target_position = ref(t).tolist()
-                inp.target_velocity = np.clip(dref(t), -vlim, vlim).tolist()
-                inp.target_acceleration = np.clip(ddref(t), -alim, alim).tolist()
+                inp.target_velocity = v.tolist()
+                inp.target_acceleration = self._consistent_acceleration(v, ddref(t)).tolist()
                 inp.minimum_duration = self.dt
                 return True
             if j == cycles:  # after the reference: come to rest on its last point

@@ -32,6 +32,8 @@ precision by the **complex step**: every function here is analytic, so
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from kinlearn.hal.ground_truth import GroundTruth
@@ -109,6 +111,35 @@ class ConstantCurvature(GroundTruth):
     def fk(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         theta = self._batch(np.asarray(theta, dtype=np.float64))
         return self._fk(theta)
+
+    def fk_one(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """One configuration ``(n,)`` → ``(3,)``, ``(3, 3)``: the same maths in scalar form,
+        for the simulator's per-sample tip pose (``fk`` costs ~100 µs for one row)."""
+        R = np.eye(3)
+        p = np.zeros(3)
+        for k, length in enumerate(self.lengths):
+            rho, psi = float(theta[2 * k]), float(theta[2 * k + 1])
+            cr, sr, cp, sp = math.cos(rho), math.sin(rho), math.cos(psi), math.sin(psi)
+            v = 1.0 - cr
+            if abs(rho) < _SERIES_BELOW:
+                r2 = rho * rho
+                f = rho * (
+                    0.5 - r2 / 24.0 * (1.0 - r2 / 30.0 * (1.0 - r2 / 56.0 * (1.0 - r2 / 90.0)))
+                )
+                g = 1.0 - r2 / 6.0 * (1.0 - r2 / 20.0 * (1.0 - r2 / 42.0 * (1.0 - r2 / 72.0)))
+            else:
+                f = 2.0 * math.sin(0.5 * rho) ** 2 / rho
+                g = sr / rho
+            Rk = np.array(
+                [
+                    [1.0 - v * cp * cp, -v * cp * sp, sr * cp],
+                    [-v * cp * sp, 1.0 - v * sp * sp, sr * sp],
+                    [-sr * cp, -sr * sp, cr],
+                ]
+            )
+            p = p + R @ np.array([length * cp * f, length * sp * f, length * g])
+            R = R @ Rk
+        return p, R
 
     def tip_positions(self, theta: np.ndarray) -> np.ndarray:
         return self.fk(theta)[0]

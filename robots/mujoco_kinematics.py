@@ -144,3 +144,23 @@ def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
     import copy
 
     return copy.deepcopy(model)
+
+
+def collision_checker(config) -> MujocoKinematics | None:
+    """The robot config's ``collision_model`` (an MJCF) as a checker, or None if it names none.
+
+    For keeping excitation motions clear of self- and floor contacts: use
+    ``checker.in_collision(theta)``. The MJCF's ``qpos`` must be the config's controls.
+    """
+    if not config.collision_model:
+        return None
+    path = config.resolve(config.collision_model)
+    model = load_mjcf(path, file=config.source, field="collision_model")
+    if model.nq != len(config.controls):
+        raise ConfigError(
+            f"collision model has {model.nq} coordinates, the config {len(config.controls)}"
+            " controls",
+            file=config.source,
+            field="collision_model",
+        )
+    return MujocoKinematics(model, robot_identity=config.robot_description().identity())

@@ -16,13 +16,13 @@ is built only to render it.
 from __future__ import annotations
 
 import numpy as np
+from kinlearn.robots.constant_curvature import ConstantCurvature
+from kinlearn.robots.lockstep_robot import LockstepRobot
+from kinlearn.robots.scene_renderer import render_scene
 from pydantic import Field, field_validator
 
 from kinlearn.config import RobotConfig, StrictModel, validate_model
 from kinlearn.errors import ConfigError
-from kinlearn.robots.constant_curvature import ConstantCurvature
-from kinlearn.robots.lockstep_robot import LockstepRobot
-from kinlearn.robots.scene_renderer import render_scene
 
 
 class SoftRobotOptions(StrictModel):
@@ -68,8 +68,7 @@ class SoftRobot(LockstepRobot):
         return cls(config, options)
 
     def _tip_pose(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        P, R = self._model.fk(theta[None])
-        return P[0], R[0]
+        return self._model.fk_one(theta)
 
     def ground_truth(self) -> ConstantCurvature:
         """The closed-form CC model (evaluation and tests only; never for learning)."""

@@ -19,7 +19,9 @@ Q7 = "0,0.785,0,-1.571,0,0,0"
 def _write(tmp_path: Path, robot: str, edit) -> Path:
     data = yaml.safe_load((robots_dir() / robot / "robot.yaml").read_text())
     if "backend_options" in data and "model" in data["backend_options"]:
-        data["backend_options"]["model"] = str(robots_dir() / robot / data["backend_options"]["model"])
+        data["backend_options"]["model"] = str(
+            robots_dir() / robot / data["backend_options"]["model"]
+        )
     edit(data)
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(data))
@@ -54,7 +56,12 @@ CASES = [
     ("iiwa14", _set("backend_options.tool_offset", [0.1, 0.2]), "backend_options.tool_offset", ""),
     ("iiwa14", _set("backend_options.mode", "torque"), "backend_options.mode", "kinematic"),
     ("iiwa14", _set("noise.drop_rate", 2.0), "noise.drop_rate", ""),
-    ("soft3cc", _set("backend_options.segment_lengths", [0.03, -0.02, 0.03]), "segment_lengths", ""),
+    (
+        "soft3cc",
+        _set("backend_options.segment_lengths", [0.03, -0.02, 0.03]),
+        "segment_lengths",
+        "",
+    ),
     ("soft3cc", _set("controls", ["a", "b", "c", "d"]), "", "controls"),
 ]
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kinlearn.robots.measurement_noise import rotation_from_vector
 
 from kinlearn.config import NoiseConfig
 from kinlearn.errors import LifecycleError, LimitError
 from kinlearn.hal import JointSample, LifecycleState, PoseSample
 from kinlearn.registry import load_robot_config, open_robot
-from kinlearn.robots.measurement_noise import rotation_from_vector
 from kinlearn.rotations import geodesic_angle
 
 ROBOTS = ["iiwa14", "paper7dof", "soft3cc"]
@@ -86,7 +86,7 @@ def test_context_manager_and_sensor_share_the_clock(name):
         robot, sensor = handle.robot, handle.sensor
         with robot:
             assert robot.state is LifecycleState.INACTIVE
-            robot.activate()
+            first = robot.activate()
             sensor.configure()
             q = robot.last_command
             for _ in range(20):
@@ -94,7 +94,7 @@ def test_context_manager_and_sensor_share_the_clock(name):
             js, ps = robot.read(), sensor.read()
             assert isinstance(js, JointSample) and isinstance(ps, PoseSample)
             assert js.t == ps.t == pytest.approx(20 * robot.description.control_period)
-            assert js.seq == 2  # activation read, then this one
+            assert js.seq == first.seq + 1  # samples are counted
         assert robot.state is LifecycleState.FINALIZED
 
 
@@ -133,7 +133,9 @@ def test_noise_statistics_match_the_config(name):
     angles = geodesic_angle(np.array([s.rotation for s in ps])[valid_p], R_true)
     assert np.sqrt(np.mean(angles**2)) == pytest.approx(np.sqrt(3) * sigma_r, rel=0.05)
     R = np.array([s.rotation for s in ps])[valid_p]
-    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(
+        R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12
+    )
 
     # Seeded: the same seed repeats the sequence, another seed does not.
     again = open_robot(config)
@@ -141,7 +143,9 @@ def test_noise_statistics_match_the_config(name):
     again.sensor.configure()
     np.testing.assert_array_equal(again.robot.read().theta, js[0].theta)
     np.testing.assert_array_equal(again.sensor.read().position, ps[0].position)
-    other = open_robot(config.model_copy(update={"noise": config.noise.model_copy(update={"seed": 8})}))
+    other = open_robot(
+        config.model_copy(update={"noise": config.noise.model_copy(update={"seed": 8})})
+    )
     other.robot.configure()
     assert not np.array_equal(other.robot.read().theta, js[0].theta)
 
@@ -165,7 +169,12 @@ def test_shipped_default_noise():
 
 def test_rotation_from_vector_is_exact():
     rng = np.random.default_rng(3)
-    for w in [np.zeros(3), 1e-7 * rng.normal(size=3), 1e-3 * rng.normal(size=3), rng.normal(size=3)]:
+    for w in [
+        np.zeros(3),
+        1e-7 * rng.normal(size=3),
+        1e-3 * rng.normal(size=3),
+        rng.normal(size=3),
+    ]:
         R = rotation_from_vector(w)
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
         assert geodesic_angle(np.eye(3), R) == pytest.approx(np.linalg.norm(w), abs=1e-12)

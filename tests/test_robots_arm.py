@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from kinlearn.robots.mjcf_generator import ARMS, mjcf_from_dh
+from kinlearn.robots.mujoco_kinematics import collision_checker
 
 from kinlearn.registry import load_robot_config, open_robot, robots_dir
-from kinlearn.robots.mjcf_generator import ARMS, mjcf_from_dh
 from kinlearn.rotations import geodesic_angle
 
 PI = math.pi
@@ -171,3 +172,13 @@ def test_collisions(name):
     assert gt.in_collision(folded[None])[0]
     # A clearance turns near-misses into collisions.
     assert gt.in_collision(home[None], clearance=2.0)[0]
+
+
+def test_collision_checker_from_config():
+    config = load_robot_config("iiwa14")
+    checker = collision_checker(config)
+    Q = random_configs("iiwa14", 200, seed=5)
+    np.testing.assert_array_equal(
+        checker.in_collision(Q), open_robot(config).robot.ground_truth().in_collision(Q)
+    )
+    assert collision_checker(load_robot_config("soft3cc")) is None

@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import pytest
-
-from kinlearn.registry import load_robot_config, open_robot, robots_dir
 from kinlearn.robots.constant_curvature import ConstantCurvature
 from kinlearn.robots.mjcf_generator import SOFT3CC_LENGTHS, SOFT3CC_PIECES
 from kinlearn.robots.soft_scene import SoftScene, soft_mjcf
+
+from kinlearn.registry import load_robot_config, open_robot, robots_dir
 from kinlearn.rotations import geodesic_angle
 
 L = 0.08 / 3
@@ -40,7 +40,13 @@ def test_one_segment_matches_webster_jones():
     one = ConstantCurvature([0.05], robot_identity={})
     for th, ph in [(0.7, 0.3), (-1.2, 1.0), (1.5, -0.4)]:
         P, R = one.fk(np.array([[th, ph]]))
-        ref = 0.05 / th * np.array([math.cos(ph) * (1 - math.cos(th)), math.sin(ph) * (1 - math.cos(th)), math.sin(th)])
+        ref = (
+            0.05
+            / th
+            * np.array(
+                [math.cos(ph) * (1 - math.cos(th)), math.sin(ph) * (1 - math.cos(th)), math.sin(th)]
+            )
+        )
         np.testing.assert_allclose(P[0], ref, atol=1e-15)
         # the end tangent is the rotated z axis
         ref_t = [math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)]
@@ -86,6 +92,16 @@ def test_continuous_across_zero_bend(cc):
         assert np.linalg.norm(P[5] - P[4]) < 0.08 * 1e-9
         assert geodesic_angle(R[3], R[4]) < 1.01e-9
         assert geodesic_angle(R[5], R[4]) < 1.01e-9
+
+
+def test_scalar_fk_is_the_batched_fk(cc):
+    Q = random_configs(50, seed=6)
+    Q[:10, ::2] *= 1e-3  # some in the series branch
+    P, R = cc.fk(Q)
+    for q, p, r in zip(Q, P, R, strict=True):
+        p1, r1 = cc.fk_one(q)
+        np.testing.assert_allclose(p1, p, atol=1e-16)
+        np.testing.assert_allclose(r1, r, atol=1e-15)
 
 
 def test_signed_bend_equals_flipped_plane():

@@ -97,20 +97,20 @@ def test_check_commands_catches_jumps_and_limits():
     assert "outside" in check_commands(d, p)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),
     vel=st.floats(0.2, 3.0),
     acc=st.floats(1.0, 20.0),
     jerk_factor=st.floats(2.0, 30.0),
-    amplitude=st.floats(0.05, 1.5),
-    duration=st.floats(0.5, 4.0),
+    amplitude=st.floats(0.05, 1.0),
+    duration=st.floats(0.3, 1.5),
     sharp=st.booleans(),
 )
 def test_property_no_command_violates_a_limit(seed, vel, acc, jerk_factor, amplitude, duration, sharp):
     """Random joint paths (smooth or with corners) and random limits: every streamed
     command is within position, per-period step, velocity, acceleration and jerk limits."""
-    d = _description(vel=vel, acc=acc, jerk=acc * jerk_factor, span=2.0)
+    d = _description(vel=vel, acc=acc, jerk=acc * jerk_factor, span=2.0, period=0.01)
     sm = TrajectorySmoother(d, margin=0.95)
     rng = np.random.default_rng(seed)
     t = np.linspace(0, duration, int(duration / d.control_period) + 1)

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 
@@ -41,21 +42,22 @@ def main() -> None:
     args = ap.parse_args()
     config = load_robot_config(args.robot)
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ds = collect(
             config, tmp, motions=args.motions, samples_per_motion=args.samples, seed=args.seed
         )
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         n_samples = sum(m["samples"] for m in ds.meta["motions"])
         print(f"robot {config.name}: control period {config.control_period * 1000:g} ms, "
               f"sample period {config.sample_period * 1000:g} ms, noise {config.noise.model_dump()}")
         print(f"collection: {ds.num_motions} motions, {n_samples} samples "
               f"({n_samples * config.sample_period:.0f} s robot time) in {wall:.1f} s wall "
-              f"({n_samples / wall:.0f} samples/s); coverage "
+              f"({n_samples / wall:.0f} samples/s; {cpu:.1f} s CPU; load average "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores); coverage "
               + " ".join(f"{c:.0%}" for c in ds.coverage()))
         with open_robot(config) as handle:
             gt = handle.robot.ground_truth()
-        rows = {"dtheta": ([], []), "dposition": ([], []), "drpy": ([], [])}
+        rows = {"dtheta": ([], []), "dposition": ([], []), "drpy": ([], []), "drpy<60": ([], [])}
         pair_num = pair_den = 0.0
         for rec in ds.records():
             v = rec.valid
@@ -70,16 +72,25 @@ def main() -> None:
                 "dposition": (rec.position_raw[k + 1] - rec.position_raw[k - 1]) / 2,
                 "drpy": wrap_angle(rec.rpy_raw[k + 1] - rec.rpy_raw[k - 1]) / 2,
             }
-            for key in rows:
+            for key in ("dtheta", "dposition", "drpy"):
                 rows[key][0].append(raw[key] - truth[key])
                 rows[key][1].append(getattr(rec, key)[k] - truth[key])
+            # RPY rates away from the singularity at pitch = ±90° (there they blow up)
+            far = np.abs(rec.rpy_raw[k, 1]) < np.radians(60)
+            rows["drpy<60"][0].append((raw["drpy"] - truth["drpy"])[far])
+            rows["drpy<60"][1].append((rec.drpy[k] - truth["drpy"])[far])
             # pairing of the smoothed labels with the true Jacobian at the smoothed θ
             _, Js = gt.pose_and_jacobian(rec.theta[k])
             pred = np.einsum("nij,nj->ni", Js[:, :3], rec.dtheta[k])
             pair_num += float(np.sum(np.linalg.norm(rec.dposition[k] - pred, axis=1)))
             pair_den += float(np.sum(np.linalg.norm(rec.dposition[k], axis=1)))
         print("rate accuracy (RMS of the per-sample increment error vs ground truth):")
-        for key, unit in (("dposition", "mm"), ("dtheta", "mrad"), ("drpy", "mrad")):
+        for key, unit in (
+            ("dposition", "mm"),
+            ("dtheta", "mrad"),
+            ("drpy", "mrad"),
+            ("drpy<60", "mrad"),
+        ):
             e_raw = rms(np.concatenate(rows[key][0])) * 1e3
             e_s = rms(np.concatenate(rows[key][1])) * 1e3
             print(f"  {key:9s}: central differences {e_raw:8.4f} {unit}, RTS-smoothed "

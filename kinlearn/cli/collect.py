@@ -163,6 +163,10 @@ def plot_motions(dataset, png: Path, *, count: int = 3) -> None:
         for row, (smooth_key, raw_key, label) in enumerate(rows):
             ax = axes[row, col]
             smooth, raw = getattr(rec, smooth_key), getattr(rec, raw_key)
+            if smooth_key == "rpy":  # break the line where the angle wraps at ±π
+                smooth = smooth.copy()
+                jump = np.abs(np.diff(smooth, axis=0)) > np.pi
+                smooth[1:][jump] = np.nan
             for c in range(raw.shape[1]):
                 (line,) = ax.plot(rec.t, smooth[:, c], lw=1.2)
                 ax.plot(rec.t, raw[:, c], ".", ms=1.5, color=line.get_color(), alpha=0.6)

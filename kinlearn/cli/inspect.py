@@ -16,8 +16,12 @@ import numpy as np
 
 from kinlearn.errors import InputError, KinlearnError
 
-# Headless rendering: MuJoCo picks its GL backend when it is first imported.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# Headless rendering: MuJoCo picks its GL backend when it is first imported, and its
+# default (GLFW) needs a display.
+if sys.platform.startswith("linux") and not (
+    os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def register(sub) -> None:
@@ -153,7 +157,9 @@ def cmd_pose(args) -> int:
         + ", ".join(f"{math.degrees(v):.3f}" for v in rpy)
         + " deg; R = Rz(yaw) Ry(pitch) Rx(roll))"
     )
-    print("rotation  " + "\n          ".join("  ".join(f"{v: .6f}" for v in row) for row in rotation))
+    print(
+        "rotation  " + "\n          ".join("  ".join(f"{v: .6f}" for v in row) for row in rotation)
+    )
     return 0
 
 

@@ -1,0 +1,29 @@
+robot: soft3cc
+robot_identity:
+  name: soft3cc
+  controls:
+  - rho1
+  - psi1
+  - rho2
+  - psi2
+  - rho3
+  - psi3
+  limits_hash: 08358cc686f64782
+theta_sigma:
+- 0.0010138460785849546
+- 0.0009400770242566991
+- 0.001005205720227008
+- 0.0009912671745720939
+- 0.0009626122579977162
+- 0.0009969325719012096
+position_sigma:
+- 0.00010387210879476958
+- 0.00010308879930436458
+- 9.952133384185761e-05
+rpy_sigma:
+- 0.0071230988251063405
+- 0.005172839397067504
+- 0.0074179490270365675
+samples: 400
+drop_fraction: 0.0050000000000000044
+method: stationary hold at the activation pose, sample standard deviation

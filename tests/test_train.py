@@ -1,0 +1,119 @@
+"""Training: splits, presets and overrides, bad input, and a small real learning test."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from test_model import DHArm, dh_training_set
+
+from kinlearn.errors import ConfigError, DatasetError, ModelError
+from kinlearn.evaluate import evaluate
+from kinlearn.presets import PRESETS, TrainSettings, preset, with_overrides
+from kinlearn.train import fit, split_indices
+
+torch.set_num_threads(1)
+
+
+def test_motion_split_holds_out_whole_motions_and_val_is_not_test():
+    ts = dh_training_set(motions=10, samples=20)
+    parts = split_indices(ts, preset("default"), seed=3)
+    motions = {k: set(ts.motion[v]) for k, v in parts.items()}
+    assert motions["train"].isdisjoint(motions["test"])
+    assert motions["val"].isdisjoint(motions["test"])
+    assert motions["val"].isdisjoint(motions["train"])
+    assert len(motions["test"]) == 2 and len(motions["val"]) == 1
+    assert sum(len(v) for v in parts.values()) == len(ts)
+    again = split_indices(ts, preset("default"), seed=3)
+    assert all(np.array_equal(parts[k], again[k]) for k in parts)
+
+
+def test_paper_split_is_random_70_30():
+    ts = dh_training_set(motions=4, samples=50)
+    parts = split_indices(ts, preset("paper"), seed=0)
+    assert len(parts["test"]) == 60 and len(parts["train"]) == 140 and len(parts["val"]) == 0
+    assert len(set(ts.motion[parts["test"]])) > 1  # samples, not motions
+
+
+def test_presets_and_overrides():
+    paper = preset("paper")
+    assert paper.layers_for(7) == ((100, 50, 50), (100, 50))
+    assert paper.layers_for(6) == ((100, 50), (100,))
+    assert paper.activation == "sigmoid" and not paper.sincos_inputs and paper.lr == 1e-3
+    assert paper.epochs == 2000
+    assert paper.loss_weights("augnet") == (0.1, 1.0, 1e-2)
+    assert paper.loss_weights("ffnet") == (1.0, 0.0, 1e-2)
+    s = with_overrides(PRESETS["default"], {"lr": "1e-4", "position_layers": "8,4", "sincos_inputs": "off"})
+    assert s.lr == 1e-4 and s.position_layers == (8, 4) and s.sincos_inputs is False
+    with pytest.raises(ConfigError, match="unknown setting"):
+        with_overrides(s, {"learning_rate": "1"})
+    with pytest.raises(ConfigError):
+        with_overrides(s, {"epochs": "many"})
+    with pytest.raises(ConfigError):
+        with_overrides(s, {"activation": "relu6"})
+    with pytest.raises(ConfigError):
+        preset("fastest")
+    with pytest.raises(ConfigError):
+        s.loss_weights("augnet2")
+    assert TrainSettings.from_dict(s.to_dict()) == s
+
+
+def _tiny():
+    return with_overrides(
+        preset("default"),
+        {"epochs": 2, "position_layers": (8,), "angle_layers": (8,), "batch_size": 64, "threads": 1},
+    )
+
+
+def test_bad_training_sets_are_refused():
+    ts = dh_training_set(motions=3, samples=20)
+    empty = ts.subset(np.array([], dtype=int))
+    with pytest.raises(DatasetError, match="empty"):
+        fit(empty, settings=_tiny())
+    theta = ts.theta.copy()
+    theta[5, 2] = np.nan
+    with pytest.raises(DatasetError, match="NaN"):
+        fit(dataclasses.replace(ts, theta=theta), settings=_tiny())
+    with pytest.raises(DatasetError, match="shape"):
+        fit(dataclasses.replace(ts, dposition=ts.dposition[:, :2]), settings=_tiny())
+    with pytest.raises(DatasetError, match="motion"):
+        fit(dataclasses.replace(ts, motion=np.zeros(len(ts), dtype=int)), settings=_tiny())
+    with pytest.raises(ConfigError):
+        fit(ts, method="svm", settings=_tiny())
+
+
+def test_fit_records_method_settings_and_identity_is_checked():
+    ts = dh_training_set(motions=3, samples=30)
+    r = fit(ts, method="ffnet", settings=_tiny(), seed=1)
+    assert r.meta["loss_weights"] == {"w1": 1.0, "w2": 0.0, "w3": 1e-2}
+    assert r.meta["rate_gain"] == 1.0 and "term_magnitudes" in r.meta
+    assert r.model.robot_identity == ts.robot_identity
+    lo, hi = r.model.training_range
+    assert np.all(lo <= hi) and lo.shape == (7,)
+    other = dataclasses.replace(ts, robot_identity={**ts.robot_identity, "name": "other"})
+    with pytest.raises(ModelError):
+        evaluate(r.model, other)
+
+
+def test_small_default_fit_learns_against_ground_truth():
+    """A real learning run: 16 motions × 50 samples, held-out motions, vs the exact arm.
+
+    Bound: median held-out tip error < 40 mm and orientation < 15° (reached here: 21 mm,
+    7.3°; an untrained model is ~700 mm / ~120°), and the position Jacobian within 25 %
+    of the true one (reached: 14 %). Only 800 training samples and 150 short epochs.
+    """
+    ts = dh_training_set(motions=16, samples=50, seed=7)
+    settings = with_overrides(
+        preset("default"),
+        {"epochs": 150, "position_layers": (32, 32), "angle_layers": (32, 32), "batch_size": 128,
+         "eval_every": 5, "threads": 1},
+    )
+    r = fit(ts, method="augnet", settings=settings, seed=0)
+    rep = evaluate(r.model, ts.subset(r.split["test"]), ground_truth=DHArm())
+    print(rep["tip_error_mm"], rep["orientation_deg"], rep["jacobian_position_rel_error"])
+    assert rep["tip_error_mm"]["median"] < 40.0
+    assert rep["orientation_deg"]["median"] < 15.0
+    assert rep["jacobian_position_rel_error"]["median"] < 0.25
+    assert r.history[-1]["train_loss"] < r.history[0]["train_loss"] / 10

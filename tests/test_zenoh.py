@@ -1,0 +1,335 @@
+"""The Zenoh driver and backend, end to end in separate processes on loopback.
+
+Each test that needs its own driver starts ``kinlearn driver zenoh`` on a fresh port;
+the shared one serves the tests that leave it as they found it.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from driver_helpers import KINLEARN, client_config, driver_stats, free_port, start, stop
+
+from kinlearn.drivers import codec
+from kinlearn.drivers.codec import Flag
+from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session, session_config
+from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
+from kinlearn.registry import load_robot_config, open_robot
+
+pytestmark = pytest.mark.multiprocess
+
+
+def _driver(port: int, *extra: str) -> subprocess.Popen:
+    return start(
+        ["driver", "zenoh", "--robot", "iiwa14", "--listen", f"tcp/127.0.0.1:{port}", *extra],
+        ready="kinlearn driver zenoh: serving",
+    )
+
+
+@pytest.fixture(scope="module")
+def shared_driver():
+    port = free_port()
+    proc = _driver(port, "--watchdog", "0.2")
+    yield port
+    out = stop(proc)
+    assert "driver stats" in out, out
+
+
+def _config(tmp_path, port: int, name: str = "client", **options):
+    opts = {"endpoint": f"tcp/127.0.0.1:{port}", **options}
+    return load_robot_config(client_config(tmp_path, "zenoh", name=name, backend_options=opts))
+
+
+def _stats(port: int) -> dict:
+    with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{port}"), listen=False) as s:
+        for reply in s.get(keys("iiwa14")["stats"], timeout=2.0):
+            return codec.decode_stats(reply.ok.payload.to_bytes())
+    raise AssertionError("no stats reply")
+
+
+def test_security_defaults():
+    with pytest.raises(ConfigError, match="loopback"):
+        session_config(LinkOptions(endpoint="tcp/0.0.0.0:7447"), listen=True)
+    with pytest.raises(ConfigError, match="tls options"):
+        session_config(LinkOptions(endpoint="tls/127.0.0.1:7447"), listen=True)
+    c = session_config(LinkOptions(endpoint="tcp/127.0.0.1:7447"), listen=False)
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("listen/endpoints")) == []
+    assert json.loads(c.get_json("mode")) == "client"
+
+
+def test_collect_through_the_driver(shared_driver, tmp_path):
+    """``kinlearn collect`` against the driver in another process: a consistent dataset."""
+    cfg = client_config(tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{shared_driver}"})
+    out = tmp_path / "ds"
+    run = subprocess.run(
+        [*KINLEARN, "collect", "--robot", str(cfg), "--motions", "1", "--samples", "20",
+         "-o", str(out), "--no-progress"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    from kinlearn.dataset import Dataset
+
+    ds = Dataset.open(out)
+    rec = ds.motion(ds.motion_indices[0])
+    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 18
+    assert ds.robot_identity == load_robot_config("iiwa14").robot_description().identity()
+    # Joints and tip were measured at the same driver cycle: FK(θ) matches the tip
+    # to the noise level (0.5 mm tracker, 1e-4 rad encoders), not one cycle apart.
+    handle = open_robot("iiwa14")
+    truth = handle.robot.ground_truth()
+    ok = rec.theta_valid & rec.pose_valid
+    P, _ = truth.fk(rec.theta_raw[ok])
+    err = np.linalg.norm(P - rec.position_raw[ok], axis=1)
+    assert np.median(err) < 2e-3, err
+    handle.close()
+
+
+def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
+    handle = open_robot(_config(tmp_path, shared_driver))
+    robot, sensor = handle.robot, handle.sensor
+    with handle:
+        robot.configure()
+        sensor.configure()
+        q = np.array(robot.activate().theta)
+        q = np.clip(q, robot.description.lower, robot.description.upper)
+        start_t = time.monotonic()
+        for _ in range(40):
+            q = q + 0.002
+            robot.write(q)
+        elapsed = time.monotonic() - start_t
+        js = robot.read()
+        ps = sensor.read_seq(js.seq) or sensor.read()
+        assert ps.seq == js.seq and ps.t == js.t
+        # paced by the driver: 40 writes take about 40 control periods
+        assert elapsed > 30 * robot.description.control_period
+        time.sleep(0.1)
+        assert np.max(np.abs(robot.read().theta - q)) < 2e-3
+        robot.deactivate()
+
+
+def test_second_client_cannot_command(shared_driver, tmp_path):
+    a = open_robot(_config(tmp_path, shared_driver, name="a"))
+    b = open_robot(_config(tmp_path, shared_driver, name="b"))
+    try:
+        a.robot.configure()
+        b.robot.configure()
+        q = np.array(a.robot.activate().theta)
+        with pytest.raises(LifecycleError, match="another client"):
+            b.robot.activate()
+        before = _stats(shared_driver)["rejected"]
+        # b's commands on the wire, bypassing its HAL: refused and counted, no motion
+        with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False) as s:
+            pub = s.declare_publisher(keys("iiwa14")["command"])
+            for i in range(5):
+                pub.put(codec.command(i + 1, 0.0, q + 0.001, client=b.robot.client_id))
+                time.sleep(0.01)
+        time.sleep(0.1)
+        assert _stats(shared_driver)["rejected"] >= before + 5
+        assert np.max(np.abs(a.robot.read().theta - q)) < 1e-3
+        a.robot.write(q)  # a still commands
+        a.robot.deactivate()
+    finally:
+        a.close()
+        b.close()
+
+
+def test_description_mismatch_is_refused(shared_driver, tmp_path):
+    limits = load_robot_config("iiwa14").limits.model_dump()
+    limits["velocity"] = [v * 2 for v in limits["velocity"]]
+    cfg = client_config(
+        tmp_path, "zenoh", limits=limits,
+        backend_options={"endpoint": f"tcp/127.0.0.1:{shared_driver}"},
+    )
+    handle = open_robot(load_robot_config(cfg))
+    with handle, pytest.raises(ConfigError, match="identity"):
+        handle.robot.configure()
+
+
+def test_watchdog_halts_when_commands_stop(shared_driver):
+    """A raw client (no keep-alive) activates, moves, goes silent: the driver halts."""
+    k = keys("iiwa14")
+    states: list[tuple[float, codec.Message]] = []
+    client = 777
+    with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False) as s:
+        s.declare_subscriber(
+            k["state"], lambda x: states.append((time.monotonic(), codec.decode(x.payload.to_bytes())))
+        )
+        ctl = s.declare_publisher(k["control"])
+        cmd = s.declare_publisher(k["command"])
+        time.sleep(0.2)
+        ctl.put(codec.control(1, 0.0, client=client, activate=True))
+        time.sleep(0.1)
+        assert states[-1][1].client == client and states[-1][1].has(Flag.ACTIVE)
+        q = states[-1][1].values.copy()
+        for i in range(60):  # 0.3 s at 1 mrad a step
+            q[0] += 1e-3
+            cmd.put(codec.command(i + 1, time.monotonic(), q, client=client))
+            time.sleep(0.005)
+        silent = time.monotonic()
+        time.sleep(0.6)
+    moved = states[-1][1].values[0] - states[0][1].values[0]
+    assert moved > 0.03
+    after = [m for t, m in states if t > silent + 0.35]  # watchdog 0.2 s + margin
+    assert after and all(m.has(Flag.WATCHDOG) and not m.has(Flag.ACTIVE) for m in after)
+    theta = np.array([m.values for m in after if m.has(Flag.VALID)])
+    assert np.max(np.abs(theta - theta.mean(axis=0))) < 1e-3  # halted (noise 1e-4 rad)
+
+
+def test_malformed_payloads_are_counted_not_fatal(shared_driver):
+    before = _stats(shared_driver)["malformed"]
+    with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False) as s:
+        for key in ("command", "control"):
+            pub = s.declare_publisher(keys("iiwa14")[key])
+            for junk in (b"", b"KL", b"\x00" * 100, codec.command(1, 0, [0.0] * 6, client=5)):
+                pub.put(junk)
+        time.sleep(0.2)
+    assert _stats(shared_driver)["malformed"] >= before + 8
+
+
+def test_sigkill_driver_raises_link_lost(tmp_path):
+    port = free_port()
+    proc = _driver(port)
+    timeout = 0.25
+    handle = open_robot(_config(tmp_path, port, timeout=timeout))
+    try:
+        robot = handle.robot
+        robot.configure()
+        q = np.array(robot.activate().theta)
+        for _ in range(20):
+            robot.write(q)
+        proc.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        with pytest.raises(LinkLostError):
+            for _ in range(1000):
+                robot.write(q)
+        detected = time.monotonic() - killed
+        assert detected < timeout + 0.1, detected
+    finally:
+        handle.close()
+        stop(proc)
+
+
+def _certificates(tmp_path):
+    """A throw-away CA and a server certificate it signed, for localhost / 127.0.0.1.
+
+    (rustls refuses a self-signed CA certificate used directly as the server's.)
+    """
+
+    def ssl(*args):
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tmp_path)
+
+    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-keyout", "ca.key",
+        "-out", "ca.pem", "-subj", "/CN=kinlearn-test-ca",
+        "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign")
+    ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "srv.csr",
+        "-subj", "/CN=localhost")
+    (tmp_path / "ext.cnf").write_text(
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
+        "extendedKeyUsage=serverAuth\n"
+    )
+    ssl("x509", "-req", "-in", "srv.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+        "-CAcreateserial", "-days", "1", "-out", "cert.pem", "-extfile", "ext.cnf")
+    return tmp_path / "ca.pem", tmp_path / "key.pem", tmp_path / "cert.pem"
+
+
+def test_tls_and_user_password(tmp_path):
+    ca, key, cert = _certificates(tmp_path)
+    users = tmp_path / "users.txt"
+    users.write_text("kinlearn:s3cret\n")
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    proc = start(
+        ["driver", "zenoh", "--robot", "iiwa14", "--listen", endpoint,
+         "--tls-certificate", str(cert), "--tls-private-key", str(key),
+         "--auth-user", "kinlearn", "--auth-password", "s3cret", "--auth-dictionary", str(users)],
+        ready="kinlearn driver zenoh: serving",
+    )
+    try:
+        tls = {"root_ca_certificate": str(ca)}
+        good = open_robot(load_robot_config(client_config(
+            tmp_path, "zenoh", name="good",
+            backend_options={"endpoint": endpoint, "tls": tls,
+                             "auth": {"user": "kinlearn", "password": "s3cret"}},
+        )))
+        with good:
+            good.robot.configure()
+            q = np.array(good.robot.activate().theta)
+            for _ in range(10):
+                good.robot.write(q)
+            good.robot.deactivate()
+        bad = open_robot(load_robot_config(client_config(
+            tmp_path, "zenoh", name="bad",
+            backend_options={"endpoint": endpoint, "tls": tls, "connect_timeout": 1.0,
+                             "auth": {"user": "kinlearn", "password": "wrong"}},
+        )))
+        with bad, pytest.raises(LinkLostError):
+            bad.robot.configure()
+        plain = open_robot(_config(tmp_path, port, name="plain", connect_timeout=1.0))
+        with plain, pytest.raises(LinkLostError):
+            plain.robot.configure()  # plain TCP to a TLS port: no driver there
+    finally:
+        out = stop(proc)
+    assert driver_stats(out)["activations"] == 1
+
+
+LINE_PATH = """\
+robot: iiwa14
+description: short line near home, position only (driver kill test)
+controlled: [x, y, z]
+tolerance: {position: 0.3, angle_deg: 180.0}
+path:
+  duration: 6.0
+  samples: 60
+  timing: smooth
+  generator: {type: line, start: [0.62, 0.0, 0.35], end: [0.62, 0.1, 0.35],
+              rpy: [3.141593, 0.0, 3.141593]}
+"""
+
+
+@pytest.mark.slow
+def test_execute_through_driver_then_sigkill(tmp_path):
+    """``kinlearn execute`` streams through the driver; SIGKILL it mid-run: exit 1, run saved.
+
+    The model is a quick, inaccurate one (in-process data, 100 epochs): only the
+    transport is under test, so the path is a short line with a loose tolerance.
+    """
+    def kl(*args, timeout=120):
+        run = subprocess.run([*KINLEARN, *args], capture_output=True, text=True, timeout=timeout)
+        assert run.returncode == 0, run.stdout + run.stderr
+
+    kl("collect", "--robot", "iiwa14", "--motions", "3", "--samples", "40", "-o",
+       str(tmp_path / "ds"), "--no-progress")
+    kl("fit", str(tmp_path / "ds"), "-o", str(tmp_path / "model"), "--epochs", "100",
+       "--no-progress")
+    path = tmp_path / "line.yaml"
+    path.write_text(LINE_PATH)
+    port = free_port()
+    proc = _driver(port)
+    cfg = client_config(tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{port}"})
+    run_dir = tmp_path / "run"
+    ex = subprocess.Popen(
+        [*KINLEARN, "execute", str(path), "--model", str(tmp_path / "model"), "--robot",
+         str(cfg), "--allow-extrapolation", "-o", str(run_dir)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        first = ex.stdout.readline()
+        assert first.startswith("plan:"), first
+        time.sleep(2.0)  # streaming now (approach + 6 s path)
+        proc.send_signal(signal.SIGKILL)
+        out = first + ex.communicate(timeout=60)[0]
+    finally:
+        if ex.poll() is None:
+            ex.kill()
+        stop(proc)
+    assert ex.returncode == 1, out
+    assert "link lost" in out, out
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert "link_lost" in json.dumps(metrics), metrics
+    assert (run_dir / "measured.csv").stat().st_size > 0

@@ -1,0 +1,213 @@
+"""Benchmark the Zenoh and CAN drivers on loopback: round trip, late cycles, lost commands.
+
+For each transport: start ``kinlearn driver …`` (a separate process) serving the
+simulated iiwa14 at ``--period`` (default 1 ms = 1 kHz), connect the HAL backend
+(``ZenohRobot`` / ``CanRobot`` over a socat pty pair with the ``serial`` framing),
+activate, and stream ``write()`` for ``--seconds`` (default 60): each ``write()``
+waits for the driver's next state and answers it at once. Printed figures:
+
+- state→command round trip, measured by the driver: from publishing a state to
+  receiving the command that refers to it (median, p99, max);
+- late cycles: driver cycles that started more than half a period after their slot;
+- lost commands: sent by the client − received by the driver (accepted, refused or
+  stale), and the driver's count of sequence gaps;
+- cycles without a fresh command (the driver held the previous one).
+
+Usage::
+
+    python tools/bench_drivers.py                 # 60 s per transport at 1 kHz
+    python tools/bench_drivers.py --seconds 10 --transport zenoh
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+KINLEARN = [sys.executable, "-m", "kinlearn.cli.main"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def robot_configs(tmp: Path, period: float, port: int, tracker: int, pty: str | None):
+    """The simulated iiwa14 at ``period`` and the matching zenoh / can client configs."""
+    folder = REPO / "robots" / "iiwa14"
+    sim = yaml.safe_load((folder / "robot.yaml").read_text())
+    sim["control_period"] = period
+    sim["backend_options"]["model"] = str(folder / sim["backend_options"]["model"])
+    sim["collision_model"] = str(folder / sim["collision_model"])
+    (tmp / "sim.yaml").write_text(yaml.safe_dump(sim))
+    zen = yaml.safe_load((folder / "zenoh.yaml").read_text())
+    zen.update(control_period=period, collision_model=sim["collision_model"])
+    zen["backend_options"]["endpoint"] = f"tcp/127.0.0.1:{port}"
+    (tmp / "zenoh.yaml").write_text(yaml.safe_dump(zen))
+    can_cfg = yaml.safe_load((folder / "can.yaml").read_text())
+    can_cfg.update(control_period=period, collision_model=sim["collision_model"])
+    can_cfg["backend_options"].update(interface="serial", channel=pty or "unused")
+    can_cfg["pose_sensor"]["options"]["endpoint"] = f"tcp/127.0.0.1:{tracker}"
+    (tmp / "can.yaml").write_text(yaml.safe_dump(can_cfg))
+    return tmp / "sim.yaml", tmp / "zenoh.yaml", tmp / "can.yaml"
+
+
+def start_driver(args: list[str], ready: str) -> subprocess.Popen:
+    proc = subprocess.Popen(
+        [*KINLEARN, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if select.select([proc.stdout], [], [], 0.2)[0]:
+            line = proc.stdout.readline()
+            if line:
+                print("  " + line.rstrip())
+            if ready in line:
+                return proc
+        if proc.poll() is not None:
+            break
+    proc.kill()
+    raise SystemExit("driver did not start")
+
+
+def stop_driver(proc: subprocess.Popen, stats_file: Path) -> dict:
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=20)
+    return json.loads(stats_file.read_text())
+
+
+def stream(config: Path, seconds: float, *, joints_per_command: int) -> dict:
+    from kinlearn.registry import load_robot_config, open_robot
+
+    handle = open_robot(load_robot_config(config))
+    robot = handle.robot
+    robot.configure()
+    q0 = np.array(robot.activate().theta)
+    d = robot.description
+    amplitude = np.full(d.dof, 0.05)  # rad at 0.5 Hz: 0.16 rad/s, well inside the limits
+    sent = 0
+    waits = []
+    start = time.monotonic()
+    try:
+        while time.monotonic() - start < seconds:
+            # a function of the command count, so one command steps one period's worth
+            q = q0 + amplitude * np.sin(2 * np.pi * 0.5 * sent * d.control_period)
+            t = time.perf_counter()
+            robot.write(q)
+            waits.append(time.perf_counter() - t)
+            sent += 1
+        robot.deactivate()
+    finally:
+        handle.close()
+    extra = getattr(robot, "_cmd_seq", sent) - sent  # keep-alive commands (zenoh)
+    return {
+        "sent": (sent + max(extra, 0)) * joints_per_command,
+        "writes": sent,
+        "elapsed": time.monotonic() - start,
+    }
+
+
+def report(name: str, period: float, client: dict, stats: dict, joints: int) -> None:
+    received = stats["accepted"] + stats["rejected"] + stats["stale"]
+    lost = client["sent"] - received
+    cycles = stats["cycles"]
+    fresh = stats["accepted"] / joints
+    print(f"\n== {name}: {client['writes']} commands in {client['elapsed']:.1f} s "
+          f"at a {period * 1e3:g} ms period ==")
+    if stats.get("rtt_count"):
+        print(
+            f"state->command round trip: median {stats['rtt_median'] * 1e6:.0f} us, "
+            f"p99 {stats['rtt_p99'] * 1e6:.0f} us, max {stats['rtt_max'] * 1e6:.0f} us "
+            f"({stats['rtt_count']} samples)"
+        )
+    print(
+        f"late cycles: {stats['late_cycles']} of {cycles} "
+        f"({100 * stats['late_cycles'] / max(cycles, 1):.3f}%), max lateness "
+        f"{stats['max_lateness'] * 1e3:.2f} ms"
+    )
+    print(
+        f"lost commands: {lost // joints} (sent {client['sent'] // joints}, received "
+        f"{received // joints}; sequence gaps {stats['command_gaps']}, refused "
+        f"{stats['rejected']}, stale {stats['stale']})"
+    )
+    print(
+        f"driver cycles without a fresh command: {max(cycles - fresh, 0):.0f} "
+        f"(includes the ~{cycles - client['elapsed'] / period:.0f} before/after streaming)"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="stream length per transport")
+    ap.add_argument("--period", type=float, default=0.001, help="driver control period, s")
+    ap.add_argument("--transport", choices=["zenoh", "can", "both"], default="both")
+    args = ap.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from kinlearn.drivers.can_protocol import bus_load
+
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        if args.transport in ("zenoh", "both"):
+            port = free_port()
+            sim, zen, _ = robot_configs(tmp, args.period, port, 0, None)
+            stats_file = tmp / "zenoh-stats.json"
+            proc = start_driver(
+                ["driver", "zenoh", "--robot", str(sim), "--listen", f"tcp/127.0.0.1:{port}",
+                 "--stats", str(stats_file)],
+                "serving",
+            )
+            try:
+                client = stream(zen, args.seconds, joints_per_command=1)
+            finally:
+                stats = stop_driver(proc, stats_file)
+            report("Zenoh (tcp/127.0.0.1)", args.period, client, stats, 1)
+        if args.transport in ("can", "both"):
+            socat = subprocess.Popen(
+                ["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"],
+                stderr=subprocess.PIPE, text=True,
+            )
+            names: list[str] = []
+            while len(names) < 2:
+                names += re.findall(r"PTY is (\S+)", socat.stderr.readline())
+            tracker = free_port()
+            sim, _, can_cfg = robot_configs(tmp, args.period, 0, tracker, names[1])
+            stats_file = tmp / "can-stats.json"
+            print("\n" + bus_load(7, 1 / args.period).summary())
+            print(bus_load(7, 1 / args.period, fd=True).summary())
+            print(bus_load(7, 200.0).summary() + "  <- the iiwa14 config's 5 ms period")
+            proc = start_driver(
+                ["driver", "can", "--robot", str(sim), "--interface", "serial", "--channel",
+                 names[0], "--tracker", f"tcp/127.0.0.1:{tracker}", "--stats", str(stats_file)],
+                "bus load:",
+            )
+            try:
+                client = stream(can_cfg, args.seconds, joints_per_command=7)
+            finally:
+                stats = stop_driver(proc, stats_file)
+                socat.terminate()
+                socat.wait(timeout=5)
+            report("CAN (serial framing over a socat pty pair)", args.period, client, stats, 7)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

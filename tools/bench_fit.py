@@ -1,0 +1,211 @@
+"""Benchmarks of kinlearn fit (issue 4). Prints figures; asserts nothing.
+
+    .venv/bin/python tools/bench_fit.py epoch   [--dataset DIR] [--threads 1]
+    .venv/bin/python tools/bench_fit.py fit     [--dataset DIR] [--epochs N] [--methods augnet,ffnet] [--seeds 1]
+    .venv/bin/python tools/bench_fit.py call
+
+``epoch``: cost of one training epoch (all four cells) for AugNet (hand-written
+forward-mode tangent and ``torch.func.jvp``), FFNet, and the explicit way (each
+sample's Jacobian by reverse mode, then J·Δθ; timed on a few batches and scaled).
+``fit``: the default preset end to end, wall time and the held-out errors against
+the simulator's ground truth; with several methods/seeds also the Jacobian
+accuracy comparison. ``call``: the single-sample pose + Jacobian call.
+
+Without ``--dataset`` the data are a synthetic iiwa14 (analytic DH, 30 motions × 443
+samples, exact same-instant rates) from the test helpers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from kinlearn.augnet import AugNet  # noqa: E402
+from kinlearn.evaluate import evaluate  # noqa: E402
+from kinlearn.presets import preset, with_overrides  # noqa: E402
+from kinlearn.train import cell_losses, fit, make_spec, make_targets, split_indices  # noqa: E402
+
+
+def load_data(path: str | None):
+    """(training set, ground truth or None, label)."""
+    if path is None:
+        from test_model import DHArm, dh_training_set
+
+        return dh_training_set(motions=30, samples=443, seed=0), DHArm(), "synthetic DH iiwa14"
+    from kinlearn.cli.fit import ground_truth_for
+    from kinlearn.dataset import Dataset
+
+    ds = Dataset.open(path)
+    gt, _handle = ground_truth_for(ds)
+    return ds.training_set(smoothed=True), gt, f"dataset {path}"
+
+
+def bench_epoch(ts, args):
+    torch.set_num_threads(args.threads)
+    for name in ("default", "paper"):
+        s = with_overrides(preset(name), {"threads": args.threads})
+        split = split_indices(ts, s, seed=0)
+        train = ts.subset(split["train"])
+        spec = make_spec(train, s)
+        net = AugNet(spec, generator=torch.Generator().manual_seed(0))
+        data = make_targets(train, spec, rate_gain=1.0)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
+        N, bs = len(train), s.batch_size
+        steps = -(-N // bs)
+
+        def step(batch, w, mode):
+            loss = sum(cell_losses(net, batch, weights=w, rate=mode).values())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        def epoch_time(w, mode, *, max_steps=None):
+            times = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                n = 0
+                for start in range(0, N, bs):
+                    step(data.rows(slice(start, start + bs)), w, mode)
+                    n += 1
+                    if max_steps and n >= max_steps:
+                        break
+                times.append((time.perf_counter() - t0) * steps / n)
+            return min(times)
+
+        aug = (0.1, 1.0, 1e-2)
+        ff = (1.0, 0.0, 1e-2)
+        t_ff = epoch_time(ff, "none")
+        t_tan = epoch_time(aug, "tangent")
+        t_jvp = epoch_time(aug, "jvp")
+        # The explicit way on small batches (a per-sample loop): time 2 batches, scale.
+        old = data
+        data = old.rows(slice(0, 64 * 2))
+        N_small, bs_small = 128, 64
+        t0 = time.perf_counter()
+        for start in range(0, N_small, bs_small):
+            step(data.rows(slice(start, start + bs_small)), aug, "explicit")
+        t_exp = (time.perf_counter() - t0) / N_small * N
+        data = old
+        print(f"[{name}] {N} training samples, batch {bs}, layers {spec.position_layers}/"
+              f"{spec.angle_layers}, {args.threads} thread(s): seconds per epoch")
+        print(f"  FFNet                      {t_ff:8.3f}")
+        print(f"  AugNet (tangent, default)  {t_tan:8.3f}   = {t_tan / t_ff:.2f} x FFNet")
+        print(f"  AugNet (torch.func.jvp)    {t_jvp:8.3f}   = {t_jvp / t_ff:.2f} x FFNet")
+        print(f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)")
+
+
+def bench_fit(ts, gt, args):
+    rows = []
+    for method in args.methods.split(","):
+        for seed in range(args.seeds):
+            over = {"threads": args.threads}
+            if args.epochs:
+                over["epochs"] = args.epochs
+            for item in args.set:
+                k, _, v = item.partition("=")
+                over[k] = v
+            s = with_overrides(preset(args.preset), over)
+            t0 = time.perf_counter()
+            r = fit(ts, method=method, settings=s, seed=seed)
+            wall = time.perf_counter() - t0
+            test = ts.subset(r.split["test"])
+            rep = evaluate(r.model, test, ground_truth=gt) if gt is not None else r.test_metrics
+            row = {
+                "method": method,
+                "seed": seed,
+                "wall_s": wall,
+                "train_s": r.train_seconds,
+                "tip_mm": rep["tip_error_mm"],
+                "orient_deg": rep["orientation_deg"],
+                "eps_rpy_median": rep["eps_rpy"]["median"],
+                "rate_mm_median": rep["rate_error_mm"]["median"],
+                "jac_pos": rep.get("jacobian_position_rel_error", {}).get("median"),
+                "jac_rpy": rep.get("jacobian_rpy_rel_error", {}).get("median"),
+                "jac_all": rep.get("jacobian_rel_error", {}).get("median"),
+            }
+            rows.append(row)
+            print(
+                f"{method} seed {seed}: {s.epochs} epochs, wall {wall:.1f} s | tip mm mean "
+                f"{row['tip_mm']['mean']:.3f} median {row['tip_mm']['median']:.3f} p95 "
+                f"{row['tip_mm']['p95']:.3f} | orient deg median {row['orient_deg']['median']:.3f}"
+                f" p95 {row['orient_deg']['p95']:.3f} | eps_RPY median {row['eps_rpy_median']:.2e}"
+                f" | rate mm median {row['rate_mm_median']:.4f} | Jacobian rel. median pos "
+                f"{row['jac_pos']} rpy {row['jac_rpy']} all {row['jac_all']}",
+                flush=True,
+            )
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    for method in args.methods.split(","):
+        mine = [r for r in rows if r["method"] == method]
+        if len(mine) > 1 and mine[0]["jac_all"] is not None:
+            print(
+                f"{method} over {len(mine)} seeds: median of medians tip "
+                f"{statistics.median(r['tip_mm']['median'] for r in mine):.3f} mm, "
+                f"Jacobian pos {statistics.median(r['jac_pos'] for r in mine):.4f}, "
+                f"rpy {statistics.median(r['jac_rpy'] for r in mine):.4f}, "
+                f"all {statistics.median(r['jac_all'] for r in mine):.4f}"
+            )
+
+
+def bench_call(args):
+    from test_model import random_model
+
+    for label, kw in [
+        ("default layers (sin/cos, SiLU)", dict(sincos=True, layers=tuple(preset("default").position_layers))),
+        ("paper layers (raw θ, sigmoid)", dict(sincos=False, layers=(100, 50, 50), angle_layers=(100, 50), activation="sigmoid")),
+    ]:
+        model, _ = random_model(**kw)
+        theta = np.random.default_rng(0).uniform(-1, 1, 7)
+        for _ in range(200):
+            model.pose_and_jacobian(theta)
+        samples = []
+        for _ in range(args.calls):
+            t0 = time.perf_counter_ns()
+            model.pose_and_jacobian(theta)
+            samples.append(time.perf_counter_ns() - t0)
+        us = np.array(samples) / 1e3
+        print(f"single pose+Jacobian, {label} {kw.get('layers')}: median {np.median(us):.1f} us, "
+              f"p95 {np.percentile(us, 95):.1f} us")
+        th = np.random.default_rng(1).uniform(-1, 1, (1000, 7))
+        t0 = time.perf_counter()
+        model.pose_and_jacobian(th)
+        print(f"  batched 1000: {(time.perf_counter() - t0) * 1e3:.2f} ms")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("part", choices=("epoch", "fit", "call"))
+    p.add_argument("--dataset", default=None)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--preset", default="default")
+    p.add_argument("--methods", default="augnet")
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--set", action="append", default=[])
+    p.add_argument("--calls", type=int, default=20000)
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    if args.part == "call":
+        bench_call(args)
+        return
+    ts, gt, label = load_data(args.dataset)
+    print(f"data: {label}, {len(ts)} samples, {len(ts.motions())} motions")
+    if args.part == "epoch":
+        bench_epoch(ts, args)
+    else:
+        bench_fit(ts, gt, args)
+
+
+if __name__ == "__main__":
+    main()
