@@ -8,6 +8,7 @@ or shipped per robot in ``calibration/defaults/<robot>.yaml``::
     theta_sigma: [...]      # one per control, control units
     position_sigma: [x, y, z]   # m
     rpy_sigma: [roll, pitch, yaw]   # rad
+    rotation_sigma: [x, y, z]   # rad, rotation-vector noise about the base axes
     samples: 400            # readings the estimate used
     drop_fraction: 0.005    # invalid readings seen
     method: stationary hold, sample standard deviation
@@ -38,20 +39,25 @@ class NoiseCalibration(StrictModel):
     theta_sigma: list[float]
     position_sigma: list[float] = Field(min_length=3, max_length=3)
     rpy_sigma: list[float] = Field(min_length=3, max_length=3)
+    rotation_sigma: list[float] | None = Field(None, min_length=3, max_length=3)
     samples: int = Field(0, ge=0)
     drop_fraction: float = Field(0.0, ge=0, le=1)
     method: str = ""
 
     @property
-    def pose_sigma(self) -> np.ndarray:
-        """σ of ``[x, y, z, roll, pitch, yaw]``."""
-        return np.array([*self.position_sigma, *self.rpy_sigma], dtype=np.float64)
+    def quaternion_sigma(self) -> float:
+        """σ of each unit-quaternion component: ``δq = ½ δω ⊗ q``, so about σ_rot / 2.
+
+        Without ``rotation_sigma`` (older files) the RMS of the RPY σ stands in for it.
+        """
+        rot = self.rotation_sigma if self.rotation_sigma is not None else self.rpy_sigma
+        return 0.5 * float(np.sqrt(np.mean(np.square(rot))))
 
     @classmethod
     def load(cls, path: str | Path) -> NoiseCalibration:
         calib = load_yaml_model(path, cls)
-        for key in ("theta_sigma", "position_sigma", "rpy_sigma"):
-            if any(v < 0 for v in getattr(calib, key)):
+        for key in ("theta_sigma", "position_sigma", "rpy_sigma", "rotation_sigma"):
+            if any(v < 0 for v in getattr(calib, key) or ()):
                 raise ConfigError("σ must be non-negative", file=path, field=key)
         return calib
 

@@ -58,7 +58,9 @@ class SmootherSettings:
 
     @property
     def model(self) -> str:
-        return {3: "constant_acceleration", 4: "constant_jerk"}.get(self.order, f"order{self.order}")
+        return {3: "constant_acceleration", 4: "constant_jerk"}.get(
+            self.order, f"order{self.order}"
+        )
 
     def to_dict(self) -> dict:
         return {

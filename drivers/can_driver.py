@@ -31,6 +31,7 @@ from kinlearn.drivers.can_protocol import (
     StateBit,
     newer,
     open_bus,
+    send_all,
 )
 from kinlearn.drivers.codec import CodecError
 from kinlearn.drivers.joint_server import Cycle, JointServer
@@ -157,10 +158,10 @@ class CanDriver:
         # Sync/Status/Heartbeat are ours (or another controller's): nothing to do.
 
     # -- transmit -----------------------------------------------------------------
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, *msgs: can.Message) -> None:
         with self._tx_lock:
             try:
-                self.bus.send(msg)
+                send_all(self.bus, list(msgs))
             except (can.CanError, OSError, ValueError) as err:
                 self.tx_errors += 1
                 log.debug("transmit failed: %s", err)
@@ -186,7 +187,7 @@ class CanDriver:
             p = cycle.pose
             self._pose_pub.put(codec.pose(self._cycle, p.t, p.position, p.rotation, valid=p.valid))
         self.server.publish_times[counter] = time.monotonic()
-        self._send(self.proto.encode_sync(self._cycle, joints.t))
+        frames = [self.proto.encode_sync(self._cycle, joints.t)]
         for j, node in enumerate(self.node_ids):
             state = 0
             if cycle.owner[j]:
@@ -200,11 +201,12 @@ class CanDriver:
                 state |= StateBit.VALID
             else:
                 value = float("nan")
-            self._send(
+            frames.append(
                 self.proto.encode_status(
                     node, value, counter=counter, state=int(state), ack=self._ack[j]
                 )
             )
+        self._send(*frames)
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + HEARTBEAT_PERIOD

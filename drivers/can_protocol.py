@@ -320,3 +320,13 @@ def open_bus(
         # A pty nobody reads fills up: fail a write after 50 ms rather than block the cycle.
         ser.write_timeout = 0.05
     return bus
+
+
+def send_all(bus: can.BusABC, msgs: list[can.Message]) -> None:
+    """Send frames in order; in one write where the bus can (``PtyBus.send_batch``)."""
+    batch = getattr(bus, "send_batch", None)
+    if batch is not None:
+        batch(msgs)
+    else:
+        for msg in msgs:
+            bus.send(msg)

@@ -35,7 +35,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from kinlearn.config import RobotConfig, validate_model
-from kinlearn.drivers.can_protocol import HEARTBEAT_PERIOD, CanProtocol, StateBit, open_bus
+from kinlearn.drivers.can_protocol import (
+    HEARTBEAT_PERIOD,
+    CanProtocol,
+    StateBit,
+    open_bus,
+    send_all,
+)
 from kinlearn.drivers.codec import CodecError
 from kinlearn.errors import LifecycleError, LinkLostError
 from kinlearn.hal.description import RobotDescription
@@ -289,12 +295,13 @@ class CanRobot(Robot):
     def _send_commands(self, theta: np.ndarray, ref: int) -> None:
         with self._tx_lock:
             self._counter = (self._counter + 1) & 0xFF
-            for j, node in enumerate(self.node_ids):
-                self._bus.send(
-                    self.proto.encode_command(
-                        node, float(theta[j]), counter=self._counter, master=self.master_id, ref=ref
-                    )
+            frames = [
+                self.proto.encode_command(
+                    node, float(theta[j]), counter=self._counter, master=self.master_id, ref=ref
                 )
+                for j, node in enumerate(self.node_ids)
+            ]
+            send_all(self._bus, frames)
             self._last_sent = time.monotonic()
 
     def _write(self, theta: np.ndarray) -> None:

@@ -255,7 +255,7 @@ class JointServer:
             if rest > 0:
                 self._stop.wait(rest)
             while time.perf_counter() < deadline and not self._stop.is_set():
-                pass
+                time.sleep(0)  # spin, but let the receive threads take the GIL
 
     def stop(self) -> None:
         self._stop.set()

@@ -37,7 +37,8 @@ class PtyBus(can.BusABC):
         self.channel_info = f"pty {channel}"
         super().__init__(channel=channel, **kwargs)
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+    @staticmethod
+    def _encode(msg: can.Message) -> bytes:
         if msg.dlc > 8 or msg.is_fd:
             raise can.CanOperationError("the serial framing carries classic frames only")
         arb = msg.arbitration_id
@@ -50,7 +51,16 @@ class PtyBus(can.BusABC):
         if msg.is_error_frame:
             arb |= _ERR_FLAG
         stamp = int(msg.timestamp * 1000) & 0xFFFFFFFF
-        data = _HEAD.pack(0xAA, stamp, msg.dlc, arb) + bytes(msg.data) + b"\xbb"
+        return _HEAD.pack(0xAA, stamp, msg.dlc, arb) + bytes(msg.data) + b"\xbb"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._write(self._encode(msg), timeout)
+
+    def send_batch(self, msgs, timeout: float | None = None) -> None:
+        """Several frames in one write (one syscall, one wake-up of the reader)."""
+        self._write(b"".join(self._encode(m) for m in msgs), timeout)
+
+    def _write(self, data: bytes, timeout: float | None) -> None:
         deadline = time.monotonic() + (self._write_timeout if timeout is None else timeout)
         view = memoryview(data)
         while view:

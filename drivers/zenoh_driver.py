@@ -40,8 +40,11 @@ class ZenohDriver:
         self._last_seq: OrderedDict[tuple[int, int], int] = OrderedDict()
         self._session = open_session(link, listen=True)
         s = self._session
-        self._state_pub = s.declare_publisher(self.keys["state"], express=True)
-        self._pose_pub = s.declare_publisher(self.keys["pose"], express=True)
+        # State and pose: real-time priority; a late sample is worth less than the next
+        # one, so zenoh may drop under congestion (the client's timeout catches silence).
+        rt = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+        self._state_pub = s.declare_publisher(self.keys["state"], **rt)
+        self._pose_pub = s.declare_publisher(self.keys["pose"], **rt)
         self._subs = [
             s.declare_subscriber(self.keys["command"], self._on_command),
             s.declare_subscriber(self.keys["control"], self._on_control),

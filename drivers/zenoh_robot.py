@@ -29,6 +29,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 from pydantic import Field
 
 from kinlearn.config import RobotConfig, validate_model
@@ -124,8 +125,16 @@ class ZenohRobot(Robot):
         self._session = open_session(o, listen=False)
         self._rx = LatestMessage(Kind.STATE, dof=dof, what=f"{self.keys['state']}")
         self._handles.append(self._session.declare_subscriber(self.keys["state"], self._rx.on_sample))
-        self._command_pub = self._session.declare_publisher(self.keys["command"], express=True)
-        self._control_pub = self._session.declare_publisher(self.keys["control"])
+        # Commands must not be dropped under load (zenoh's default congestion control).
+        self._command_pub = self._session.declare_publisher(
+            self.keys["command"],
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        self._control_pub = self._session.declare_publisher(
+            self.keys["control"], congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._handles += [self._command_pub, self._control_pub]
         description = self._query_description()
         check_description(self.config, description)

@@ -1,4 +1,4 @@
-"""``AugNet``: the paper's four cells (position; roll, pitch, yaw as [sin, cos]) and their rate term.
+"""``AugNet``: the paper's four cells (position; roll, pitch, yaw as [sin, cos]) and rate term.
 
 Each cell ``c`` is an MLP ``y_c(θ)``; the augmented output is its rate
 ``Δy_c = J_c(θ)·Δθ`` with ``J_c = ∂y_c/∂θ``. The rate is computed for the whole
@@ -133,7 +133,9 @@ class AugNet(nn.Module):
         self.register_buffer(
             "_offset", torch.tensor(spec.input_offset, dtype=dtype), persistent=False
         )
-        self.register_buffer("_scale", torch.tensor(spec.input_scale, dtype=dtype), persistent=False)
+        self.register_buffer(
+            "_scale", torch.tensor(spec.input_scale, dtype=dtype), persistent=False
+        )
 
     def encode(self, theta: torch.Tensor) -> torch.Tensor:
         tn = (theta - self._offset) / self._scale

@@ -100,7 +100,9 @@ class Cell(nn.Module):
             h = torch.baddbmm(b[:, None, :], self._act(h), w.transpose(1, 2))
         return h
 
-    def forward_tangent(self, x: torch.Tensor, dx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_tangent(
+        self, x: torch.Tensor, dx: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Forward-mode differentiation by hand: ``(y, J·dx)``, each ``(copies, B, out)``.
 
         Propagates the tangent with the primal, ``dz_l = W_l da_{l−1}``,

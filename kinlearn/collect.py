@@ -42,9 +42,10 @@ from kinlearn.contact_checker import ContactChecker
 from kinlearn.dataset import DATASET_FORMAT, SCHEMA_VERSION, Dataset
 from kinlearn.dataset_writer import DatasetWriter
 from kinlearn.errors import ConfigError
-from kinlearn.excitation import Excitation, ExcitationMotion, ExcitationSettings, range_coverage
+from kinlearn.excitation import Excitation, ExcitationMotion, ExcitationSettings
 from kinlearn.hal.description import check_identity
 from kinlearn.motion_record import MotionRecord
+from kinlearn.quaternions import make_continuous, quat_from_matrix, rpy_and_rates
 from kinlearn.registry import load_robot_config, open_robot
 from kinlearn.rotations import RPY_CONVENTION
 from kinlearn.sample_merger import SampleMerger
@@ -138,7 +139,9 @@ class Collector:
         self.readings_per_sample = max(
             d for d in range(1, min(r, max(1, max_readings_per_sample)) + 1) if r % d == 0
         )
-        self.smoother = RtsSmoother(config.sample_period / self.readings_per_sample, self.smoother_settings)
+        self.smoother = RtsSmoother(
+            config.sample_period / self.readings_per_sample, self.smoother_settings
+        )
 
     # -- meta -------------------------------------------------------------------------
     def settings(self) -> dict:
@@ -181,10 +184,13 @@ class Collector:
                 **self.smoother_settings.to_dict(),
                 "rate": "smoothed velocity x sample_period, same sample for every channel",
                 "r_from": "calibration_file",
+                "orientation": "smoothed as a sign-continuous unit quaternion; RPY and its "
+                "rates from it: omega = 2 vec(dq/dt * conj(q)), d(rpy)/dt = E(rpy)^-1 omega",
                 "calibration": {
                     "theta_sigma": cal.theta_sigma,
                     "position_sigma": cal.position_sigma,
                     "rpy_sigma": cal.rpy_sigma,
+                    "quaternion_sigma": cal.quaternion_sigma,
                 },
             },
         }
@@ -265,19 +271,27 @@ class Collector:
         h = self.config.sample_period
         cal = self.calibration
         n = self.description.dof
+        # The orientation is smoothed as a sign-continuous unit quaternion (no wrap, no
+        # RPY singularity); RPY and its rates come from the smoothed q and q̇.
+        quat = make_continuous(quat_from_matrix(fine.rotation), fine.pose_valid)
         # One call for all channels (joint and pose readings have their own validity).
         valid = np.concatenate(
-            [np.repeat(fine.theta_valid[:, None], n, 1), np.repeat(fine.pose_valid[:, None], 6, 1)],
+            [np.repeat(fine.theta_valid[:, None], n, 1), np.repeat(fine.pose_valid[:, None], 7, 1)],
             axis=1,
         )
-        out = self.smoother.smooth(
-            np.concatenate([fine.theta, fine.position, fine.rpy], axis=1),
-            valid,
-            np.concatenate([np.asarray(cal.theta_sigma), cal.pose_sigma]),
-            angular=np.array([False] * (n + 3) + [True] * 3),
-            q_stride=m,
+        sigma = np.concatenate(
+            [
+                np.asarray(cal.theta_sigma, dtype=np.float64),
+                np.asarray(cal.position_sigma, dtype=np.float64),
+                np.full(4, cal.quaternion_sigma),
+            ]
         )
-        value, rate = out.value, out.rate
+        out = self.smoother.smooth(
+            np.concatenate([fine.theta, fine.position, quat], axis=1), valid, sigma, q_stride=m
+        )
+        rpy, rpy_rate = rpy_and_rates(out.value[:, n + 3 :], out.rate[:, n + 3 :])
+        value = np.concatenate([out.value[:, : n + 3], rpy], axis=1)
+        rate = np.concatenate([out.rate[:, : n + 3], rpy_rate], axis=1)
         N = self.samples_per_motion
         at = slice(None, None, m)  # the sample instants on the reading grid
         return MotionRecord(
@@ -314,7 +328,10 @@ class Collector:
             "pose_valid": int(record.pose_valid.sum()),
             "waypoints": int(motion.waypoints.shape[0]),
             "coverage": [round(float(c), 4) for c in motion.coverage(self.description)],
-            "max_align_error": {"theta": max_abs(record.align_theta), "pose": max_abs(record.align_pose)},
+            "max_align_error": {
+                "theta": max_abs(record.align_theta),
+                "pose": max_abs(record.align_pose),
+            },
         }
 
     # -- the dataset ---------------------------------------------------------------------
@@ -331,7 +348,9 @@ class Collector:
         for i in range(self.motions):
             if i in done:
                 if progress is not None:
-                    progress(CollectProgress("skipped", i, self.motions, 0, self.samples_per_motion))
+                    progress(
+                        CollectProgress("skipped", i, self.motions, 0, self.samples_per_motion)
+                    )
                 continue
             if progress is not None:
                 progress(CollectProgress("start", i, self.motions, 0, self.samples_per_motion))
@@ -382,8 +401,3 @@ def collect(
         calibration_source=source,
     )
     return collector.run(out_dir, resume=resume, force=force, progress=progress)
-
-
-def coverage_of(records, description) -> np.ndarray:
-    """Range coverage per control over several records' commanded controls."""
-    return range_coverage(np.concatenate([r.theta_cmd for r in records]), description)

@@ -113,16 +113,18 @@ class Dataset:
             raise DatasetError("expected a list", file=meta_path, field="motions")
         for i, entry in enumerate(meta["motions"]):
             if not isinstance(entry, dict) or not {"index", "file", "sha256"} <= set(entry):
-                raise DatasetError("needs index, file and sha256", file=meta_path, field=f"motions.{i}")
+                raise DatasetError(
+                    "needs index, file and sha256", file=meta_path, field=f"motions.{i}"
+                )
             file = path / entry["file"]
             if Path(entry["file"]).name != entry["file"]:
-                raise DatasetError("file must be a plain name", file=meta_path, field=f"motions.{i}")
+                raise DatasetError(
+                    "file must be a plain name", file=meta_path, field=f"motions.{i}"
+                )
             if not file.is_file():
                 raise DatasetError("motion file listed in meta.json is missing", file=file)
             if sha256_file(file) != entry["sha256"]:
-                raise DatasetError(
-                    "checksum mismatch: the file was truncated or edited", file=file
-                )
+                raise DatasetError("checksum mismatch: the file was truncated or edited", file=file)
         return cls(path, meta)
 
     # -- description ------------------------------------------------------------------
@@ -231,10 +233,11 @@ class Dataset:
                 inner[1:-1] = valid[:-2] & valid[1:-1] & valid[2:]
                 rows = np.flatnonzero(inner)
 
-                def central(y, angular):
+                def central(y, angular, rows=rows):
                     d = (y[rows + 1] - y[rows - 1]) / 2.0
                     if np.any(angular):
-                        d[:, angular] = wrap_angle(y[rows + 1][:, angular] - y[rows - 1][:, angular]) / 2
+                        diff = y[rows + 1][:, angular] - y[rows - 1][:, angular]
+                        d[:, angular] = wrap_angle(diff) / 2
                     return d
 
                 # Revolute joints are not wrapped: they live inside their limits.
@@ -252,7 +255,9 @@ class Dataset:
         n = len(self.control_names)
         shapes = {"theta": n, "dtheta": n, "position": 3, "dposition": 3, "rpy": 3, "drpy": 3}
         arrays = {
-            k: (np.concatenate(v) if v else np.empty((0, shapes[k]))) for k, v in parts.items() if k != "motion"
+            k: (np.concatenate(v) if v else np.empty((0, shapes[k])))
+            for k, v in parts.items()
+            if k != "motion"
         }
         motion = np.concatenate(parts["motion"]) if parts["motion"] else np.empty(0, dtype=np.int64)
         return TrainingSet(

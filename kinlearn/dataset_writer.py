@@ -26,7 +26,13 @@ log = logging.getLogger(__name__)
 
 #: meta keys that may differ between the run that started a dataset and one resuming it
 #: (the calibration is compared by its σ values, not by where the file lies).
-UNCOMPARED_KEYS = ("motions", "motions_finished", "complete", "software_version", "calibration_file")
+UNCOMPARED_KEYS = (
+    "motions",
+    "motions_finished",
+    "complete",
+    "software_version",
+    "calibration_file",
+)
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -85,16 +91,20 @@ class DatasetWriter:
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as err:
-            raise DatasetError(f"cannot create the output folder: {err.strerror}", file=path) from None
+            raise DatasetError(
+                f"cannot create the output folder: {err.strerror}", file=path
+            ) from None
         probe = path / f".write-test-{os.getpid()}"
         try:
             probe.write_bytes(b"")
             probe.unlink()
         except OSError as err:
-            raise DatasetError(f"output folder is not writable: {err.strerror}", file=path) from None
+            raise DatasetError(
+                f"output folder is not writable: {err.strerror}", file=path
+            ) from None
         meta_path = path / META_FILE
         motion_files = sorted(path.glob(MOTION_GLOB))
-        for tmp in path.glob(".*.tmp-*"):  # left by a killed writer
+        for tmp in [*path.glob(".*.tmp-*"), *path.glob(".write-test-*")]:  # a killed writer's
             tmp.unlink(missing_ok=True)
         if force:
             for f in [*motion_files, meta_path]:
@@ -160,4 +170,3 @@ class DatasetWriter:
     def _write_meta(self) -> None:
         text = json.dumps(self.meta, indent=1, sort_keys=True, allow_nan=False)
         write_atomic(self.path / META_FILE, (text + "\n").encode())
-

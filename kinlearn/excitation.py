@@ -162,7 +162,8 @@ class Excitation:
     # -- Ruckig -------------------------------------------------------------------
     def _segment(
         self, start: np.ndarray, target: np.ndarray, *, speed: float, min_duration: float = 0.0
-    ) -> Trajectory:
+    ) -> Trajectory | None:
+        """A phase-synchronised rest-to-rest Ruckig trajectory, or None if Ruckig fails."""
         inp = InputParameter(self._n)
         inp.current_position = start.tolist()
         inp.current_velocity = [0.0] * self._n
@@ -177,9 +178,14 @@ class Excitation:
         if min_duration > 0:
             inp.minimum_duration = float(min_duration)
         traj = Trajectory(self._n)
-        result = self._otg.calculate(inp, traj)
+        try:
+            result = self._otg.calculate(inp, traj)
+        except RuntimeError as err:  # ruckig raises on invalid input
+            log.debug("ruckig: %s", err)
+            return None
         if result not in (Result.Working, Result.Finished):
-            raise RuntimeError(f"ruckig failed: {result}")
+            log.debug("ruckig: %s", result)
+            return None
         return traj
 
     def _line_free(self, a: np.ndarray, b: np.ndarray) -> bool:
@@ -210,6 +216,8 @@ class Excitation:
                     continue
                 seg = self._segment(q, goal, speed=speed)
                 back = self._segment(goal, home, speed=1.0)
+                if seg is None or back is None:
+                    continue
                 if t + seg.duration + back.duration > self.duration:
                     continue
                 if not self._line_free(q, goal) or not self._line_free(goal, home):
@@ -225,8 +233,10 @@ class Excitation:
             q = goal
         if np.any(q != home):
             seg = self._segment(q, home, speed=1.0, min_duration=self.duration - t)
-            if seg.duration > self.duration - t + 1e-9:  # cannot happen: checked on accept
-                raise RuntimeError("excitation: return to home does not fit")
+            if seg is None:  # the time-optimal return fits (checked on accept); hold after it
+                seg = self._segment(q, home, speed=1.0)
+            if seg is None or seg.duration > self.duration - t + 1e-9:
+                raise RuntimeFailure(f"excitation motion {index}: no return to home found")
             segments.append((t, seg))
             waypoints.append(home.copy())
         return self._sample(index, segments, np.array(waypoints))
@@ -278,6 +288,8 @@ class Excitation:
                 "move the robot home first"
             )
         seg = self._segment(start, target, speed=1.0)
+        if seg is None:
+            raise RuntimeFailure("no jerk-limited move home from the measured state")
         dt = self.settings.control_period
         ks = int(np.ceil(seg.duration / dt - 1e-9))
         out = np.array([seg.at_time(min(k * dt, seg.duration))[0] for k in range(1, ks + 1)])

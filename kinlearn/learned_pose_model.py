@@ -146,7 +146,10 @@ class _FastGroup:
         self.W1 = np.ascontiguousarray(
             np.concatenate([grp.W1, b[0].reshape(-1, 1)], axis=1)
         )  # (k·h1, d+1)
-        self.Wh = [np.ascontiguousarray(np.concatenate([w, bb], axis=2)) for w, bb in zip(W[1:], b[1:], strict=True)]
+        self.Wh = [
+            np.ascontiguousarray(np.concatenate([w, bb], axis=2))
+            for w, bb in zip(W[1:], b[1:], strict=True)
+        ]
         # Backward matrices without biases.
         self.Wb = [np.ascontiguousarray(w) for w in W]
         self.sizes = [w.shape[1] for w in W[:-1]]
@@ -228,6 +231,13 @@ class LearnedPoseModel:
         self._G = np.zeros((4, 3, spec.n_inputs))
         self._all_rev = bool(np.all(self._rev))
         self._u = np.empty(spec.encoded_dim)
+        self._one_group = len(self._groups) == 1
+        self._rows = []
+        for grp in self._groups:
+            first = CELL_NAMES.index(grp.names[0])
+            self._rows.append(slice(first, first + grp.k))  # groups are contiguous in CELL_NAMES
+        self._rev_idx = np.flatnonzero(self._rev)
+        self._lin_idx = np.flatnonzero(~self._rev)
 
     @property
     def robot_identity(self) -> dict:
@@ -319,23 +329,25 @@ class LearnedPoseModel:
                 u[2 * nr :] = theta[~self._rev]
         else:
             u[:] = theta
-        Y, G = self._Y, self._G
-        for grp, fast in zip(self._groups, self._fast, strict=True):
-            y, Gu = fast.run(u)
-            rows = [CELL_NAMES.index(name) for name in grp.names]
-            o = min(fast.out, 3)
-            if self.spec.sincos_inputs:
-                if self._all_rev:
-                    Jr = Gu[:, :o, :n] * c_th - Gu[:, :o, n:] * s_th
-                    G[rows, :o] = Jr
+        if self._one_group and self.spec.sincos_inputs and self._all_rev:
+            # The default layout: one stack of the four cells, all controls revolute.
+            y, Gu = self._fast[0].run(u)
+            Y = y[:, :, 0]
+            G = Gu[:, :, :n] * c_th
+            G -= Gu[:, :, n:] * s_th
+        else:
+            Y, G = self._Y, self._G
+            for fast, rows in zip(self._fast, self._rows, strict=True):
+                y, Gu = fast.run(u)
+                o = min(fast.out, 3)
+                if self.spec.sincos_inputs:
+                    rev, lin = self._rev_idx, self._lin_idx
+                    G[rows, :o, rev] = Gu[:, :o, :nr] * c_th - Gu[:, :o, nr : 2 * nr] * s_th
+                    if lin.size:
+                        G[rows, :o, lin] = Gu[:, :o, 2 * nr :]
                 else:
-                    G[np.ix_(rows, range(o), np.flatnonzero(self._rev))] = (
-                        Gu[:, :o, :nr] * c_th - Gu[:, :o, nr : 2 * nr] * s_th
-                    )
-                    G[np.ix_(rows, range(o), np.flatnonzero(~self._rev))] = Gu[:, :o, 2 * nr :]
-            else:
-                G[rows, :o] = Gu[:, :o]
-            Y[rows, :o] = y[:, :o, 0]
+                    G[rows, :o] = Gu[:, :o]
+                Y[rows, :o] = y[:, :o, 0]
         pose = np.empty(6)
         J = np.empty((6, n))
         pose[:3] = Y[0]

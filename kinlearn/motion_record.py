@@ -15,12 +15,12 @@ Per sample ``k`` (``N`` samples, ``n`` controls), arrays are float64 unless note
 ``dtheta_cmd``       (N, n)    commanded velocity × sample period (exact, from Ruckig)
 ``theta``            (N, n)    RTS-smoothed controls
 ``position``         (N, 3)    smoothed tip position
-``rpy``              (N, 3)    smoothed angles, wrapped to (−π, π]
+``rpy``              (N, 3)    smoothed angles (from the smoothed quaternion), in (−π, π]
 ``dtheta``           (N, n)    smoothed rate × sample period (the paper's Δθ)
 ``dposition``        (N, 3)    smoothed ΔP
-``drpy``             (N, 3)    smoothed ΔRPY
+``drpy``             (N, 3)    smoothed ΔRPY: E(rpy)⁻¹ ω × sample period, ω from q and q̇
 ``q_theta``          (n,)      white-jerk spectral density the smoother used per channel
-``q_pose``           (6,)      same for x, y, z, roll, pitch, yaw
+``q_pose``           (7,)      same for x, y, z and the quaternion w, x, y, z
 ===================  ========  ==========================================================
 
 The file is safetensors (no pickle; deterministic bytes for the same content, so a
@@ -97,7 +97,13 @@ class MotionRecord:
             (size,) = struct.unpack("<Q", data[:8])
             header = json.loads(data[8 : 8 + size])
             meta = json.loads(header.get("__metadata__", {}).get("kinlearn", "{}"))
-        except (SafetensorError, ValueError, struct.error, UnicodeDecodeError, AttributeError) as err:
+        except (
+            SafetensorError,
+            ValueError,
+            struct.error,
+            UnicodeDecodeError,
+            AttributeError,
+        ) as err:
             raise DatasetError(f"not a readable motion file ({err})", file=file) from None
         if meta.get("format") != RECORD_FORMAT:
             raise DatasetError(f"unknown motion format {meta.get('format')!r}", file=file)
@@ -110,10 +116,12 @@ class MotionRecord:
         expect = {k: (N, n) for k in _PER_SAMPLE_N}
         expect |= {k: (N, 3) for k in _PER_SAMPLE_3}
         expect |= {k: (N,) for k in _PER_SAMPLE_1 + _BOOL}
-        expect |= {"q_theta": (n,), "q_pose": (6,)}
+        expect |= {"q_theta": (n,), "q_pose": (7,)}
         for key, shape in expect.items():
             if tensors[key].shape != shape:
-                raise DatasetError(f"array {key} has shape {tensors[key].shape}, expected {shape}", file=file)
+                raise DatasetError(
+                    f"array {key} has shape {tensors[key].shape}, expected {shape}", file=file
+                )
             want = np.bool_ if key in _BOOL else np.float64
             if tensors[key].dtype != want:
                 raise DatasetError(f"array {key} has dtype {tensors[key].dtype}", file=file)

@@ -35,6 +35,7 @@ class MergedSamples:
     align_theta: np.ndarray  # (N,) s, NaN where no reading
     position: np.ndarray  # (N, 3)
     rpy: np.ndarray  # (N, 3)
+    rotation: np.ndarray  # (N, 3, 3)
     pose_valid: np.ndarray
     align_pose: np.ndarray
 
@@ -91,7 +92,9 @@ class SampleMerger:
 
     def add_pose(self, sample: PoseSample) -> int | None:
         valid = bool(sample.valid)
-        if valid and not (np.isfinite(sample.position).all() and np.isfinite(sample.rotation).all()):
+        if valid and not (
+            np.isfinite(sample.position).all() and np.isfinite(sample.rotation).all()
+        ):
             raise MeasurementError(
                 f"{self.context}pose reading at t={sample.t:.6g} s is marked valid but holds "
                 "NaN or inf"
@@ -113,6 +116,7 @@ class SampleMerger:
             align_theta=self.align_theta.copy(),
             position=self.position.copy(),
             rpy=rpy,
+            rotation=self.rotation.copy(),
             pose_valid=self.pose_valid.copy(),
             align_pose=self.align_pose.copy(),
         )

@@ -33,7 +33,8 @@ from kinlearn import __version__
 from kinlearn.augnet import CELL_NAMES, CELL_OUTPUTS, AugNet, AugNetSpec
 from kinlearn.errors import DatasetError
 from kinlearn.learned_pose_model import LearnedPoseModel
-from kinlearn.presets import TrainSettings, preset as get_preset, with_overrides
+from kinlearn.presets import TrainSettings, with_overrides
+from kinlearn.presets import preset as get_preset
 from kinlearn.rotations import RPY_CONVENTION
 from kinlearn.training_set import TrainingSet
 
@@ -85,9 +86,7 @@ def check_training_set(ts: TrainingSet) -> None:
         raise DatasetError(f"only {N} samples: too few to train and test")
 
 
-def split_indices(
-    ts: TrainingSet, settings: TrainSettings, *, seed: int
-) -> dict[str, np.ndarray]:
+def split_indices(ts: TrainingSet, settings: TrainSettings, *, seed: int) -> dict[str, np.ndarray]:
     """Seeded train/val/test rows: whole motions (``split="motion"``) or samples."""
     rng = np.random.default_rng(seed)
     N = len(ts)
@@ -458,14 +457,17 @@ def write_summary(out_dir: Path, saved: list[SavedFit], *, key: str = "test_meas
     """``summary.json``: each seed's metrics and their medians (the paper's statistic)."""
     rows = []
     for s in saved:
-        rows.append({"seed": s.result.seed, "folder": str(s.folder), "metrics": s.result.meta.get("metrics", {})})
+        rows.append(
+            {
+                "seed": s.result.seed,
+                "folder": str(s.folder),
+                "metrics": s.result.meta.get("metrics", {}),
+            }
+        )
     medians = {}
     for name in ("tip_error_mm", "orientation_deg", "rate_error_mm", "jacobian_rel_error"):
         for ref in ("test_measured", "test_ground_truth"):
-            vals = [
-                r["metrics"].get(ref, {}).get(name, {}).get("median")
-                for r in rows
-            ]
+            vals = [r["metrics"].get(ref, {}).get(name, {}).get("median") for r in rows]
             vals = [v for v in vals if v is not None]
             if vals:
                 medians[f"{ref}.{name}.median"] = float(np.median(vals))

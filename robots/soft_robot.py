@@ -92,8 +92,8 @@ class SoftRobot(LockstepRobot):
         return render_scene(
             scene.model,
             data,
-            lookat=(0.0, 0.0, 0.3 * total),
-            distance=3.2 * total,
+            lookat=(0.0, 0.0, 0.4 * total),
+            distance=2.3 * total,
             width=width,
             height=height,
         )

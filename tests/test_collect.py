@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from kinlearn.calibration.noise_calibration import NoiseCalibration
+
 from kinlearn.cli.main import main as cli_main
 from kinlearn.collect import collect
 from kinlearn.config import NoiseConfig
 from kinlearn.dataset import META_FILE, Dataset
-from kinlearn.errors import DatasetError, RuntimeFailure
+from kinlearn.errors import RuntimeFailure
 from kinlearn.registry import load_robot_config, open_robot
 from kinlearn.rotations import wrap_angle
 
@@ -84,14 +84,19 @@ def test_smoothed_rates_beat_raw_differences_on_noisy_sim(tmp_path):
         k = np.flatnonzero(np.r_[False, v[:-2] & v[1:-1] & v[2:], False])
         _, J = gt.pose_and_jacobian(rec.theta_cmd[k])
         true_dp = np.einsum("nij,nj->ni", J[:, :3], rec.dtheta_cmd[k])
-        err["raw"]["dtheta"].append((rec.theta_raw[k + 1] - rec.theta_raw[k - 1]) / 2 - rec.dtheta_cmd[k])
-        err["raw"]["dposition"].append((rec.position_raw[k + 1] - rec.position_raw[k - 1]) / 2 - true_dp)
+        err["raw"]["dtheta"].append(
+            (rec.theta_raw[k + 1] - rec.theta_raw[k - 1]) / 2 - rec.dtheta_cmd[k]
+        )
+        err["raw"]["dposition"].append(
+            (rec.position_raw[k + 1] - rec.position_raw[k - 1]) / 2 - true_dp
+        )
         err["smooth"]["dtheta"].append(rec.dtheta[k] - rec.dtheta_cmd[k])
         err["smooth"]["dposition"].append(rec.dposition[k] - true_dp)
     for key in ("dtheta", "dposition"):
         raw = np.sqrt(np.mean(np.concatenate(err["raw"][key]) ** 2))
         smooth = np.sqrt(np.mean(np.concatenate(err["smooth"][key]) ** 2))
-        print(f"{key}: RMS central differences {raw:.3g}, smoothed {smooth:.3g}, ratio {raw / smooth:.1f}")
+        ratio = raw / smooth
+        print(f"{key}: RMS central differences {raw:.3g}, smoothed {smooth:.3g}, ratio {ratio:.1f}")
         assert raw / smooth >= 2.5, (key, raw, smooth)
 
 
@@ -197,8 +202,9 @@ def test_existing_dataset_needs_resume_or_force(tmp_path, capsys):
 
 def test_nan_from_the_robot_keeps_finished_motions(tmp_path, monkeypatch, capsys):
     """A reading marked valid that holds NaN stops the run; finished motions stay."""
-    from kinlearn.hal.samples import JointSample
     from kinlearn.robots.lockstep_robot import LockstepRobot
+
+    from kinlearn.hal.samples import JointSample
 
     state = {"armed": False}
     original = LockstepRobot._read
@@ -242,10 +248,24 @@ def test_calibrate_info_and_plot(tmp_path, capsys):
     capsys.readouterr()
     out = tmp_path / "ds"
     png = tmp_path / "fig.png"
-    code = cli_main([
-        "collect", "--robot", "soft3cc", "--motions", "2", "--samples", "40", "-o", str(out),
-        "--calibration", str(calib), "--plot", str(png), "--no-progress",
-    ])
+    code = cli_main(
+        [
+            "collect",
+            "--robot",
+            "soft3cc",
+            "--motions",
+            "2",
+            "--samples",
+            "40",
+            "-o",
+            str(out),
+            "--calibration",
+            str(calib),
+            "--plot",
+            str(png),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     text = capsys.readouterr().out
     assert "2/2 finished" in text and "coverage" in text
@@ -258,8 +278,18 @@ def test_calibrate_info_and_plot(tmp_path, capsys):
     other.write_text(calib.read_text().replace("robot: soft3cc", "robot: soft3cc\n#"))
     bad = calib.read_text().replace("name: soft3cc", "name: iiwa14")
     other.write_text(bad)
-    code = cli_main(["collect", "--robot", "soft3cc", "-o", str(tmp_path / "ds2"),
-                     "--calibration", str(other), "--no-progress"])
+    code = cli_main(
+        [
+            "collect",
+            "--robot",
+            "soft3cc",
+            "-o",
+            str(tmp_path / "ds2"),
+            "--calibration",
+            str(other),
+            "--no-progress",
+        ]
+    )
     assert code == 2
     assert "calibration is for robot" in _one_line_error(capsys)
 
@@ -277,3 +307,43 @@ def test_angle_channels_are_wrapped_and_smooth(tmp_path):
     assert wraps.any()  # the test passes through ±π
     err = np.abs(wrap_angle(rec.drpy - true))[ok]
     assert err.max() < 0.05 * max(np.abs(true[ok]).max(), 1e-3) + 1e-3
+
+
+def test_sample_merger_nearest_reading_and_invalid_marks():
+    from kinlearn.hal.samples import JointSample, PoseSample
+    from kinlearn.sample_merger import MeasurementError, SampleMerger
+
+    m = SampleMerger(2, t0=10.0, sample_period=0.1, num_samples=4, tolerance=0.01)
+    rot = np.eye(3)
+    # jittered readings; the one nearest each instant wins, a valid one over an invalid one
+    m.add_joint(JointSample(10.004, [1.0, 1.0]))
+    m.add_joint(JointSample(9.998, [2.0, 2.0]))
+    m.add_joint(JointSample(10.1, [np.nan, np.nan], valid=False))
+    m.add_joint(JointSample(10.107, [3.0, 3.0]))
+    m.add_joint(JointSample(10.25, [9.0, 9.0]))  # between instants: beyond the tolerance
+    m.add_pose(PoseSample(10.3, [0.0, 0.0, 1.0], rot))
+    out = m.result()
+    np.testing.assert_array_equal(out.theta[0], [2.0, 2.0])
+    assert out.align_theta[0] == pytest.approx(-0.002)
+    np.testing.assert_array_equal(out.theta[1], [3.0, 3.0])
+    assert out.theta_valid.tolist() == [True, True, False, False]
+    assert np.all(np.isnan(out.theta[2:]))
+    assert out.pose_valid.tolist() == [False, False, False, True]
+    np.testing.assert_allclose(out.rpy[3], 0.0)
+    with pytest.raises(MeasurementError, match="NaN"):
+        m.add_joint(JointSample(10.2, [np.nan, 0.0], valid=True))
+
+
+def test_real_time_backend_is_paced_and_read_every_period(tmp_path, monkeypatch):
+    """A real-time robot: commands paced at the control period, a reading after each."""
+    from kinlearn.robots.lockstep_robot import LockstepRobot
+
+    monkeypatch.setattr(LockstepRobot, "realtime", True)
+    config = load_robot_config("soft3cc")
+    start = time.monotonic()
+    ds = collect(config, tmp_path / "rt", motions=1, samples_per_motion=15)
+    elapsed = time.monotonic() - start
+    ticks = 14 * round(config.sample_period / config.control_period)
+    assert elapsed >= 0.9 * ticks * config.control_period
+    rec = ds.motion(0)
+    assert rec.valid.sum() >= 13 and np.nanmax(np.abs(rec.align_theta)) < 1e-6

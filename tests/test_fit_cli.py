@@ -43,7 +43,13 @@ def test_fit_writes_a_model_and_reports_against_ground_truth(model, dataset, cap
     assert main(["eval", str(model), str(dataset), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["reference"] == "ground_truth"
-    for key in ("tip_error_mm", "orientation_deg", "eps_rpy", "rate_error_mm", "jacobian_rel_error"):
+    for key in (
+        "tip_error_mm",
+        "orientation_deg",
+        "eps_rpy",
+        "rate_error_mm",
+        "jacobian_rel_error",
+    ):
         assert {"mean", "median", "p95"} <= set(rep[key])
     assert main(["eval", str(model), str(dataset)]) == 0
     text = capsys.readouterr().out

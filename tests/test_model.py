@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from kinlearn.augnet import AugNet, AugNetSpec
+from kinlearn.augnet import AugNet
 from kinlearn.errors import InputError, ModelError
 from kinlearn.hal.ground_truth import GroundTruth
 from kinlearn.learned_pose_model import LearnedPoseModel
@@ -192,7 +192,9 @@ def test_jvp_equals_explicit_jacobian_and_same_gradients(sincos):
         assert rel <= 1e-8
     params = list(net.parameters())
     w = (0.1, 1.0, 1e-2)
-    g_jvp = torch.autograd.grad(sum(cell_losses(net, batch, weights=w, rate="jvp").values()), params)
+    g_jvp = torch.autograd.grad(
+        sum(cell_losses(net, batch, weights=w, rate="jvp").values()), params
+    )
     g_exp = torch.autograd.grad(
         sum(cell_losses(net, batch, weights=w, rate="explicit").values()), params
     )
@@ -316,10 +318,22 @@ def test_save_load_bit_identical(tmp_path):
     p1, J1 = loaded.pose_and_jacobian(theta)
     assert np.array_equal(p0, p1) and np.array_equal(J0, J1)
     assert loaded.robot_identity == model.robot_identity
-    assert all(np.array_equal(a, b) for a, b in zip(loaded.training_range, model.training_range))
+    assert all(
+        np.array_equal(a, b)
+        for a, b in zip(loaded.training_range, model.training_range, strict=True)
+    )
     doc = json.loads((tmp_path / "m" / "model.json").read_text())
-    for key in ("architecture", "normalization", "robot_identity", "training_range",
-                "dataset_checksum", "settings", "metrics", "software_version", "weights_sha256"):
+    for key in (
+        "architecture",
+        "normalization",
+        "robot_identity",
+        "training_range",
+        "dataset_checksum",
+        "settings",
+        "metrics",
+        "software_version",
+        "weights_sha256",
+    ):
         assert key in doc, key
     assert set(doc["training_range"]) == {"lower", "upper"}
 

@@ -163,8 +163,8 @@ def test_collisions(name):
     floor = np.array([0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert gt.in_collision(floor[None])[0]
     assert any("floor" in pair[:2] for pair in gt.contacts(floor))
-    # Within the ±120° elbow limit these capsule arms cannot touch themselves; folded to
-    # 172° (beyond the limit, to show self-contacts are reported), the forearm hits link 1.
+    # Within the limits these capsule arms rarely touch themselves; folded to 172° (beyond
+    # the elbow limit, to show self-contacts are reported), the forearm hits link 1.
     folded = np.array([0.0, 0.3, 0.0, -3.0, 0.0, -1.0, 0.0])
     contacts = gt.contacts(folded)
     assert ("link1", "link5") in [pair[:2] for pair in contacts], contacts

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-
 from kinlearn.calibration.rts_smoother import (
     RtsSmoother,
     SmootherSettings,
     filterpy_reference,
     transition,
 )
+
 from kinlearn.rotations import wrap_angle
 
 H = 0.02  # reading period

@@ -45,7 +45,9 @@ def test_presets_and_overrides():
     assert paper.epochs == 2000
     assert paper.loss_weights("augnet") == (0.1, 1.0, 1e-2)
     assert paper.loss_weights("ffnet") == (1.0, 0.0, 1e-2)
-    s = with_overrides(PRESETS["default"], {"lr": "1e-4", "position_layers": "8,4", "sincos_inputs": "off"})
+    s = with_overrides(
+        PRESETS["default"], {"lr": "1e-4", "position_layers": "8,4", "sincos_inputs": "off"}
+    )
     assert s.lr == 1e-4 and s.position_layers == (8, 4) and s.sincos_inputs is False
     with pytest.raises(ConfigError, match="unknown setting"):
         with_overrides(s, {"learning_rate": "1"})
@@ -63,7 +65,13 @@ def test_presets_and_overrides():
 def _tiny():
     return with_overrides(
         preset("default"),
-        {"epochs": 2, "position_layers": (8,), "angle_layers": (8,), "batch_size": 64, "threads": 1},
+        {
+            "epochs": 2,
+            "position_layers": (8,),
+            "angle_layers": (8,),
+            "batch_size": 64,
+            "threads": 1,
+        },
     )
 
 
@@ -107,8 +115,14 @@ def test_small_default_fit_learns_against_ground_truth():
     ts = dh_training_set(motions=16, samples=50, seed=7)
     settings = with_overrides(
         preset("default"),
-        {"epochs": 150, "position_layers": (32, 32), "angle_layers": (32, 32), "batch_size": 128,
-         "eval_every": 5, "threads": 1},
+        {
+            "epochs": 150,
+            "position_layers": (32, 32),
+            "angle_layers": (32, 32),
+            "batch_size": 128,
+            "eval_every": 5,
+            "threads": 1,
+        },
     )
     r = fit(ts, method="augnet", settings=settings, seed=0)
     rep = evaluate(r.model, ts.subset(r.split["test"]), ground_truth=DHArm())

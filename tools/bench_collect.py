@@ -48,13 +48,17 @@ def main() -> None:
         )
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         n_samples = sum(m["samples"] for m in ds.meta["motions"])
-        print(f"robot {config.name}: control period {config.control_period * 1000:g} ms, "
-              f"sample period {config.sample_period * 1000:g} ms, noise {config.noise.model_dump()}")
-        print(f"collection: {ds.num_motions} motions, {n_samples} samples "
-              f"({n_samples * config.sample_period:.0f} s robot time) in {wall:.1f} s wall "
-              f"({n_samples / wall:.0f} samples/s; {cpu:.1f} s CPU; load average "
-              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores); coverage "
-              + " ".join(f"{c:.0%}" for c in ds.coverage()))
+        print(
+            f"robot {config.name}: control period {config.control_period * 1000:g} ms, "
+            f"sample period {config.sample_period * 1000:g} ms, noise {config.noise.model_dump()}"
+        )
+        print(
+            f"collection: {ds.num_motions} motions, {n_samples} samples "
+            f"({n_samples * config.sample_period:.0f} s robot time) in {wall:.1f} s wall "
+            f"({n_samples / wall:.0f} samples/s; {cpu:.1f} s CPU; load average "
+            f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores); coverage "
+            + " ".join(f"{c:.0%}" for c in ds.coverage())
+        )
         with open_robot(config) as handle:
             gt = handle.robot.ground_truth()
         rows = {"dtheta": ([], []), "dposition": ([], []), "drpy": ([], []), "drpy<60": ([], [])}
@@ -93,10 +97,13 @@ def main() -> None:
         ):
             e_raw = rms(np.concatenate(rows[key][0])) * 1e3
             e_s = rms(np.concatenate(rows[key][1])) * 1e3
-            print(f"  {key:9s}: central differences {e_raw:8.4f} {unit}, RTS-smoothed "
-                  f"{e_s:8.4f} {unit}, ratio {e_raw / e_s:5.1f}x")
-        print(f"pairing (noisy data): sum|dP - J_true dtheta| / sum|dP| = "
-              f"{pair_num / pair_den:.4%}")
+            print(
+                f"  {key:9s}: central differences {e_raw:8.4f} {unit}, RTS-smoothed "
+                f"{e_s:8.4f} {unit}, ratio {e_raw / e_s:5.1f}x"
+            )
+        print(
+            f"pairing (noisy data): sum|dP - J_true dtheta| / sum|dP| = {pair_num / pair_den:.4%}"
+        )
 
 
 if __name__ == "__main__":

@@ -149,18 +149,27 @@ def report(name: str, period: float, client: dict, stats: dict, joints: int) -> 
         f"{received // joints}; sequence gaps {stats['command_gaps']}, refused "
         f"{stats['rejected']}, stale {stats['stale']})"
     )
-    print(
-        f"driver cycles without a fresh command: {max(cycles - fresh, 0):.0f} "
-        f"(includes the ~{cycles - client['elapsed'] / period:.0f} before/after streaming)"
-    )
+    print(f"driver cycles: {cycles}, commands accepted: {fresh:.0f}")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="stream length per transport")
     ap.add_argument("--period", type=float, default=0.001, help="driver control period, s")
+    ap.add_argument("--can-period", type=float, default=None, help="CAN period (default --period)")
     ap.add_argument("--transport", choices=["zenoh", "can", "both"], default="both")
+    ap.add_argument(
+        "--rt-priority", type=int, default=0,
+        help="SCHED_FIFO priority for the driver and this client (0 = normal scheduling)",
+    )
     args = ap.parse_args()
+    rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
+    if args.rt_priority > 0:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+    print(
+        f"host: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
+        f"{'SCHED_FIFO ' + str(args.rt_priority) if rt else 'normal scheduling'}"
+    )
     os.environ.setdefault("MUJOCO_GL", "egl")
     from kinlearn.drivers.can_protocol import bus_load
 
@@ -172,7 +181,7 @@ def main() -> int:
             stats_file = tmp / "zenoh-stats.json"
             proc = start_driver(
                 ["driver", "zenoh", "--robot", str(sim), "--listen", f"tcp/127.0.0.1:{port}",
-                 "--stats", str(stats_file)],
+                 "--stats", str(stats_file), *rt],
                 "serving",
             )
             try:
@@ -189,14 +198,16 @@ def main() -> int:
             while len(names) < 2:
                 names += re.findall(r"PTY is (\S+)", socat.stderr.readline())
             tracker = free_port()
-            sim, _, can_cfg = robot_configs(tmp, args.period, 0, tracker, names[1])
+            can_period = args.can_period or args.period
+            sim, _, can_cfg = robot_configs(tmp, can_period, 0, tracker, names[1])
             stats_file = tmp / "can-stats.json"
-            print("\n" + bus_load(7, 1 / args.period).summary())
-            print(bus_load(7, 1 / args.period, fd=True).summary())
+            print("\n" + bus_load(7, 1 / can_period).summary())
+            print(bus_load(7, 1 / can_period, fd=True).summary())
             print(bus_load(7, 200.0).summary() + "  <- the iiwa14 config's 5 ms period")
             proc = start_driver(
                 ["driver", "can", "--robot", str(sim), "--interface", "serial", "--channel",
-                 names[0], "--tracker", f"tcp/127.0.0.1:{tracker}", "--stats", str(stats_file)],
+                 names[0], "--tracker", f"tcp/127.0.0.1:{tracker}", "--stats", str(stats_file),
+                 *rt],
                 "bus load:",
             )
             try:
@@ -205,7 +216,7 @@ def main() -> int:
                 stats = stop_driver(proc, stats_file)
                 socat.terminate()
                 socat.wait(timeout=5)
-            report("CAN (serial framing over a socat pty pair)", args.period, client, stats, 7)
+            report("CAN (serial framing over a socat pty pair)", can_period, client, stats, 7)
     return 0
 
 

@@ -1,7 +1,8 @@
 """Benchmarks of kinlearn fit (issue 4). Prints figures; asserts nothing.
 
     .venv/bin/python tools/bench_fit.py epoch   [--dataset DIR] [--threads 1]
-    .venv/bin/python tools/bench_fit.py fit     [--dataset DIR] [--epochs N] [--methods augnet,ffnet] [--seeds 1]
+    .venv/bin/python tools/bench_fit.py fit     [--dataset DIR] [--epochs N]
+                                                [--methods augnet,ffnet] [--seeds 1]
     .venv/bin/python tools/bench_fit.py call
 
 ``epoch``: cost of one training epoch (all four cells) for AugNet (hand-written
@@ -53,6 +54,11 @@ def load_data(path: str | None):
 def bench_epoch(ts, args):
     torch.set_num_threads(args.threads)
     for name in ("default", "paper"):
+        _bench_epoch_preset(ts, name, args)
+
+
+def _bench_epoch_preset(ts, name, args):
+    if True:
         s = with_overrides(preset(name), {"threads": args.threads})
         split = split_indices(ts, s, seed=0)
         train = ts.subset(split["train"])
@@ -96,12 +102,16 @@ def bench_epoch(ts, args):
             step(data.rows(slice(start, start + bs_small)), aug, "explicit")
         t_exp = (time.perf_counter() - t0) / N_small * N
         data = old
-        print(f"[{name}] {N} training samples, batch {bs}, layers {spec.position_layers}/"
-              f"{spec.angle_layers}, {args.threads} thread(s): seconds per epoch")
+        print(
+            f"[{name}] {N} training samples, batch {bs}, layers {spec.position_layers}/"
+            f"{spec.angle_layers}, {args.threads} thread(s): seconds per epoch"
+        )
         print(f"  FFNet                      {t_ff:8.3f}")
         print(f"  AugNet (tangent, default)  {t_tan:8.3f}   = {t_tan / t_ff:.2f} x FFNet")
         print(f"  AugNet (torch.func.jvp)    {t_jvp:8.3f}   = {t_jvp / t_ff:.2f} x FFNet")
-        print(f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)")
+        print(
+            f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)"
+        )
 
 
 def bench_fit(ts, gt, args):
@@ -115,9 +125,9 @@ def bench_fit(ts, gt, args):
                 k, _, v = item.partition("=")
                 over[k] = v
             s = with_overrides(preset(args.preset), over)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             r = fit(ts, method=method, settings=s, seed=seed)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             test = ts.subset(r.split["test"])
             rep = evaluate(r.model, test, ground_truth=gt) if gt is not None else r.test_metrics
             row = {
@@ -135,7 +145,7 @@ def bench_fit(ts, gt, args):
             }
             rows.append(row)
             print(
-                f"{method} seed {seed}: {s.epochs} epochs, wall {wall:.1f} s | tip mm mean "
+                f"{method} seed {seed}: {s.epochs} epochs, wall {wall:.1f} s (CPU {cpu:.1f} s) | tip mm mean "
                 f"{row['tip_mm']['mean']:.3f} median {row['tip_mm']['median']:.3f} p95 "
                 f"{row['tip_mm']['p95']:.3f} | orient deg median {row['orient_deg']['median']:.3f}"
                 f" p95 {row['orient_deg']['p95']:.3f} | eps_RPY median {row['eps_rpy_median']:.2e}"
@@ -161,8 +171,14 @@ def bench_call(args):
     from test_model import random_model
 
     for label, kw in [
-        ("default layers (sin/cos, SiLU)", dict(sincos=True, layers=tuple(preset("default").position_layers))),
-        ("paper layers (raw θ, sigmoid)", dict(sincos=False, layers=(100, 50, 50), angle_layers=(100, 50), activation="sigmoid")),
+        (
+            "default layers (sin/cos, SiLU)",
+            dict(sincos=True, layers=tuple(preset("default").position_layers)),
+        ),
+        (
+            "paper layers (raw θ, sigmoid)",
+            dict(sincos=False, layers=(100, 50, 50), angle_layers=(100, 50), activation="sigmoid"),
+        ),
     ]:
         model, _ = random_model(**kw)
         theta = np.random.default_rng(0).uniform(-1, 1, 7)
@@ -174,8 +190,10 @@ def bench_call(args):
             model.pose_and_jacobian(theta)
             samples.append(time.perf_counter_ns() - t0)
         us = np.array(samples) / 1e3
-        print(f"single pose+Jacobian, {label} {kw.get('layers')}: median {np.median(us):.1f} us, "
-              f"p95 {np.percentile(us, 95):.1f} us")
+        print(
+            f"single pose+Jacobian, {label} {kw.get('layers')}: median {np.median(us):.1f} us, "
+            f"p95 {np.percentile(us, 95):.1f} us"
+        )
         th = np.random.default_rng(1).uniform(-1, 1, (1000, 7))
         t0 = time.perf_counter()
         model.pose_and_jacobian(th)

@@ -49,11 +49,16 @@ def bench_robot(name: str, cycles: int) -> None:
     t0 = time.perf_counter()
     gt.geometric_jacobian(Q)
     dt_j = time.perf_counter() - t0
+    extra = ""
+    if hasattr(gt, "in_collision"):
+        t0 = time.perf_counter()
+        gt.in_collision(Q)
+        extra = f", in_collision {(time.perf_counter() - t0) / len(Q) * 1e6:5.1f} us"
     print(
         f"{name:<10} {robot.__class__.__name__:<10} read+write {cycles / dt / 1e3:7.1f} kHz"
         f" ({dt / cycles * 1e6:5.1f} us/cycle) | write+pose read {dt_pose / n_pose * 1e6:6.1f} us"
         f" | ground truth fk {dt_fk / len(Q) * 1e6:5.1f} us, jacobian {dt_j / len(Q) * 1e6:5.1f} us"
-        " per config (batch 2000)"
+        f"{extra} per config (batch 2000)"
     )
 
 

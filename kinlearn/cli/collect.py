@@ -211,6 +211,8 @@ def run_calibrate(args) -> int:
     print("  theta σ:    " + " ".join(f"{v:.3g}" for v in calib.theta_sigma))
     print("  position σ: " + " ".join(f"{v:.3g}" for v in calib.position_sigma) + " m")
     print("  RPY σ:      " + " ".join(f"{v:.3g}" for v in calib.rpy_sigma) + " rad")
+    if calib.rotation_sigma is not None:
+        print("  rotation σ: " + " ".join(f"{v:.3g}" for v in calib.rotation_sigma) + " rad")
     print(f"  dropped:    {calib.drop_fraction:.2%}")
     return 0
 
@@ -224,6 +226,8 @@ def run_info(args) -> int:
     meta = dataset.meta
     print(f"software:    kinlearn {meta['software_version']}, schema {meta['schema_version']}")
     print(f"rpy:         {meta['rpy_convention']} (R = Rz(yaw) Ry(pitch) Rx(roll))")
-    print(f"controls:    {', '.join(dataset.control_names)} ({', '.join(meta['controls']['units'])})")
+    print(
+        f"controls:    {', '.join(dataset.control_names)} ({', '.join(meta['controls']['units'])})"
+    )
     sys.stdout.flush()
     return 0

@@ -15,6 +15,7 @@ prints its counters at the end (``--stats FILE`` also writes them as JSON).
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import threading
@@ -36,6 +37,12 @@ def register(sub) -> None:
         p.add_argument("--stats", type=Path, default=None, help="write the counters here (JSON)")
         p.add_argument(
             "--allow-remote", action="store_true", help="allow non-loopback endpoints"
+        )
+        p.add_argument(
+            "--rt-priority",
+            type=int,
+            default=0,
+            help="run under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE)",
         )
 
     z = kinds.add_parser("zenoh", help="serve over Zenoh (state/command/control/description)")
@@ -62,6 +69,16 @@ def register(sub) -> None:
         "--tracker", default="tcp/127.0.0.1:7448", help="Zenoh endpoint of the tip tracker"
     )
     c.set_defaults(func=run_can)
+
+
+def set_realtime_priority(priority: int) -> None:
+    """SCHED_FIFO for this thread and the threads it starts later (transport threads)."""
+    if priority <= 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as err:
+        raise ConfigError(f"cannot set SCHED_FIFO priority {priority}: {err}", field="--rt-priority") from None
 
 
 def _open_sim(name: str):
@@ -125,6 +142,7 @@ def run_zenoh(args) -> int:
         link = LinkOptions(endpoint=args.listen, allow_remote=args.allow_remote, tls=tls, auth=auth)
     except ValueError as err:
         raise ConfigError(str(err).splitlines()[-1], field="--listen") from None
+    set_realtime_priority(args.rt_priority)
     config, handle = _open_sim(args.robot)
     server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
     driver = ZenohDriver(server, link, prefix=args.prefix)
@@ -142,6 +160,7 @@ def run_can(args) -> int:
     from kinlearn.drivers.joint_server import JointServer
     from kinlearn.drivers.zenoh_config import LinkOptions
 
+    set_realtime_priority(args.rt_priority)
     config, handle = _open_sim(args.robot)
     server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
     d = server.description

@@ -85,15 +85,16 @@ def _open_simulated(name: str):
     from kinlearn.registry import backend_class, load_robot_config
 
     config = load_robot_config(name)
-    robot = backend_class(config.backend, file=config.source).from_config(config)
-    if not isinstance(robot, SimulatedRobot):
+    cls = backend_class(config.backend, file=config.source)
+    # Checked on the class: building a driver client could already open its link.
+    if not (isinstance(cls, type) and issubclass(cls, SimulatedRobot)):
         raise InputError(
             f"robot {config.name!r} uses backend {config.backend!r}, which has no ground truth: "
             "pose and render need a simulated backend",
             file=config.source,
             field="backend",
         )
-    return config, robot
+    return config, cls.from_config(config)
 
 
 def parse_controls(text: str, description, *, option: str) -> np.ndarray:

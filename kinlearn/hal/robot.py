@@ -145,26 +145,42 @@ class Robot(ABC):
         theta = np.asarray(theta, dtype=np.float64)
         if theta.shape != (d.dof,):
             raise LimitError(f"command has shape {theta.shape}, expected ({d.dof},)")
+        lo, hi, max_step = self._bounds()
+        # Fast path (one cycle at 1 kHz must stay cheap): all checks in one pass;
+        # NaN fails every comparison, so it lands in the slow path too.
+        if self._last_command is None:
+            if np.all((theta >= lo) & (theta <= hi)):
+                return
+        elif np.all(
+            (theta >= lo) & (theta <= hi) & (np.abs(theta - self._last_command) <= max_step)
+        ):
+            return
         if not np.all(np.isfinite(theta)):
             raise LimitError("command contains NaN or inf")
-        tol = 1e-9
-        bad = np.flatnonzero((theta < d.lower - tol) | (theta > d.upper + tol))
+        bad = np.flatnonzero((theta < lo) | (theta > hi))
         if bad.size:
             i = int(bad[0])
             raise LimitError(
                 f"command {d.control_names[i]}={theta[i]:.6g} outside "
                 f"[{d.lower[i]:.6g}, {d.upper[i]:.6g}] {d.units[i]}"
             )
-        if self._last_command is not None:
-            step = np.abs(theta - self._last_command)
-            allowed = d.velocity * d.control_period * self.step_tolerance + 1e-9
-            bad = np.flatnonzero(step > allowed)
-            if bad.size:
-                i = int(bad[0])
-                raise LimitError(
-                    f"command {d.control_names[i]} jumps {step[i]:.6g} {d.units[i]} in one "
-                    f"control period; the velocity limit allows {allowed[i]:.6g}"
-                )
+        step = np.abs(theta - self._last_command)
+        i = int(np.flatnonzero(step > max_step)[0])
+        raise LimitError(
+            f"command {d.control_names[i]} jumps {step[i]:.6g} {d.units[i]} in one "
+            f"control period; the velocity limit allows {max_step[i]:.6g}"
+        )
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position bounds and the largest step per write, cached per description."""
+        d = self.description
+        cached = getattr(self, "_bounds_cache", None)
+        if cached is None or cached[0] is not d:
+            tol = 1e-9
+            max_step = d.velocity * d.control_period * self.step_tolerance + tol
+            cached = (d, d.lower - tol, d.upper + tol, max_step)
+            self._bounds_cache = cached
+        return cached[1], cached[2], cached[3]
 
     # -- backend hooks ----------------------------------------------------------
     @abstractmethod

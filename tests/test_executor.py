@@ -1,0 +1,296 @@
+"""The executor and ``kinlearn execute``: identity checks, tracking, lost links, Ctrl-C.
+
+The simulated iiwa14 is the robot; its ground truth stands in for the learned model
+where the point is that the IK and executor add no error of their own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from kinlearn.cli.main import main
+from kinlearn.errors import ConfigError, InputError, LinkLostError
+from kinlearn.executor import ExecuteSettings, Executor, write_run_folder
+from kinlearn.hal.samples import JointSample
+from kinlearn.paths import load_path, parse_path
+from kinlearn.registry import load_robot_config, open_robot
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+SHORT = {
+    "robot": "iiwa14",
+    "path": {
+        "duration": 3.0,
+        "samples": 60,
+        "generator": {"type": "infinity", "centre": [0.55, 0.0, 0.45], "size": [0.3, 0.15],
+                      "plane": "yz", "rpy": [3.141593, 0.0, 3.141593]},
+    },
+}  # fmt: skip
+
+
+def _ground_truth(name="iiwa14"):
+    with open_robot(name) as h:
+        return h.robot.ground_truth()
+
+
+class _RangeModel:
+    """A model with a training range (the ground truth, restricted)."""
+
+    def __init__(self, inner, lower, upper):
+        self.inner, self.training_range = inner, (np.asarray(lower), np.asarray(upper))
+
+    @property
+    def robot_identity(self):
+        return self.inner.robot_identity
+
+    def pose(self, theta):
+        return self.inner.pose(theta)
+
+    def pose_and_jacobian(self, theta):
+        return self.inner.pose_and_jacobian(theta)
+
+
+def _write(tmp_path, data, name="path.yaml"):
+    file = tmp_path / name
+    file.write_text(yaml.safe_dump(data))
+    return file
+
+
+@pytest.fixture
+def gt_model(monkeypatch):
+    """``kinlearn execute`` with the robot's ground truth in place of a model folder."""
+    import kinlearn.cli.execute as cli
+
+    monkeypatch.setattr(cli, "_load_model", lambda folder: _ground_truth(Path(folder).name))
+
+
+# -- tracking ------------------------------------------------------------------------------------
+
+
+def test_ground_truth_model_tracks_infinity_to_1mm(gt_model, tmp_path):
+    """With the exact model the whole chain (IK, Ruckig, HAL, sim) adds ≤ 1 mm."""
+    out = tmp_path / "run"
+    code = main(["execute", str(EXAMPLES / "iiwa14_infinity.yaml"), "--model", "iiwa14",
+                 "-o", str(out), "--plot"])  # fmt: skip
+    assert code == 0
+    m = json.loads((out / "metrics.json").read_text())
+    ev = m["evaluation"]
+    assert ev["samples_reached"] == 100 and ev["status"] == "completed"
+    assert ev["eps_p_mm"]["mean"] <= 1.0 and ev["eps_p_mm"]["max"] <= 1.0
+    assert ev["geodesic_deg"]["mean"] < 0.05 and ev["eps_rpy"]["mean"] < 1e-6
+    for name in ("config.yaml", "desired_path.csv", "commanded.csv", "measured.csv",
+                 "planned.csv", "path.png", "error.png"):  # fmt: skip
+        assert (out / name).is_file(), name
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["robot"]["name"] == "iiwa14" and cfg["path"]["robot"] == "iiwa14"
+    desired = np.genfromtxt(out / "desired_path.csv", delimiter=",", names=True)
+    assert desired.shape == (100,)
+
+
+def test_square_with_varying_yaw_and_regulation(tmp_path):
+    gt = _ground_truth()
+    with open_robot("iiwa14") as h:
+        ex = Executor(h, gt)
+        ex.connect()
+        plan = ex.plan(load_path(EXAMPLES / "iiwa14_square.yaml"))
+        rec = ex.run(plan)
+        ev = ex.evaluate(plan, rec)
+    assert rec.status == "completed"
+    assert ev["eps_p_mm"]["mean"] < 1.0 and ev["geodesic_deg"]["max"] < 0.1
+    # regulation: 10 of the example's targets, one batch, executed one after the other
+    spec = load_path(EXAMPLES / "iiwa14_regulation.yaml")
+    content = dict(spec.content)
+    content["regulation"] = {**content["regulation"],
+                             "targets": content["regulation"]["targets"][:10]}  # fmt: skip
+    spec = parse_path(content)
+    with open_robot("iiwa14") as h:
+        ex = Executor(h, gt)
+        ex.connect()
+        plan = ex.plan(spec)
+        rec = ex.run(plan)
+        ev = ex.evaluate(plan, rec)
+    assert rec.status == "completed" and ev["samples_reached"] == 10
+    assert ev["eps_p_mm"]["max"] < 0.1
+
+
+def test_dry_run_moves_nothing(gt_model, tmp_path, monkeypatch):
+    import kinlearn.registry as registry
+
+    handles = []
+    real = registry.open_robot
+
+    def spy(config):
+        handles.append(real(config))
+        return handles[-1]
+
+    monkeypatch.setattr(registry, "open_robot", spy)
+    out = tmp_path / "dry"
+    code = main(["execute", str(_write(tmp_path, SHORT)), "--model", "iiwa14", "--dry-run",
+                 "-o", str(out)])  # fmt: skip
+    assert code == 0
+    robot = handles[0].robot
+    assert robot.sim_time == 0.0  # no write() ever happened
+    assert (out / "planned.csv").is_file() and not (out / "commanded.csv").exists()
+
+
+# -- identity and bad input: nothing moves -----------------------------------------------------------
+
+
+def test_model_for_another_robot_is_refused():
+    with open_robot("iiwa14") as h:
+        ex = Executor(h, _ground_truth("paper7dof"))
+        with pytest.raises(InputError, match="robot identity mismatch on 'name'"):
+            ex.connect()
+        assert h.robot.state.value == "unconfigured"
+
+
+def test_reported_limits_must_match_the_config(monkeypatch):
+    from dataclasses import replace
+
+    with open_robot("iiwa14") as h:
+        real = h.robot._configure
+        monkeypatch.setattr(
+            h.robot, "_configure", lambda: replace(real(), velocity=real().velocity * 2)
+        )
+        ex = Executor(h, _ground_truth())
+        with pytest.raises(InputError, match="limits_hash"):
+            ex.connect()
+        assert h.robot.state.value != "active" and h.robot.sim_time == 0.0
+
+
+@pytest.mark.parametrize(
+    "change,field",
+    [
+        ({"robot": "soft3cc"}, "robot"),
+        ({"regulation": {"targets": [{"position": [2.5, 0, 0.5], "rpy": [0, 0, 0]}]}, "path": None},
+         "regulation.targets.0"),
+        ({"path": {**SHORT["path"], "generator": {**SHORT["path"]["generator"],
+                                                  "centre": [1.2, 0, 0.45]}}}, "path"),
+    ],
+    ids=["another robot", "unreachable target", "unreachable path"],
+)  # fmt: skip
+def test_bad_tasks_exit_2_before_motion(gt_model, tmp_path, capsys, change, field):
+    data = {**SHORT, **change}
+    data = {k: v for k, v in data.items() if v is not None}
+    file = _write(tmp_path, data)
+    code = main(["execute", str(file), "--model", "iiwa14", "-o", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and str(file) in err and f": {field}: " in err, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_training_range_is_checked_before_motion(tmp_path):
+    d = load_robot_config("iiwa14").robot_description()
+    narrow = _RangeModel(_ground_truth(), d.lower * 0.1, d.upper * 0.1)
+    spec = parse_path(SHORT, file="short.yaml")
+    with open_robot("iiwa14") as h:
+        ex = Executor(h, narrow)
+        ex.connect()
+        with pytest.raises(ConfigError, match="training range.*--allow-extrapolation"):
+            ex.plan(spec)
+        ex = Executor(h, narrow, settings=ExecuteSettings(allow_extrapolation=True))
+        plan = ex.plan(spec)
+        assert "joint2" in plan.extrapolation
+        assert any("outside the training range" in w for w in plan.warnings)
+
+
+# -- lost link and Ctrl-C --------------------------------------------------------------------------
+
+
+def _dying(handle, *, after: int, mode: str):
+    robot = handle.robot
+    writes = {"n": 0}
+    real_write, real_read = robot._write, robot._read
+
+    def write(theta):
+        writes["n"] += 1
+        if mode == "raise" and writes["n"] > after:
+            raise LinkLostError("simulated cable pull")
+        if mode == "sigint" and writes["n"] == after:
+            os.kill(os.getpid(), signal.SIGINT)
+        real_write(theta)
+
+    def read():
+        if mode == "silent" and writes["n"] > after:
+            return JointSample(robot.sim_time, np.full(7, np.nan), valid=False)
+        return real_read()
+
+    robot._write, robot._read = write, read
+    return writes
+
+
+@pytest.mark.parametrize("mode", ["raise", "silent"])
+def test_link_dies_mid_path(tmp_path, mode):
+    spec = parse_path(SHORT)
+    with open_robot("iiwa14") as h:
+        ex = Executor(h, _ground_truth())
+        ex.connect()
+        plan = ex.plan(spec)
+        _dying(h, after=300, mode=mode)
+        rec = ex.run(plan)
+        ev = ex.evaluate(plan, rec)
+        assert h.robot.state.value == "inactive"  # deactivated after the failure
+    assert rec.status == "link_lost" and rec.exit_code == 1
+    assert "link lost" in rec.message
+    assert len(rec.t) < len(plan.stream)  # motion stopped early
+    assert 0 < ev["samples_reached"] < 60
+    out = write_run_folder(tmp_path / "partial", resolved_config={}, plan=plan, record=rec,
+                           evaluation=ev)  # fmt: skip
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["run"]["status"] == "link_lost"
+    assert (out / "commanded.csv").read_text().count("\n") == len(rec.t) + 1
+
+
+def test_link_lost_from_the_cli_saves_the_partial_run(gt_model, tmp_path, monkeypatch, capsys):
+    import kinlearn.registry as registry
+
+    real = registry.open_robot
+
+    def failing(config):
+        h = real(config)
+        _dying(h, after=200, mode="raise")
+        return h
+
+    monkeypatch.setattr(registry, "open_robot", failing)
+    out = tmp_path / "run"
+    code = main(["execute", str(_write(tmp_path, SHORT)), "--model", "iiwa14", "-o", str(out)])
+    assert code == 1
+    assert "link lost" in capsys.readouterr().err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["run"]["status"] == "link_lost" and m["evaluation"]["samples_reached"] > 0
+
+
+def test_ctrl_c_makes_a_controlled_stop(gt_model, tmp_path, monkeypatch):
+    import kinlearn.registry as registry
+
+    real = registry.open_robot
+    handles = []
+
+    def interrupted(config):
+        h = real(config)
+        _dying(h, after=400, mode="sigint")
+        handles.append(h)
+        return h
+
+    monkeypatch.setattr(registry, "open_robot", interrupted)
+    out = tmp_path / "run"
+    code = main(["execute", str(_write(tmp_path, SHORT)), "--model", "iiwa14", "-o", str(out)])
+    assert code == 130
+    lines = (out / "commanded.csv").read_text().splitlines()[1:]
+    phases = [ln.split(",")[0] for ln in lines]
+    assert "stop" in phases and phases[-1] == "stop"
+    cmd = np.array([[float(v) for v in ln.split(",")[2:]] for ln in lines])
+    d = load_robot_config("iiwa14").robot_description()
+    v = np.diff(cmd, axis=0) / d.control_period
+    assert np.all(np.abs(v) <= d.velocity * 1.0 + 1e-9)  # every step within the limit
+    assert np.all(np.abs(v[-1]) < 1e-3)  # came to rest
+    robot = handles[0].robot
+    assert robot.sim_time < 400 * 0.005 + 1.0  # stopped within a second of Ctrl-C
