@@ -13,13 +13,21 @@ Per motion ``i`` (of ``motions``, each ``samples_per_motion`` samples):
    jerk-limited line (not recorded), and the motion's commands are streamed with
    ``write()`` at the control period: as fast as possible on lockstep simulators
    (``realtime = False``), paced by ``time.monotonic`` on real ones;
-4. readings are taken at the sample instants (lockstep: right after the command of
-   that instant; real time: after every command) and merged onto the sample grid by
-   timestamp (:class:`kinlearn.sample_merger.SampleMerger`, nearest reading, the
-   alignment error is stored per sample);
-5. θ and the tip pose are smoothed (KF + RTS, :mod:`kinlearn.calibration.rts_smoother`,
-   R from the calibration file) and the motion is written atomically with its
-   checksum, then the meta (:class:`kinlearn.dataset_writer.DatasetWriter`).
+4. joint and pose readings are taken ``readings_per_sample`` times per sample period
+   (the largest divisor of the ticks per sample up to 10: every 10 ms on the iiwa14;
+   lockstep: right after the command of that instant; real time: after every command)
+   and merged by timestamp onto that reading grid
+   (:class:`kinlearn.sample_merger.SampleMerger`: nearest reading within half a
+   control period, no interpolation; the alignment error is stored per sample; it is
+   0 up to float rounding on the lockstep simulators);
+5. all readings are smoothed (KF + RTS, :mod:`kinlearn.calibration.rts_smoother`, R from
+   the calibration file; the orientation as a unit quaternion, RPY and its rates
+   derived from it, :mod:`kinlearn.quaternions`), and the dataset keeps the sample
+   instants: raw readings at the instant, smoothed values and rate × sample period at
+   the instant. Using every reading, not only the one at the instant, is what makes
+   the smoothed rates several times better than differences of the samples;
+6. the motion is written atomically with its checksum, then the meta
+   (:class:`kinlearn.dataset_writer.DatasetWriter`).
 
 A failure (NaN from the robot, a lost link, Ctrl-C) closes the robot and leaves every
 finished motion in place; ``resume=True`` continues from there.
