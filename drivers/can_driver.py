@@ -21,7 +21,6 @@ import threading
 import time
 
 import can
-
 from kinlearn.drivers import codec
 from kinlearn.drivers.can_protocol import (
     HEARTBEAT_PERIOD,
@@ -63,7 +62,7 @@ class CanDriver:
         self.joint_of = {node: j for j, node in enumerate(self.node_ids)}
         self.proto = CanProtocol()
         self.bus = bus or open_bus(
-            interface, channel, bitrate=bitrate, fd=fd, data_bitrate=data_bitrate
+            interface, channel, bitrate=bitrate, fd=fd, data_bitrate=data_bitrate, write_timeout=0.0
         )
         self._own_bus = bus is None
         self._tx_lock = threading.Lock()

@@ -33,7 +33,6 @@ from importlib import resources
 
 import can
 import cantools
-
 from kinlearn.drivers.codec import CodecError
 
 ENABLE_ID = 0x010
@@ -245,7 +244,9 @@ class BusLoad:
             if self.fd
             else f"classic CAN {self.bitrate / 1e6:g} Mbit/s"
         )
-        verdict = "fits" if self.load <= 0.7 else "too high (>70%)" if self.load <= 1 else "DOES NOT FIT"
+        verdict = (
+            "fits" if self.load <= 0.7 else "too high (>70%)" if self.load <= 1 else "DOES NOT FIT"
+        )
         return (
             f"bus load: {self.dof} joints x (command + status) + sync at {self.rate:g} Hz"
             f" + heartbeats = {self.frames_per_s:,.0f} frames/s = {100 * self.load:.0f}% of "
@@ -282,13 +283,16 @@ def open_bus(
     fd: bool = False,
     data_bitrate: int = 5_000_000,
     receive_own_messages: bool = False,
+    write_timeout: float = 0.05,
 ) -> can.BusABC:
     """A ``can.Bus``; ``LinkLostError`` if it cannot be opened.
 
     ``socketcan`` (real hardware: the bit rates are set with ``ip link``), ``serial``
     (python-can's serial framing, e.g. over a socat pty pair: classic frames only) and
     ``virtual`` (one process only) are the interfaces used here; any other python-can
-    interface gets ``bitrate``/``fd``/``data_bitrate`` passed through.
+    interface gets ``bitrate``/``fd``/``data_bitrate`` passed through. ``write_timeout``
+    (serial): a driver passes 0, so a pty nobody reads drops frames instead of
+    stalling its cycle, as an unacknowledged frame would on a real bus.
     """
     from kinlearn.errors import LinkLostError
 
@@ -311,14 +315,14 @@ def open_bus(
             from kinlearn.drivers.pty_bus import PtyBus
 
             # Same bytes as python-can's serial interface, without pyserial.
-            return PtyBus(channel)
+            return PtyBus(channel, write_timeout=write_timeout)
         bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as err:
         raise LinkLostError(f"cannot open CAN bus {interface}:{channel}: {err}") from None
     ser = getattr(bus, "_ser", None)
     if interface == "serial" and ser is not None:
-        # A pty nobody reads fills up: fail a write after 50 ms rather than block the cycle.
-        ser.write_timeout = 0.05
+        # A pty nobody reads fills up: fail a write rather than block the cycle.
+        ser.write_timeout = write_timeout
     return bus
 
 

@@ -32,9 +32,6 @@ import time
 
 import can
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
-
-from kinlearn.config import RobotConfig, validate_model
 from kinlearn.drivers.can_protocol import (
     HEARTBEAT_PERIOD,
     CanProtocol,
@@ -43,6 +40,9 @@ from kinlearn.drivers.can_protocol import (
     send_all,
 )
 from kinlearn.drivers.codec import CodecError
+from pydantic import BaseModel, ConfigDict, Field
+
+from kinlearn.config import RobotConfig, validate_model
 from kinlearn.errors import LifecycleError, LinkLostError
 from kinlearn.hal.description import RobotDescription
 from kinlearn.hal.pose_sensor import PoseSensor
@@ -273,9 +273,8 @@ class CanRobot(Robot):
                 if np.all(fresh & (owners == self.master_id)):
                     break
                 if np.any(fresh & (owners != self.master_id) & (owners != 0)):
-                    raise LifecycleError(
-                        f"CAN nodes are enabled by another master (ids {sorted({int(o) for o in owners})})"
-                    )
+                    ids = sorted({int(o) for o in owners})
+                    raise LifecycleError(f"CAN nodes are enabled by another master (ids {ids})")
                 if time.monotonic() > deadline:
                     raise LinkLostError("CAN nodes did not confirm the enable")
                 self._cond.wait(0.01)

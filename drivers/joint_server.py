@@ -230,7 +230,7 @@ class JointServer:
         return Cycle(joints, pose, self._owner.copy(), self._watchdog.copy(), fault, ack)
 
     def run(self, publish: Callable[[Cycle], None], *, duration: float | None = None) -> None:
-        """Step at the control period until :meth:`stop` (or ``duration`` s) on a real-time clock."""
+        """Step once a control period on a real-time clock until :meth:`stop` or ``duration`` s."""
         start = time.perf_counter()
         deadline = start
         end = None if duration is None else start + duration

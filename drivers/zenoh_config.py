@@ -81,7 +81,9 @@ def check_endpoint(endpoint: str, *, allow_remote: bool) -> None:
     """Raise ``ConfigError`` for a malformed endpoint or a non-loopback one not allowed."""
     m = _ENDPOINT.match(endpoint)
     if not m:
-        raise ConfigError(f"endpoint {endpoint!r} is not of the form tcp/HOST:PORT", field="endpoint")
+        raise ConfigError(
+            f"endpoint {endpoint!r} is not of the form tcp/HOST:PORT", field="endpoint"
+        )
     if not allow_remote and m.group(2) not in LOOPBACK_HOSTS:
         raise ConfigError(
             f"endpoint {endpoint!r} is not on loopback; set allow_remote to use another host",

@@ -21,7 +21,6 @@ import time
 from collections import OrderedDict
 
 import zenoh
-
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.joint_server import Cycle, JointServer
@@ -119,7 +118,9 @@ class ZenohDriver:
                 "watchdog": self.server.watchdog,
                 "keys": self.keys,
             }
-            query.reply(query.key_expr, codec.encode_description(self.server.description, driver=driver))
+            query.reply(
+                query.key_expr, codec.encode_description(self.server.description, driver=driver)
+            )
         except Exception:
             log.exception("description query failed")
 

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import logging
 
-from pydantic import Field
-
-from kinlearn.config import RobotConfig
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import Flag, Kind
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 from kinlearn.drivers.zenoh_link import LatestMessage
+from pydantic import Field
+
+from kinlearn.config import RobotConfig
 from kinlearn.errors import LinkLostError
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.samples import PoseSample
@@ -40,7 +40,9 @@ class ZenohPoseSensor(PoseSensor):
         self.key = keys(self.options.robot or config.name, self.options.prefix)["pose"]
         self._session = None
         self._sub = None
-        self._latest = LatestMessage(Kind.POSE, dof=None, what=self.key, history=self.options.history)
+        self._latest = LatestMessage(
+            Kind.POSE, dof=None, what=self.key, history=self.options.history
+        )
 
     @classmethod
     def from_config(cls, config: RobotConfig, options: Options) -> ZenohPoseSensor:

@@ -30,13 +30,13 @@ import time
 
 import numpy as np
 import zenoh
-from pydantic import Field
-
-from kinlearn.config import RobotConfig, validate_model
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 from kinlearn.drivers.zenoh_link import LatestMessage
+from pydantic import Field
+
+from kinlearn.config import RobotConfig, validate_model
 from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
 from kinlearn.hal.description import RobotDescription, check_identity
 from kinlearn.hal.pose_sensor import PoseSensor
@@ -124,7 +124,9 @@ class ZenohRobot(Robot):
         dof = len(self.config.controls)
         self._session = open_session(o, listen=False)
         self._rx = LatestMessage(Kind.STATE, dof=dof, what=f"{self.keys['state']}")
-        self._handles.append(self._session.declare_subscriber(self.keys["state"], self._rx.on_sample))
+        self._handles.append(
+            self._session.declare_subscriber(self.keys["state"], self._rx.on_sample)
+        )
         # Commands must not be dropped under load (zenoh's default congestion control).
         self._command_pub = self._session.declare_publisher(
             self.keys["command"],
@@ -173,7 +175,9 @@ class ZenohRobot(Robot):
         with self._send_lock:
             self._ctl_seq += 1
             self._control_pub.put(
-                codec.control(self._ctl_seq, time.monotonic(), client=self.client_id, activate=activate)
+                codec.control(
+                    self._ctl_seq, time.monotonic(), client=self.client_id, activate=activate
+                )
             )
 
     def _activate(self, hold: np.ndarray) -> None:
@@ -188,9 +192,7 @@ class ZenohRobot(Robot):
                 break
             # States sent before our request arrived may show the old owner: wait 3.
             if msg.has(Flag.ACTIVE) and seen >= 3:
-                raise LifecycleError(
-                    f"driver {self.keys['state']} is activated by another client"
-                )
+                raise LifecycleError(f"driver {self.keys['state']} is activated by another client")
             if time.monotonic() > deadline:
                 raise LinkLostError("driver did not confirm activation")
         self._answered = seq
@@ -204,7 +206,9 @@ class ZenohRobot(Robot):
         with self._send_lock:
             self._cmd_seq += 1
             self._command_pub.put(
-                codec.command(self._cmd_seq, time.monotonic(), theta, client=self.client_id, ref=ref)
+                codec.command(
+                    self._cmd_seq, time.monotonic(), theta, client=self.client_id, ref=ref
+                )
             )
             self._last_sent = time.monotonic()
 

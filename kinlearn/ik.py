@@ -20,7 +20,8 @@ Details shared by both:
 
 - Errors on roll, pitch and yaw are wrapped to (−π, π]: never raw differences across ±π.
 - Only the controlled components (the path's mask) enter; angle rows are weighted
-  by ``angle_weight`` (m per rad) so that metres and radians are comparable.
+  by ``angle_weight·ℓ`` (m per rad) so that metres and radians are comparable, ℓ
+  the model's length scale (:func:`length_scale`); damping thresholds scale with ℓ too.
 - ``Ĵ⁺`` is the damped least-squares inverse ``Ĵᵀ(ĴĴᵀ + λ²I)⁻¹`` with
   ``λ² = λ0² + λ1²·(1 − σ²_min/ε²)`` when the smallest singular value ``σ_min < ε``
   (Nakamura–Maciejewski): the step stays bounded near singularities, including the
@@ -48,10 +49,12 @@ class IKSettings:
     """Tuning of the IK (all have working defaults)."""
 
     gain: float = 100.0  # K, 1/s: feedback on the model's own pose error; 0 = the paper
-    damping: float = 1e-4  # λ0, always-on damping (weighted task units)
-    max_damping: float = 0.05  # λ1, added as σ_min → 0
-    singular_value: float = 0.02  # ε: σ_min below which the damping grows
-    angle_weight: float = 0.3  # m per rad for the angle rows
+    # The next four are relative to the model's length scale ℓ (see ``length_scale``),
+    # so one setting fits a 1.6 m arm and an 80 mm soft robot.
+    damping: float = 2e-4  # λ0/ℓ, always-on damping
+    max_damping: float = 0.1  # λ1/ℓ, added as σ_min → 0
+    singular_value: float = 0.04  # ε/ℓ: σ_min below which the damping grows
+    angle_weight: float = 0.6  # ℓ per rad for the angle rows
     limit_margin: float = 0.01  # kept from the position limits (control units)
     gimbal_deg: float = 5.0  # |pitch| within this of 90° counts as gimbal lock
     max_iterations: int = 300  # regulation
@@ -78,14 +81,28 @@ def row_weights(mask: np.ndarray, angle_weight: float) -> np.ndarray:
     return w[np.asarray(mask, dtype=bool)]
 
 
-def damped_pinv_solve(J: np.ndarray, e: np.ndarray, settings: IKSettings) -> np.ndarray:
+def length_scale(model: PoseModel, theta: np.ndarray) -> float:
+    """ℓ: median norm of the position Jacobian's columns at ``theta`` (m per control unit).
+
+    About the distance from the joints to the tip for an arm (≈ 0.5 m for the iiwa14)
+    and tens of mm for the soft robot; the damping and angle weights scale with it.
+    """
+    _, J = model.pose_and_jacobian(np.asarray(theta, dtype=np.float64))
+    norms = np.linalg.norm(J[:3], axis=0)
+    scale = float(np.median(norms))
+    return scale if np.isfinite(scale) and scale > 0 else 1.0
+
+
+def damped_pinv_solve(
+    J: np.ndarray, e: np.ndarray, settings: IKSettings, *, scale: float = 1.0
+) -> np.ndarray:
     """``Jᵀ(JJᵀ + λ²I)⁻¹ e`` for ``J (..., m, n)``, ``e (..., m)``, adaptive ``λ``."""
     A = J @ np.swapaxes(J, -1, -2)
     m = A.shape[-1]
     s2 = np.linalg.eigvalsh(A)[..., 0]  # σ²_min
-    eps2 = settings.singular_value**2
+    eps2 = (settings.singular_value * scale) ** 2
     ramp = np.clip(1.0 - np.maximum(s2, 0.0) / eps2, 0.0, 1.0)
-    lam2 = settings.damping**2 + settings.max_damping**2 * ramp
+    lam2 = (settings.damping * scale) ** 2 + (settings.max_damping * scale) ** 2 * ramp
     A = A + lam2[..., None, None] * np.eye(m)
     y = np.linalg.solve(A, e[..., None])[..., 0]
     return (np.swapaxes(J, -1, -2) @ y[..., None])[..., 0]
@@ -98,6 +115,8 @@ def limit_aware_step(
     lower: np.ndarray,
     upper: np.ndarray,
     settings: IKSettings,
+    *,
+    scale: float = 1.0,
 ) -> tuple[np.ndarray, bool]:
     """One DLS step ``Δθ ≈ J⁺v`` that keeps ``θ + Δθ`` in ``[lower, upper]``.
 
@@ -110,7 +129,7 @@ def limit_aware_step(
     hit = False
     for _ in range(n):
         rest = v - J[:, ~free] @ step[~free]
-        step[free] = damped_pinv_solve(J[:, free], rest, settings)
+        step[free] = damped_pinv_solve(J[:, free], rest, settings, scale=scale)
         new = theta + step
         over = free & ((new > upper) | (new < lower))
         if not over.any():
@@ -167,7 +186,8 @@ class Regulator:
         s = self.settings
         targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
         mask = np.asarray(mask, dtype=bool)
-        w = row_weights(mask, s.angle_weight)
+        scale = length_scale(self.model, np.clip(theta0, self.lower, self.upper))
+        w = row_weights(mask, s.angle_weight * scale)
         N = targets.shape[0]
         theta = np.tile(np.clip(np.asarray(theta0, dtype=np.float64), self.lower, self.upper), (N, 1))
         active = np.ones(N, dtype=bool)
@@ -176,13 +196,13 @@ class Regulator:
             idx = np.flatnonzero(active)
             P, J = self.model.pose_and_jacobian(theta[idx])
             e = pose_error(targets[idx], P)[:, mask] * w
-            done = np.linalg.norm(e, axis=1) < s.tolerance
+            done = np.linalg.norm(e, axis=1) < s.tolerance * scale
             active[idx[done]] = False
             idx, e, J = idx[~done], e[~done], J[~done]
             if idx.size == 0:
                 break
             Jw = J[:, mask, :] * w[None, :, None]
-            step = damped_pinv_solve(Jw, e, s)
+            step = damped_pinv_solve(Jw, e, s, scale=scale)
             big = np.max(np.abs(step), axis=1, keepdims=True)
             step *= np.minimum(1.0, s.max_step / np.maximum(big, 1e-300))
             theta[idx] = np.clip(theta[idx] + step, self.lower, self.upper)
@@ -192,7 +212,7 @@ class Regulator:
         ang_rows = mask[3:]
         pos_err = np.linalg.norm(e[:, :3][:, pos_rows], axis=1) if pos_rows.any() else np.zeros(N)
         ang_err = np.max(np.abs(e[:, 3:][:, ang_rows]), axis=1) if ang_rows.any() else np.zeros(N)
-        converged = np.linalg.norm(e[:, mask] * w, axis=1) < max(s.tolerance, 1e-6)
+        converged = np.linalg.norm(e[:, mask] * w, axis=1) < max(s.tolerance, 1e-6) * scale
         return RegulationResult(theta, P, pos_err, ang_err, it, converged)
 
 
@@ -214,18 +234,25 @@ class PathTracker:
         self.upper = np.asarray(upper, dtype=np.float64) - margin
 
     def step(
-        self, theta: np.ndarray, desired: np.ndarray, desired_next: np.ndarray, mask: np.ndarray, dt: float
+        self,
+        theta: np.ndarray,
+        desired: np.ndarray,
+        desired_next: np.ndarray,
+        mask: np.ndarray,
+        dt: float,
+        *,
+        scale: float = 1.0,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
         """One IK step: ``(θ_next, P̂(θ), error, limit hit)`` for one sample."""
         s = self.settings
         P, J = self.model.pose_and_jacobian(theta)
-        w = row_weights(mask, s.angle_weight)
+        w = row_weights(mask, s.angle_weight * scale)
         err = pose_error(desired, P)
         rate = pose_error(desired_next, desired) / dt
         k = min(s.gain, 1.0 / dt)
         v = (rate + k * err)[mask] * w * dt
         Jw = J[mask] * w[:, None]
-        step, hit = limit_aware_step(theta, Jw, v, self.lower, self.upper, s)
+        step, hit = limit_aware_step(theta, Jw, v, self.lower, self.upper, s, scale=scale)
         return theta + step, P, err, hit
 
     def track(self, path, theta0: np.ndarray, *, dt: float) -> TrackingResult:
@@ -241,9 +268,10 @@ class PathTracker:
         error = np.empty((steps + 1, 6))
         theta[0] = np.asarray(theta0, dtype=np.float64)
         limit_steps = 0
+        scale = length_scale(self.model, theta[0])
         for k in range(steps):
             theta[k + 1], predicted[k], error[k], hit = self.step(
-                theta[k], desired[k], desired[k + 1], mask, h
+                theta[k], desired[k], desired[k + 1], mask, h, scale=scale
             )
             limit_steps += int(hit)
         predicted[-1] = self.model.pose(theta[-1])

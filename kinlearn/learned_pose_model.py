@@ -91,10 +91,13 @@ class _Group:
         if not jacobian:
             return y, None
         # Reverse accumulation: rows are the (few) outputs.
+        k, N, o = self.k, u.shape[1], self.W[-1].shape[1]
         G = self.W[-1][:, None, :, :] * np.swapaxes(derivs[-1], 1, 2)[:, :, None, :]
         for W, da in zip(self.W[-2:0:-1], derivs[-2::-1], strict=True):
-            G = (G @ W[:, None]) * np.swapaxes(da, 1, 2)[:, :, None, :]
-        return y, G @ self.W[0][:, None]
+            # One (N·o × h) GEMM per copy instead of N tiny ones.
+            G = (G.reshape(k, N * o, -1) @ W).reshape(k, N, o, -1)
+            G *= np.swapaxes(da, 1, 2)[:, :, None, :]
+        return y, (G.reshape(k, N * o, -1) @ self.W[0]).reshape(k, N, o, -1)
 
 
 def _act_into(name: str):
@@ -162,7 +165,7 @@ class _FastGroup:
         self.y = np.empty((k, self.out, 1))
         self.G = [np.empty((k, self.out, h)) for h in self.sizes]
         self.Gu = np.empty((k, self.out, d))
-        self.act = _act_into(grp_act_name(grp))
+        self.act = _act_into(grp.act_name)
         self.d = d
 
     def run(self, u: np.ndarray):
@@ -185,10 +188,6 @@ class _FastGroup:
             G = Gn
         np.matmul(G, self.Wb[0], out=self.Gu)
         return self.y, self.Gu
-
-
-def grp_act_name(grp: _Group) -> str:
-    return grp.act_name
 
 
 class LearnedPoseModel:

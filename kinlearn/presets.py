@@ -113,8 +113,8 @@ class TrainSettings:
 
 PRESETS: dict[str, TrainSettings] = {
     "default": TrainSettings(
-        position_layers=(128, 128, 128),
-        angle_layers=(128, 128, 128),
+        position_layers=(64, 64, 64),
+        angle_layers=(64, 64, 64),
         activation="silu",
         sincos_inputs=True,
         epochs=2000,

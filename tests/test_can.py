@@ -13,11 +13,11 @@ import can
 import numpy as np
 import pytest
 from driver_helpers import KINLEARN, PtyPair, client_config, free_port, start, stop
-
 from kinlearn.drivers.can_driver import CanDriver
 from kinlearn.drivers.can_protocol import CanProtocol, StateBit
 from kinlearn.drivers.can_robot import CanRobot
 from kinlearn.drivers.joint_server import JointServer
+
 from kinlearn.errors import LifecycleError, LinkLostError
 from kinlearn.registry import load_robot_config, open_robot
 
@@ -126,8 +126,18 @@ def pty_driver():
     pty = PtyPair()
     tracker = free_port()
     proc = start(
-        ["driver", "can", "--robot", "iiwa14", "--interface", "serial", "--channel", pty.a,
-         "--tracker", f"tcp/127.0.0.1:{tracker}"],
+        [
+            "driver",
+            "can",
+            "--robot",
+            "iiwa14",
+            "--interface",
+            "serial",
+            "--channel",
+            pty.a,
+            "--tracker",
+            f"tcp/127.0.0.1:{tracker}",
+        ],
         ready="bus load:",
     )
     yield pty, tracker, proc
@@ -137,7 +147,8 @@ def pty_driver():
 
 def _pty_config(tmp_path, pty, tracker, **options):
     return client_config(
-        tmp_path, "can",
+        tmp_path,
+        "can",
         backend_options={"interface": "serial", "channel": pty.b, **options},
         pose_sensor={"backend": "zenoh", "options": {"endpoint": f"tcp/127.0.0.1:{tracker}"}},
     )
@@ -149,9 +160,22 @@ def test_collect_over_can_pty(pty_driver, tmp_path):
     cfg = _pty_config(tmp_path, pty, tracker)
     out = tmp_path / "ds"
     run = subprocess.run(
-        [*KINLEARN, "collect", "--robot", str(cfg), "--motions", "1", "--samples", "20",
-         "-o", str(out), "--no-progress"],
-        capture_output=True, text=True, timeout=120,
+        [
+            *KINLEARN,
+            "collect",
+            "--robot",
+            str(cfg),
+            "--motions",
+            "1",
+            "--samples",
+            "20",
+            "-o",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert run.returncode == 0, run.stdout + run.stderr
     from kinlearn.dataset import Dataset

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from kinlearn.drivers import codec
 from kinlearn.drivers.can_protocol import (
     COMMAND_BASE,
@@ -187,6 +186,7 @@ class _Sample:
 @pytest.fixture(scope="module")
 def served_robot():
     from kinlearn.drivers.joint_server import JointServer
+
     from kinlearn.registry import open_robot
 
     handle = open_robot("iiwa14")
@@ -207,7 +207,9 @@ def _fuzz_inputs():
     )
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(_fuzz_inputs())
 def test_fuzz_zenoh_driver_handlers_do_not_move(served_robot, data):
     from kinlearn.drivers.zenoh_driver import ZenohDriver
@@ -229,7 +231,9 @@ def test_fuzz_zenoh_driver_handlers_do_not_move(served_robot, data):
     assert server.owner_of(0) == 42
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(st.integers(0x000, 0x7FF), st.binary(max_size=8))
 def test_fuzz_can_driver_handler_does_not_move(served_robot, frame_id, data):
     from kinlearn.drivers.can_driver import CanDriver

@@ -294,3 +294,75 @@ def test_ctrl_c_makes_a_controlled_stop(gt_model, tmp_path, monkeypatch):
     assert np.all(np.abs(v[-1]) < 1e-3)  # came to rest
     robot = handles[0].robot
     assert robot.sim_time < 400 * 0.005 + 1.0  # stopped within a second of Ctrl-C
+
+
+# -- a learned model, end to end ---------------------------------------------------------------------
+
+
+def _local_training_set(gt, d, path, *, motions=8, samples=200, seed=0):
+    """Small data around the task: smooth random motions about the path's joint solution.
+
+    Rates are paired at the same instant (Δy = J(θ)·θ̇·T from the exact Jacobian), as a
+    smoothed dataset gives them; ground truth only labels the data, the IK never sees it.
+    """
+    from kinlearn.ik import PathTracker, Regulator
+    from kinlearn.training_set import TrainingSet
+
+    th0 = Regulator(gt, lower=d.lower, upper=d.upper).solve(path.poses[:1], path.mask, d.home)
+    track = PathTracker(gt, lower=d.lower, upper=d.upper).track(path, th0.theta[0], dt=0.05)
+    rng = np.random.default_rng(seed)
+    T = 0.1
+    t = np.arange(samples) * T
+    parts = []
+    for m in range(motions):
+        s = (t / t[-1] + rng.uniform()) % 1.0 * path.duration
+        base = np.stack([np.interp(s, track.times, track.theta[:, i]) for i in range(d.dof)], 1)
+        f, ph = rng.uniform(0.02, 0.1, (3, d.dof)), rng.uniform(0, 2 * np.pi, (3, d.dof))
+        amp = rng.uniform(0.05, 0.2, (3, d.dof))
+        arg = 2 * np.pi * f[:, None, :] * t[None, :, None] + ph[:, None, :]
+        theta = np.clip(base + np.sum(amp[:, None] * np.sin(arg), 0), d.lower, d.upper)
+        rate = np.gradient(base, t, axis=0) + np.sum(amp[:, None] * 2 * np.pi * f[:, None] * np.cos(arg), 0)
+        P, J = gt.pose_and_jacobian(theta)
+        dy = np.einsum("nij,nj->ni", J, rate * T)
+        parts.append((theta, rate * T, P, dy, np.full(samples, m)))
+    th, dth, P, dy, motion = (np.concatenate(x) for x in zip(*parts, strict=True))
+    return TrainingSet(theta=th, dtheta=dth, position=P[:, :3], dposition=dy[:, :3], rpy=P[:, 3:],
+                       drpy=dy[:, 3:], motion=motion, sample_period=T,
+                       robot_identity=gt.robot_identity, control_names=d.control_names,
+                       revolute=d.revolute)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
+    """A small AugNet (default preset's method, 2×64 cells, 150 epochs, 1,600 samples near
+    the task) drives the simulated iiwa14 open loop along the shipped infinity path with a
+    mean tip error below 40 mm (the paper's median was 35.56 mm) and a mean geodesic
+    orientation error below 8 degrees."""
+    import dataclasses
+
+    import torch
+
+    from kinlearn.model_io import save_model
+    from kinlearn.presets import PRESETS
+    from kinlearn.train import fit
+
+    torch.set_num_threads(2)
+    file = EXAMPLES / "iiwa14_infinity.yaml"
+    with open_robot("iiwa14") as h:
+        d = h.robot.configure()
+        gt = h.robot.ground_truth()
+    ts = _local_training_set(gt, d, load_path(file).task)
+    settings = dataclasses.replace(
+        PRESETS["default"], epochs=150, position_layers=(64, 64), angle_layers=(64, 64)
+    )
+    result = fit(ts, method="augnet", settings=settings, seed=0)
+    folder = save_model(tmp_path / "model", result.model, meta=result.meta)
+    out = tmp_path / "run"
+    code = main(["execute", str(file), "--model", str(folder), "-o", str(out)])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    ev = json.loads((out / "metrics.json").read_text())["evaluation"]
+    assert ev["samples_reached"] == 100
+    assert ev["eps_p_mm"]["mean"] < 40.0, ev
+    assert ev["geodesic_deg"]["mean"] < 8.0, ev
+    assert "mean eps_P" in printed

@@ -49,12 +49,12 @@ def test_damped_solve_is_bounded_at_a_singularity():
     J[np.arange(6), np.arange(6)] = 1.0
     J[1, 1] = 1e-9  # one nearly singular direction
     e = np.full(6, 0.01)
-    step = damped_pinv_solve(J, e, IKSettings())
+    step = damped_pinv_solve(J, e, IKSettings(), scale=0.5)
     assert np.all(np.isfinite(step))
     assert abs(step[1]) < 1e-5  # an undamped pseudo-inverse would give 1e7
     assert np.allclose(step[[0, 2, 3, 4, 5]], 0.01, rtol=5e-3)  # the others barely damped
     # far from singular: the damping is negligible
-    step = damped_pinv_solve(np.eye(6, 7), e, IKSettings())
+    step = damped_pinv_solve(np.eye(6, 7), e, IKSettings(), scale=0.5)
     assert np.allclose(step[:6], 0.01, rtol=1e-6)
 
 

@@ -149,12 +149,13 @@ def random_model(*, sincos=True, layers=(16, 12), angle_layers=None, activation=
 
 
 # -- the derivative term trains the weights ----------------------------------------------------
+@pytest.mark.parametrize("mode", ["jvp", "tangent"])
 @pytest.mark.parametrize("sincos", [False, True])
-def test_rate_term_gradient_nonzero_and_matches_finite_differences(sincos):
+def test_rate_term_gradient_nonzero_and_matches_finite_differences(sincos, mode):
     ts, spec, net = small_net(sincos=sincos)
     batch = make_targets(ts, spec, rate_gain=1.0, dtype=torch.float64)
     # Only the rate term: w1 = 0, w3 = 0.
-    losses = cell_losses(net, batch, weights=(0.0, 1.0, 0.0), rate="jvp")
+    losses = cell_losses(net, batch, weights=(0.0, 1.0, 0.0), rate=mode)
     loss = sum(losses.values())
     params = list(net.parameters())
     grads = torch.autograd.grad(loss, params)
@@ -173,28 +174,27 @@ def test_rate_term_gradient_nonzero_and_matches_finite_differences(sincos):
                 h = 1e-6
                 old = p[idx].item()
                 p[idx] = old + h
-                up = float(sum(cell_losses(net, batch, weights=(0, 1, 0)).values()))
+                up = float(sum(cell_losses(net, batch, weights=(0, 1, 0), rate=mode).values()))
                 p[idx] = old - h
-                down = float(sum(cell_losses(net, batch, weights=(0, 1, 0)).values()))
+                down = float(sum(cell_losses(net, batch, weights=(0, 1, 0), rate=mode).values()))
                 p[idx] = old
                 fd = (up - down) / (2 * h)
                 assert abs(fd - g[idx].item()) <= 1e-6 * max(1.0, abs(fd)), (idx, fd, g[idx])
 
 
+@pytest.mark.parametrize("mode", ["jvp", "tangent"])
 @pytest.mark.parametrize("sincos", [False, True])
-def test_jvp_equals_explicit_jacobian_and_same_gradients(sincos):
+def test_jvp_equals_explicit_jacobian_and_same_gradients(sincos, mode):
     ts, spec, net = small_net(sincos=sincos, layers=(10, 8), angle_layers=(9,))
     batch = make_targets(ts, spec, rate_gain=1.0, dtype=torch.float64).rows(slice(0, 12))
-    _, r_jvp = net.value_and_rate(batch.theta, batch.dtheta)
+    _, r_jvp = net.value_and_rate(batch.theta, batch.dtheta, mode=mode)
     r_exp = net.explicit_rate(batch.theta, batch.dtheta)
     for a, b in zip(r_jvp, r_exp, strict=True):
         rel = (a - b).norm() / b.norm()
         assert rel <= 1e-8
     params = list(net.parameters())
     w = (0.1, 1.0, 1e-2)
-    g_jvp = torch.autograd.grad(
-        sum(cell_losses(net, batch, weights=w, rate="jvp").values()), params
-    )
+    g_jvp = torch.autograd.grad(sum(cell_losses(net, batch, weights=w, rate=mode).values()), params)
     g_exp = torch.autograd.grad(
         sum(cell_losses(net, batch, weights=w, rate="explicit").values()), params
     )

@@ -14,10 +14,10 @@ import time
 import numpy as np
 import pytest
 from driver_helpers import KINLEARN, client_config, driver_stats, free_port, start, stop
-
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import Flag
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session, session_config
+
 from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
 from kinlearn.registry import load_robot_config, open_robot
 
@@ -65,12 +65,27 @@ def test_security_defaults():
 
 def test_collect_through_the_driver(shared_driver, tmp_path):
     """``kinlearn collect`` against the driver in another process: a consistent dataset."""
-    cfg = client_config(tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{shared_driver}"})
+    cfg = client_config(
+        tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{shared_driver}"}
+    )
     out = tmp_path / "ds"
     run = subprocess.run(
-        [*KINLEARN, "collect", "--robot", str(cfg), "--motions", "1", "--samples", "20",
-         "-o", str(out), "--no-progress"],
-        capture_output=True, text=True, timeout=120,
+        [
+            *KINLEARN,
+            "collect",
+            "--robot",
+            str(cfg),
+            "--motions",
+            "1",
+            "--samples",
+            "20",
+            "-o",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert run.returncode == 0, run.stdout + run.stderr
     from kinlearn.dataset import Dataset
@@ -124,7 +139,9 @@ def test_second_client_cannot_command(shared_driver, tmp_path):
             b.robot.activate()
         before = _stats(shared_driver)["rejected"]
         # b's commands on the wire, bypassing its HAL: refused and counted, no motion
-        with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False) as s:
+        with open_session(
+            LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False
+        ) as s:
             pub = s.declare_publisher(keys("iiwa14")["command"])
             for i in range(5):
                 pub.put(codec.command(i + 1, 0.0, q + 0.001, client=b.robot.client_id))
@@ -143,7 +160,9 @@ def test_description_mismatch_is_refused(shared_driver, tmp_path):
     limits = load_robot_config("iiwa14").limits.model_dump()
     limits["velocity"] = [v * 2 for v in limits["velocity"]]
     cfg = client_config(
-        tmp_path, "zenoh", limits=limits,
+        tmp_path,
+        "zenoh",
+        limits=limits,
         backend_options={"endpoint": f"tcp/127.0.0.1:{shared_driver}"},
     )
     handle = open_robot(load_robot_config(cfg))
@@ -158,7 +177,8 @@ def test_watchdog_halts_when_commands_stop(shared_driver):
     client = 777
     with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False) as s:
         s.declare_subscriber(
-            k["state"], lambda x: states.append((time.monotonic(), codec.decode(x.payload.to_bytes())))
+            k["state"],
+            lambda x: states.append((time.monotonic(), codec.decode(x.payload.to_bytes()))),
         )
         ctl = s.declare_publisher(k["control"])
         cmd = s.declare_publisher(k["command"])
@@ -224,17 +244,58 @@ def _certificates(tmp_path):
     def ssl(*args):
         subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tmp_path)
 
-    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-keyout", "ca.key",
-        "-out", "ca.pem", "-subj", "/CN=kinlearn-test-ca",
-        "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign")
-    ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "srv.csr",
-        "-subj", "/CN=localhost")
+    ssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-days",
+        "1",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-subj",
+        "/CN=kinlearn-test-ca",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign",
+    )
+    ssl(
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "key.pem",
+        "-out",
+        "srv.csr",
+        "-subj",
+        "/CN=localhost",
+    )
     (tmp_path / "ext.cnf").write_text(
         "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
         "extendedKeyUsage=serverAuth\n"
     )
-    ssl("x509", "-req", "-in", "srv.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-        "-CAcreateserial", "-days", "1", "-out", "cert.pem", "-extfile", "ext.cnf")
+    ssl(
+        "x509",
+        "-req",
+        "-in",
+        "srv.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-days",
+        "1",
+        "-out",
+        "cert.pem",
+        "-extfile",
+        "ext.cnf",
+    )
     return tmp_path / "ca.pem", tmp_path / "key.pem", tmp_path / "cert.pem"
 
 
@@ -245,29 +306,63 @@ def test_tls_and_user_password(tmp_path):
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     proc = start(
-        ["driver", "zenoh", "--robot", "iiwa14", "--listen", endpoint,
-         "--tls-certificate", str(cert), "--tls-private-key", str(key),
-         "--auth-user", "kinlearn", "--auth-password", "s3cret", "--auth-dictionary", str(users)],
+        [
+            "driver",
+            "zenoh",
+            "--robot",
+            "iiwa14",
+            "--listen",
+            endpoint,
+            "--tls-certificate",
+            str(cert),
+            "--tls-private-key",
+            str(key),
+            "--auth-user",
+            "kinlearn",
+            "--auth-password",
+            "s3cret",
+            "--auth-dictionary",
+            str(users),
+        ],
         ready="kinlearn driver zenoh: serving",
     )
     try:
         tls = {"root_ca_certificate": str(ca)}
-        good = open_robot(load_robot_config(client_config(
-            tmp_path, "zenoh", name="good",
-            backend_options={"endpoint": endpoint, "tls": tls,
-                             "auth": {"user": "kinlearn", "password": "s3cret"}},
-        )))
+        good = open_robot(
+            load_robot_config(
+                client_config(
+                    tmp_path,
+                    "zenoh",
+                    name="good",
+                    backend_options={
+                        "endpoint": endpoint,
+                        "tls": tls,
+                        "auth": {"user": "kinlearn", "password": "s3cret"},
+                    },
+                )
+            )
+        )
         with good:
             good.robot.configure()
             q = np.array(good.robot.activate().theta)
             for _ in range(10):
                 good.robot.write(q)
             good.robot.deactivate()
-        bad = open_robot(load_robot_config(client_config(
-            tmp_path, "zenoh", name="bad",
-            backend_options={"endpoint": endpoint, "tls": tls, "connect_timeout": 1.0,
-                             "auth": {"user": "kinlearn", "password": "wrong"}},
-        )))
+        bad = open_robot(
+            load_robot_config(
+                client_config(
+                    tmp_path,
+                    "zenoh",
+                    name="bad",
+                    backend_options={
+                        "endpoint": endpoint,
+                        "tls": tls,
+                        "connect_timeout": 1.0,
+                        "auth": {"user": "kinlearn", "password": "wrong"},
+                    },
+                )
+            )
+        )
         with bad, pytest.raises(LinkLostError):
             bad.robot.configure()
         plain = open_robot(_config(tmp_path, port, name="plain", connect_timeout=1.0))
@@ -299,14 +394,32 @@ def test_execute_through_driver_then_sigkill(tmp_path):
     The model is a quick, inaccurate one (in-process data, 100 epochs): only the
     transport is under test, so the path is a short line with a loose tolerance.
     """
+
     def kl(*args, timeout=120):
         run = subprocess.run([*KINLEARN, *args], capture_output=True, text=True, timeout=timeout)
         assert run.returncode == 0, run.stdout + run.stderr
 
-    kl("collect", "--robot", "iiwa14", "--motions", "3", "--samples", "40", "-o",
-       str(tmp_path / "ds"), "--no-progress")
-    kl("fit", str(tmp_path / "ds"), "-o", str(tmp_path / "model"), "--epochs", "100",
-       "--no-progress")
+    kl(
+        "collect",
+        "--robot",
+        "iiwa14",
+        "--motions",
+        "3",
+        "--samples",
+        "40",
+        "-o",
+        str(tmp_path / "ds"),
+        "--no-progress",
+    )
+    kl(
+        "fit",
+        str(tmp_path / "ds"),
+        "-o",
+        str(tmp_path / "model"),
+        "--epochs",
+        "100",
+        "--no-progress",
+    )
     path = tmp_path / "line.yaml"
     path.write_text(LINE_PATH)
     port = free_port()
@@ -314,9 +427,21 @@ def test_execute_through_driver_then_sigkill(tmp_path):
     cfg = client_config(tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{port}"})
     run_dir = tmp_path / "run"
     ex = subprocess.Popen(
-        [*KINLEARN, "execute", str(path), "--model", str(tmp_path / "model"), "--robot",
-         str(cfg), "--allow-extrapolation", "-o", str(run_dir)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            *KINLEARN,
+            "execute",
+            str(path),
+            "--model",
+            str(tmp_path / "model"),
+            "--robot",
+            str(cfg),
+            "--allow-extrapolation",
+            "-o",
+            str(run_dir),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         first = ex.stdout.readline()

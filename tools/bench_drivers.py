@@ -95,8 +95,12 @@ def stop_driver(proc: subprocess.Popen, stats_file: Path) -> dict:
     return json.loads(stats_file.read_text())
 
 
-def stream(config: Path, seconds: float, *, joints_per_command: int) -> dict:
+def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority: int) -> dict:
     from kinlearn.registry import load_robot_config, open_robot
+
+    policy = os.sched_getscheduler(0), os.sched_getparam(0)
+    if rt_priority > 0:  # this client's threads (and the transport's, started below)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
 
     handle = open_robot(load_robot_config(config))
     robot = handle.robot
@@ -118,6 +122,7 @@ def stream(config: Path, seconds: float, *, joints_per_command: int) -> dict:
         robot.deactivate()
     finally:
         handle.close()
+        os.sched_setscheduler(0, *policy)
     extra = getattr(robot, "_cmd_seq", sent) - sent  # keep-alive commands (zenoh)
     return {
         "sent": (sent + max(extra, 0)) * joints_per_command,
@@ -131,8 +136,10 @@ def report(name: str, period: float, client: dict, stats: dict, joints: int) -> 
     lost = client["sent"] - received
     cycles = stats["cycles"]
     fresh = stats["accepted"] / joints
-    print(f"\n== {name}: {client['writes']} commands in {client['elapsed']:.1f} s "
-          f"at a {period * 1e3:g} ms period ==")
+    print(
+        f"\n== {name}: {client['writes']} commands in {client['elapsed']:.1f} s "
+        f"at a {period * 1e3:g} ms period =="
+    )
     if stats.get("rtt_count"):
         print(
             f"state->command round trip: median {stats['rtt_median'] * 1e6:.0f} us, "
@@ -159,13 +166,13 @@ def main() -> int:
     ap.add_argument("--can-period", type=float, default=None, help="CAN period (default --period)")
     ap.add_argument("--transport", choices=["zenoh", "can", "both"], default="both")
     ap.add_argument(
-        "--rt-priority", type=int, default=0,
+        "--rt-priority",
+        type=int,
+        default=0,
         help="SCHED_FIFO priority for the driver and this client (0 = normal scheduling)",
     )
     args = ap.parse_args()
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
-    if args.rt_priority > 0:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
     print(
         f"host: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
         f"{'SCHED_FIFO ' + str(args.rt_priority) if rt else 'normal scheduling'}"
@@ -180,19 +187,31 @@ def main() -> int:
             sim, zen, _ = robot_configs(tmp, args.period, port, 0, None)
             stats_file = tmp / "zenoh-stats.json"
             proc = start_driver(
-                ["driver", "zenoh", "--robot", str(sim), "--listen", f"tcp/127.0.0.1:{port}",
-                 "--stats", str(stats_file), *rt],
+                [
+                    "driver",
+                    "zenoh",
+                    "--robot",
+                    str(sim),
+                    "--listen",
+                    f"tcp/127.0.0.1:{port}",
+                    "--stats",
+                    str(stats_file),
+                    *rt,
+                ],
                 "serving",
             )
             try:
-                client = stream(zen, args.seconds, joints_per_command=1)
+                client = stream(
+                    zen, args.seconds, joints_per_command=1, rt_priority=args.rt_priority
+                )
             finally:
                 stats = stop_driver(proc, stats_file)
             report("Zenoh (tcp/127.0.0.1)", args.period, client, stats, 1)
         if args.transport in ("can", "both"):
             socat = subprocess.Popen(
                 ["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"],
-                stderr=subprocess.PIPE, text=True,
+                stderr=subprocess.PIPE,
+                text=True,
             )
             names: list[str] = []
             while len(names) < 2:
@@ -205,13 +224,27 @@ def main() -> int:
             print(bus_load(7, 1 / can_period, fd=True).summary())
             print(bus_load(7, 200.0).summary() + "  <- the iiwa14 config's 5 ms period")
             proc = start_driver(
-                ["driver", "can", "--robot", str(sim), "--interface", "serial", "--channel",
-                 names[0], "--tracker", f"tcp/127.0.0.1:{tracker}", "--stats", str(stats_file),
-                 *rt],
+                [
+                    "driver",
+                    "can",
+                    "--robot",
+                    str(sim),
+                    "--interface",
+                    "serial",
+                    "--channel",
+                    names[0],
+                    "--tracker",
+                    f"tcp/127.0.0.1:{tracker}",
+                    "--stats",
+                    str(stats_file),
+                    *rt,
+                ],
                 "bus load:",
             )
             try:
-                client = stream(can_cfg, args.seconds, joints_per_command=7)
+                client = stream(
+                    can_cfg, args.seconds, joints_per_command=7, rt_priority=args.rt_priority
+                )
             finally:
                 stats = stop_driver(proc, stats_file)
                 socat.terminate()

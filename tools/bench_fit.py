@@ -58,60 +58,57 @@ def bench_epoch(ts, args):
 
 
 def _bench_epoch_preset(ts, name, args):
-    if True:
-        s = with_overrides(preset(name), {"threads": args.threads})
-        split = split_indices(ts, s, seed=0)
-        train = ts.subset(split["train"])
-        spec = make_spec(train, s)
-        net = AugNet(spec, generator=torch.Generator().manual_seed(0))
-        data = make_targets(train, spec, rate_gain=1.0)
-        opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
-        N, bs = len(train), s.batch_size
-        steps = -(-N // bs)
+    s = with_overrides(preset(name), {"threads": args.threads})
+    split = split_indices(ts, s, seed=0)
+    train = ts.subset(split["train"])
+    spec = make_spec(train, s)
+    net = AugNet(spec, generator=torch.Generator().manual_seed(0))
+    data = make_targets(train, spec, rate_gain=1.0)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
+    N, bs = len(train), s.batch_size
+    steps = -(-N // bs)
 
-        def step(batch, w, mode):
-            loss = sum(cell_losses(net, batch, weights=w, rate=mode).values())
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    def step(batch, w, mode):
+        loss = sum(cell_losses(net, batch, weights=w, rate=mode).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
 
-        def epoch_time(w, mode, *, max_steps=None):
-            times = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                n = 0
-                for start in range(0, N, bs):
-                    step(data.rows(slice(start, start + bs)), w, mode)
-                    n += 1
-                    if max_steps and n >= max_steps:
-                        break
-                times.append((time.perf_counter() - t0) * steps / n)
-            return min(times)
+    def epoch_time(w, mode, *, max_steps=None):
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            n = 0
+            for start in range(0, N, bs):
+                step(data.rows(slice(start, start + bs)), w, mode)
+                n += 1
+                if max_steps and n >= max_steps:
+                    break
+            times.append((time.perf_counter() - t0) * steps / n)
+        return min(times)
 
-        aug = (0.1, 1.0, 1e-2)
-        ff = (1.0, 0.0, 1e-2)
-        t_ff = epoch_time(ff, "none")
-        t_tan = epoch_time(aug, "tangent")
-        t_jvp = epoch_time(aug, "jvp")
-        # The explicit way on small batches (a per-sample loop): time 2 batches, scale.
-        old = data
-        data = old.rows(slice(0, 64 * 2))
-        N_small, bs_small = 128, 64
-        t0 = time.perf_counter()
-        for start in range(0, N_small, bs_small):
-            step(data.rows(slice(start, start + bs_small)), aug, "explicit")
-        t_exp = (time.perf_counter() - t0) / N_small * N
-        data = old
-        print(
-            f"[{name}] {N} training samples, batch {bs}, layers {spec.position_layers}/"
-            f"{spec.angle_layers}, {args.threads} thread(s): seconds per epoch"
-        )
-        print(f"  FFNet                      {t_ff:8.3f}")
-        print(f"  AugNet (tangent, default)  {t_tan:8.3f}   = {t_tan / t_ff:.2f} x FFNet")
-        print(f"  AugNet (torch.func.jvp)    {t_jvp:8.3f}   = {t_jvp / t_ff:.2f} x FFNet")
-        print(
-            f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)"
-        )
+    aug = (0.1, 1.0, 1e-2)
+    ff = (1.0, 0.0, 1e-2)
+    t_ff = epoch_time(ff, "none")
+    t_tan = epoch_time(aug, "tangent")
+    t_jvp = epoch_time(aug, "jvp")
+    # The explicit way on small batches (a per-sample loop): time 2 batches, scale.
+    old = data
+    data = old.rows(slice(0, 64 * 2))
+    N_small, bs_small = 128, 64
+    t0 = time.perf_counter()
+    for start in range(0, N_small, bs_small):
+        step(data.rows(slice(start, start + bs_small)), aug, "explicit")
+    t_exp = (time.perf_counter() - t0) / N_small * N
+    data = old
+    print(
+        f"[{name}] {N} training samples, batch {bs}, layers {spec.position_layers}/"
+        f"{spec.angle_layers}, {args.threads} thread(s): seconds per epoch"
+    )
+    print(f"  FFNet                      {t_ff:8.3f}")
+    print(f"  AugNet (tangent, default)  {t_tan:8.3f}   = {t_tan / t_ff:.2f} x FFNet")
+    print(f"  AugNet (torch.func.jvp)    {t_jvp:8.3f}   = {t_jvp / t_ff:.2f} x FFNet")
+    print(f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)")
 
 
 def bench_fit(ts, gt, args):
@@ -145,7 +142,8 @@ def bench_fit(ts, gt, args):
             }
             rows.append(row)
             print(
-                f"{method} seed {seed}: {s.epochs} epochs, wall {wall:.1f} s (CPU {cpu:.1f} s) | tip mm mean "
+                f"{method} seed {seed}: {s.epochs} epochs, wall {wall:.1f} s (CPU {cpu:.1f} s)"
+                f" | tip mm mean "
                 f"{row['tip_mm']['mean']:.3f} median {row['tip_mm']['median']:.3f} p95 "
                 f"{row['tip_mm']['p95']:.3f} | orient deg median {row['orient_deg']['median']:.3f}"
                 f" p95 {row['orient_deg']['p95']:.3f} | eps_RPY median {row['eps_rpy_median']:.2e}"

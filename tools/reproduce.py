@@ -86,6 +86,9 @@ class RunSettings:
     seeds: int = 5
     epochs_paper: int | None = None  # None: the preset's
     epochs_default: int | None = None
+    batch_size: int | None = None  # None: the preset's (quick: smaller, for more steps)
+    ik_limit_margin: float | None = None  # rad kept from the position limits; None: IKSettings'
+
     regulation_targets: int = 100
     regulation_fraction: float = 0.7
     paper_rates: str = "raw"  # raw (central differences) | smoothed
@@ -160,6 +163,8 @@ def train_settings(cond: Condition, s: RunSettings, *, threads: int):
     overrides: dict = {"threads": threads}
     if epochs is not None:
         overrides["epochs"] = int(epochs)
+    if s.batch_size is not None:
+        overrides["batch_size"] = int(s.batch_size)
     return with_overrides(preset(cond.preset), overrides)
 
 
@@ -318,6 +323,8 @@ def execute_worker(job: dict) -> dict:
     config = robot_config(job["robot"], noisy=job["noisy"])
     spec = load_path(job["task_file"])
     ik = dataclasses.replace(IKSettings(), gain=float(job["gain"]))
+    if job["limit_margin"] is not None:
+        ik = dataclasses.replace(ik, limit_margin=float(job["limit_margin"]))
     settings = ExecuteSettings(ik=ik, allow_extrapolation=True)
     record: dict = {k: job[k] for k in ("condition", "method", "seed", "task", "robot", "gain")}
     with open_robot(config) as handle:
@@ -333,7 +340,7 @@ def execute_worker(job: dict) -> dict:
         try:
             plan = executor.plan(spec)
         except KinlearnError as err:
-            record.update(status="plan_failed", message=str(err))
+            record.update(status="plan_failed", message=str(err), plan_seconds=time.perf_counter() - t0)
             Path(job["out_file"]).parent.mkdir(parents=True, exist_ok=True)
             Path(job["out_file"]).write_text(json.dumps(_jsonable(record), indent=1))
             return record
@@ -520,6 +527,7 @@ def execution_jobs(run: Path, conds: list[Condition], s: RunSettings, tasks, *, 
                 todo.append({
                     "condition": c.key, "robot": c.robot, "noisy": c.noisy, "method": method,
                     "seed": seed, "task": task, "task_file": str(task_file), "gain": c.gain,
+                    "limit_margin": s.ik_limit_margin,
                     "model_dir": None if model_dir is None else str(model_dir), "out_file": str(out),
                 })  # fmt: skip
     return todo, kept
@@ -546,6 +554,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--epochs", type=int, help="epochs for both presets (default: each preset's)")
     p.add_argument("--epochs-paper", type=int, help="epochs for the paper preset")
     p.add_argument("--epochs-default", type=int, help="epochs for the default preset")
+    p.add_argument("--batch-size", type=int, help="override both presets' batch size (quick: 64)")
+    p.add_argument("--ik-limit-margin", type=float,
+                   help="rad the IK keeps from each position limit (default: IKSettings')")
     p.add_argument("--regulation-targets", type=int, help="default 100 (quick 20)")
     p.add_argument("--regulation-fraction", type=float, default=0.7,
                    help="random controls within this fraction of each range (default 0.7)")  # fmt: skip
@@ -559,20 +570,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def settings_from_args(a: argparse.Namespace) -> RunSettings:
     q = a.quick
-    arm = a.motions if a.motions is not None else (3 if q else 30)
+    arm = a.motions if a.motions is not None else (8 if q else 30)
     soft = a.soft_motions if a.soft_motions is not None else (
-        3 if q else (max(3, round(arm * 2 / 3)) if a.motions is not None else 20))  # fmt: skip
-    quick_epochs = 60 if q else None
+        6 if q else (max(3, round(arm * 2 / 3)) if a.motions is not None else 20))  # fmt: skip
+    quick_epochs = 100 if q else None
     s = RunSettings(
         quick=q,
         arm_motions=arm,
         soft_motions=soft,
-        samples_per_motion=a.samples_per_motion or (120 if q else 443),
+        samples_per_motion=a.samples_per_motion or (150 if q else 443),
         seeds=a.seeds or (1 if q else 5),
         epochs_paper=a.epochs_paper or a.epochs or quick_epochs,
         epochs_default=a.epochs_default or a.epochs or quick_epochs,
         regulation_targets=a.regulation_targets or (20 if q else 100),
         regulation_fraction=a.regulation_fraction,
+        batch_size=a.batch_size or (128 if q else None),
+        ik_limit_margin=a.ik_limit_margin,
         paper_rates=a.paper_rates,
         ablation=not a.no_ablation,
     )

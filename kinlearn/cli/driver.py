@@ -35,9 +35,7 @@ def register(sub) -> None:
         p.add_argument("--watchdog", type=float, default=0.2, help="s without commands → halt")
         p.add_argument("--duration", type=float, default=None, help="stop after this many s")
         p.add_argument("--stats", type=Path, default=None, help="write the counters here (JSON)")
-        p.add_argument(
-            "--allow-remote", action="store_true", help="allow non-loopback endpoints"
-        )
+        p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
         p.add_argument(
             "--rt-priority",
             type=int,
@@ -78,7 +76,9 @@ def set_realtime_priority(priority: int) -> None:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (PermissionError, OSError, AttributeError) as err:
-        raise ConfigError(f"cannot set SCHED_FIFO priority {priority}: {err}", field="--rt-priority") from None
+        raise ConfigError(
+            f"cannot set SCHED_FIFO priority {priority}: {err}", field="--rt-priority"
+        ) from None
 
 
 def _open_sim(name: str):
@@ -179,7 +179,10 @@ def run_can(args) -> int:
         tracker=tracker,
     )
     load = bus_load(
-        d.dof, 1.0 / d.control_period, bitrate=args.bitrate, fd=args.fd,
+        d.dof,
+        1.0 / d.control_period,
+        bitrate=args.bitrate,
+        fd=args.fd,
         data_bitrate=args.data_bitrate,
     )
     banner = (

@@ -1,0 +1,171 @@
+"""Benchmarks of the learned IK and the executor (prints figures; asserts nothing).
+
+    python tools/bench_ik.py [--model models/iiwa14-augnet] [--soft-model DIR] [--quick]
+
+1. The IK step (pose + Jacobian + damped least squares + joint-limit step), one
+   sample, on the learned model: median µs (target ≤ 50 µs). Without ``--model`` a
+   model of the default preset's architecture is trained for one epoch on a small
+   dataset: the timing depends on the architecture only, not on the weights.
+2. The 100-pose regulation batch (examples/iiwa14_regulation.yaml) solved as one
+   batch from home: wall time (target ≤ 1 s), on the learned model and on the
+   exact model.
+3. The paper's scheme (K = 0) against feedback on the model's own pose (default K)
+   on the same tasks, executed on the simulator: mean ε_P, ε_RPY, geodesic angle,
+   with the exact model (the IK's own error) and with the learned model (if given).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kinlearn.executor import ExecuteSettings, Executor
+from kinlearn.ik import IKSettings, PathTracker, Regulator, damped_pinv_solve
+from kinlearn.paths import load_path
+from kinlearn.registry import load_robot_config, open_robot
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "examples"
+
+
+def _timeit(fn, *, repeat: int) -> np.ndarray:
+    for _ in range(20):
+        fn()
+    out = np.empty(repeat)
+    for i in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def _quick_model(robot: str):
+    import torch
+
+    from kinlearn.collect import collect
+    from kinlearn.presets import PRESETS
+    from kinlearn.train import fit
+
+    torch.set_num_threads(2)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_ik_"))
+    ds = collect(load_robot_config(robot), tmp / "data", motions=3, samples_per_motion=120, seed=0)
+    settings = dataclasses.replace(PRESETS["default"], epochs=1)
+    return fit(ds.training_set(), method="augnet", settings=settings, seed=0).model
+
+
+def bench_step(model, label: str, repeat: int) -> None:
+    with open_robot("iiwa14") as h:
+        d = h.robot.configure()
+    path = load_path(EXAMPLES / "iiwa14_infinity.yaml").task
+    tracker = PathTracker(model, lower=d.lower, upper=d.upper)
+    theta = Regulator(model, lower=d.lower, upper=d.upper).solve(path.poses[:1], path.mask, d.home).theta[0]
+    p0, p1 = path.pose_at(np.array([1.0, 1.005]))
+    mask = path.mask
+    t_pj = _timeit(lambda: model.pose_and_jacobian(theta), repeat=repeat)
+    _, J = model.pose_and_jacobian(theta)
+    e = np.full(6, 1e-3)
+    t_dls = _timeit(lambda: damped_pinv_solve(J, e, IKSettings()), repeat=repeat)
+    t_step = _timeit(lambda: tracker.step(theta, p0, p1, mask, 0.005), repeat=repeat)
+    print(f"[1] IK step, one sample, {label}:")
+    print(f"    pose + Jacobian     median {np.median(t_pj) * 1e6:7.1f} us  p95 {np.percentile(t_pj, 95) * 1e6:7.1f} us")
+    print(f"    damped LS solve     median {np.median(t_dls) * 1e6:7.1f} us")
+    print(f"    whole IK step       median {np.median(t_step) * 1e6:7.1f} us  p95 {np.percentile(t_step, 95) * 1e6:7.1f} us  (target <= 50 us)")
+
+
+def bench_regulation(model, label: str, repeat: int = 5) -> None:
+    with open_robot("iiwa14") as h:
+        d = h.robot.configure()
+    task = load_path(EXAMPLES / "iiwa14_regulation.yaml").task
+    reg = Regulator(model, lower=d.lower, upper=d.upper)
+    times, sol = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        sol = reg.solve(task.targets, task.mask, d.home)
+        times.append(time.perf_counter() - t0)
+    print(
+        f"[2] regulation, {task.targets.shape[0]} poses as one batch, {label}: median "
+        f"{np.median(times):.3f} s over {repeat} (target <= 1 s), {sol.iterations} iterations, "
+        f"{int(sol.converged.sum())} converged, model-space residual median "
+        f"{np.median(sol.position_error) * 1e3:.4f} mm"
+    )
+
+
+def _run(model, robot: str, file: Path, gain: float) -> dict:
+    settings = ExecuteSettings(ik=dataclasses.replace(IKSettings(), gain=gain), allow_extrapolation=True)
+    with open_robot(robot) as h:
+        ex = Executor(h, model, settings=settings)
+        ex.connect()
+        plan = ex.plan(load_path(file))
+        rec = ex.run(plan)
+        return ex.evaluate(plan, rec)
+
+
+def _fmt(ev: dict) -> str:
+    parts = [f"eps_P {ev['eps_p_mm']['mean']:9.4f} mm" if "eps_p_mm" in ev else ""]
+    if "eps_rpy" in ev:
+        parts.append(f"eps_RPY {ev['eps_rpy']['mean']:9.2e}")
+    if "geodesic_deg" in ev:
+        parts.append(f"geodesic {ev['geodesic_deg']['mean']:8.4f} deg")
+    return ", ".join(p for p in parts if p)
+
+
+def bench_schemes(models: dict, tasks: list[tuple[str, str]]) -> None:
+    print("[3] K = 0 (the paper) vs feedback on the model's own pose, executed on the simulator (means):")
+    for robot, name in tasks:
+        file = EXAMPLES / name
+        for label, model in models.get(robot, {}).items():
+            for gain in (0.0, IKSettings.gain):
+                try:
+                    ev = _run(model, robot, file, gain)
+                    line = _fmt(ev)
+                except Exception as err:  # a task a poor model cannot do is a result too
+                    line = f"refused: {err}"
+                print(f"    {name:28s} {label:14s} K = {gain:5.1f}: {line}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", help="a learned iiwa14 model folder")
+    ap.add_argument("--paper7dof-model", help="a learned paper7dof model folder")
+    ap.add_argument("--soft-model", help="a learned soft3cc model folder")
+    ap.add_argument("--repeat", type=int, default=2000)
+    args = ap.parse_args()
+    from kinlearn.model_io import load_model
+
+    with open_robot("iiwa14") as h:
+        gt = h.robot.ground_truth()
+    if args.model:
+        learned, label = load_model(args.model), f"learned model {args.model}"
+    else:
+        learned, label = _quick_model("iiwa14"), "default-preset architecture (1-epoch weights)"
+    bench_step(learned, label, args.repeat)
+    bench_step(gt, "exact model (MuJoCo ground truth)", args.repeat)
+    bench_regulation(learned, label)
+    bench_regulation(gt, "exact model")
+    models: dict = {"iiwa14": {"exact": gt}}
+    if args.model:
+        models["iiwa14"]["learned"] = learned
+    with open_robot("paper7dof") as h:
+        models["paper7dof"] = {"exact": h.robot.ground_truth()}
+    if args.paper7dof_model:
+        models["paper7dof"]["learned"] = load_model(args.paper7dof_model)
+    tasks = [("iiwa14", "iiwa14_infinity.yaml"), ("iiwa14", "iiwa14_square.yaml"),
+             ("iiwa14", "iiwa14_regulation.yaml"), ("paper7dof", "paper7dof_infinity.yaml")]  # fmt: skip
+    try:
+        with open_robot("soft3cc") as h:
+            models["soft3cc"] = {"exact": h.robot.ground_truth()}
+        if args.soft_model:
+            models["soft3cc"]["learned"] = load_model(args.soft_model)
+        tasks += [("soft3cc", "soft3cc_infinity.yaml"), ("soft3cc", "soft3cc_regulation.yaml")]
+    except Exception as err:
+        print(f"    (soft3cc skipped: {err})")
+    bench_schemes(models, tasks)
+
+
+if __name__ == "__main__":
+    main()
