@@ -2,12 +2,15 @@
 # the model (the paper's eq. 1), then executed one after the other, held `settle` s each.
 # Made by tools/make_example_paths.py (seed 0, 80% of each joint range):
 # ground-truth tip poses of random configurations that IK on the exact model reaches.
+# on_unreachable: run -- a target the IK on the learned model misses is still executed
+# (its best solution) and counted, as in the paper; `error` would refuse the file.
 robot: soft3cc
 description: 'regulation: 100 random reachable poses (x, y, z)'
 controlled: [x, y, z]
 tolerance: {position: 0.001, angle_deg: 5.0}
 regulation:
   settle: 0.2
+  on_unreachable: run
   targets:
   - position: [0.006125, 0.030576, 0.058606]
   - position: [0.019371, 0.003444, 0.075433]

@@ -47,7 +47,7 @@ from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure
 from kinlearn.hal.description import RobotDescription, check_identity
 from kinlearn.ik import IKSettings, PathTracker, Regulator, gimbal_lock, pose_error
 from kinlearn.paths import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
-from kinlearn.rotations import rpy_from_matrix
+from kinlearn.rotations import rpy_from_matrix, wrap_angle
 from kinlearn.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,7 @@ class ExecuteSettings:
     ik: IKSettings = IKSettings()
     smoother_margin: float = 0.95  # fraction of each limit the smoother plans to
     max_ik_steps: int = 20000  # the IK step is a multiple of the control period under this
+    ik_period: float | None = None  # force the IK step (s, rounded to control periods)
     allow_extrapolation: bool = False
     lost_link_reads: int = 20  # this many invalid reads in a row = link lost
 
@@ -197,6 +198,8 @@ class Executor:
         return plan
 
     def _ik_period(self, d: RobotDescription, duration: float) -> float:
+        if self.settings.ik_period is not None:
+            return d.control_period * max(1, round(self.settings.ik_period / d.control_period))
         m = max(1, int(np.ceil(duration / (d.control_period * self.settings.max_ik_steps))))
         return d.control_period * m
 
@@ -269,7 +272,17 @@ class Executor:
         sol = reg.solve(task.targets, task.mask, d.home)
         if not np.all(np.isfinite(sol.theta)):
             raise IKError("regulation diverged (non-finite joint values)")
-        _check_reached(sol, task.tolerance, file=spec.source, field="regulation.targets", what=None)
+        unreached: list[str] = []
+        try:
+            _check_reached(
+                sol, task.tolerance, file=spec.source, field="regulation.targets", what=None
+            )
+        except ConfigError as err:
+            if task.on_unreachable != "run":
+                raise
+            unreached.append(
+                f"unreachable on the model, run anyway (on_unreachable: run): {err.message}"
+            )
         smoother = TrajectorySmoother(d, margin=s.smoother_margin)
         parts: list[JointTrajectory] = []
         phases: list[tuple[str, int, int]] = []
@@ -302,6 +315,7 @@ class Executor:
             predicted=sol.predicted,
             ik_period=0.0,
         )
+        plan.warnings.extend(unreached)
         if mask[3:].any():
             gl = gimbal_lock(task.targets[:, 3:], within_deg=s.ik.gimbal_deg)
             if gl.any():
@@ -350,7 +364,9 @@ class Executor:
         def record(sample, command, phase):
             rec_t.append(sample.t)
             rec_cmd.append(np.array(command, dtype=float))
-            rec_meas.append(np.array(sample.theta, dtype=float) if sample.valid else np.full(d.dof, np.nan))
+            rec_meas.append(
+                np.array(sample.theta, dtype=float) if sample.valid else np.full(d.dof, np.nan)
+            )
             rec_valid.append(bool(sample.valid))
             rec_phase.append(phase)
             if true_fn is not None:
@@ -400,7 +416,10 @@ class Executor:
                     except LinkLostError:
                         pass  # the tracker is only for evaluation
         except RuntimeFailure as err:
-            status, message = ("link_lost" if isinstance(err, LinkLostError) else "failed"), str(err)
+            status, message = (
+                ("link_lost" if isinstance(err, LinkLostError) else "failed"),
+                str(err),
+            )
         finally:
             _restore_sigint(previous_handler)
             try:
@@ -507,7 +526,8 @@ def _check_reached(result, tol, *, file, field: str, what: str | None) -> None:
     fld = field if what else f"{field}.{i}"
     more = f" ({bad.size} targets in all)" if what is None and bad.size > 1 else ""
     raise ConfigError(
-        f"{where} is unreachable on the model: IK residual {result.position_error[i] * 1e3:.1f} mm, "
+        f"{where} is unreachable on the model: IK residual "
+        f"{result.position_error[i] * 1e3:.1f} mm, "
         f"{np.degrees(result.angle_error[i]):.2f} deg (tolerance {tol.position * 1e3:g} mm, "
         f"{tol.angle_deg:g} deg){more}",
         file=file,
@@ -636,7 +656,11 @@ def write_run_folder(
             cols.append(record.true_theta)
             header += [f"true_{c}" for c in names]
         _csv(folder / "measured.csv", header, np.column_stack(cols))
-        result["run"] = {"status": record.status, "message": record.message, "cycles": len(record.t)}
+        result["run"] = {
+            "status": record.status,
+            "message": record.message,
+            "cycles": len(record.t),
+        }
     if evaluation is not None:
         result["evaluation"] = {k: v for k, v in evaluation.items() if k != "actual"}
     (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2) + "\n")
@@ -673,12 +697,19 @@ def plot_run(folder: str | Path, plan: Plan, evaluation: dict | None) -> list[Pa
     files = []
     fig, axes = plt.subplots(len(comps), 1, figsize=(8, 1.8 * len(comps) + 0.8), sharex=True)
     axes = np.atleast_1d(axes)
+
+    def near_desired(values, i):
+        # angles drawn next to the desired one (no jumps at ±π)
+        if i < 3:
+            return values[:, i]
+        return plan.desired[:, i] + wrap_angle(values[:, i] - plan.desired[:, i])
+
     for ax, i in zip(axes, comps, strict=True):
         scale, unit = (1e3, "mm") if i < 3 else (np.degrees(1.0), "deg")
         ax.plot(x, plan.desired[:, i] * scale, "k-", lw=1.5, label="desired")
-        ax.plot(x, plan.predicted[:, i] * scale, "b--", lw=1, label="model (planned)")
+        ax.plot(x, near_desired(plan.predicted, i) * scale, "b--", lw=1, label="model (planned)")
         if actual is not None:
-            ax.plot(x, actual[:, i] * scale, "r-", lw=1, label="actual")
+            ax.plot(x, near_desired(actual, i) * scale, "r-", lw=1, label="actual")
         ax.set_ylabel(f"{COMPONENTS[i]} ({unit})")
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel(xlabel)
@@ -694,7 +725,9 @@ def plot_run(folder: str | Path, plan: Plan, evaluation: dict | None) -> list[Pa
             axes[0].plot(x[ok], ep * 1e3, "r.-")
         axes[0].set_ylabel("eps_P (mm)")
         if mask[3:].any():
-            er = metrics.eps_rpy(plan.desired[ok][:, 3:][:, mask[3:]], actual[ok][:, 3:][:, mask[3:]])
+            er = metrics.eps_rpy(
+                plan.desired[ok][:, 3:][:, mask[3:]], actual[ok][:, 3:][:, mask[3:]]
+            )
             axes[1].plot(x[ok], er, "r.-")
         axes[1].set_ylabel("eps_RPY")
         axes[1].set_xlabel(xlabel)

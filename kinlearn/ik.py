@@ -57,8 +57,9 @@ class IKSettings:
     angle_weight: float = 0.6  # ℓ per rad for the angle rows
     limit_margin: float = 0.01  # kept from the position limits (control units)
     gimbal_deg: float = 5.0  # |pitch| within this of 90° counts as gimbal lock
-    max_iterations: int = 300  # regulation
-    max_step: float = 0.2  # regulation: largest change of one control per iteration
+    max_iterations: int = 400  # regulation
+    stall_iterations: int = 30  # regulation: stop a target whose error stopped improving
+    max_step: float = 0.5  # regulation: largest change of one control per iteration
     tolerance: float = 1e-7  # regulation: stop when the weighted error is below (m)
 
 
@@ -97,15 +98,16 @@ def damped_pinv_solve(
     J: np.ndarray, e: np.ndarray, settings: IKSettings, *, scale: float = 1.0
 ) -> np.ndarray:
     """``Jᵀ(JJᵀ + λ²I)⁻¹ e`` for ``J (..., m, n)``, ``e (..., m)``, adaptive ``λ``."""
-    A = J @ np.swapaxes(J, -1, -2)
-    m = A.shape[-1]
-    s2 = np.linalg.eigvalsh(A)[..., 0]  # σ²_min
+    Jt = np.swapaxes(J, -1, -2)
+    # one eigendecomposition JJᵀ = Q diag(σ²) Qᵀ gives both σ_min and the solve
+    s2, Q = np.linalg.eigh(J @ Jt)
     eps2 = (settings.singular_value * scale) ** 2
-    ramp = np.clip(1.0 - np.maximum(s2, 0.0) / eps2, 0.0, 1.0)
+    ramp = np.clip(1.0 - np.maximum(s2[..., 0], 0.0) / eps2, 0.0, 1.0)
     lam2 = (settings.damping * scale) ** 2 + (settings.max_damping * scale) ** 2 * ramp
-    A = A + lam2[..., None, None] * np.eye(m)
-    y = np.linalg.solve(A, e[..., None])[..., 0]
-    return (np.swapaxes(J, -1, -2) @ y[..., None])[..., 0]
+    if J.ndim == 2:
+        return Jt @ (Q @ ((Q.T @ e) / (np.maximum(s2, 0.0) + lam2)))
+    c = (np.swapaxes(Q, -1, -2) @ e[..., None])[..., 0] / (np.maximum(s2, 0.0) + lam2[..., None])
+    return (Jt @ (Q @ c[..., None]))[..., 0]
 
 
 def limit_aware_step(
@@ -123,6 +125,10 @@ def limit_aware_step(
     Joints that would leave the box are set onto their bound and the remaining task
     ``v − J_fixed Δθ_fixed`` is re-solved with the other joints. Returns ``(Δθ, hit)``.
     """
+    step = damped_pinv_solve(J, v, settings, scale=scale)
+    new = theta + step
+    if not ((new > upper) | (new < lower)).any():  # the usual case: no limit in the way
+        return step, False
     n = theta.shape[0]
     free = np.ones(n, dtype=bool)
     step = np.zeros(n)
@@ -183,29 +189,51 @@ class Regulator:
         self.upper = np.asarray(upper, dtype=np.float64) - margin
 
     def solve(self, targets: np.ndarray, mask: np.ndarray, theta0: np.ndarray) -> RegulationResult:
+        """Levenberg–Marquardt on every target at once, from ``theta0``.
+
+        Per target: ``Δθ = Ĵᵀ(ĴĴᵀ + μI)⁻¹ W e``, bounded by ``max_step`` and the limits;
+        accepted (μ ÷ 3) if the model's error falls, else rejected (μ × 4). A target stops
+        when its error is below ``tolerance``, when μ has grown past any use, or when it has
+        not improved by 1 % in ``stall_iterations`` iterations.
+        """
         s = self.settings
         targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
         mask = np.asarray(mask, dtype=bool)
-        scale = length_scale(self.model, np.clip(theta0, self.lower, self.upper))
+        theta0 = np.clip(np.asarray(theta0, dtype=np.float64), self.lower, self.upper)
+        scale = length_scale(self.model, theta0)
         w = row_weights(mask, s.angle_weight * scale)
         N = targets.shape[0]
-        theta = np.tile(np.clip(np.asarray(theta0, dtype=np.float64), self.lower, self.upper), (N, 1))
-        active = np.ones(N, dtype=bool)
-        it = 0
-        for it in range(1, s.max_iterations + 1):
+        theta = np.tile(theta0, (N, 1))
+        mu = np.full(N, (0.01 * scale) ** 2)
+        mu_max = (10.0 * scale) ** 2
+        tol = s.tolerance * scale
+        err = np.linalg.norm(pose_error(targets, self.model.pose(theta))[:, mask] * w, axis=1)
+        best = err.copy()
+        since = np.zeros(N, dtype=int)
+        active = err >= tol
+        iterations = 0
+        for iterations in range(1, s.max_iterations + 1):  # noqa: B007 (reported below)
             idx = np.flatnonzero(active)
-            P, J = self.model.pose_and_jacobian(theta[idx])
-            e = pose_error(targets[idx], P)[:, mask] * w
-            done = np.linalg.norm(e, axis=1) < s.tolerance * scale
-            active[idx[done]] = False
-            idx, e, J = idx[~done], e[~done], J[~done]
             if idx.size == 0:
                 break
+            P, J = self.model.pose_and_jacobian(theta[idx])
+            e = pose_error(targets[idx], P)[:, mask] * w
             Jw = J[:, mask, :] * w[None, :, None]
-            step = damped_pinv_solve(Jw, e, s, scale=scale)
+            step = _dls_fixed(Jw, e, mu[idx])
             big = np.max(np.abs(step), axis=1, keepdims=True)
             step *= np.minimum(1.0, s.max_step / np.maximum(big, 1e-300))
-            theta[idx] = np.clip(theta[idx] + step, self.lower, self.upper)
+            trial = np.clip(theta[idx] + step, self.lower, self.upper)
+            e_trial = pose_error(targets[idx], self.model.pose(trial))[:, mask] * w
+            n_trial = np.linalg.norm(e_trial, axis=1)
+            ok = n_trial < err[idx]
+            theta[idx[ok]] = trial[ok]
+            err[idx[ok]] = n_trial[ok]
+            mu[idx] = np.where(ok, np.maximum(mu[idx] / 3.0, (s.damping * scale) ** 2), mu[idx] * 4)
+            better = err[idx] < 0.99 * best[idx]
+            best[idx] = np.where(better, err[idx], best[idx])
+            since[idx] = np.where(better, 0, since[idx] + 1)
+            stop = (err[idx] < tol) | (mu[idx] > mu_max) | (since[idx] > s.stall_iterations)
+            active[idx[stop]] = False
         P = self.model.pose(theta)
         e = pose_error(targets, P)
         pos_rows = mask[:3]
@@ -213,7 +241,15 @@ class Regulator:
         pos_err = np.linalg.norm(e[:, :3][:, pos_rows], axis=1) if pos_rows.any() else np.zeros(N)
         ang_err = np.max(np.abs(e[:, 3:][:, ang_rows]), axis=1) if ang_rows.any() else np.zeros(N)
         converged = np.linalg.norm(e[:, mask] * w, axis=1) < max(s.tolerance, 1e-6) * scale
-        return RegulationResult(theta, P, pos_err, ang_err, it, converged)
+        return RegulationResult(theta, P, pos_err, ang_err, iterations, converged)
+
+
+def _dls_fixed(J: np.ndarray, e: np.ndarray, lam2: np.ndarray) -> np.ndarray:
+    """Batched ``Jᵀ(JJᵀ + λ²I)⁻¹ e`` with a given ``λ²`` per row."""
+    m = J.shape[-2]
+    A = J @ np.swapaxes(J, -1, -2) + lam2[:, None, None] * np.eye(m)
+    y = np.linalg.solve(A, e[..., None])
+    return (np.swapaxes(J, -1, -2) @ y)[..., 0]
 
 
 class PathTracker:
@@ -232,6 +268,7 @@ class PathTracker:
         margin = self.settings.limit_margin
         self.lower = np.asarray(lower, dtype=np.float64) + margin
         self.upper = np.asarray(upper, dtype=np.float64) - margin
+        self._rows = None  # cached (key, controlled rows, their weights)
 
     def step(
         self,
@@ -246,12 +283,17 @@ class PathTracker:
         """One IK step: ``(θ_next, P̂(θ), error, limit hit)`` for one sample."""
         s = self.settings
         P, J = self.model.pose_and_jacobian(theta)
-        w = row_weights(mask, s.angle_weight * scale)
-        err = pose_error(desired, P)
-        rate = pose_error(desired_next, desired) / dt
+        key = (mask.tobytes(), scale)
+        if self._rows is None or self._rows[0] != key:
+            self._rows = (key, np.flatnonzero(mask), row_weights(mask, s.angle_weight * scale))
+        _, rows, w = self._rows
+        err = desired - P
+        err[3:] = np.arctan2(np.sin(err[3:]), np.cos(err[3:]))
+        inc = desired_next - desired
+        inc[3:] = np.arctan2(np.sin(inc[3:]), np.cos(inc[3:]))
         k = min(s.gain, 1.0 / dt)
-        v = (rate + k * err)[mask] * w * dt
-        Jw = J[mask] * w[:, None]
+        v = (inc + (k * dt) * err)[rows] * w
+        Jw = J[rows] * w[:, None]
         step, hit = limit_aware_step(theta, Jw, v, self.lower, self.upper, s, scale=scale)
         return theta + step, P, err, hit
 

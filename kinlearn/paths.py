@@ -23,7 +23,9 @@ yaw]`` in the robot's base frame (m, rad; RPY in the ZYX convention of
 or, instead of ``generator``, explicit ``waypoints: [{t, position, rpy}, …]`` with
 increasing times (the pose is linearly interpolated between them, angles on the
 circle). A regulation file has ``regulation: {targets: [{position, rpy}, …],
-settle: 0.5}`` instead of ``path``.
+settle: 0.5, on_unreachable: error}`` instead of ``path``; ``on_unreachable: run``
+executes the IK's best solution for targets it does not reach on the model (and
+reports them) instead of refusing the file.
 
 Generators, with ``s ∈ [0, 1]`` the path parameter (``s = τ`` for ``constant``
 timing, ``s = 10τ³ − 15τ⁴ + 6τ⁵`` for ``smooth``, ``τ = t/duration``), ``u = 2πs``
@@ -160,6 +162,11 @@ class RegulationTarget(StrictModel):
 class RegulationSection(StrictModel):
     targets: list[RegulationTarget] = Field(min_length=1)
     settle: float = Field(0.5, ge=0, description="s held at each target before measuring")
+    on_unreachable: Literal["error", "run"] = Field(
+        "error",
+        description="a target the IK on the model does not reach within tolerance: refuse the "
+        "file (error) or run the IK's best solution and report it (run, as the paper did)",
+    )
 
 
 class PathFile(StrictModel):
@@ -211,6 +218,7 @@ class RegulationTask:
     mask: np.ndarray
     settle: float
     tolerance: Tolerance = Tolerance()
+    on_unreachable: str = "error"
 
 
 @dataclass(frozen=True)
@@ -322,7 +330,7 @@ def build_task(spec: PathFile, *, file: str | Path | None = None) -> DesiredPath
             [[*t.position, *(t.rpy if t.rpy is not None else [0.0] * 3)] for t in reg.targets]
         )
         targets[:, 3:] = wrap_angle(targets[:, 3:])
-        return RegulationTask(targets, mask, reg.settle, spec.tolerance)
+        return RegulationTask(targets, mask, reg.settle, spec.tolerance, reg.on_unreachable)
 
     path = spec.path
     if path.generator is not None:
@@ -344,7 +352,9 @@ def build_task(spec: PathFile, *, file: str | Path | None = None) -> DesiredPath
                     field=f"path.waypoints.{i}.rpy",
                 )
         if wps[0].t != 0.0:
-            raise ConfigError("the first waypoint must be at t = 0", file=file, field="path.waypoints.0.t")
+            raise ConfigError(
+                "the first waypoint must be at t = 0", file=file, field="path.waypoints.0.t"
+            )
         fn = _waypoint_fn(wps)
         duration = wps[-1].t
         if path.duration is not None and abs(path.duration - duration) > 1e-9:

@@ -125,7 +125,9 @@ class TrajectorySmoother:
         return JointTrajectory(times, np.array(P), np.array(V), np.array(A))
 
     # -- segments --------------------------------------------------------------------
-    def move_to(self, start, target, *, start_velocity=None, start_acceleration=None) -> JointTrajectory:
+    def move_to(
+        self, start, target, *, start_velocity=None, start_acceleration=None
+    ) -> JointTrajectory:
         """A single-target, time-optimal move from ``start`` to rest at ``target``."""
         zero = np.zeros(self.n)
         v0 = zero if start_velocity is None else start_velocity
@@ -239,5 +241,7 @@ def check_commands(
     bad = np.argwhere(step > allowed)
     if bad.size:
         k, i = bad[0]
-        return f"command {k}: {description.control_names[i]} steps {step[k, i]:.6g} > {allowed[i]:.6g}"
+        return (
+            f"command {k}: {description.control_names[i]} steps {step[k, i]:.6g} > {allowed[i]:.6g}"
+        )
     return None

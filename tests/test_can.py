@@ -125,21 +125,25 @@ def pty_driver():
         pytest.skip("socat missing: run tools/install_system_deps.sh")
     pty = PtyPair()
     tracker = free_port()
-    proc = start(
-        [
-            "driver",
-            "can",
-            "--robot",
-            "iiwa14",
-            "--interface",
-            "serial",
-            "--channel",
-            pty.a,
-            "--tracker",
-            f"tcp/127.0.0.1:{tracker}",
-        ],
-        ready="bus load:",
-    )
+    try:
+        proc = start(
+            [
+                "driver",
+                "can",
+                "--robot",
+                "iiwa14",
+                "--interface",
+                "serial",
+                "--channel",
+                pty.a,
+                "--tracker",
+                f"tcp/127.0.0.1:{tracker}",
+            ],
+            ready="bus load:",
+        )
+    except BaseException:
+        pty.close()
+        raise
     yield pty, tracker, proc
     stop(proc)
     pty.close()

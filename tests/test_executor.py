@@ -71,7 +71,7 @@ def gt_model(monkeypatch):
     monkeypatch.setattr(cli, "_load_model", lambda folder: _ground_truth(Path(folder).name))
 
 
-# -- tracking ------------------------------------------------------------------------------------
+# -- tracking -----------------------------------------------------------------------------
 
 
 def test_ground_truth_model_tracks_infinity_to_1mm(gt_model, tmp_path):
@@ -140,7 +140,7 @@ def test_dry_run_moves_nothing(gt_model, tmp_path, monkeypatch):
     assert (out / "planned.csv").is_file() and not (out / "commanded.csv").exists()
 
 
-# -- identity and bad input: nothing moves -----------------------------------------------------------
+# -- identity and bad input: nothing moves ------------------------------------------------
 
 
 def test_model_for_another_robot_is_refused():
@@ -187,6 +187,26 @@ def test_bad_tasks_exit_2_before_motion(gt_model, tmp_path, capsys, change, fiel
     assert not (tmp_path / "run").exists()
 
 
+def test_unreachable_regulation_target_can_be_run_as_the_paper_did():
+    targets = [
+        {"position": [0.5, 0.1, 0.5], "rpy": [3.141593, 0.0, 3.141593]},
+        {"position": [2.5, 0.0, 0.5], "rpy": [0.0, 0.0, 0.0]},  # beyond reach
+    ]
+    data = {"robot": "iiwa14", "regulation": {"targets": targets, "settle": 0.05}}
+    with open_robot("iiwa14") as h:
+        ex = Executor(h, _ground_truth())
+        ex.connect()
+        with pytest.raises(ConfigError, match="target 1 is unreachable"):
+            ex.plan(parse_path(data))
+        data["regulation"]["on_unreachable"] = "run"
+        plan = ex.plan(parse_path(data))
+        assert any("run anyway" in w for w in plan.warnings)
+        rec = ex.run(plan)
+        ev = ex.evaluate(plan, rec)
+    assert rec.status == "completed" and ev["samples_reached"] == 2
+    assert ev["eps_p_mm"]["max"] > 500  # the unreachable one is counted, not hidden
+
+
 def test_training_range_is_checked_before_motion(tmp_path):
     d = load_robot_config("iiwa14").robot_description()
     narrow = _RangeModel(_ground_truth(), d.lower * 0.1, d.upper * 0.1)
@@ -202,7 +222,7 @@ def test_training_range_is_checked_before_motion(tmp_path):
         assert any("outside the training range" in w for w in plan.warnings)
 
 
-# -- lost link and Ctrl-C --------------------------------------------------------------------------
+# -- lost link and Ctrl-C -----------------------------------------------------------------
 
 
 def _dying(handle, *, after: int, mode: str):
@@ -296,7 +316,7 @@ def test_ctrl_c_makes_a_controlled_stop(gt_model, tmp_path, monkeypatch):
     assert robot.sim_time < 400 * 0.005 + 1.0  # stopped within a second of Ctrl-C
 
 
-# -- a learned model, end to end ---------------------------------------------------------------------
+# -- a learned model, end to end ----------------------------------------------------------
 
 
 def _local_training_set(gt, d, path, *, motions=8, samples=200, seed=0):
@@ -321,7 +341,9 @@ def _local_training_set(gt, d, path, *, motions=8, samples=200, seed=0):
         amp = rng.uniform(0.05, 0.2, (3, d.dof))
         arg = 2 * np.pi * f[:, None, :] * t[None, :, None] + ph[:, None, :]
         theta = np.clip(base + np.sum(amp[:, None] * np.sin(arg), 0), d.lower, d.upper)
-        rate = np.gradient(base, t, axis=0) + np.sum(amp[:, None] * 2 * np.pi * f[:, None] * np.cos(arg), 0)
+        rate = np.gradient(base, t, axis=0) + np.sum(
+            amp[:, None] * 2 * np.pi * f[:, None] * np.cos(arg), 0
+        )
         P, J = gt.pose_and_jacobian(theta)
         dy = np.einsum("nij,nj->ni", J, rate * T)
         parts.append((theta, rate * T, P, dy, np.full(samples, m)))
@@ -334,7 +356,7 @@ def _local_training_set(gt, d, path, *, motions=8, samples=200, seed=0):
 
 @pytest.mark.slow
 def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
-    """A small AugNet (default preset's method, 2×64 cells, 150 epochs, 1,600 samples near
+    """A small AugNet (default preset's method, 2×64 cells, 100 epochs, 1,600 samples near
     the task) drives the simulated iiwa14 open loop along the shipped infinity path with a
     mean tip error below 40 mm (the paper's median was 35.56 mm) and a mean geodesic
     orientation error below 8 degrees."""
@@ -353,7 +375,7 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
         gt = h.robot.ground_truth()
     ts = _local_training_set(gt, d, load_path(file).task)
     settings = dataclasses.replace(
-        PRESETS["default"], epochs=150, position_layers=(64, 64), angle_layers=(64, 64)
+        PRESETS["default"], epochs=100, position_layers=(64, 64), angle_layers=(64, 64)
     )
     result = fit(ts, method="augnet", settings=settings, seed=0)
     folder = save_model(tmp_path / "model", result.model, meta=result.meta)

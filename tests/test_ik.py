@@ -32,8 +32,11 @@ def _infinity(mask=("x", "y", "z", "roll", "pitch", "yaw"), rpy=(3.141593, 0.0, 
     g = {"type": "infinity", "centre": [0.55, 0.0, 0.45], "size": [0.4, 0.2], "plane": "yz",
          "rpy": list(rpy), **gen}  # fmt: skip
     return parse_path(
-        {"robot": "iiwa14", "controlled": list(mask),
-         "path": {"duration": 6.0, "samples": 100, "generator": g}}  # fmt: skip
+        {
+            "robot": "iiwa14",
+            "controlled": list(mask),
+            "path": {"duration": 6.0, "samples": 100, "generator": g},
+        }  # fmt: skip
     ).task
 
 

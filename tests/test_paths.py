@@ -37,7 +37,9 @@ def test_examples_load(file):
         assert spec.task.poses.shape == (spec.task.times.size, 6)
     else:
         assert spec.task.targets.shape == (100, 6)
-    assert np.all(np.isfinite(spec.task.poses if isinstance(spec.task, DesiredPath) else spec.task.targets))
+    assert np.all(
+        np.isfinite(spec.task.poses if isinstance(spec.task, DesiredPath) else spec.task.targets)
+    )
 
 
 def test_infinity_shape_and_timing():
@@ -75,8 +77,8 @@ def test_square_rests_at_corners_and_turns_yaw():
 
 def test_circle_and_line():
     circle = {"type": "circle", "centre": [0.1, 0.2, 0.3], "radius": 0.05, "plane": "xz"}
-    task = parse_path({"robot": "r", "controlled": ["x", "z"],
-                       "path": {"duration": 2, "samples": 50, "generator": circle}}).task  # fmt: skip
+    path = {"duration": 2, "samples": 50, "generator": circle}
+    task = parse_path({"robot": "r", "controlled": ["x", "z"], "path": path}).task
     r = np.hypot(task.poses[:, 0] - 0.1, task.poses[:, 2] - 0.3)
     assert np.allclose(r, 0.05) and np.allclose(task.poses[:, 1], 0.2)
     assert task.mask.tolist() == [True, False, True, False, False, False]
@@ -105,8 +107,8 @@ def test_waypoints_interpolate_angles_on_the_circle():
 
 
 def test_regulation_form():
-    data = {"robot": "soft3cc", "controlled": ["x", "y", "z"],
-            "regulation": {"targets": [{"position": [0, 0, 0.08]}, {"position": [0.01, 0, 0.07]}]}}  # fmt: skip
+    targets = [{"position": [0, 0, 0.08]}, {"position": [0.01, 0, 0.07]}]
+    data = {"robot": "soft3cc", "controlled": ["x", "y", "z"], "regulation": {"targets": targets}}
     task = parse_path(data).task
     assert isinstance(task, RegulationTask)
     assert task.targets.shape == (2, 6) and task.mask.tolist()[:3] == [True] * 3

@@ -107,7 +107,9 @@ def test_check_commands_catches_jumps_and_limits():
     duration=st.floats(0.3, 1.5),
     sharp=st.booleans(),
 )
-def test_property_no_command_violates_a_limit(seed, vel, acc, jerk_factor, amplitude, duration, sharp):
+def test_property_no_command_violates_a_limit(
+    seed, vel, acc, jerk_factor, amplitude, duration, sharp
+):
     """Random joint paths (smooth or with corners) and random limits: every streamed
     command is within position, per-period step, velocity, acceleration and jerk limits."""
     d = _description(vel=vel, acc=acc, jerk=acc * jerk_factor, span=2.0, period=0.01)

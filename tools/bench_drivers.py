@@ -178,8 +178,6 @@ def main() -> int:
         f"{'SCHED_FIFO ' + str(args.rt_priority) if rt else 'normal scheduling'}"
     )
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from kinlearn.drivers.can_protocol import bus_load
-
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         if args.transport in ("zenoh", "both"):
@@ -208,6 +206,10 @@ def main() -> int:
                 stats = stop_driver(proc, stats_file)
             report("Zenoh (tcp/127.0.0.1)", args.period, client, stats, 1)
         if args.transport in ("can", "both"):
+            if rt:
+                # Seen here: the CAN driver under SCHED_FIFO starved the host; not resolved.
+                print("\n(CAN runs with normal scheduling: --rt-priority applies to Zenoh only)")
+                rt = []
             socat = subprocess.Popen(
                 ["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"],
                 stderr=subprocess.PIPE,
@@ -216,41 +218,48 @@ def main() -> int:
             names: list[str] = []
             while len(names) < 2:
                 names += re.findall(r"PTY is (\S+)", socat.stderr.readline())
-            tracker = free_port()
-            can_period = args.can_period or args.period
-            sim, _, can_cfg = robot_configs(tmp, can_period, 0, tracker, names[1])
-            stats_file = tmp / "can-stats.json"
-            print("\n" + bus_load(7, 1 / can_period).summary())
-            print(bus_load(7, 1 / can_period, fd=True).summary())
-            print(bus_load(7, 200.0).summary() + "  <- the iiwa14 config's 5 ms period")
-            proc = start_driver(
-                [
-                    "driver",
-                    "can",
-                    "--robot",
-                    str(sim),
-                    "--interface",
-                    "serial",
-                    "--channel",
-                    names[0],
-                    "--tracker",
-                    f"tcp/127.0.0.1:{tracker}",
-                    "--stats",
-                    str(stats_file),
-                    *rt,
-                ],
-                "bus load:",
-            )
             try:
-                client = stream(
-                    can_cfg, args.seconds, joints_per_command=7, rt_priority=args.rt_priority
-                )
+                can_run(args, tmp, names, rt)
             finally:
-                stats = stop_driver(proc, stats_file)
-                socat.terminate()
-                socat.wait(timeout=5)
-            report("CAN (serial framing over a socat pty pair)", can_period, client, stats, 7)
+                if socat.poll() is None:
+                    socat.terminate()
+                    socat.wait(timeout=5)
     return 0
+
+
+def can_run(args, tmp: Path, names: list[str], rt: list[str]) -> None:
+    from kinlearn.drivers.can_protocol import bus_load
+
+    tracker = free_port()
+    can_period = args.can_period or args.period
+    sim, _, can_cfg = robot_configs(tmp, can_period, 0, tracker, names[1])
+    stats_file = tmp / "can-stats.json"
+    print("\n" + bus_load(7, 1 / can_period).summary())
+    print(bus_load(7, 1 / can_period, fd=True).summary())
+    print(bus_load(7, 200.0).summary() + "  <- the iiwa14 config's 5 ms period")
+    proc = start_driver(
+        [
+            "driver",
+            "can",
+            "--robot",
+            str(sim),
+            "--interface",
+            "serial",
+            "--channel",
+            names[0],
+            "--tracker",
+            f"tcp/127.0.0.1:{tracker}",
+            "--stats",
+            str(stats_file),
+            *rt,
+        ],
+        "bus load:",
+    )
+    try:
+        client = stream(can_cfg, args.seconds, joints_per_command=7, rt_priority=0)
+    finally:
+        stats = stop_driver(proc, stats_file)
+    report("CAN (serial framing over a socat pty pair)", can_period, client, stats, 7)
 
 
 if __name__ == "__main__":

@@ -111,6 +111,18 @@ def _bench_epoch_preset(ts, name, args):
     print(f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)")
 
 
+def _progress(method, t0):
+    def report(epoch, epochs, train, val):
+        if epoch % 50 == 0 or epoch == epochs:
+            print(
+                f"  {method} epoch {epoch}/{epochs} train {train:.3g} val {val:.3g} "
+                f"({time.perf_counter() - t0:.0f} s, CPU {time.process_time():.0f} s)",
+                flush=True,
+            )
+
+    return report
+
+
 def bench_fit(ts, gt, args):
     rows = []
     for method in args.methods.split(","):
@@ -123,7 +135,7 @@ def bench_fit(ts, gt, args):
                 over[k] = v
             s = with_overrides(preset(args.preset), over)
             t0, c0 = time.perf_counter(), time.process_time()
-            r = fit(ts, method=method, settings=s, seed=seed)
+            r = fit(ts, method=method, settings=s, seed=seed, progress=_progress(method, t0))
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             test = ts.subset(r.split["test"])
             rep = evaluate(r.model, test, ground_truth=gt) if gt is not None else r.test_metrics

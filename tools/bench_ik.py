@@ -63,7 +63,11 @@ def bench_step(model, label: str, repeat: int) -> None:
         d = h.robot.configure()
     path = load_path(EXAMPLES / "iiwa14_infinity.yaml").task
     tracker = PathTracker(model, lower=d.lower, upper=d.upper)
-    theta = Regulator(model, lower=d.lower, upper=d.upper).solve(path.poses[:1], path.mask, d.home).theta[0]
+    theta = (
+        Regulator(model, lower=d.lower, upper=d.upper)
+        .solve(path.poses[:1], path.mask, d.home)
+        .theta[0]
+    )
     p0, p1 = path.pose_at(np.array([1.0, 1.005]))
     mask = path.mask
     t_pj = _timeit(lambda: model.pose_and_jacobian(theta), repeat=repeat)
@@ -72,9 +76,15 @@ def bench_step(model, label: str, repeat: int) -> None:
     t_dls = _timeit(lambda: damped_pinv_solve(J, e, IKSettings()), repeat=repeat)
     t_step = _timeit(lambda: tracker.step(theta, p0, p1, mask, 0.005), repeat=repeat)
     print(f"[1] IK step, one sample, {label}:")
-    print(f"    pose + Jacobian     median {np.median(t_pj) * 1e6:7.1f} us  p95 {np.percentile(t_pj, 95) * 1e6:7.1f} us")
+    print(
+        f"    pose + Jacobian     median {np.median(t_pj) * 1e6:7.1f} us"
+        f"  p95 {np.percentile(t_pj, 95) * 1e6:7.1f} us"
+    )
     print(f"    damped LS solve     median {np.median(t_dls) * 1e6:7.1f} us")
-    print(f"    whole IK step       median {np.median(t_step) * 1e6:7.1f} us  p95 {np.percentile(t_step, 95) * 1e6:7.1f} us  (target <= 50 us)")
+    print(
+        f"    whole IK step       median {np.median(t_step) * 1e6:7.1f} us"
+        f"  p95 {np.percentile(t_step, 95) * 1e6:7.1f} us  (target <= 50 us)"
+    )
 
 
 def bench_regulation(model, label: str, repeat: int = 5) -> None:
@@ -95,8 +105,12 @@ def bench_regulation(model, label: str, repeat: int = 5) -> None:
     )
 
 
-def _run(model, robot: str, file: Path, gain: float) -> dict:
-    settings = ExecuteSettings(ik=dataclasses.replace(IKSettings(), gain=gain), allow_extrapolation=True)
+def _run(model, robot: str, file: Path, gain: float, ik_period=None) -> dict:
+    settings = ExecuteSettings(
+        ik=dataclasses.replace(IKSettings(), gain=gain),
+        allow_extrapolation=True,
+        ik_period=ik_period,
+    )
     with open_robot(robot) as h:
         ex = Executor(h, model, settings=settings)
         ex.connect()
@@ -115,17 +129,24 @@ def _fmt(ev: dict) -> str:
 
 
 def bench_schemes(models: dict, tasks: list[tuple[str, str]]) -> None:
-    print("[3] K = 0 (the paper) vs feedback on the model's own pose, executed on the simulator (means):")
+    print(
+        "[3] K = 0 (the paper) vs feedback on the model's own pose, "
+        "executed on the simulator (means):"
+    )
     for robot, name in tasks:
         file = EXAMPLES / name
+        task = load_path(file).task
+        variants = [(0.0, None, "K =   0"), (IKSettings.gain, None, f"K = {IKSettings.gain:g}")]
+        if hasattr(task, "times"):  # the paper's step: one IK step per path sample
+            dt = float(task.times[1] - task.times[0])
+            variants.insert(1, (0.0, dt, f"K =   0, IK step {dt * 1e3:.0f} ms (paper)"))
         for label, model in models.get(robot, {}).items():
-            for gain in (0.0, IKSettings.gain):
+            for gain, ik_period, what in variants:
                 try:
-                    ev = _run(model, robot, file, gain)
-                    line = _fmt(ev)
+                    line = _fmt(_run(model, robot, file, gain, ik_period))
                 except Exception as err:  # a task a poor model cannot do is a result too
                     line = f"refused: {err}"
-                print(f"    {name:28s} {label:14s} K = {gain:5.1f}: {line}")
+                print(f"    {name:26s} {label:8s} {what:30s}: {line}")
 
 
 def main() -> None:
@@ -154,8 +175,13 @@ def main() -> None:
         models["paper7dof"] = {"exact": h.robot.ground_truth()}
     if args.paper7dof_model:
         models["paper7dof"]["learned"] = load_model(args.paper7dof_model)
-    tasks = [("iiwa14", "iiwa14_infinity.yaml"), ("iiwa14", "iiwa14_square.yaml"),
-             ("iiwa14", "iiwa14_regulation.yaml"), ("paper7dof", "paper7dof_infinity.yaml")]  # fmt: skip
+    tasks = [
+        ("iiwa14", "iiwa14_infinity.yaml"),
+        ("iiwa14", "iiwa14_square.yaml"),
+        ("iiwa14", "iiwa14_regulation.yaml"),
+        ("paper7dof", "paper7dof_infinity.yaml"),
+        ("paper7dof", "paper7dof_regulation.yaml"),
+    ]
     try:
         with open_robot("soft3cc") as h:
             models["soft3cc"] = {"exact": h.robot.ground_truth()}

@@ -49,7 +49,9 @@ def write(name: str, content: dict, header: str) -> None:
 
 
 def regulation_file(robot: str, controlled, *, seed: int, fraction: float, tol, name: str):
-    targets = regulation_targets(robot, count=100, controlled=controlled, seed=seed, fraction=fraction)
+    targets = regulation_targets(
+        robot, count=100, controlled=controlled, seed=seed, fraction=fraction
+    )
     angles = any(c in controlled for c in ("roll", "pitch", "yaw"))
     entries = []
     for t in targets:
@@ -62,13 +64,15 @@ def regulation_file(robot: str, controlled, *, seed: int, fraction: float, tol, 
 # the model (the paper's eq. 1), then executed one after the other, held `settle` s each.
 # Made by tools/make_example_paths.py (seed {seed}, {fraction:.0%} of each joint range):
 # ground-truth tip poses of random configurations that IK on the exact model reaches.
+# on_unreachable: run -- a target the IK on the learned model misses is still executed
+# (its best solution) and counted, as in the paper; `error` would refuse the file.
 """
     content = {
         "robot": robot,
         "description": f"regulation: 100 random reachable poses ({', '.join(controlled)})",
         "controlled": list(controlled),
         "tolerance": tol,
-        "regulation": {"settle": 0.2, "targets": entries},
+        "regulation": {"settle": 0.2, "on_unreachable": "run", "targets": entries},
     }
     write(name, content, header)
 
@@ -81,18 +85,30 @@ def main() -> None:
     full = list(COMPONENTS)
     if "iiwa14" in args.robots:
         regulation_file(
-            "iiwa14", full, seed=0, fraction=0.7, tol={"position": 0.01, "angle_deg": 5.0},
+            "iiwa14",
+            full,
+            seed=0,
+            fraction=0.7,
+            tol={"position": 0.01, "angle_deg": 5.0},
             name="iiwa14_regulation.yaml",
         )
     if "paper7dof" in args.robots:
         regulation_file(
-            "paper7dof", full, seed=0, fraction=0.7, tol={"position": 0.01, "angle_deg": 5.0},
+            "paper7dof",
+            full,
+            seed=0,
+            fraction=0.7,
+            tol={"position": 0.01, "angle_deg": 5.0},
             name="paper7dof_regulation.yaml",
         )
     if "soft3cc" in args.robots:
         regulation_file(
-            "soft3cc", ["x", "y", "z"], seed=0, fraction=0.8,
-            tol={"position": 0.001, "angle_deg": 5.0}, name="soft3cc_regulation.yaml",
+            "soft3cc",
+            ["x", "y", "z"],
+            seed=0,
+            fraction=0.8,
+            tol={"position": 0.001, "angle_deg": 5.0},
+            name="soft3cc_regulation.yaml",
         )
 
 

@@ -87,6 +87,7 @@ class RunSettings:
     epochs_paper: int | None = None  # None: the preset's
     epochs_default: int | None = None
     batch_size: int | None = None  # None: the preset's (quick: smaller, for more steps)
+    max_time_scale: float = 10.0  # paths whose IK solution needs more slowing are not streamed
     ik_limit_margin: float | None = None  # rad kept from the position limits; None: IKSettings'
 
     regulation_targets: int = 100
@@ -128,20 +129,65 @@ def conditions(s: RunSettings) -> list[Condition]:
     paper_smoothed = s.paper_rates == "smoothed"
     k = IKSettings().gain
     out = [
-        Condition("paper-paper7dof", "paper", "paper7dof", False, "paper", paper_smoothed, 0.0,
-                  s.arm_motions, "paper's setting, paper7dof (the authors' 1.625 m arm)"),
-        Condition("paper-soft3cc", "paper", "soft3cc", False, "paper", paper_smoothed, 0.0,
-                  s.soft_motions, "paper's setting, soft3cc (3-segment soft robot)"),
-        Condition("ours-iiwa14", "ours", "iiwa14", True, "default", True, k,
-                  s.arm_motions, "ours, iiwa14 (noisy data, RTS-smoothed)"),
-        Condition("ours-soft3cc", "ours", "soft3cc", True, "default", True, k,
-                  s.soft_motions, "ours, soft3cc (noisy data, RTS-smoothed)"),
-    ]  # fmt: skip
+        Condition(
+            "paper-paper7dof",
+            "paper",
+            "paper7dof",
+            False,
+            "paper",
+            paper_smoothed,
+            0.0,
+            s.arm_motions,
+            "paper's setting, paper7dof (the authors' 1.625 m arm)",
+        ),
+        Condition(
+            "paper-soft3cc",
+            "paper",
+            "soft3cc",
+            False,
+            "paper",
+            paper_smoothed,
+            0.0,
+            s.soft_motions,
+            "paper's setting, soft3cc (3-segment soft robot)",
+        ),
+        Condition(
+            "ours-iiwa14",
+            "ours",
+            "iiwa14",
+            True,
+            "default",
+            True,
+            k,
+            s.arm_motions,
+            "ours, iiwa14 (noisy data, RTS-smoothed)",
+        ),
+        Condition(
+            "ours-soft3cc",
+            "ours",
+            "soft3cc",
+            True,
+            "default",
+            True,
+            k,
+            s.soft_motions,
+            "ours, soft3cc (noisy data, RTS-smoothed)",
+        ),
+    ]
     if s.ablation:
         out.append(
-            Condition("ablation-iiwa14-raw", "ablation", "iiwa14", True, "default", False, k,
-                      s.arm_motions, "ablation, iiwa14 trained on the raw noisy data (no smoother)")
-        )  # fmt: skip
+            Condition(
+                "ablation-iiwa14-raw",
+                "ablation",
+                "iiwa14",
+                True,
+                "default",
+                False,
+                k,
+                s.arm_motions,
+                "ablation, iiwa14 trained on the raw noisy data (no smoother)",
+            )
+        )
     return out
 
 
@@ -175,24 +221,42 @@ def infinity_task(robot: str) -> dict:
     """The infinity path of each robot (arms: position + RPY, soft: x and y)."""
     if robot == "soft3cc":
         gen = {"type": "infinity", "centre": [0.02, 0.0, 0.07], "size": [0.04, 0.02], "plane": "xy"}
-        return {"robot": robot, "description": "infinity path, x and y, 300 samples",
-                "controlled": ["x", "y"], "tolerance": NO_REFUSAL,
-                "path": {"duration": 10.0, "samples": 300, "timing": "smooth", "generator": gen}}  # fmt: skip
+        return {
+            "robot": robot,
+            "description": "infinity path, x and y, 300 samples",
+            "controlled": ["x", "y"],
+            "tolerance": NO_REFUSAL,
+            "path": {"duration": 10.0, "samples": 300, "timing": "smooth", "generator": gen},
+        }
     if robot == "paper7dof":
-        gen = {"type": "infinity", "centre": [0.8, 0.0, 0.6], "size": [0.5, 0.25], "plane": "yz",
-               "rpy": [0.0, math.pi / 4, 0.0]}  # fmt: skip
+        gen = {
+            "type": "infinity",
+            "centre": [0.8, 0.0, 0.6],
+            "size": [0.5, 0.25],
+            "plane": "yz",
+            "rpy": [0.0, math.pi / 4, 0.0],
+        }
     elif robot == "iiwa14":
-        gen = {"type": "infinity", "centre": [0.55, 0.0, 0.45], "size": [0.4, 0.2], "plane": "yz",
-               "rpy": [math.pi, 0.0, math.pi]}  # fmt: skip
+        gen = {
+            "type": "infinity",
+            "centre": [0.55, 0.0, 0.45],
+            "size": [0.4, 0.2],
+            "plane": "yz",
+            "rpy": [math.pi, 0.0, math.pi],
+        }
     else:
         raise ConfigError(f"no infinity path defined for robot {robot!r}", field="robot")
-    return {"robot": robot, "description": "infinity path, position + RPY, 100 samples",
-            "controlled": ALL_POSE, "tolerance": NO_REFUSAL,
-            "path": {"duration": 10.0, "samples": 100, "timing": "smooth", "generator": gen}}  # fmt: skip
+    return {
+        "robot": robot,
+        "description": "infinity path, position + RPY, 100 samples",
+        "controlled": ALL_POSE,
+        "tolerance": NO_REFUSAL,
+        "path": {"duration": 10.0, "samples": 100, "timing": "smooth", "generator": gen},
+    }
 
 
 def regulation_task(robot: str, s: RunSettings) -> tuple[dict, dict]:
-    """``count`` reachable random poses: FK of seeded random controls, kept if exact IK reaches them."""
+    """Reachable random poses: FK of seeded random controls, kept if exact IK reaches them."""
     from kinlearn.ik import Regulator
     from kinlearn.paths import COMPONENTS
     from kinlearn.registry import open_robot
@@ -218,7 +282,6 @@ def regulation_task(robot: str, s: RunSettings) -> tuple[dict, dict]:
             sol = reg.solve(poses, mask, d.home)
             ok = (sol.position_error < 1e-4) & (sol.angle_error < 1e-3)
             kept.extend(poses[ok])
-        # count drawn only up to the last kept target
         targets = np.array(kept[:count])
     entries = []
     for t in targets:
@@ -226,13 +289,21 @@ def regulation_task(robot: str, s: RunSettings) -> tuple[dict, dict]:
         if controlled != ["x", "y", "z"]:
             e["rpy"] = [float(v) for v in t[3:]]
         entries.append(e)
-    content = {"robot": robot,
-               "description": f"regulation: {count} random reachable poses ({', '.join(controlled)})",
-               "controlled": controlled, "tolerance": NO_REFUSAL,
-               "regulation": {"settle": 0.2, "targets": entries}}  # fmt: skip
-    info = {"drawn": int(drawn), "kept": int(len(kept)), "used": count,
-            "fraction_of_range": s.regulation_fraction, "seed": s.task_seed,
-            "acceptance": "IK on the exact model from home within 0.1 mm and 0.057 deg"}  # fmt: skip
+    content = {
+        "robot": robot,
+        "description": f"regulation: {count} random reachable poses ({', '.join(controlled)})",
+        "controlled": controlled,
+        "tolerance": NO_REFUSAL,
+        "regulation": {"settle": 0.2, "targets": entries},
+    }
+    info = {
+        "drawn": int(drawn),
+        "kept": int(len(kept)),
+        "used": count,
+        "fraction_of_range": s.regulation_fraction,
+        "seed": s.task_seed,
+        "acceptance": "IK on the exact model from home within 0.1 mm and 0.057 deg",
+    }
     return content, info
 
 
@@ -284,8 +355,12 @@ def train_worker(job: dict) -> dict:
     settings = TrainSettings.from_dict(job["settings"])
     result = fit(ts, method=job["method"], settings=settings, seed=job["seed"])
     meta = dict(result.meta)
-    meta.update(preset=job["preset"], dataset_path=job["dataset"], smoothed=job["smoothed"],
-                condition=job["condition"])  # fmt: skip
+    meta.update(
+        preset=job["preset"],
+        dataset_path=job["dataset"],
+        smoothed=job["smoothed"],
+        condition=job["condition"],
+    )
     config = robot_config(job["robot"], noisy=job["noisy"])
     with open_robot(config) as handle:
         gt = handle.robot.ground_truth()
@@ -318,6 +393,7 @@ def execute_worker(job: dict) -> dict:
     from kinlearn.model_io import load_model, read_model_json
     from kinlearn.paths import DesiredPath, load_path
     from kinlearn.registry import open_robot
+    from kinlearn.trajectory_smoother import TrajectorySmoother
 
     _limit_threads()
     config = robot_config(job["robot"], noisy=job["noisy"])
@@ -336,27 +412,51 @@ def execute_worker(job: dict) -> dict:
             record["model_sha256"] = read_model_json(job["model_dir"])["weights_sha256"]
         executor = Executor(handle, model, settings=settings)
         d = executor.connect()
+
+        def give_up(status: str, message: str, **extra) -> dict:
+            record.update(status=status, message=message, **extra)
+            out = Path(job["out_file"])
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(_jsonable(record), indent=1))
+            return record
+
+        # The IK alone (what the executor's plan runs first), timed on its own.
+        t0 = time.perf_counter()
+        reg = Regulator(model, lower=d.lower, upper=d.upper, settings=ik)
+        time_scale = 1.0
+        if isinstance(spec.task, DesiredPath):
+            path = spec.task
+            # the executor's IK step: the control period, coarsened to stay under max_ik_steps
+            m = max(1, math.ceil(path.duration / (d.control_period * settings.max_ik_steps)))
+            start = reg.solve(path.poses[:1], path.mask, d.home)
+            tracker = PathTracker(model, lower=d.lower, upper=d.upper, settings=ik)
+            track = tracker.track(path, start.theta[0], dt=d.control_period * m)
+            ik_steps = len(track.times) - 1
+            ik_seconds = time.perf_counter() - t0
+            if np.all(np.isfinite(track.theta)):
+                smoother = TrajectorySmoother(d, margin=settings.smoother_margin)
+                coarse = float(np.min(np.diff(path.times)))
+                time_scale = smoother.time_scale(track.times, track.theta, coarse_period=coarse)
+        else:
+            sol = reg.solve(spec.task.targets, spec.task.mask, d.home)
+            ik_steps = int(sol.iterations)
+            ik_seconds = time.perf_counter() - t0
+        record.update(ik_seconds=ik_seconds, ik_steps=ik_steps)
+        if time_scale > job["max_time_scale"]:
+            # A budget guard: such a joint solution means a model far off; streaming it
+            # would take minutes of simulated time and measure nothing of interest.
+            return give_up(
+                "skipped",
+                f"the IK solution on this model needs the path slowed "
+                f"{time_scale:.1f}x (> --max-time-scale {job['max_time_scale']:g}): not executed",
+                time_scale=time_scale,
+            )
         t0 = time.perf_counter()
         try:
             plan = executor.plan(spec)
         except KinlearnError as err:
-            record.update(status="plan_failed", message=str(err), plan_seconds=time.perf_counter() - t0)
-            Path(job["out_file"]).parent.mkdir(parents=True, exist_ok=True)
-            Path(job["out_file"]).write_text(json.dumps(_jsonable(record), indent=1))
-            return record
+            return give_up("plan_failed", str(err), plan_seconds=time.perf_counter() - t0)
         plan_seconds = time.perf_counter() - t0
-        # The IK alone (the first part of the plan), timed on its own with the plan's step.
-        t0 = time.perf_counter()
-        reg = Regulator(model, lower=d.lower, upper=d.upper, settings=ik)
-        if isinstance(spec.task, DesiredPath):
-            start = reg.solve(spec.task.poses[:1], spec.task.mask, d.home)
-            tracker = PathTracker(model, lower=d.lower, upper=d.upper, settings=ik)
-            track = tracker.track(spec.task, start.theta[0], dt=plan.ik_period)
-            ik_steps = len(track.times) - 1
-        else:
-            sol = reg.solve(spec.task.targets, spec.task.mask, d.home)
-            ik_steps = int(sol.iterations)
-        ik_seconds = time.perf_counter() - t0
         t0 = time.perf_counter()
         run = executor.run(plan)
         run_seconds = time.perf_counter() - t0
@@ -365,8 +465,6 @@ def execute_worker(job: dict) -> dict:
         status=run.status,
         message=run.message,
         kind=plan.kind,
-        ik_seconds=ik_seconds,
-        ik_steps=ik_steps,
         plan_seconds=plan_seconds,
         run_seconds=run_seconds,
         cycles=len(run.t),
@@ -415,8 +513,10 @@ def run_jobs(fn, jobs: list[dict], *, workers: int, what: str) -> list[dict]:
         tag = f"{res['condition']} {res['method']} seed {res['seed']}"
         if "task" in res:
             tag += f" {res['task']}"
-        print(f"  [{what} {len(results)}/{len(jobs)}] {tag} ({time.perf_counter() - t0:.0f} s)",
-              flush=True)  # fmt: skip
+        print(
+            f"  [{what} {len(results)}/{len(jobs)}] {tag} ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
 
     if workers <= 1:
         for i, job in enumerate(jobs):
@@ -454,10 +554,17 @@ def stage_datasets(run: Path, conds: list[Condition], s: RunSettings) -> dict:
             except KinlearnError:
                 pass
         if status != "kept":
-            print(f"collect {name}: {c.motions} motions x {s.samples_per_motion} samples", flush=True)
-            ds = collect(robot_config(c.robot, noisy=c.noisy), folder, motions=c.motions,
-                         samples_per_motion=s.samples_per_motion, seed=s.collect_seed,
-                         resume=folder.exists())  # fmt: skip
+            print(
+                f"collect {name}: {c.motions} motions x {s.samples_per_motion} samples", flush=True
+            )
+            ds = collect(
+                robot_config(c.robot, noisy=c.noisy),
+                folder,
+                motions=c.motions,
+                samples_per_motion=s.samples_per_motion,
+                seed=s.collect_seed,
+                resume=folder.exists(),
+            )
         info[name] = {
             "path": str(folder.relative_to(run)),
             "robot": c.robot,
@@ -474,7 +581,9 @@ def stage_datasets(run: Path, conds: list[Condition], s: RunSettings) -> dict:
     return info
 
 
-def training_jobs(run: Path, conds: list[Condition], s: RunSettings, *, resume: bool) -> tuple[list, list]:
+def training_jobs(
+    run: Path, conds: list[Condition], s: RunSettings, *, resume: bool
+) -> tuple[list, list]:
     """(jobs to run, fit records kept from an earlier invocation)."""
     from kinlearn.model_io import load_model
 
@@ -492,12 +601,21 @@ def training_jobs(run: Path, conds: list[Condition], s: RunSettings, *, resume: 
                         continue
                     except (KinlearnError, json.JSONDecodeError):
                         pass
-                todo.append({
-                    "condition": c.key, "robot": c.robot, "noisy": c.noisy, "method": method,
-                    "seed": seed, "preset": c.preset, "smoothed": c.smoothed,
-                    "dataset": str(run / "datasets" / c.dataset), "settings": settings.to_dict(),
-                    "model_dir": str(model_dir), "fit_file": str(fit_file),
-                })  # fmt: skip
+                todo.append(
+                    {
+                        "condition": c.key,
+                        "robot": c.robot,
+                        "noisy": c.noisy,
+                        "method": method,
+                        "seed": seed,
+                        "preset": c.preset,
+                        "smoothed": c.smoothed,
+                        "dataset": str(run / "datasets" / c.dataset),
+                        "settings": settings.to_dict(),
+                        "model_dir": str(model_dir),
+                        "fit_file": str(fit_file),
+                    }
+                )
     # the longest first, so two workers finish together
     todo.sort(key=lambda j: (j["method"] != "augnet", j["preset"] != "default"))
     return todo, kept
@@ -508,7 +626,11 @@ def execution_jobs(run: Path, conds: list[Condition], s: RunSettings, tasks, *, 
 
     todo, kept = [], []
     for c in conds:
-        models = [(m, k, run / "models" / c.key / m / f"seed_{k}") for m in METHODS for k in range(s.seeds)]
+        models = [
+            (m, k, run / "models" / c.key / m / f"seed_{k}")
+            for m in METHODS
+            for k in range(s.seeds)
+        ]
         if c.group != "ablation":
             models.append(("exact", 0, None))
         for method, seed, model_dir in models:
@@ -518,18 +640,32 @@ def execution_jobs(run: Path, conds: list[Condition], s: RunSettings, tasks, *, 
                 if resume and out.is_file():
                     try:
                         old = json.loads(out.read_text())
-                        sha = "exact" if model_dir is None else read_model_json(model_dir)["weights_sha256"]
-                        if old.get("model_sha256") == sha and "evaluation" in old:
+                        sha = (
+                            "exact"
+                            if model_dir is None
+                            else read_model_json(model_dir)["weights_sha256"]
+                        )
+                        if old.get("model_sha256") == sha and "status" in old:
                             kept.append(old)
                             continue
                     except (KinlearnError, json.JSONDecodeError, OSError):
                         pass
-                todo.append({
-                    "condition": c.key, "robot": c.robot, "noisy": c.noisy, "method": method,
-                    "seed": seed, "task": task, "task_file": str(task_file), "gain": c.gain,
-                    "limit_margin": s.ik_limit_margin,
-                    "model_dir": None if model_dir is None else str(model_dir), "out_file": str(out),
-                })  # fmt: skip
+                todo.append(
+                    {
+                        "condition": c.key,
+                        "robot": c.robot,
+                        "noisy": c.noisy,
+                        "method": method,
+                        "seed": seed,
+                        "task": task,
+                        "task_file": str(task_file),
+                        "gain": c.gain,
+                        "limit_margin": s.ik_limit_margin,
+                        "max_time_scale": s.max_time_scale,
+                        "model_dir": None if model_dir is None else str(model_dir),
+                        "out_file": str(out),
+                    }
+                )
     return todo, kept
 
 
@@ -541,28 +677,56 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         prog="tools/reproduce",
         description="Reproduce the AugNet paper's experiment side by side with ours.",
     )
-    p.add_argument("--quick", action="store_true",
-                   help="smoke test: 3 motions x 120 samples, 1 training each, 60 epochs, 20 targets")  # fmt: skip
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke test: 3 motions x 120 samples, 1 training each, 60 epochs, 20 targets",
+    )
     p.add_argument("-o", "--output", type=Path, help="run folder (default runs/reproduce-<UTC>)")
-    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
-                   help="worker processes for trainings and executions (1 torch thread each)")  # fmt: skip
-    p.add_argument("--resume", action="store_true", help="continue a run folder, skipping finished stages")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="worker processes for trainings and executions (1 torch thread each)",
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue a run folder, skipping finished stages"
+    )
     p.add_argument("--motions", type=int, help="arm motions (default 30; quick 3)")
-    p.add_argument("--soft-motions", type=int, help="soft-robot motions (default 2/3 of --motions, or 20)")
+    p.add_argument(
+        "--soft-motions", type=int, help="soft-robot motions (default 2/3 of --motions, or 20)"
+    )
     p.add_argument("--samples-per-motion", type=int, help="default 443 (quick 120)")
     p.add_argument("--seeds", type=int, help="trainings per model (default 5; quick 1)")
     p.add_argument("--epochs", type=int, help="epochs for both presets (default: each preset's)")
     p.add_argument("--epochs-paper", type=int, help="epochs for the paper preset")
     p.add_argument("--epochs-default", type=int, help="epochs for the default preset")
     p.add_argument("--batch-size", type=int, help="override both presets' batch size (quick: 64)")
-    p.add_argument("--ik-limit-margin", type=float,
-                   help="rad the IK keeps from each position limit (default: IKSettings')")
+    p.add_argument(
+        "--ik-limit-margin",
+        type=float,
+        help="rad the IK keeps from each position limit (default: IKSettings')",
+    )
+    p.add_argument(
+        "--max-time-scale",
+        type=float,
+        default=10.0,
+        help="do not stream a path whose IK solution must be slowed more (default 10)",
+    )
     p.add_argument("--regulation-targets", type=int, help="default 100 (quick 20)")
-    p.add_argument("--regulation-fraction", type=float, default=0.7,
-                   help="random controls within this fraction of each range (default 0.7)")  # fmt: skip
-    p.add_argument("--paper-rates", choices=("raw", "smoothed"), default="raw",
-                   help="rates of the paper condition's training set: raw central differences of "
-                        "the noise-free samples (default) or the smoother's")  # fmt: skip
+    p.add_argument(
+        "--regulation-fraction",
+        type=float,
+        default=0.7,
+        help="random controls within this fraction of each range (default 0.7)",
+    )
+    p.add_argument(
+        "--paper-rates",
+        choices=("raw", "smoothed"),
+        default="raw",
+        help="rates of the paper condition's training set: raw central differences of "
+        "the noise-free samples (default) or the smoother's",
+    )
     p.add_argument("--no-ablation", action="store_true", help="skip the smoother ablation")
     p.add_argument("-v", "--verbose", action="store_true")
     return p.parse_args(argv)
@@ -571,8 +735,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def settings_from_args(a: argparse.Namespace) -> RunSettings:
     q = a.quick
     arm = a.motions if a.motions is not None else (8 if q else 30)
-    soft = a.soft_motions if a.soft_motions is not None else (
-        6 if q else (max(3, round(arm * 2 / 3)) if a.motions is not None else 20))  # fmt: skip
+    soft = (
+        a.soft_motions
+        if a.soft_motions is not None
+        else (6 if q else (max(3, round(arm * 2 / 3)) if a.motions is not None else 20))
+    )
     quick_epochs = 100 if q else None
     s = RunSettings(
         quick=q,
@@ -586,11 +753,14 @@ def settings_from_args(a: argparse.Namespace) -> RunSettings:
         regulation_fraction=a.regulation_fraction,
         batch_size=a.batch_size or (128 if q else None),
         ik_limit_margin=a.ik_limit_margin,
+        max_time_scale=a.max_time_scale,
         paper_rates=a.paper_rates,
         ablation=not a.no_ablation,
     )
     if min(s.arm_motions, s.soft_motions) < 3:
-        raise ConfigError("at least 3 motions are needed (train/validation/test)", field="--motions")
+        raise ConfigError(
+            "at least 3 motions are needed (train/validation/test)", field="--motions"
+        )
     if s.seeds < 1 or s.regulation_targets < 1 or a.jobs < 1:
         raise ConfigError("--seeds, --regulation-targets and --jobs must be >= 1")
     if not 0 < s.regulation_fraction <= 1:
@@ -618,12 +788,17 @@ def prepare_run_folder(run: Path, s: RunSettings, *, resume: bool) -> dict:
     state_file = run / STATE_FILE
     if state_file.is_file():
         if not resume:
-            raise ConfigError("run folder exists: pass --resume to continue it, or choose another -o",
-                              file=run)  # fmt: skip
+            raise ConfigError(
+                "run folder exists: pass --resume to continue it, or choose another -o", file=run
+            )
         old = json.loads((run / SETTINGS_FILE).read_text())
         if old != s.to_dict():
-            diff = sorted(k for k in set(old) | set(s.to_dict()) if old.get(k) != s.to_dict().get(k))
-            raise ConfigError(f"run folder was made with other settings ({', '.join(diff)})", file=run)
+            diff = sorted(
+                k for k in set(old) | set(s.to_dict()) if old.get(k) != s.to_dict().get(k)
+            )
+            raise ConfigError(
+                f"run folder was made with other settings ({', '.join(diff)})", file=run
+            )
         return json.loads(state_file.read_text())
     run.mkdir(parents=True, exist_ok=True)
     (run / SETTINGS_FILE).write_text(json.dumps(s.to_dict(), indent=2))
@@ -632,8 +807,10 @@ def prepare_run_folder(run: Path, s: RunSettings, *, resume: bool) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")  # fmt: skip
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         return _main(args, argv)
     except KinlearnError as err:
@@ -708,8 +885,11 @@ def _main(args: argparse.Namespace, argv: list[str] | None) -> int:
     report = reproduce_report.build_report(run)
     print(f"report: {report}  (wall time {time.perf_counter() - wall0:.0f} s)")
     for r in failed:
-        print(f"warning: {r['condition']} {r['method']} seed {r['seed']} {r['task']}: "
-              f"{r.get('status')}: {r.get('message')}", file=sys.stderr)  # fmt: skip
+        print(
+            f"warning: {r['condition']} {r['method']} seed {r['seed']} {r['task']}: "
+            f"{r.get('status')}: {r.get('message')}",
+            file=sys.stderr,
+        )
     return 0
 
 

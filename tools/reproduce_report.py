@@ -64,7 +64,9 @@ def load_run(run: Path) -> dict:
     data = {
         "settings": _load_json(run / "settings.json"),
         "state": _load_json(run / "state.json"),
-        "tasks": _load_json(run / "tasks" / "tasks.json") if (run / "tasks" / "tasks.json").is_file() else {},
+        "tasks": _load_json(run / "tasks" / "tasks.json")
+        if (run / "tasks" / "tasks.json").is_file()
+        else {},
         "fits": [_load_json(p) for p in sorted((run / "models").glob("*/*/seed_*.fit.json"))],
         "execs": [_load_json(p) for p in sorted((run / "exec").glob("**/*.json"))],
     }
@@ -143,16 +145,20 @@ def aggregate(data: dict) -> dict:
         for task in TASKS:
             for method in (*METHODS, "exact"):
                 recs = select(execs, condition=key, method=method, task=task)
+                tried = select(data["execs"], condition=key, method=method, task=task)
                 if not recs:
                     continue
                 st = cell_stats(recs)
+                st["not_completed"] = len(tried) - len(recs)
                 ref = PAPER_REFERENCE.get(ref_robot, {}).get(task, {}).get(method)
                 if ref is not None:
                     st["paper_eps_p_mm"], st["paper_eps_rpy"] = ref
                 tgt = EXECUTE_TARGETS.get(robot, {}).get(task) if c["group"] == "ours" else None
                 if tgt is not None and method == "augnet":
                     st["target_eps_p_mm"], st["target_geodesic_deg"] = tgt
-                    ok = st["eps_p_mm"] <= tgt[0] and (tgt[1] is None or st["geodesic_deg"] <= tgt[1])
+                    ok = st["eps_p_mm"] <= tgt[0] and (
+                        tgt[1] is None or st["geodesic_deg"] <= tgt[1]
+                    )
                     st["meets_target"] = bool(ok)
                 cells[f"{task}/{method}"] = st
         res["conditions"][key] = {"condition": c, "cells": cells}
@@ -171,8 +177,12 @@ def aggregate(data: dict) -> dict:
                 "train_seconds_total": float(sum(f["train_seconds"] for f in fits)),
                 "tip_error_mm": _median([g.get("tip_error_mm", {}).get("median") for g in gt]),
                 "tip_error_mean_mm": _median([g.get("tip_error_mm", {}).get("mean") for g in gt]),
-                "orientation_deg": _median([g.get("orientation_deg", {}).get("median") for g in gt]),
-                "jacobian_rel_error": _median([g.get("jacobian_rel_error", {}).get("median") for g in gt]),
+                "orientation_deg": _median(
+                    [g.get("orientation_deg", {}).get("median") for g in gt]
+                ),
+                "jacobian_rel_error": _median(
+                    [g.get("jacobian_rel_error", {}).get("median") for g in gt]
+                ),
             }
         # timing
         for task in TASKS:
@@ -185,12 +195,17 @@ def aggregate(data: dict) -> dict:
                     "n": len(recs),
                     "ik_seconds": _median([r["ik_seconds"] for r in recs]),
                     "ik_steps": _median(steps),
-                    "ik_us_per_step": _median([r["ik_seconds"] / max(r["ik_steps"], 1) * 1e6 for r in recs]),
+                    "ik_us_per_step": _median(
+                        [r["ik_seconds"] / max(r["ik_steps"], 1) * 1e6 for r in recs]
+                    ),
                     "plan_seconds": _median([r["plan_seconds"] for r in recs]),
                     "run_seconds": _median([r["run_seconds"] for r in recs]),
                     "time_scale": _median([r["plan"]["time_scale"] for r in recs]),
                     "model_space_eps_p_mm": _median(
-                        [r["plan"]["model_space_errors"].get("eps_p_mm", {}).get("mean") for r in recs]
+                        [
+                            r["plan"]["model_space_errors"].get("eps_p_mm", {}).get("mean")
+                            for r in recs
+                        ]
                     ),
                 }
     # smoother ablation: ours-iiwa14 (smoothed) vs ablation-iiwa14-raw
@@ -198,7 +213,10 @@ def aggregate(data: dict) -> dict:
     if on and off:
         for method in METHODS:
             row = {}
-            for name, block, tkey in (("smoothed", on, "ours-iiwa14"), ("raw", off, "ablation-iiwa14-raw")):
+            for name, block, tkey in (
+                ("smoothed", on, "ours-iiwa14"),
+                ("raw", off, "ablation-iiwa14-raw"),
+            ):
                 for task in TASKS:
                     cell = block["cells"].get(f"{task}/{method}", {})
                     row[f"{name}.{task}.eps_p_mm"] = cell.get("eps_p_mm", math.nan)
@@ -273,7 +291,10 @@ def tracking_plots(run: Path, data: dict, agg: dict) -> list[Path]:
     out = []
     for key, block in agg["conditions"].items():
         robot = block["condition"]["robot"]
-        runs = {m: median_record(select(execs, condition=key, method=m, task="infinity")) for m in METHODS}
+        runs = {
+            m: median_record(select(execs, condition=key, method=m, task="infinity"))
+            for m in METHODS
+        }
         runs = {m: r for m, r in runs.items() if r is not None}
         if not runs:
             continue
@@ -283,14 +304,28 @@ def tracking_plots(run: Path, data: dict, agg: dict) -> list[Path]:
         fig, axes = plt.subplots(1, 3 if angles else 2, figsize=(13 if angles else 9, 4))
         first = next(iter(runs.values()))
         desired = np.asarray(first["desired"], dtype=float)
-        axes[0].plot(desired[:, plane[0]] * 1e3, desired[:, plane[1]] * 1e3, "k-", lw=2, label="desired")
+        axes[0].plot(
+            desired[:, plane[0]] * 1e3, desired[:, plane[1]] * 1e3, "k-", lw=2, label="desired"
+        )
         colours = {"augnet": "tab:red", "ffnet": "tab:blue"}
         for m, r in runs.items():
-            act = np.array([[np.nan] * 6 if a is None else [np.nan if v is None else v for v in a]
-                            for a in r["actual"]], dtype=float)  # fmt: skip
+            act = np.array(
+                [
+                    [np.nan] * 6 if a is None else [np.nan if v is None else v for v in a]
+                    for a in r["actual"]
+                ],
+                dtype=float,
+            )
             t = np.asarray(r["times"], dtype=float)
             lab = f"{METHOD_LABEL[m]} (seed {r['seed']}, median)"
-            axes[0].plot(act[:, plane[0]] * 1e3, act[:, plane[1]] * 1e3, "-", color=colours[m], lw=1, label=lab)
+            axes[0].plot(
+                act[:, plane[0]] * 1e3,
+                act[:, plane[1]] * 1e3,
+                "-",
+                color=colours[m],
+                lw=1,
+                label=lab,
+            )
             mask = np.asarray(r["mask"], dtype=bool)
             pm = mask[:3]
             ep = np.linalg.norm((desired[:, :3] - act[:, :3])[:, pm], axis=1) * 1e3
@@ -299,8 +334,14 @@ def tracking_plots(run: Path, data: dict, agg: dict) -> list[Path]:
                 from kinlearn.metrics import geodesic_deg
 
                 ok = np.all(np.isfinite(act[:, 3:]), axis=1)
-                axes[2].plot(t[ok], geodesic_deg(desired[ok, 3:], act[ok, 3:]), "-", color=colours[m], lw=1,
-                             label=METHOD_LABEL[m])  # fmt: skip
+                axes[2].plot(
+                    t[ok],
+                    geodesic_deg(desired[ok, 3:], act[ok, 3:]),
+                    "-",
+                    color=colours[m],
+                    lw=1,
+                    label=METHOD_LABEL[m],
+                )
         axes[0].set_xlabel(f"{axis_names[plane[0]]} (mm)")
         axes[0].set_ylabel(f"{axis_names[plane[1]]} (mm)")
         axes[0].set_aspect("equal", adjustable="datalim")
@@ -333,11 +374,12 @@ def _condition_section(key: str, block: dict, agg: dict) -> list[str]:
     lines.append(
         f"Dataset `{c['dataset']}` ({'default noise' if c['noisy'] else 'noise-free'}), "
         f"preset `{c['preset']}`, training rates: "
-        f"{'RTS-smoothed' if c['smoothed'] else 'raw central differences'}, IK gain K = {c['gain']:g} 1/s."
+        f"{'RTS-smoothed' if c['smoothed'] else 'raw central differences'}, "
+        f"IK gain K = {c['gain']:g} 1/s."
     )
     lines.append("")
     paper_label = "paper (reference)" if robot != "iiwa14" else "paper (reference, its 7-DOF arm)"
-    header = ["Task", "Model", "trainings", "ε_P mm (median of means)"]
+    header = ["Task", "Model", "runs", "runs not completed", "ε_P mm (median of means)"]
     if arm:
         header += ["ε_RPY (median of means)", "geodesic deg (median of means)"]
     header += [f"{paper_label} ε_P mm"]
@@ -351,13 +393,20 @@ def _condition_section(key: str, block: dict, agg: dict) -> list[str]:
             cell = block["cells"].get(f"{task}/{method}")
             if cell is None:
                 continue
-            row = [TASK_LABEL[task], METHOD_LABEL[method], float(cell["n"]), cell["eps_p_mm"]]
+            row = [
+                TASK_LABEL[task],
+                METHOD_LABEL[method],
+                float(cell["n"]),
+                float(cell["not_completed"]),
+                cell["eps_p_mm"],
+            ]
             if arm:
                 row += [cell["eps_rpy"], cell["geodesic_deg"]]
             ref_p = cell.get("paper_eps_p_mm", math.nan)
-            row += [ref_p]
+            # the paper's figures exactly as published
+            row += [f"{ref_p:g}"]
             if arm:
-                row += [cell.get("paper_eps_rpy", math.nan)]
+                row += [f"{cell.get('paper_eps_rpy', math.nan):g}"]
             row += [cell["eps_p_mm"] / ref_p if ref_p else math.nan]
             rows.append(row)
             if "meets_target" in cell:
@@ -380,8 +429,9 @@ def _condition_section(key: str, block: dict, agg: dict) -> list[str]:
             ahead = a["eps_p_mm"] < f["eps_p_mm"]
             paper_ahead = (a.get("paper_eps_p_mm") or 0) < (f.get("paper_eps_p_mm") or 0)
             lines.append(
-                f"- {TASK_LABEL[task]}: AugNet {_fmt(a['eps_p_mm'])} mm vs FFNet {_fmt(f['eps_p_mm'])} mm: "
-                f"AugNet {'ahead' if ahead else 'behind'} by {_fmt(abs(f['eps_p_mm'] - a['eps_p_mm']))} mm "
+                f"- {TASK_LABEL[task]}: AugNet {_fmt(a['eps_p_mm'])} mm vs FFNet "
+                f"{_fmt(f['eps_p_mm'])} mm: AugNet {'ahead' if ahead else 'behind'} by "
+                f"{_fmt(abs(f['eps_p_mm'] - a['eps_p_mm']))} mm "
                 f"({'as in' if ahead == paper_ahead else 'unlike'} the paper, whose AugNet was "
                 f"{'ahead' if paper_ahead else 'behind'})."
             )
@@ -390,18 +440,27 @@ def _condition_section(key: str, block: dict, agg: dict) -> list[str]:
                 if ref:
                     d = cell["eps_p_mm"] - ref
                     lines.append(
-                        f"  - {m}: {_fmt(cell['eps_p_mm'])} mm vs the paper's {ref:g} mm (reference): "
-                        f"{_fmt(abs(d))} mm {'lower' if d < 0 else 'higher'} ({_fmt(cell['eps_p_mm'] / ref)}×)."
+                        f"  - {m}: {_fmt(cell['eps_p_mm'])} mm vs the paper's {ref:g} mm "
+                        f"(reference): {_fmt(abs(d))} mm {'lower' if d < 0 else 'higher'} "
+                        f"({_fmt(cell['eps_p_mm'] / ref)}×)."
                     )
     lines.extend(notes)
     exact = [(t, block["cells"].get(f"{t}/exact")) for t in TASKS]
     exact = [(t, e) for t, e in exact if e]
     if exact:
-        lines += ["", "IK floor: the robot's exact model in place of the learned one (same IK, smoother, HAL):", ""]
+        lines += [
+            "",
+            "IK floor: the robot's exact model in place of the learned one "
+            "(same IK, smoother, HAL):",
+            "",
+        ]
         header = ["Task", "Model", "ε_P mm"] + (["ε_RPY", "geodesic deg"] if arm else [])
         rows = []
         for t, e in exact:
-            rows.append([TASK_LABEL[t], "exact model", e["eps_p_mm"]] + ([e["eps_rpy"], e["geodesic_deg"]] if arm else []))
+            rows.append(
+                [TASK_LABEL[t], "exact model", e["eps_p_mm"]]
+                + ([e["eps_rpy"], e["geodesic_deg"]] if arm else [])
+            )
         lines.append(_table(header, rows))
     lines += ["", f"![Fig. 5 style box plots](figures/fig5_{key}.png)", ""]
     lines += [f"![Fig. 6 style tracking plot](figures/fig6_{key}.png)", ""]
@@ -422,29 +481,40 @@ def render_markdown(data: dict, agg: dict) -> str:
         "**target (execute issue, reference)**."
     )
     if s.get("quick"):
-        L += ["", "**Quick run (smoke test): tiny data, 1 training, few epochs. The numbers show the "
-              "pipeline works; they are not a reproduction.**"]  # fmt: skip
+        L += [
+            "",
+            "**Quick run (smoke test): tiny data, 1 training, few epochs. The numbers show the "
+            "pipeline works; they are not a reproduction.**",
+        ]
     L += ["", "## Run", ""]
-    for i, inv in enumerate(invs):
-        L.append(f"- command{' (resumed)' if inv.get('resumed') else ''}: `{inv.get('command')}` "
-                 f"(started {inv.get('started_utc')} UTC, {inv.get('jobs')} job(s), "
-                 f"wall time {_fmt(inv.get('wall_seconds', math.nan))} s)")  # fmt: skip
-    L.append(f"- total wall time: {_fmt(total_wall)} s ({_fmt(total_wall / 60)} min) over {len(invs)} invocation(s)")
+    for inv in invs:
+        L.append(
+            f"- command{' (resumed)' if inv.get('resumed') else ''}: `{inv.get('command')}` "
+            f"(started {inv.get('started_utc')} UTC, {inv.get('jobs')} job(s), "
+            f"wall time {_fmt(inv.get('wall_seconds', math.nan))} s)"
+        )
+    L.append(
+        f"- total wall time: {_fmt(total_wall)} s ({_fmt(total_wall / 60)} min) "
+        f"over {len(invs)} invocation(s)"
+    )
     L.append(
         f"- machine: {m.get('platform')}, {m.get('processor')}, {m.get('cpu_count')} CPUs; "
-        f"Python {m.get('python')}, torch {m.get('torch')}, numpy {m.get('numpy')}, kinlearn {m.get('kinlearn')}"
+        f"Python {m.get('python')}, torch {m.get('torch')}, numpy {m.get('numpy')}, "
+        f"kinlearn {m.get('kinlearn')}"
     )
     ep = lambda v: "preset's" if v is None else str(v)  # noqa: E731
     L.append(
         f"- data: {s['arm_motions']} motions (arms), {s['soft_motions']} (soft) × "
-        f"{s['samples_per_motion']} samples; {s['seeds']} training(s) per model; epochs: paper preset "
+        f"{s['samples_per_motion']} samples; {s['seeds']} training(s) per model; "
+        "epochs: paper preset "
         f"{ep(s['epochs_paper'])}, default preset {ep(s['epochs_default'])}; "
         f"paper-condition rates: {s['paper_rates']}"
     )
     for name, t in data["tasks"].items():
         L.append(
-            f"- {name}: {t['used']} targets, FK of random controls within {t['fraction_of_range']:.0%} of each "
-            f"range (seed {t['seed']}); {t['kept']} of {t['drawn']} drawn were reachable from home by IK "
+            f"- {name}: {t['used']} targets, FK of random controls within "
+            f"{t['fraction_of_range']:.0%} of each range (seed {t['seed']}); {t['kept']} of "
+            f"{t['drawn']} drawn were reachable from home by IK "
             f"on the exact model ({t['acceptance']})"
         )
     stages = {}
@@ -454,69 +524,171 @@ def render_markdown(data: dict, agg: dict) -> str:
     L += ["", _table(["Stage", "seconds"], [[k, v] for k, v in stages.items()])]
 
     L += ["", "## Datasets", ""]
-    rows = [[n, float(d["motions"]), float(d["samples_per_motion"]), float(d["valid_smoothed"]),
-             float(d["valid_raw"]), d["coverage_min"]] for n, d in st.get("datasets", {}).items()]  # fmt: skip
-    L.append(_table(["Dataset", "motions", "samples/motion", "rows (smoothed)", "rows (raw)",
-                     "min range coverage"], rows))  # fmt: skip
+    rows = [
+        [
+            n,
+            float(d["motions"]),
+            float(d["samples_per_motion"]),
+            float(d["valid_smoothed"]),
+            float(d["valid_raw"]),
+            d["coverage_min"],
+        ]
+        for n, d in st.get("datasets", {}).items()
+    ]
+    L.append(
+        _table(
+            [
+                "Dataset",
+                "motions",
+                "samples/motion",
+                "rows (smoothed)",
+                "rows (raw)",
+                "min range coverage",
+            ],
+            rows,
+        )
+    )
 
-    L += ["", "## Task results", "",
-          "Each execution: IK on the learned model only, Ruckig-smoothed, streamed open loop through the "
-          "HAL to the simulated robot, measured with the simulator's ground truth at the desired samples. "
-          "ε_P = mean ‖P_d − P‖ (mm), ε_RPY = mean ‖1 − cos(ψ_d − ψ)‖ (unitless), geodesic = mean rotation "
-          "angle (deg); each cell is the median over the trainings of these per-run means.", ""]  # fmt: skip
+    L += [
+        "",
+        "## Task results",
+        "",
+        "Each execution: IK on the learned model only, Ruckig-smoothed, streamed open loop "
+        "through the HAL to the simulated robot, measured with the simulator's ground truth at "
+        "the desired samples. ε_P = mean ‖P_d − P‖ (mm), ε_RPY = mean ‖1 − cos(ψ_d − ψ)‖ "
+        "(unitless), geodesic = mean rotation "
+        "angle (deg); each cell is the median over the trainings of these per-run means.",
+        "",
+    ]
     for key, block in agg["conditions"].items():
         L += _condition_section(key, block, agg)
 
-    L += ["## Training", "",
-          "Held-out rows of each training (the preset's split) against the simulator's ground truth: "
-          "median over the trainings of each training's median.", ""]  # fmt: skip
+    L += [
+        "## Training",
+        "",
+        "Held-out rows of each training (the preset's split) against the simulator's ground truth: "
+        "median over the trainings of each training's median.",
+        "",
+    ]
     rows = []
     for k, t in agg["training"].items():
         cond, method = k.split("/")
-        rows.append([cond, METHOD_LABEL[method], float(t["n"]), float(t["epochs"]), float(t["train_rows"]),
-                     t["train_seconds"], t["train_seconds_total"], t["tip_error_mm"], t["orientation_deg"],
-                     t["jacobian_rel_error"]])  # fmt: skip
-    L.append(_table(["Condition", "Model", "trainings", "epochs", "train rows", "s per training (median)",
-                     "s all trainings", "held-out tip error mm", "held-out orientation deg",
-                     "Jacobian rel. error"], rows))  # fmt: skip
+        rows.append(
+            [
+                cond,
+                METHOD_LABEL[method],
+                float(t["n"]),
+                float(t["epochs"]),
+                float(t["train_rows"]),
+                t["train_seconds"],
+                t["train_seconds_total"],
+                t["tip_error_mm"],
+                t["orientation_deg"],
+                t["jacobian_rel_error"],
+            ]
+        )
+    L.append(
+        _table(
+            [
+                "Condition",
+                "Model",
+                "trainings",
+                "epochs",
+                "train rows",
+                "s per training (median)",
+                "s all trainings",
+                "held-out tip error mm",
+                "held-out orientation deg",
+                "Jacobian rel. error",
+            ],
+            rows,
+        )
+    )
 
-    L += ["", "## IK and execution time", "",
-          "IK: the executor's IK run again on its own and timed (path: start pose + tracking at the plan's "
-          "step; regulation: the whole batch from home). Plan: IK + Ruckig smoothing + checks. Run: "
-          "streaming through the HAL in lockstep simulation. Medians over the trainings.", ""]  # fmt: skip
+    L += [
+        "",
+        "## IK and execution time",
+        "",
+        "IK: the executor's IK run again on its own and timed (path: start pose + tracking at "
+        "the plan's "
+        "step; regulation: the whole batch from home). Plan: IK + Ruckig smoothing + checks. Run: "
+        "streaming through the HAL in lockstep simulation. Medians over the trainings.",
+        "",
+    ]
     rows = []
     for k, t in agg["timing"].items():
         cond, task, method = k.split("/")
-        rows.append([cond, TASK_LABEL[task], METHOD_LABEL[method], t["ik_seconds"], t["ik_steps"],
-                     t["ik_us_per_step"], t["plan_seconds"], t["run_seconds"], t["time_scale"],
-                     t["model_space_eps_p_mm"]])  # fmt: skip
-    L.append(_table(["Condition", "Task", "Model", "IK s", "IK steps/iterations", "IK µs per step",
-                     "plan s", "run s", "time scale", "model-space ε_P mm"], rows))  # fmt: skip
+        rows.append(
+            [
+                cond,
+                TASK_LABEL[task],
+                METHOD_LABEL[method],
+                t["ik_seconds"],
+                t["ik_steps"],
+                t["ik_us_per_step"],
+                t["plan_seconds"],
+                t["run_seconds"],
+                t["time_scale"],
+                t["model_space_eps_p_mm"],
+            ]
+        )
+    L.append(
+        _table(
+            [
+                "Condition",
+                "Task",
+                "Model",
+                "IK s",
+                "IK steps/iterations",
+                "IK µs per step",
+                "plan s",
+                "run s",
+                "time scale",
+                "model-space ε_P mm",
+            ],
+            rows,
+        )
+    )
 
     if agg["ablation"]:
-        L += ["", "## Smoother ablation (iiwa14, default preset, noisy data)", "",
-              "The same noisy datasets, trained on the Kalman/RTS-smoothed training set "
-              "(`training_set(smoothed=True)`) vs the raw samples with central-difference rates "
-              "(`smoothed=False`).", ""]  # fmt: skip
+        L += [
+            "",
+            "## Smoother ablation (iiwa14, default preset, noisy data)",
+            "",
+            "The same noisy datasets, trained on the Kalman/RTS-smoothed training set "
+            "(`training_set(smoothed=True)`) vs the raw samples with central-difference rates "
+            "(`smoothed=False`).",
+            "",
+        ]
         rows = []
         for method, r in agg["ablation"].items():
-            for q, label in (("infinity.eps_p_mm", "infinity ε_P mm"), ("infinity.geodesic_deg", "infinity geodesic deg"),
-                             ("regulation.eps_p_mm", "regulation ε_P mm"), ("regulation.geodesic_deg", "regulation geodesic deg"),
-                             ("tip_error_mm", "held-out tip error mm"), ("orientation_deg", "held-out orientation deg"),
-                             ("jacobian_rel_error", "held-out Jacobian rel. error")):  # fmt: skip
+            for q, label in (
+                ("infinity.eps_p_mm", "infinity ε_P mm"),
+                ("infinity.geodesic_deg", "infinity geodesic deg"),
+                ("regulation.eps_p_mm", "regulation ε_P mm"),
+                ("regulation.geodesic_deg", "regulation geodesic deg"),
+                ("tip_error_mm", "held-out tip error mm"),
+                ("orientation_deg", "held-out orientation deg"),
+                ("jacobian_rel_error", "held-out Jacobian rel. error"),
+            ):
                 a, b = r[f"smoothed.{q}"], r[f"raw.{q}"]
+                if not (math.isfinite(a) and math.isfinite(b)):
+                    continue  # a side without completed runs (listed below)
                 rows.append([METHOD_LABEL[method], label, a, b, b / a if a else math.nan])
         L.append(_table(["Model", "Quantity", "smoothed", "raw", "raw / smoothed"], rows))
     if agg["not_completed"]:
-        L += ["", "## Executions that did not complete", ""]
+        L += ["", "## Executions that did not complete (left out of the tables above)", ""]
         for r in agg["not_completed"]:
-            L.append(f"- {r['condition']} {r['method']} seed {r['seed']} {r['task']}: {r['status']}: {r['message']}")
+            L.append(
+                f"- {r['condition']} {r['method']} seed {r['seed']} {r['task']}: "
+                f"{r['status']}: {r['message']}"
+            )
     L.append("")
     return "\n".join(L)
 
 
 def build_report(run: str | Path) -> Path:
-    """Write ``report.md``, ``report.json`` and ``figures/`` for a run folder; return the report path."""
+    """Write ``report.md``, ``report.json`` and ``figures/`` for a run folder; return report.md."""
     run = Path(run)
     data = load_run(run)
     agg = aggregate(data)

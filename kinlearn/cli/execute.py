@@ -95,8 +95,11 @@ def run(args) -> int:
         "model_identity": model.robot_identity,
         "robot": config.to_dict(),
         "robot_file": str(config.source),
-        "settings": {"ik": dataclasses.asdict(settings.ik), "dry_run": args.dry_run,
-                     "allow_extrapolation": args.allow_extrapolation},
+        "settings": {
+            "ik": dataclasses.asdict(settings.ik),
+            "dry_run": args.dry_run,
+            "allow_extrapolation": args.allow_extrapolation,
+        },
     }
     with open_robot(config) as handle:
         executor = Executor(handle, model, settings=settings)
@@ -111,7 +114,9 @@ def run(args) -> int:
             return 0
         record = executor.run(plan)
         evaluation = executor.evaluate(plan, record)
-        write_run_folder(out, resolved_config=resolved, plan=plan, record=record, evaluation=evaluation)
+        write_run_folder(
+            out, resolved_config=resolved, plan=plan, record=record, evaluation=evaluation
+        )
         if args.plot:
             plot_run(out, plan, evaluation)
         if args.render:
