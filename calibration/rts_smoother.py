@@ -55,6 +55,13 @@ class SmootherSettings:
     q_grid: tuple[float, ...] = field(default_factory=_default_grid)
     sigma_floor: float = 1e-6
     initial_sigma: tuple[float, ...] = (10.0, 100.0, 1000.0)
+    #: ``"numpy"`` (vectorised over channels, the default) or ``"filterpy"``
+    #: (one ``KalmanFilter.batch_filter`` + ``rts_smoother`` per channel: slower, same result).
+    engine: str = "numpy"
+
+    def __post_init__(self):
+        if self.engine not in ("numpy", "filterpy"):
+            raise ValueError(f"unknown smoother engine {self.engine!r} (numpy, filterpy)")
 
     @property
     def model(self) -> str:
@@ -70,6 +77,7 @@ class SmootherSettings:
             "q_grid": [float(self.q_grid[0]), float(self.q_grid[-1]), len(self.q_grid)],
             "sigma_floor": self.sigma_floor,
             "initial_sigma": list(self.initial_sigma),
+            "engine": self.engine,
         }
 
 
@@ -253,8 +261,11 @@ class RtsSmoother:
             q = coarse.fit_q(z[::q_stride], valid[::q_stride], r)
         else:
             q = self.fit_q(z, valid, r)
-        xf, Pf, xp, Pp, _, start = self.filter(z, valid, r, q)
-        xs = self.rts(xf, Pf, xp, Pp, start)
+        if self.settings.engine == "filterpy":
+            xs = filterpy_reference(z, valid, sig, q, smoother=self)
+        else:
+            xf, Pf, xp, Pp, _, start = self.filter(z, valid, r, q)
+            xs = self.rts(xf, Pf, xp, Pp, start)
         value = xs[..., 0]
         rate = xs[..., 1]
         for c in np.flatnonzero(angular):
@@ -267,8 +278,9 @@ def filterpy_reference(
 ) -> np.ndarray:
     """The same filter + smoother with filterpy (``batch_filter`` + ``rts_smoother``).
 
-    One ``KalmanFilter`` per channel; ``valid`` ``(N, C)``; the channel's first reading
-    must be valid. Returns smoothed means ``(N, C, d)``. For tests and checks.
+    One ``KalmanFilter`` per channel; ``valid`` ``(N, C)``. Readings before a channel's
+    first valid one have no estimate (NaN), as in the numpy engine. Returns smoothed
+    means ``(N, C, d)``. The engine behind ``SmootherSettings(engine="filterpy")``.
     """
     from filterpy.kalman import KalmanFilter
 
@@ -276,8 +288,13 @@ def filterpy_reference(
     d = smoother.d
     out = np.empty((N, C, d))
     sig = np.maximum(np.asarray(sigma, dtype=np.float64), smoother.settings.sigma_floor)
+    out[:] = np.nan
+    starts = RtsSmoother._starts(np.asarray(valid, dtype=bool))
     for c in range(C):
-        x0, P0 = smoother._prior(z[:1, c], sig[c : c + 1] ** 2)
+        s0 = int(starts[c])
+        if s0 >= N:
+            continue
+        x0, P0 = smoother._prior(z[s0 : s0 + 1, c], sig[c : c + 1] ** 2)
         kf = KalmanFilter(dim_x=d, dim_z=1)
         kf.F = smoother.F.copy()
         kf.H = np.eye(1, d)
@@ -285,8 +302,8 @@ def filterpy_reference(
         kf.R = np.array([[sig[c] ** 2]])
         kf.x = x0[0].reshape(d, 1)
         kf.P = P0[0].copy()
-        zs = [np.array([[z[k, c]]]) if valid[k, c] else None for k in range(N)]
+        zs = [np.array([[z[k, c]]]) if valid[k, c] else None for k in range(s0, N)]
         means, covs, _, _ = kf.batch_filter(zs, update_first=True)
         xs, _, _, _ = kf.rts_smoother(means, covs)
-        out[:, c, :] = xs[:, :, 0]
+        out[s0:, c, :] = xs[:, :, 0]
     return out

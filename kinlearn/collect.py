@@ -385,6 +385,7 @@ def collect(
     resume: bool = False,
     force: bool = False,
     progress: ProgressCallback | None = None,
+    smoother: SmootherSettings | None = None,
 ) -> Dataset:
     """Record a dataset (see the module docstring); returns it opened and validated.
 
@@ -407,5 +408,6 @@ def collect(
         seed=seed,
         calibration=calib,
         calibration_source=source,
+        smoother=smoother,
     )
     return collector.run(out_dir, resume=resume, force=force, progress=progress)

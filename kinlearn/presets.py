@@ -6,11 +6,13 @@ position [100, 50, 50], angles [100, 50]; smaller robots such as the soft one:
 authors' code; the paper states none), a seeded 70/30 random split of samples
 and no validation set (the last epoch is kept).
 
-``default`` is the same AugNet method (same losses and weights) with the
-settings that trained most accurately and fastest here (tools/bench_fit.py):
-[sin θ, cos θ] inputs for revolute controls, SiLU, Adam with a cosine schedule,
-batch 512; whole motions are held out for the test set and a separate
-validation set picks the checkpoint.
+``default`` is the same AugNet method (same losses and weights) with
+[sin θ, cos θ] inputs for revolute controls, SiLU, Adam 3e-3 with a cosine
+schedule, batch 512 (FACTS.md's fastest recipe) and four [64, 64, 64] cells,
+sized so that all four cells train as one batched stack within the time budget
+(tools/bench_fit.py). Whole motions are held out for the test set and a
+separate validation set picks each cell's checkpoint (its lowest validation loss).
+The loss terms are not rebalanced (``rate_gain`` = 1, recorded in the model).
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).

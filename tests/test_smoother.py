@@ -101,3 +101,18 @@ def test_ml_q_follows_the_signal():
     z = np.stack([calm, wild], 1) + 1e-4 * rng.standard_normal((500, 2))
     q = RtsSmoother(H, SmootherSettings()).fit_q(z, np.ones_like(z, bool), np.full(2, 1e-8))
     assert q[1] > 10 * q[0]
+
+
+def test_filterpy_engine_gives_the_numpy_engines_result():
+    """``engine="filterpy"`` runs filterpy's KalmanFilter + RTS for real, with the same output."""
+    rng = np.random.default_rng(3)
+    t = np.arange(300) * 0.01
+    truth = np.stack([np.sin(t), 0.5 * np.cos(2 * t)], axis=1)
+    z = truth + rng.normal(scale=1e-3, size=truth.shape)
+    valid = rng.random(300) > 0.02
+    valid[:3] = False  # leading invalid readings: both engines leave them NaN
+    a = RtsSmoother(0.01, SmootherSettings()).smooth(z, valid, np.full(2, 1e-3))
+    b = RtsSmoother(0.01, SmootherSettings(engine="filterpy")).smooth(z, valid, np.full(2, 1e-3))
+    assert np.all(np.isnan(b.value[:3]))
+    np.testing.assert_allclose(b.value[3:], a.value[3:], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(b.rate[3:], a.rate[3:], rtol=0, atol=1e-6)

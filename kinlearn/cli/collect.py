@@ -36,6 +36,12 @@ def register(sub) -> None:
         metavar="PNG",
         help="write a PNG of the first motions, raw vs smoothed (default DIR/collect.png)",
     )
+    p.add_argument(
+        "--smoother-engine",
+        choices=("numpy", "filterpy"),
+        default="numpy",
+        help="KF+RTS implementation: vectorised numpy (default) or filterpy (slower, same result)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_collect)
 
@@ -55,6 +61,7 @@ def register(sub) -> None:
 def run_collect(args) -> int:
     from tqdm import tqdm
 
+    from kinlearn.calibration.rts_smoother import SmootherSettings
     from kinlearn.collect import CollectProgress, collect
     from kinlearn.registry import load_robot_config
 
@@ -93,6 +100,7 @@ def run_collect(args) -> int:
             resume=args.resume,
             force=args.force,
             progress=progress,
+            smoother=SmootherSettings(engine=args.smoother_engine),
         )
     finally:
         if bar is not None:

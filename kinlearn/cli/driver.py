@@ -70,7 +70,12 @@ def register(sub) -> None:
 
 
 def set_realtime_priority(priority: int) -> None:
-    """SCHED_FIFO for this thread and the threads it starts later (transport threads)."""
+    """SCHED_FIFO for this thread and the threads it starts later (transport threads).
+
+    Also shortens Python's thread switch interval (5 ms by default): the cycle thread
+    must get the GIL back from the receive threads well within one control period.
+    """
+    sys.setswitchinterval(0.0002)
     if priority <= 0:
         return
     try:
