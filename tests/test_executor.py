@@ -356,7 +356,7 @@ def _local_training_set(gt, d, path, *, motions=8, samples=200, seed=0):
 
 @pytest.mark.slow
 def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
-    """A small AugNet (default preset's method, 2×64 cells, 100 epochs, 1,600 samples near
+    """A small AugNet (default preset's method, 2×64 cells, 150 epochs, 1,600 samples near
     the task) drives the simulated iiwa14 open loop along the shipped infinity path with a
     mean tip error below 40 mm (the paper's median was 35.56 mm) and a mean geodesic
     orientation error below 8 degrees."""
@@ -375,12 +375,16 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
         gt = h.robot.ground_truth()
     ts = _local_training_set(gt, d, load_path(file).task)
     settings = dataclasses.replace(
-        PRESETS["default"], epochs=100, position_layers=(64, 64), angle_layers=(64, 64)
+        PRESETS["default"], epochs=150, position_layers=(64, 64), angle_layers=(64, 64)
     )
     result = fit(ts, method="augnet", settings=settings, seed=0)
     folder = save_model(tmp_path / "model", result.model, meta=result.meta)
     out = tmp_path / "run"
-    code = main(["execute", str(file), "--model", str(folder), "-o", str(out)])
+    # the task-local data has a narrow training range: the IK on the learned model may
+    # leave it by a little along the redundancy, which the executor would refuse
+    code = main(
+        ["execute", str(file), "--model", str(folder), "-o", str(out), "--allow-extrapolation"]
+    )
     printed = capsys.readouterr().out
     assert code == 0, printed
     ev = json.loads((out / "metrics.json").read_text())["evaluation"]
@@ -388,3 +392,13 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
     assert ev["eps_p_mm"]["mean"] < 40.0, ev
     assert ev["geodesic_deg"]["mean"] < 8.0, ev
     assert "mean eps_P" in printed
+
+
+def test_render_writes_frames(tmp_path):
+    from kinlearn.executor import render_frames
+
+    with open_robot("iiwa14") as h:
+        d = h.robot.configure()
+        files = render_frames(tmp_path, h.robot, np.array([d.home, d.home * 0.5]), frames=2)
+    assert [f.name for f in files] == ["frame_00.png", "frame_01.png"]
+    assert all(f.stat().st_size > 1000 for f in files)

@@ -166,3 +166,17 @@ def test_missing_file_and_bad_yaml(tmp_path):
     bad.write_text("robot: [unclosed\n")
     with pytest.raises(ConfigError, match="invalid YAML"):
         load_path(bad)
+
+
+def test_cli_bad_path_exits_2_with_one_line(tmp_path, capsys):
+    import yaml
+
+    from kinlearn.cli.main import main
+
+    file = tmp_path / "path.yaml"
+    file.write_text(yaml.safe_dump(_path({**INF, "size": [0.4, float("inf")]})))
+    code = main(["execute", str(file), "--model", str(tmp_path / "no-model")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1
+    assert f"{file}: path.generator.infinity.size.1:" in err and "finite" in err

@@ -21,7 +21,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tools" / "reproduce.py"
-LABEL_COLUMNS = {"Task", "Model", "Dataset", "Stage", "Condition", "Quantity"}
+LABEL_COLUMNS = {"Task", "Model", "Dataset", "Stage", "Condition", "Quantity", "Training set"}
 PAPER_FIGURES = ("35.56", "41.62", "163.88", "167.47", "0.86", "1.35", "18.5", "19.45")
 CONDITIONS = (
     "paper-paper7dof",
@@ -137,6 +137,15 @@ def test_numbers_trace_back_to_the_executions(quick_run):
     # the exact model (IK floor) is far better than any quick model: the chain adds little
     for key in ("paper-paper7dof", "ours-iiwa14"):
         assert agg["conditions"][key]["cells"]["infinity/exact"]["eps_p_mm"] < 2.0
+
+
+def test_smoother_effect_on_the_training_data_is_measured(quick_run):
+    state = json.loads((quick_run / "state.json").read_text())
+    errors = state["datasets"]["iiwa14-noisy"]["against_ground_truth"]
+    assert errors["smoothed"]["rate_rel_error"] < errors["raw"]["rate_rel_error"]
+    assert errors["smoothed"]["position_mm"] < errors["raw"]["position_mm"]
+    clean = state["datasets"]["paper7dof-clean"]["against_ground_truth"]["raw"]
+    assert clean["position_mm"] < 1e-6  # noise-free raw samples are exact
 
 
 def test_plots_machine_command_and_wall_time(quick_run):

@@ -375,15 +375,14 @@ def test_tls_and_user_password(tmp_path):
 
 LINE_PATH = """\
 robot: iiwa14
-description: short line near home, position only (driver kill test)
+description: 3 cm line from the model's own tip at home, position only (driver kill test)
 controlled: [x, y, z]
-tolerance: {position: 0.3, angle_deg: 180.0}
+tolerance: {{position: 0.3, angle_deg: 180.0}}
 path:
-  duration: 6.0
-  samples: 60
+  duration: 3.0
+  samples: 30
   timing: smooth
-  generator: {type: line, start: [0.62, 0.0, 0.35], end: [0.62, 0.1, 0.35],
-              rpy: [3.141593, 0.0, 3.141593]}
+  generator: {{type: line, start: {start}, end: {end}, rpy: [3.141593, 0.0, 3.141593]}}
 """
 
 
@@ -391,7 +390,7 @@ path:
 def test_execute_through_driver_then_sigkill(tmp_path):
     """``kinlearn execute`` streams through the driver; SIGKILL it mid-run: exit 1, run saved.
 
-    The model is a quick, inaccurate one (in-process data, 100 epochs): only the
+    The model is a quick, inaccurate one (in-process data, 20 epochs): only the
     transport is under test, so the path is a short line with a loose tolerance.
     """
 
@@ -417,11 +416,20 @@ def test_execute_through_driver_then_sigkill(tmp_path):
         "-o",
         str(tmp_path / "model"),
         "--epochs",
-        "100",
+        "20",
+        "--seeds",
+        "1",
         "--no-progress",
     )
+    from kinlearn.model_io import load_model
+
+    # Start where the (inaccurate) model itself puts the tip at home: IK stays near home.
+    home = load_robot_config("iiwa14").robot_description().home
+    tip = load_model(tmp_path / "model").pose(home)[:3]
     path = tmp_path / "line.yaml"
-    path.write_text(LINE_PATH)
+    path.write_text(
+        LINE_PATH.format(start=tip.round(4).tolist(), end=(tip + [0, 0.03, 0]).round(4).tolist())
+    )
     port = free_port()
     proc = _driver(port)
     cfg = client_config(tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{port}"})
@@ -446,7 +454,7 @@ def test_execute_through_driver_then_sigkill(tmp_path):
     try:
         first = ex.stdout.readline()
         assert first.startswith("plan:"), first
-        time.sleep(2.0)  # streaming now (approach + 6 s path)
+        time.sleep(1.0)  # streaming now (approach + 3 s path)
         proc.send_signal(signal.SIGKILL)
         out = first + ex.communicate(timeout=60)[0]
     finally:

@@ -194,15 +194,18 @@ def bench_call(args):
         theta = np.random.default_rng(0).uniform(-1, 1, 7)
         for _ in range(200):
             model.pose_and_jacobian(theta)
-        samples = []
+        wall, cpu = [], []
         for _ in range(args.calls):
-            t0 = time.perf_counter_ns()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             model.pose_and_jacobian(theta)
-            samples.append(time.perf_counter_ns() - t0)
-        us = np.array(samples) / 1e3
+            c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+            wall.append(t1 - t0)
+            cpu.append(c1 - c0)
+        us, cus = np.array(wall) / 1e3, np.array(cpu) / 1e3
         print(
-            f"single pose+Jacobian, {label} {kw.get('layers')}: median {np.median(us):.1f} us, "
-            f"p95 {np.percentile(us, 95):.1f} us"
+            f"single pose+Jacobian, {label} {kw.get('layers')}: median {np.median(us):.1f} us "
+            f"wall (p95 {np.percentile(us, 95):.1f}), median {np.median(cus):.1f} us thread CPU "
+            "(the wall figure includes time lost to other processes on a loaded machine)"
         )
         th = np.random.default_rng(1).uniform(-1, 1, (1000, 7))
         t0 = time.perf_counter()

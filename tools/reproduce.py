@@ -26,6 +26,13 @@ medians and the execute issue's targets are typed in, in ``reproduce_report``):
   through the HAL on the simulated robot by :class:`kinlearn.executor.Executor` and
   measured with the simulator's ground truth.
 
+Nothing is refused for being inaccurate: the path files' tolerances are wide (the
+model-space IK residual is recorded instead) and extrapolation is allowed (reported).
+One budget guard: a path whose IK solution would have to be slowed more than
+``--max-time-scale`` (a model far off; minutes of streaming for nothing) is not
+streamed and is listed as skipped. ``--quick`` (the CI smoke test): 8 arm / 6 soft
+motions × 150 samples, 1 training each, 100 epochs at batch 128, 20 regulation targets.
+
 Stages write into the run folder and are skipped when re-run with ``--resume``:
 ``datasets/<robot>-<clean|noisy>`` (collect resumes per motion), ``models/<condition>/
 <method>/seed_<k>`` (+ ``fit.json``), ``exec/<condition>/<method>/seed_<k>/<task>.json``,
@@ -534,6 +541,28 @@ def run_jobs(fn, jobs: list[dict], *, workers: int, what: str) -> list[dict]:
 # -- stages -----------------------------------------------------------------------------------
 
 
+def training_data_errors(ds, cond: Condition, *, smoothed: bool) -> dict:
+    """How far a training set's values and rates are from the exact kinematics at its θ.
+
+    Position and rotation: median ‖P − P_true(θ)‖ (mm) and geodesic angle (deg); rates:
+    ``Σ‖ΔP − J_true(θ)Δθ‖ / Σ‖ΔP‖`` over the rows (the pairing the derivative loss needs).
+    """
+    from kinlearn import metrics
+    from kinlearn.registry import open_robot
+
+    ts = ds.training_set(smoothed=smoothed)
+    with open_robot(robot_config(cond.robot, noisy=cond.noisy)) as handle:
+        pose, J = handle.robot.ground_truth().pose_and_jacobian(ts.theta)
+    dP = np.einsum("nij,nj->ni", J[:, :3], ts.dtheta)
+    num = float(np.sum(np.linalg.norm(dP - ts.dposition, axis=1)))
+    den = float(np.sum(np.linalg.norm(ts.dposition, axis=1)))
+    return {
+        "position_mm": float(np.median(metrics.eps_p(ts.position, pose[:, :3]))) * 1e3,
+        "rotation_deg": float(np.median(metrics.geodesic_deg(ts.rpy, pose[:, 3:]))),
+        "rate_rel_error": num / max(den, 1e-15),
+    }
+
+
 def stage_datasets(run: Path, conds: list[Condition], s: RunSettings) -> dict:
     from kinlearn.collect import collect
     from kinlearn.dataset import Dataset
@@ -573,6 +602,10 @@ def stage_datasets(run: Path, conds: list[Condition], s: RunSettings) -> dict:
             "samples_per_motion": s.samples_per_motion,
             "valid_smoothed": len(ds.training_set(smoothed=True)),
             "valid_raw": len(ds.training_set(smoothed=False)),
+            "against_ground_truth": {
+                kind: training_data_errors(ds, c, smoothed=kind == "smoothed")
+                for kind in ("smoothed", "raw")
+            },
             "coverage_min": float(np.min(ds.coverage())),
             "checksum": ds.checksum,
             "status": status,

@@ -549,6 +549,29 @@ def render_markdown(data: dict, agg: dict) -> str:
         )
     )
 
+    rows = []
+    for n, d in st.get("datasets", {}).items():
+        for kind, e in d.get("against_ground_truth", {}).items():
+            rows.append([n, kind, e["position_mm"], e["rotation_deg"], e["rate_rel_error"]])
+    if rows:
+        L += [
+            "",
+            "Training sets against the exact kinematics at their θ (what the smoother buys: "
+            "values and same-instant rates vs raw samples with central differences):",
+            "",
+        ]
+        L.append(
+            _table(
+                [
+                    "Dataset",
+                    "Training set",
+                    "position error mm (median)",
+                    "rotation error deg (median)",
+                    "rate rel. error",
+                ],
+                rows,
+            )
+        )
     L += [
         "",
         "## Task results",
