@@ -108,6 +108,7 @@ class CanRobot(Robot):
         self.malformed = 0
         self._tx_lock = threading.Lock()
         self._counter = 0
+        self.commands_sent = 0  # command cycles sent (writes + keep-alive holds)
         self._answered = 0
         self._last_read_seq = -1
         self._last_read_invalid = False
@@ -301,6 +302,7 @@ class CanRobot(Robot):
                 for j, node in enumerate(self.node_ids)
             ]
             send_all(self._bus, frames)
+            self.commands_sent += 1
             self._last_sent = time.monotonic()
 
     def _write(self, theta: np.ndarray) -> None:

@@ -87,7 +87,7 @@ class ZenohRobot(Robot):
         self._session = None
         self._handles: list = []
         self._rx: LatestMessage | None = None
-        self._cmd_seq = 0
+        self._cmd_seq = 0  # = commands sent (writes + keep-alive holds)
         self._ctl_seq = 0
         self._last_read_seq = -1
         self._answered = 0  # state seq the last command answered

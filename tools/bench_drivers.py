@@ -123,9 +123,10 @@ def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority
     finally:
         handle.close()
         os.sched_setscheduler(0, *policy)
-    extra = getattr(robot, "_cmd_seq", sent) - sent  # keep-alive commands (zenoh)
+    # writes + keep-alive holds (none expected while streaming)
+    total = getattr(robot, "commands_sent", None) or getattr(robot, "_cmd_seq", sent)
     return {
-        "sent": (sent + max(extra, 0)) * joints_per_command,
+        "sent": total * joints_per_command,
         "writes": sent,
         "elapsed": time.monotonic() - start,
     }
