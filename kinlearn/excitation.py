@@ -1,9 +1,23 @@
-"""Random smooth excitation motions within every limit: Ruckig-connected random waypoints.
+"""Random smooth excitation motions within every limit: two methods.
 
-Why waypoints and not the paper's sum of cosines: cosines min-max scaled to the full
-joint range break the iiwa14's velocity limits (FACTS.md) and, once time-scaled to
-fit, no longer have a known acceleration or jerk bound without a search. Connecting
-random targets with Ruckig's jerk-limited, time-optimal profiles gives
+``method = "cosines"`` (in the spirit of the authors' code, FACTS.md): per control
+``g(u) = Σ_{i=1}^{10} a_i cos(2π i u / 40 s + φ_i)``, ``a_i ~ U(0, 1)``,
+``φ_i ~ U(0, 2π)``, min-max scaled to the margin-shrunk range over the played
+window and *time-scaled*, ``c(t) = low + (high − low)(g(s t) − g_min)/(g_max − g_min)``
+with ``s ≤ 1``, blended from and back to home by a septic smoothstep
+``w(τ) = 35τ⁴ − 84τ⁵ + 70τ⁶ − 20τ⁷`` over ramps of ``T_r`` at both ends:
+``θ(t) = h + w(t)(c(t) − h)`` (rest, zero acceleration and jerk at both ends).
+``s`` and ``T_r`` are searched so the analytic velocity, acceleration and jerk keep the
+capped limits below (core: ``s``; ramps: ``T_r``), then verified by finite differences
+of the control-period commands (as a robot sees them) and slowed further if needed.
+The whole motion's dense commands are checked with ``free``: on failure a new draw,
+and after ``max_attempts // 3`` failures each draw is also shrunk toward home (the home
+pose is free, so the search ends). No dwell: every sample moves, and most joints move
+together along curved paths, which covers the space between motions better than
+rest-to-rest straight lines.
+
+``method = "waypoints"``: Ruckig-connected random waypoints. Connecting random targets
+with Ruckig's jerk-limited, time-optimal profiles gives
 
 - every position, velocity, acceleration and jerk limit by construction
   (the limits are scaled by ``limit_scale`` < 1 for margin). The acceleration and jerk
@@ -20,7 +34,8 @@ random targets with Ruckig's jerk-limited, time-optimal profiles gives
   at most ``check_step`` per control before the segment is accepted, and so is the
   line back to home from the new waypoint, so the final return is contact-free too.
 
-A motion of ``N`` samples lasts ``T = (N − 1)·T_s``. It starts at rest at home and
+Both methods: a motion of ``N`` samples lasts ``T = (N − 1)·T_s``. Waypoints: it starts
+at rest at home and
 ends at rest at home at exactly ``T`` (the last segment uses Ruckig's
 ``minimum_duration``): those are the ramps from and back to home. Each segment runs at
 a random fraction in ``[speed_min, 1]`` of the scaled velocity limit so rates vary.
@@ -46,6 +61,24 @@ log = logging.getLogger(__name__)
 #: ``free(theta (N, n)) -> (N,) bool``: True where a configuration is allowed.
 FreeCheck = Callable[[np.ndarray], np.ndarray]
 
+METHODS = ("cosines", "waypoints")
+_METHOD_TEXT = {
+    "cosines": "sum of cosines (authors' code), time-scaled to the limits, septic "
+    "smoothstep ramps from and back to home",
+    "waypoints": "ruckig phase-synchronized rest-to-rest segments between random waypoints",
+}
+
+
+def _smoothstep7(x: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Septic smoothstep ``S(x)`` and its first three derivatives on ``x ∈ [0, 1]``."""
+    x = np.clip(x, 0.0, 1.0)
+    x2, x3 = x * x, x * x * x
+    s = x2 * x2 * (35.0 - 84.0 * x + 70.0 * x2 - 20.0 * x3)
+    d1 = 140.0 * x3 * (1.0 - x) ** 3
+    d2 = 420.0 * x2 * (1.0 - x) ** 2 * (1.0 - 2.0 * x)
+    d3 = 840.0 * x * (1.0 - x) * (1.0 - 5.0 * x + 5.0 * x2)
+    return s, d1, d2, d3
+
 
 @dataclass(frozen=True)
 class ExcitationSettings:
@@ -60,10 +93,30 @@ class ExcitationSettings:
     speed_min: float = 0.5
     check_step: float = 0.02
     max_attempts: int = 60
+    method: str = "waypoints"
+    cosine_terms: int = 10
+    cosine_period: float = 40.0  # s: frequencies i / cosine_period
+    cosine_ramp_min: float = 2.0  # s: shortest ramp from / back to home
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ConfigError(
+                f"unknown excitation method {self.method!r} (known: {', '.join(METHODS)})",
+                field="excitation",
+            )
 
     def to_dict(self) -> dict:
+        extra = {}
+        if self.method == "cosines":
+            extra = {
+                "cosine_terms": self.cosine_terms,
+                "cosine_period": self.cosine_period,
+                "cosine_ramp_min": self.cosine_ramp_min,
+            }
         return {
-            "method": "ruckig phase-synchronized rest-to-rest segments between random waypoints",
+            "method": self.method,
+            "method_description": _METHOD_TEXT[self.method],
+            **extra,
             "samples_per_motion": self.samples_per_motion,
             "sample_period": self.sample_period,
             "control_period": self.control_period,
@@ -198,6 +251,141 @@ class Excitation:
     # -- motions --------------------------------------------------------------------
     def motion(self, index: int) -> ExcitationMotion:
         """Motion ``index`` (deterministic in ``(seed, index)``)."""
+        if self.settings.method == "cosines":
+            return self._cosine_motion(index)
+        return self._waypoint_motion(index)
+
+    # -- sum of cosines ---------------------------------------------------------------
+    def _cosine_motion(self, index: int) -> ExcitationMotion:
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(index)]))
+        st = self.settings
+        free_draws = max(1, st.max_attempts // 3)
+        for attempt in range(st.max_attempts + 1):
+            amp = rng.uniform(0.0, 1.0, (st.cosine_terms, self._n))
+            phase = rng.uniform(0.0, 2.0 * np.pi, (st.cosine_terms, self._n))
+            # After free_draws failures, shrink toward home (the last draw is home itself).
+            excess = max(0, attempt - free_draws + 1)
+            gain = max(0.0, 1.0 - excess / max(1, st.max_attempts - free_draws + 1))
+            built = self._cosine_build(amp, phase, gain)
+            if built is None:
+                continue
+            theta, vel, acc = built
+            if self._stream_free(theta):
+                if attempt:
+                    log.debug("motion %d: accepted draw %d (gain %.2f)", index, attempt, gain)
+                return ExcitationMotion(
+                    index=int(index),
+                    control_period=st.control_period,
+                    ticks_per_sample=self.ticks_per_sample,
+                    theta=theta,
+                    velocity=vel,
+                    acceleration=acc,
+                    waypoints=np.array([self.home, self.home]),
+                )
+        raise RuntimeFailure(f"excitation motion {index}: no contact-free cosine motion found")
+
+    def _stream_free(self, theta: np.ndarray) -> bool:
+        """Check the commands at a step of at most ``check_step`` per control."""
+        if self.free is None:
+            return True
+        step = float(np.max(np.abs(np.diff(theta, axis=0)))) if len(theta) > 1 else 0.0
+        stride = max(1, int(self.settings.check_step / max(step, 1e-12)))
+        idx = np.unique(np.r_[np.arange(0, len(theta), stride), len(theta) - 1])
+        return bool(np.all(self.free(theta[idx])))
+
+    def _fd_ratio(self, theta: np.ndarray) -> float:
+        """Largest finite-difference velocity/acceleration/jerk over its (capped) limit.
+
+        The commands are padded with rest at both ends, as the robot holds before and after.
+        """
+        dt = self.settings.control_period
+        stream = np.concatenate([np.repeat(theta[:1], 3, 0), theta, np.repeat(theta[-1:], 3, 0)])
+        v = np.diff(stream, axis=0) / dt
+        a = np.diff(v, axis=0) / dt
+        j = np.diff(a, axis=0) / dt
+        return max(
+            float(np.max(np.abs(v) / self.velocity)),
+            float(np.max(np.abs(a) / self.acceleration)),
+            float(np.max(np.abs(j) / self.jerk)),
+        )
+
+    def _cosine_build(
+        self, amp: np.ndarray, phase: np.ndarray, gain: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Commands, velocity and acceleration at every tick, or None if no time scale fits."""
+        st = self.settings
+        dt = st.control_period
+        T = self.duration
+        num = (st.samples_per_motion - 1) * self.ticks_per_sample + 1
+        t = np.arange(num) * dt
+        t[-1] = T
+        h = self.home
+        omega = 2.0 * np.pi * np.arange(1, st.cosine_terms + 1) / st.cosine_period  # (m,)
+        if gain <= 0.0:
+            zero = np.zeros((num, self._n))
+            return np.tile(h, (num, 1)), zero, zero.copy()
+        s, ramp = 1.0, min(st.cosine_ramp_min, 0.25 * T)
+        max_ramp = 0.35 * T
+        for _ in range(60):
+            arg = np.multiply.outer(s * t, omega)[..., None] + phase  # (N, m, n)
+            cos, sin = np.cos(arg), np.sin(arg)
+            g = np.einsum("kmn,mn->kn", cos, amp)
+            g1 = -np.einsum("kmn,mn->kn", sin, amp * omega[:, None])
+            g2 = -np.einsum("kmn,mn->kn", cos, amp * omega[:, None] ** 2)
+            g3 = np.einsum("kmn,mn->kn", sin, amp * omega[:, None] ** 3)
+            lo, hi = g.min(axis=0), g.max(axis=0)
+            k = (self.high - self.low) / np.maximum(hi - lo, 1e-12)
+            c = self.low + k * (g - lo)
+            c = h + gain * (c - h)  # stays in [low, high]: h and c both are
+            k = gain * k
+            c1, c2, c3 = k * s * g1, k * s**2 * g2, k * s**3 * g3
+            # Blend weight: 0 → 1 over [0, T_r], 1, 1 → 0 over [T − T_r, T].
+            up = _smoothstep7(t / ramp)
+            down = _smoothstep7((T - t) / ramp)
+            w = np.minimum(up[0], down[0])
+            rising = t < 0.5 * T
+            sign = np.where(rising, 1.0, -1.0)
+            w1 = np.where(rising, up[1], down[1]) * sign / ramp
+            w2 = np.where(rising, up[2], down[2]) / ramp**2
+            w3 = np.where(rising, up[3], down[3]) * sign / ramp**3
+            w, w1, w2, w3 = (x[:, None] for x in (w, w1, w2, w3))
+            d = c - h
+            q = h + w * d
+            q1 = w1 * d + w * c1
+            q2 = w2 * d + 2.0 * w1 * c1 + w * c2
+            q3 = w3 * d + 3.0 * w2 * c1 + 3.0 * w1 * c2 + w * c3
+            rv = np.abs(q1) / self.velocity
+            ra = np.abs(q2) / self.acceleration
+            rj = np.abs(q3) / self.jerk
+            core = (t >= ramp) & (t <= T - ramp)
+            fac_core = max(
+                float(np.max(rv[core], initial=0.0)),
+                float(np.max(ra[core], initial=0.0)) ** 0.5,
+                float(np.max(rj[core], initial=0.0)) ** (1 / 3),
+            )
+            fac_ramp = max(
+                float(np.max(rv[~core], initial=0.0)),
+                float(np.max(ra[~core], initial=0.0)) ** 0.5,
+                float(np.max(rj[~core], initial=0.0)) ** (1 / 3),
+            )
+            target = 0.98
+            if fac_core <= target and fac_ramp <= target:
+                q = np.clip(q, self.description.lower, self.description.upper)
+                if self._fd_ratio(q) <= 1.0:
+                    return q, q1, q2
+                s *= 0.97  # sampled derivatives exceed the analytic ones: slow down a bit
+                continue
+            if fac_core > target:
+                s *= target / fac_core
+            if fac_ramp > target:
+                # The ramp also carries the core's own rates (w·c'), slowed by s above.
+                ramp *= min(2.0, fac_ramp / target)
+                if ramp > max_ramp:
+                    return None
+        return None
+
+    # -- waypoints ----------------------------------------------------------------------
+    def _waypoint_motion(self, index: int) -> ExcitationMotion:
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(index)]))
         st = self.settings
         home = self.home

@@ -13,6 +13,9 @@ sized so that all four cells train as one batched stack within the time budget
 (tools/bench_fit.py). Whole motions are held out for the test set and a
 separate validation set picks each cell's checkpoint (its lowest validation loss).
 The loss terms are not rebalanced (``rate_gain`` = 1, recorded in the model).
+Rows with |pitch| > 75° (ZYX) drop the angle cells' rate term (``rate_pitch_limit_deg``):
+near gimbal lock the roll/yaw increments reach radians per sample (median 0.036 rad on
+the iiwa14 data) and would dominate the squared rate loss; ``paper`` keeps every row.
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
@@ -43,6 +46,10 @@ class TrainSettings:
     w3: float = 1e-2
     rate_gain: float = 1.0  # Δθ and Δy both × this (keeps Δy = JΔθ); balances the two terms
     rate_mode: str = "tangent"  # forward mode: "tangent" (per layer) or "jvp" (torch.func)
+    # Rows with |pitch| above this (degrees, ZYX) drop the angle cells' rate term (their
+    # value term stays): near gimbal lock roll/yaw increments blow up (FACTS.md: a few huge
+    # residuals ruin a squared derivative loss). None: every row, the paper exactly.
+    rate_pitch_limit_deg: float | None = None
     epochs: int = 2000
     batch_size: int = 512
     lr: float = 3e-3
@@ -75,6 +82,8 @@ class TrainSettings:
             problems.append("test_fraction + val_fraction must leave training data")
         if self.rate_gain <= 0:
             problems.append("rate_gain: must be > 0")
+        if self.rate_pitch_limit_deg is not None and not 0 < self.rate_pitch_limit_deg <= 90:
+            problems.append("rate_pitch_limit_deg: must be in (0, 90] or None")
         for key in ("position_layers", "angle_layers"):
             v = getattr(self, key)
             if v is not None and (len(v) == 0 or min(v) < 1):
@@ -126,6 +135,7 @@ PRESETS: dict[str, TrainSettings] = {
         split="motion",
         test_fraction=0.2,
         val_fraction=0.1,
+        rate_pitch_limit_deg=75.0,
     ),
     "paper": TrainSettings(
         position_layers=None,
@@ -159,7 +169,7 @@ def _parse_value(name: str, text: str, current):
             if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
                 raise ValueError(text)
             return low in ("true", "1", "yes", "on")
-        if name in ("w1", "w2") or kind is float:
+        if name in ("w1", "w2", "rate_pitch_limit_deg") or kind is float:
             return None if text.lower() == "none" else float(text)
         if kind is int:
             return int(text)

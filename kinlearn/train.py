@@ -6,6 +6,9 @@ Per cell ``c`` (eq. 4, 5), on normalised quantities (see :mod:`kinlearn.augnet`)
           [+ w3 · mean_i (s_c(θ_i)² + c_c(θ_i)² − 1)²   for the angle cells]
 
 AugNet: w1 = 0.1, w2 = 1; FFNet: w1 = 1, w2 = 0 (its rate term is not computed).
+With ``rate_pitch_limit_deg`` set, the angle cells' rate term is zeroed on rows with
+``|pitch|`` beyond it (gimbal lock, :func:`pitch_rate_mask`), in training and validation
+losses alike; the mean still runs over all rows.
 ``J_c·Δθ`` comes from forward-mode AD over the batch (``AugNet.value_and_rate``).
 The four cells are trained in one loop (same-shape cells as one batched stack),
 but the total loss is a plain sum of the cells' own losses and no parameter is
@@ -156,6 +159,7 @@ class Targets:
     dy: list[torch.Tensor]  # per group (k, N, out), × rate_gain
     mask: list[torch.Tensor]  # per group (k, 1, out): 1 where the cell has that output
     angle: list[torch.Tensor]  # per group (k,): 1 for angle cells
+    rate_mask: list[torch.Tensor]  # per group (k, N, 1): 0 drops that row's rate term
 
     def rows(self, index: torch.Tensor | slice) -> Targets:
         return Targets(
@@ -165,12 +169,31 @@ class Targets:
             [d[:, index] for d in self.dy],
             self.mask,
             self.angle,
+            [r[:, index] for r in self.rate_mask],
         )
 
 
+def pitch_rate_mask(ts: TrainingSet, limit_deg: float | None) -> np.ndarray:
+    """``(N,)`` bool: rows whose angle-cell rate term is kept (``|pitch| ≤ limit``).
+
+    Near ``|pitch| = 90°`` the ZYX roll and yaw are singular: their increments
+    ``Δα, Δγ ∝ 1 / cos β`` reach radians per sample and would dominate the squared
+    rate loss. ``None`` keeps every row (the paper).
+    """
+    if limit_deg is None:
+        return np.ones(len(ts), dtype=bool)
+    return np.abs(ts.rpy[:, 1]) <= np.deg2rad(limit_deg)
+
+
 def make_targets(
-    ts: TrainingSet, spec: AugNetSpec, *, rate_gain: float, dtype=torch.float32
+    ts: TrainingSet,
+    spec: AugNetSpec,
+    *,
+    rate_gain: float,
+    rate_pitch_limit_deg: float | None = None,
+    dtype=torch.float32,
 ) -> Targets:
+    keep = pitch_rate_mask(ts, rate_pitch_limit_deg).astype(np.float64)
     off = np.asarray(spec.position_offset)
     scale = np.asarray(spec.position_scale)
     per_cell = {"position": ((ts.position - off) / scale, ts.dposition / scale)}
@@ -178,19 +201,23 @@ def make_targets(
     for j, name in enumerate(CELL_NAMES[1:]):
         per_cell[name] = (sc[:, j], dsc[:, j])
     N = len(ts)
-    ys, dys, masks, angles = [], [], [], []
+    ys, dys, masks, angles, rate_masks = [], [], [], [], []
     for names, _, out in spec.groups():
         y = np.zeros((len(names), N, out))
         dy = np.zeros((len(names), N, out))
         mask = np.zeros((len(names), 1, out))
+        rate_mask = np.ones((len(names), N, 1))
         for i, name in enumerate(names):
             o = CELL_OUTPUTS[name]
             y[i, :, :o], dy[i, :, :o] = per_cell[name]
             mask[i, 0, :o] = 1.0
+            if name != "position":
+                rate_mask[i, :, 0] = keep
         ys.append(torch.as_tensor(y, dtype=dtype))
         dys.append(torch.as_tensor(dy * rate_gain, dtype=dtype))
         masks.append(torch.as_tensor(mask, dtype=dtype))
         angles.append(torch.tensor([n != "position" for n in names], dtype=dtype))
+        rate_masks.append(torch.as_tensor(rate_mask, dtype=dtype))
     return Targets(
         torch.as_tensor(ts.theta, dtype=dtype),
         torch.as_tensor(ts.dtheta * rate_gain, dtype=dtype),
@@ -198,6 +225,7 @@ def make_targets(
         dys,
         masks,
         angles,
+        rate_masks,
     )
 
 
@@ -229,7 +257,8 @@ def cell_losses(
         mask = batch.mask[g]
         loss = w1 * (((values[g] - batch.y[g]) ** 2) * mask).sum(-1).mean(-1)
         if rates is not None:
-            loss = loss + w2 * (((rates[g] - batch.dy[g]) ** 2) * mask).sum(-1).mean(-1)
+            sq = ((rates[g] - batch.dy[g]) ** 2) * mask * batch.rate_mask[g]
+            loss = loss + w2 * sq.sum(-1).mean(-1)
         circle = (values[g][..., 0] ** 2 + values[g][..., 1] ** 2 - 1.0) ** 2
         loss = loss + w3 * batch.angle[g] * circle.mean(-1)
         for i, name in enumerate(names):
@@ -237,15 +266,27 @@ def cell_losses(
     return out
 
 
-def term_magnitudes(ts: TrainingSet, spec: AugNetSpec, *, rate_gain: float) -> dict:
+def term_magnitudes(
+    ts: TrainingSet,
+    spec: AugNetSpec,
+    *,
+    rate_gain: float,
+    rate_pitch_limit_deg: float | None = None,
+) -> dict:
     """Mean squared normalised targets of the value and rate terms (how they compare)."""
-    t = make_targets(ts, spec, rate_gain=rate_gain, dtype=torch.float64)
+    t = make_targets(
+        ts,
+        spec,
+        rate_gain=rate_gain,
+        rate_pitch_limit_deg=rate_pitch_limit_deg,
+        dtype=torch.float64,
+    )
     res = {}
     for g, names in enumerate(spec.groups()):
         for i, name in enumerate(names[0]):
             res[name] = {
                 "value_ms": float((t.y[g][i] ** 2).sum(-1).mean()),
-                "rate_ms": float((t.dy[g][i] ** 2).sum(-1).mean()),
+                "rate_ms": float(((t.dy[g][i] ** 2) * t.rate_mask[g][i]).sum(-1).mean()),
             }
     return res
 
@@ -281,11 +322,17 @@ def fit(
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
         net = AugNet(spec, generator=gen)
-        train = make_targets(train_ts, spec, rate_gain=settings.rate_gain)
+        limit = settings.rate_pitch_limit_deg
+        train = make_targets(
+            train_ts, spec, rate_gain=settings.rate_gain, rate_pitch_limit_deg=limit
+        )
         val = None
         if len(split["val"]):
             val = make_targets(
-                training_set.subset(split["val"]), spec, rate_gain=settings.rate_gain
+                training_set.subset(split["val"]),
+                spec,
+                rate_gain=settings.rate_gain,
+                rate_pitch_limit_deg=limit,
             )
         rate_mode = "none" if weights[1] == 0 else settings.rate_mode
         opt = torch.optim.Adam(net.parameters(), lr=settings.lr, foreach=True)
@@ -364,7 +411,19 @@ def fit(
         "settings": settings.to_dict(),
         "loss_weights": {"w1": weights[0], "w2": weights[1], "w3": weights[2]},
         "rate_gain": settings.rate_gain,
-        "term_magnitudes": term_magnitudes(train_ts, spec, rate_gain=settings.rate_gain),
+        "term_magnitudes": term_magnitudes(
+            train_ts,
+            spec,
+            rate_gain=settings.rate_gain,
+            rate_pitch_limit_deg=settings.rate_pitch_limit_deg,
+        ),
+        "rate_pitch_limit_deg": settings.rate_pitch_limit_deg,
+        "rate_rows_dropped": {
+            "angle_cells": int(np.sum(~pitch_rate_mask(train_ts, settings.rate_pitch_limit_deg))),
+            "of": len(train_ts),
+            "why": "|pitch| above rate_pitch_limit_deg (ZYX gimbal lock): angle-cell rate "
+            "term zeroed, value term kept",
+        },
         "control_names": list(training_set.control_names),
         "sample_period": training_set.sample_period,
         "rpy": RPY_CONVENTION,

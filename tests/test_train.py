@@ -131,3 +131,51 @@ def test_small_default_fit_learns_against_ground_truth():
     assert rep["orientation_deg"]["median"] < 15.0
     assert rep["jacobian_position_rel_error"]["median"] < 0.25
     assert r.history[-1]["train_loss"] < r.history[0]["train_loss"] / 10
+
+
+def test_pitch_limit_drops_angle_rate_terms_near_gimbal_lock():
+    """Rows with |pitch| beyond the limit lose the angle cells' rate term, nothing else.
+
+    Garbage roll/yaw/pitch increments on those rows must then not change any loss,
+    while without the limit they do; the position cell and the value terms are untouched.
+    """
+    from kinlearn.augnet import AugNet
+    from kinlearn.train import cell_losses, make_spec, make_targets, pitch_rate_mask
+
+    ts = dh_training_set(motions=2, samples=40, seed=3)
+    rpy = ts.rpy.copy()
+    near = np.arange(len(ts)) % 5 == 0
+    rpy[near, 1] = np.deg2rad(85.0) * np.sign(rpy[near, 1] + 1e-12)
+    rpy[~near, 1] = np.clip(rpy[~near, 1], -1.2, 1.2)  # below 75 degrees
+    clean = dataclasses.replace(ts, rpy=rpy)
+    drpy = clean.drpy.copy()
+    drpy[near] = 3.0  # radians per sample, as near gimbal lock
+    dirty = dataclasses.replace(clean, drpy=drpy)
+    assert np.array_equal(pitch_rate_mask(clean, 75.0), ~near)
+    assert pitch_rate_mask(clean, None).all()
+
+    settings = dataclasses.replace(_tiny(), position_layers=(8,), angle_layers=(8,))
+    spec = make_spec(clean, settings)
+    net = AugNet(spec, generator=torch.Generator().manual_seed(0)).double()
+    weights = settings.loss_weights("augnet")
+
+    def losses(data, limit):
+        t = make_targets(data, spec, rate_gain=1.0, rate_pitch_limit_deg=limit, dtype=torch.float64)
+        with torch.no_grad():
+            return {k: float(v) for k, v in cell_losses(net, t, weights=weights).items()}
+
+    masked_clean, masked_dirty = losses(clean, 75.0), losses(dirty, 75.0)
+    plain_clean, plain_dirty = losses(clean, None), losses(dirty, None)
+    for name in ("roll", "pitch", "yaw"):
+        assert masked_dirty[name] == pytest.approx(masked_clean[name], rel=1e-12)
+        assert plain_dirty[name] > 10 * plain_clean[name]
+    assert masked_dirty["position"] == plain_dirty["position"]
+    # The default preset sets it, the paper preset keeps every row; fit records it.
+    assert preset("paper").rate_pitch_limit_deg is None
+    assert 75.0 <= preset("default").rate_pitch_limit_deg <= 80.0
+    r = fit(dirty, settings=dataclasses.replace(settings, split="random"), seed=0)
+    assert r.meta["rate_pitch_limit_deg"] == 75.0
+    assert r.meta["rate_rows_dropped"]["angle_cells"] > 0
+    with pytest.raises(ConfigError):
+        with_overrides(settings, {"rate_pitch_limit_deg": "120"})
+    assert with_overrides(settings, {"rate_pitch_limit_deg": "none"}).rate_pitch_limit_deg is None
