@@ -119,6 +119,7 @@ class Collector:
         calibration_source: str,
         smoother: SmootherSettings | None = None,
         max_readings_per_sample: int = 10,
+        excitation: str | None = None,
     ) -> None:
         if motions < 1:
             raise ConfigError("must be at least 1", field="motions")
@@ -132,10 +133,12 @@ class Collector:
         self.calibration = calibration
         self.calibration_source = calibration_source
         self.smoother_settings = smoother or SmootherSettings()
+        method = {} if excitation is None else {"method": excitation}
         self.excitation_settings = ExcitationSettings(
             samples_per_motion=self.samples_per_motion,
             sample_period=config.sample_period,
             control_period=config.control_period,
+            **method,
         )
         self.checker = ContactChecker.from_config(config)
         self.excitation = Excitation(
@@ -386,9 +389,12 @@ def collect(
     force: bool = False,
     progress: ProgressCallback | None = None,
     smoother: SmootherSettings | None = None,
+    excitation: str | None = None,
 ) -> Dataset:
     """Record a dataset (see the module docstring); returns it opened and validated.
 
+    ``excitation``: the motion method, ``"cosines"`` or ``"waypoints"``
+    (:class:`kinlearn.excitation.ExcitationSettings`; None: its default), in the meta.
     ``motions``/``samples_per_motion`` default to the config's ``excitation`` section;
     ``calibration`` (R of the smoother) defaults to the robot's shipped calibration.
     An existing dataset in ``out_dir`` is a ``DatasetError`` unless ``resume`` or ``force``.
@@ -409,5 +415,6 @@ def collect(
         calibration=calib,
         calibration_source=source,
         smoother=smoother,
+        excitation=excitation,
     )
     return collector.run(out_dir, resume=resume, force=force, progress=progress)

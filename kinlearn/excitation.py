@@ -309,79 +309,95 @@ class Excitation:
             float(np.max(np.abs(j) / self.jerk)),
         )
 
+    def _limit_factor(self, v: np.ndarray, a: np.ndarray, j: np.ndarray) -> float:
+        """Time-scale factor ``f`` such that slowing by ``f`` meets every capped limit."""
+        return max(
+            float(np.max(np.abs(v) / self.velocity)),
+            float(np.max(np.abs(a) / self.acceleration)) ** 0.5,
+            float(np.max(np.abs(j) / self.jerk)) ** (1 / 3),
+        )
+
+    def _cosine_eval(
+        self,
+        amp: np.ndarray,
+        phase: np.ndarray,
+        gain: float,
+        s: float,
+        ramp: float,
+        t: np.ndarray,
+    ) -> tuple[np.ndarray, ...]:
+        """θ and its first three time derivatives, and the cosines' own three, at ``t``."""
+        st = self.settings
+        T = self.duration
+        h = self.home
+        omega = 2.0 * np.pi * np.arange(1, st.cosine_terms + 1) / st.cosine_period  # (m,)
+        arg = np.multiply.outer(s * t, omega)[..., None] + phase  # (N, m, n)
+        cos, sin = np.cos(arg), np.sin(arg)
+        om = omega[:, None]
+        g = np.einsum("kmn,mn->kn", cos, amp)
+        g1 = -np.einsum("kmn,mn->kn", sin, amp * om)
+        g2 = -np.einsum("kmn,mn->kn", cos, amp * om**2)
+        g3 = np.einsum("kmn,mn->kn", sin, amp * om**3)
+        lo, hi = g.min(axis=0), g.max(axis=0)
+        k = (self.high - self.low) / np.maximum(hi - lo, 1e-12)
+        c = h + gain * (self.low + k * (g - lo) - h)  # in [low, high]: h and the cosines are
+        k = gain * k
+        c1, c2, c3 = k * s * g1, k * s**2 * g2, k * s**3 * g3
+        # Blend weight: 0 → 1 over [0, T_r], 1, then 1 → 0 over [T − T_r, T].
+        up = _smoothstep7(t / ramp)
+        down = _smoothstep7((T - t) / ramp)
+        rising = t < 0.5 * T
+        sign = np.where(rising, 1.0, -1.0)
+        w = np.minimum(up[0], down[0])[:, None]
+        w1 = (np.where(rising, up[1], down[1]) * sign / ramp)[:, None]
+        w2 = (np.where(rising, up[2], down[2]) / ramp**2)[:, None]
+        w3 = (np.where(rising, up[3], down[3]) * sign / ramp**3)[:, None]
+        d = c - h
+        q = h + w * d
+        q1 = w1 * d + w * c1
+        q2 = w2 * d + 2.0 * w1 * c1 + w * c2
+        q3 = w3 * d + 3.0 * w2 * c1 + 3.0 * w1 * c2 + w * c3
+        return q, q1, q2, q3, c1, c2, c3
+
     def _cosine_build(
         self, amp: np.ndarray, phase: np.ndarray, gain: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Commands, velocity and acceleration at every tick, or None if no time scale fits."""
+        """Commands, velocity and acceleration at every tick, or None if no time scale fits.
+
+        ``s`` and ``T_r`` are searched on a coarse grid (every 20 ms at most), then the
+        commands at every control tick are checked by finite differences.
+        """
         st = self.settings
-        dt = st.control_period
         T = self.duration
         num = (st.samples_per_motion - 1) * self.ticks_per_sample + 1
-        t = np.arange(num) * dt
+        t = np.arange(num) * st.control_period
         t[-1] = T
-        h = self.home
-        omega = 2.0 * np.pi * np.arange(1, st.cosine_terms + 1) / st.cosine_period  # (m,)
         if gain <= 0.0:
             zero = np.zeros((num, self._n))
-            return np.tile(h, (num, 1)), zero, zero.copy()
+            return np.tile(self.home, (num, 1)), zero, zero.copy()
+        coarse = t[:: max(1, int(0.02 / st.control_period))]
+        coarse = np.r_[coarse, T] if coarse[-1] < T else coarse
         s, ramp = 1.0, min(st.cosine_ramp_min, 0.25 * T)
         max_ramp = 0.35 * T
-        for _ in range(60):
-            arg = np.multiply.outer(s * t, omega)[..., None] + phase  # (N, m, n)
-            cos, sin = np.cos(arg), np.sin(arg)
-            g = np.einsum("kmn,mn->kn", cos, amp)
-            g1 = -np.einsum("kmn,mn->kn", sin, amp * omega[:, None])
-            g2 = -np.einsum("kmn,mn->kn", cos, amp * omega[:, None] ** 2)
-            g3 = np.einsum("kmn,mn->kn", sin, amp * omega[:, None] ** 3)
-            lo, hi = g.min(axis=0), g.max(axis=0)
-            k = (self.high - self.low) / np.maximum(hi - lo, 1e-12)
-            c = self.low + k * (g - lo)
-            c = h + gain * (c - h)  # stays in [low, high]: h and c both are
-            k = gain * k
-            c1, c2, c3 = k * s * g1, k * s**2 * g2, k * s**3 * g3
-            # Blend weight: 0 → 1 over [0, T_r], 1, 1 → 0 over [T − T_r, T].
-            up = _smoothstep7(t / ramp)
-            down = _smoothstep7((T - t) / ramp)
-            w = np.minimum(up[0], down[0])
-            rising = t < 0.5 * T
-            sign = np.where(rising, 1.0, -1.0)
-            w1 = np.where(rising, up[1], down[1]) * sign / ramp
-            w2 = np.where(rising, up[2], down[2]) / ramp**2
-            w3 = np.where(rising, up[3], down[3]) * sign / ramp**3
-            w, w1, w2, w3 = (x[:, None] for x in (w, w1, w2, w3))
-            d = c - h
-            q = h + w * d
-            q1 = w1 * d + w * c1
-            q2 = w2 * d + 2.0 * w1 * c1 + w * c2
-            q3 = w3 * d + 3.0 * w2 * c1 + 3.0 * w1 * c2 + w * c3
-            rv = np.abs(q1) / self.velocity
-            ra = np.abs(q2) / self.acceleration
-            rj = np.abs(q3) / self.jerk
-            core = (t >= ramp) & (t <= T - ramp)
-            fac_core = max(
-                float(np.max(rv[core], initial=0.0)),
-                float(np.max(ra[core], initial=0.0)) ** 0.5,
-                float(np.max(rj[core], initial=0.0)) ** (1 / 3),
-            )
-            fac_ramp = max(
-                float(np.max(rv[~core], initial=0.0)),
-                float(np.max(ra[~core], initial=0.0)) ** 0.5,
-                float(np.max(rj[~core], initial=0.0)) ** (1 / 3),
-            )
-            target = 0.98
-            if fac_core <= target and fac_ramp <= target:
-                q = np.clip(q, self.description.lower, self.description.upper)
-                if self._fd_ratio(q) <= 1.0:
-                    return q, q1, q2
-                s *= 0.97  # sampled derivatives exceed the analytic ones: slow down a bit
+        for _ in range(80):
+            q, q1, q2, q3, c1, c2, c3 = self._cosine_eval(amp, phase, gain, s, ramp, coarse)
+            # The cosines alone set the time scale s, with headroom for the ramps' cross
+            # terms; the ramps' length T_r then fits the blended motion.
+            fac_c = self._limit_factor(c1, c2, c3)
+            if fac_c > 0.92:
+                s *= 0.9 / fac_c
                 continue
-            if fac_core > target:
-                s *= target / fac_core
-            if fac_ramp > target:
-                # The ramp also carries the core's own rates (w·c'), slowed by s above.
-                ramp *= min(2.0, fac_ramp / target)
+            fac_q = self._limit_factor(q1, q2, q3)
+            if fac_q > 0.98:
+                ramp *= min(2.0, 1.02 * fac_q / 0.98)
                 if ramp > max_ramp:
                     return None
+                continue
+            q, q1, q2, *_ = self._cosine_eval(amp, phase, gain, s, ramp, t)
+            q = np.clip(q, self.description.lower, self.description.upper)
+            if self._fd_ratio(q) <= 1.0:
+                return q, q1, q2
+            s *= 0.97  # the sampled derivatives exceed the analytic ones: slow down a bit
         return None
 
     # -- waypoints ----------------------------------------------------------------------

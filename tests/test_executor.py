@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from kinlearn.cli.main import main
 from kinlearn.errors import ConfigError, InputError, LinkLostError
@@ -402,3 +404,46 @@ def test_render_writes_frames(tmp_path):
         files = render_frames(tmp_path, h.robot, np.array([d.home, d.home * 0.5]), frames=2)
     assert [f.name for f in files] == ["frame_00.png", "frame_01.png"]
     assert all(f.stat().st_size > 1000 for f in files)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    slow=st.floats(0.2, 1.0),
+    duration=st.floats(1.0, 4.0),
+    width=st.floats(0.05, 0.4),
+    sharp=st.booleans(),
+)
+def test_property_streamed_commands_respect_random_limits(slow, duration, width, sharp):
+    """Random paths on an iiwa14 with random (lowered) limits: the HAL never refuses a
+    command, and what was streamed is within every limit (time scaling does the rest)."""
+    base = load_robot_config("iiwa14")
+    lim = base.limits
+    config = base.model_copy(
+        update={
+            "limits": lim.model_copy(
+                update={
+                    "velocity": [v * slow for v in lim.velocity],
+                    "acceleration": [a * slow for a in lim.acceleration],
+                    "jerk": [j * slow for j in lim.jerk],
+                }
+            )
+        }
+    )
+    gen = {"type": "square", "side": width} if sharp else {"type": "infinity",
+                                                           "size": [width, width / 2]}  # fmt: skip
+    gen.update(centre=[0.55, 0.0, 0.45], plane="yz", rpy=[3.141593, 0.0, 3.141593])
+    data = {"robot": "iiwa14", "path": {"duration": duration, "samples": 50, "generator": gen,
+                                        "timing": "constant" if sharp else "smooth"}}  # fmt: skip
+    with open_robot(config) as h:
+        ex = Executor(h, h.robot.ground_truth())
+        d = ex.connect()
+        plan = ex.plan(parse_path(data))
+        rec = ex.run(plan)
+    assert rec.status == "completed", rec.message  # a LimitError would show as "failed"
+    cmd = rec.commanded
+    dt = d.control_period
+    v = np.diff(cmd, axis=0) / dt
+    a = np.diff(cmd, 2, axis=0) / dt**2
+    assert np.all(cmd >= d.lower) and np.all(cmd <= d.upper)
+    assert np.all(np.abs(v) <= d.velocity + 1e-9)
+    assert np.all(np.abs(a) <= d.acceleration + d.jerk * dt + 1e-6)

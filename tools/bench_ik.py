@@ -26,7 +26,7 @@ import numpy as np
 
 from kinlearn.executor import ExecuteSettings, Executor
 from kinlearn.ik import IKSettings, PathTracker, Regulator, damped_pinv_solve
-from kinlearn.paths import load_path
+from kinlearn.paths import load_path, parse_path
 from kinlearn.registry import load_robot_config, open_robot
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -111,10 +111,14 @@ def _run(model, robot: str, file: Path, gain: float, ik_period=None) -> dict:
         allow_extrapolation=True,
         ik_period=ik_period,
     )
+    spec = load_path(file)
+    if ik_period is not None:  # the paper's coarse step drifts: measure it, do not refuse
+        content = dict(spec.content, tolerance={"position": 1.0, "angle_deg": 180.0})
+        spec = parse_path(content, file=file)
     with open_robot(robot) as h:
         ex = Executor(h, model, settings=settings)
         ex.connect()
-        plan = ex.plan(load_path(file))
+        plan = ex.plan(spec)
         rec = ex.run(plan)
         return ex.evaluate(plan, rec)
 

@@ -42,6 +42,13 @@ def register(sub) -> None:
         default="numpy",
         help="KF+RTS implementation: vectorised numpy (default) or filterpy (slower, same result)",
     )
+    p.add_argument(
+        "--excitation",
+        choices=("cosines", "waypoints"),
+        default=None,
+        help="excitation motions: time-scaled sums of cosines or Ruckig segments between "
+        "random waypoints (default: kinlearn.excitation's default)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_collect)
 
@@ -101,6 +108,7 @@ def run_collect(args) -> int:
             force=args.force,
             progress=progress,
             smoother=SmootherSettings(engine=args.smoother_engine),
+            excitation=args.excitation,
         )
     finally:
         if bar is not None:
