@@ -130,7 +130,9 @@ def test_cosine_motions_keep_moving_and_are_recorded_in_the_meta():
     assert resting < 0.1, resting
     assert ex.settings.to_dict()["method"] == "cosines"
     with pytest.raises(ConfigError):
-        ExcitationSettings(samples_per_motion=10, sample_period=0.1, control_period=0.005, method="x")
+        ExcitationSettings(
+            samples_per_motion=10, sample_period=0.1, control_period=0.005, method="x"
+        )
 
 
 def test_cosine_contact_failures_shrink_toward_home_and_terminate():

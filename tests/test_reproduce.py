@@ -177,3 +177,21 @@ def test_resume_skips_finished_stages_and_refuses_a_reused_folder(quick_run):
     after = json.loads((quick_run / "report.json").read_text())
     assert after["conditions"] == before["conditions"]
     assert "(resumed)" in (quick_run / "report.md").read_text()
+
+
+def test_condition_selection_and_settings_round_trip():
+    sys.path.insert(0, str(ROOT / "tools"))
+    import reproduce
+
+    from kinlearn.errors import ConfigError
+
+    s = reproduce.settings_from_args(reproduce.parse_args(["--only", "paper,ablation"]))
+    keys = [c.key for c in reproduce.conditions(s)]
+    assert keys == ["paper-paper7dof", "paper-soft3cc", "ablation-iiwa14-raw"]
+    assert json.loads(json.dumps(s.to_dict())) == s.to_dict()
+    assert s.arm_motions == 30 and s.soft_motions == 20 and s.samples_per_motion == 443
+    assert s.seeds == 5 and s.epochs_default is None  # the full run: the presets' epochs
+    with pytest.raises(ConfigError):
+        reproduce.settings_from_args(reproduce.parse_args(["--only", "nothing"]))
+    q = reproduce.settings_from_args(reproduce.parse_args(["--quick", "--motions", "10"]))
+    assert q.arm_motions == 10 and q.seeds == 1

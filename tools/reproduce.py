@@ -101,11 +101,13 @@ class RunSettings:
     regulation_fraction: float = 0.7
     paper_rates: str = "raw"  # raw (central differences) | smoothed
     ablation: bool = True
+    only: tuple[str, ...] = ()  # condition keys or groups to run; () = all
     collect_seed: int = 0
     task_seed: int = 0
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """As stored in ``settings.json`` (JSON types: tuples become lists)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
 @dataclass(frozen=True)
@@ -195,6 +197,8 @@ def conditions(s: RunSettings) -> list[Condition]:
                 "ablation, iiwa14 trained on the raw noisy data (no smoother)",
             )
         )
+    if s.only:
+        out = [c for c in out if c.key in s.only or c.group in s.only]
     return out
 
 
@@ -761,6 +765,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "the noise-free samples (default) or the smoother's",
     )
     p.add_argument("--no-ablation", action="store_true", help="skip the smoother ablation")
+    p.add_argument(
+        "--only",
+        help="comma-separated condition keys or groups (paper, ours, ablation) to run; default all",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p.parse_args(argv)
 
@@ -789,6 +797,7 @@ def settings_from_args(a: argparse.Namespace) -> RunSettings:
         max_time_scale=a.max_time_scale,
         paper_rates=a.paper_rates,
         ablation=not a.no_ablation,
+        only=tuple(x.strip() for x in a.only.split(",") if x.strip()) if a.only else (),
     )
     if min(s.arm_motions, s.soft_motions) < 3:
         raise ConfigError(
@@ -796,6 +805,8 @@ def settings_from_args(a: argparse.Namespace) -> RunSettings:
         )
     if s.seeds < 1 or s.regulation_targets < 1 or a.jobs < 1:
         raise ConfigError("--seeds, --regulation-targets and --jobs must be >= 1")
+    if s.only and not conditions(s):
+        raise ConfigError(f"no condition matches {', '.join(s.only)}", field="--only")
     if not 0 < s.regulation_fraction <= 1:
         raise ConfigError("must be in (0, 1]", field="--regulation-fraction")
     return s
