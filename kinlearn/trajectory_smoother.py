@@ -184,7 +184,25 @@ class TrajectorySmoother:
     def follow(
         self, times: np.ndarray, theta: np.ndarray, *, scale: float = 1.0
     ) -> tuple[JointTrajectory, FollowReport]:
-        """Commands following ``θ_ik(t/scale)`` from rest at ``theta[0]``, ending at rest."""
+        """Commands following ``θ_ik(t/scale)`` from rest at ``theta[0]``, ending at rest.
+
+        If Ruckig's rounding near a position limit still leaves the limits (it can, on a
+        reference that runs into one), the targets are kept further inside (``inset``, a
+        fraction of each range) and the trajectory is planned again; if no inset works, an
+        ``IKError`` is raised before anything moves.
+        """
+        lo, hi = self.description.lower, self.description.upper
+        for inset in (0.0, 0.002, 0.005, 0.01, 0.02):
+            traj, report = self._follow(times, theta, scale=scale, inset=inset)
+            if np.all(traj.position >= lo) and np.all(traj.position <= hi):
+                if inset:
+                    log.info("trajectory kept %.1f%% of each range inside the limits", 100 * inset)
+                return traj, report
+        raise IKError("cannot keep the smoothed trajectory inside the position limits")
+
+    def _follow(
+        self, times: np.ndarray, theta: np.ndarray, *, scale: float, inset: float
+    ) -> tuple[JointTrajectory, FollowReport]:
         times = np.asarray(times, dtype=float) * scale
         theta = np.asarray(theta, dtype=float)
         ref = CubicSpline(times, theta, axis=0)
@@ -195,13 +213,36 @@ class TrajectorySmoother:
         zero = np.zeros(self.n)
         vlim = self.vmax * 0.999
 
+        # The spline through the IK samples may overshoot them, and a reference that runs
+        # into a limit cannot stop within one cycle: keep each target a braking distance
+        # inside the limits, from the robot's current velocity v and acceleration a
+        # towards that limit (jerk-limited: first ramp a to zero, t₁ = a/j, reaching
+        # v' = v + a²/2j; then brake from v': v'²/2a_max + v'·a_max/j_max), and never aim
+        # outwards there. A small fixed room covers Ruckig's rounding of infeasible targets.
+        lo, hi = self.description.lower, self.description.upper
+        room = (2e-4 + inset) * (hi - lo)
+
+        def brake(v, a):
+            t1 = a / self.jmax
+            v1 = v + a * t1 / 2
+            return v * t1 + a * t1**2 / 2 + v1**2 / (2 * self.amax) + v1 * self.amax / self.jmax
+
         def targets(j, inp) -> bool:
             if j < cycles:
                 t = min((j + 1) * self.dt, T)
+                vc = np.asarray(inp.current_velocity)
+                ac = np.asarray(inp.current_acceleration)
+                p_lo = lo + room + brake(np.maximum(-vc, 0.0), np.maximum(-ac, 0.0))
+                p_hi = hi - room - brake(np.maximum(vc, 0.0), np.maximum(ac, 0.0))
+                p = np.minimum(np.maximum(ref(t), p_lo), p_hi)
                 v = np.clip(dref(t), -vlim, vlim)
-                inp.target_position = ref(t).tolist()
+                a = self._consistent_acceleration(v, ddref(t))
+                outward = ((p <= p_lo) & (v < 0)) | ((p >= p_hi) & (v > 0))
+                v = np.where(outward, 0.0, v)
+                a = np.where(outward, 0.0, a)
+                inp.target_position = p.tolist()
                 inp.target_velocity = v.tolist()
-                inp.target_acceleration = self._consistent_acceleration(v, ddref(t)).tolist()
+                inp.target_acceleration = a.tolist()
                 inp.minimum_duration = self.dt
                 return True
             if j == cycles:  # after the reference: come to rest on its last point

@@ -130,3 +130,18 @@ def test_property_no_command_violates_a_limit(
     traj, _ = sm.follow(t, theta, scale=lam)
     assert not _violations(d, traj, margin=0.95)
     assert np.allclose(traj.velocity[-1], 0, atol=1e-9)
+
+
+def test_reference_riding_a_position_limit_stays_inside_it():
+    """An IK path that runs into a limit and stays there: the spline's overshoot is not sent."""
+    d = _description(2)
+    times = np.linspace(0.0, 4.0, 81)
+    q = np.zeros((81, 2))
+    # joint 0 runs up to (and sits on) its upper limit, then turns back sharply
+    q[:, 0] = np.minimum(2.0 * np.sin(np.pi * times / 4.0) * 1.3, d.upper[0])
+    q[:, 1] = np.maximum(-1.5 * times, d.lower[1])
+    sm = TrajectorySmoother(d)
+    traj, _ = sm.follow(times, q, scale=sm.time_scale(times, q, coarse_period=0.05))
+    assert np.all(traj.position <= d.upper + 1e-12)
+    assert np.all(traj.position >= d.lower - 1e-12)
+    assert not _violations(d, traj)
