@@ -10,8 +10,12 @@ and no validation set (the last epoch is kept).
 [sin θ, cos θ] inputs for revolute controls, SiLU, Adam 3e-3 with a cosine
 schedule, batch 512 (FACTS.md's fastest recipe) and four [64, 64, 64] cells,
 sized so that all four cells train as one batched stack within the time budget
-(tools/bench_fit.py). Whole motions are held out for the test set and a
-separate validation set picks each cell's checkpoint (its lowest validation loss).
+(tools/bench_fit.py). Whole motions are held out for the test set; a separate
+validation set of rows from the training motions (``val_split="samples"``) picks each
+cell's checkpoint (its lowest validation loss). Whole validation motions
+(``val_split="motion"``) made the angle cells keep near-untrained checkpoints: on an
+unseen motion an untrained [sin, cos] output (≈ 0) has a smaller squared error than a
+confident wrong one, although its angle is worse (iiwa14, 600 epochs: 104° vs 57°).
 The loss terms are not rebalanced (``rate_gain`` = 1, recorded in the model).
 Rows with |pitch| > 75° (ZYX) drop the angle cells' rate term (``rate_pitch_limit_deg``):
 near gimbal lock the roll/yaw increments reach radians per sample (median 0.036 rad on
@@ -59,6 +63,8 @@ class TrainSettings:
     test_fraction: float = 0.2
     val_fraction: float = 0.1
     eval_every: int = 10  # epochs between validation checks (checkpointing)
+    checkpoint_on: str = "loss"  # per-cell checkpoint by validation "loss" or "value" error
+    val_split: str = "samples"  # with split="motion": validation "samples" or whole "motion"s
     threads: int = 2  # torch intra-op threads; 0 leaves torch's setting alone
 
     def __post_init__(self):
@@ -69,6 +75,10 @@ class TrainSettings:
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
+        if self.checkpoint_on not in ("value", "loss"):
+            problems.append(f"checkpoint_on: {self.checkpoint_on!r} not in ('value', 'loss')")
+        if self.val_split not in ("samples", "motion"):
+            problems.append(f"val_split: {self.val_split!r} not in ('samples', 'motion')")
         if self.split not in ("motion", "random"):
             problems.append(f"split: {self.split!r} not in ('motion', 'random')")
         for key in ("epochs", "batch_size", "eval_every"):

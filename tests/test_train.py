@@ -21,13 +21,19 @@ def test_motion_split_holds_out_whole_motions_and_val_is_not_test():
     ts = dh_training_set(motions=10, samples=20)
     parts = split_indices(ts, preset("default"), seed=3)
     motions = {k: set(ts.motion[v]) for k, v in parts.items()}
+    # test: whole motions; validation: rows of the training motions, never test rows
     assert motions["train"].isdisjoint(motions["test"])
     assert motions["val"].isdisjoint(motions["test"])
-    assert motions["val"].isdisjoint(motions["train"])
-    assert len(motions["test"]) == 2 and len(motions["val"]) == 1
+    assert motions["val"] <= motions["train"]
+    assert len(motions["test"]) == 2 and len(parts["val"]) == round(0.1 * len(ts))
+    assert set(parts["val"]).isdisjoint(parts["train"])
     assert sum(len(v) for v in parts.values()) == len(ts)
     again = split_indices(ts, preset("default"), seed=3)
     assert all(np.array_equal(parts[k], again[k]) for k in parts)
+    # whole validation motions remain available
+    whole = split_indices(ts, with_overrides(preset("default"), {"val_split": "motion"}), seed=3)
+    wm = {k: set(ts.motion[v]) for k, v in whole.items()}
+    assert len(wm["val"]) == 1 and wm["val"].isdisjoint(wm["train"] | wm["test"])
 
 
 def test_paper_split_is_random_70_30():
