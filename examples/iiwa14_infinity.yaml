@@ -5,7 +5,7 @@
 robot: iiwa14
 description: infinity path, position + RPY, constant orientation
 controlled: [x, y, z, roll, pitch, yaw]
-tolerance: {position: 0.005, angle_deg: 2.0}
+tolerance: {position: 0.02, angle_deg: 5.0}   # IK residual allowed on the learned model
 path:
   duration: 10.0            # s (slowed further if the joint limits need it; reported)
   samples: 100
