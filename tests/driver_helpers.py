@@ -25,24 +25,42 @@ def free_port() -> int:
 
 
 def start(args: list[str], *, ready: str, timeout: float = 30.0) -> subprocess.Popen:
-    """Start ``kinlearn ARGS`` and wait until a stdout line contains ``ready``."""
+    """Start ``kinlearn ARGS`` and wait until a stdout line contains ``ready``.
+
+    Lines are read with ``os.read`` on the pipe and split here: ``select`` on a
+    buffered text stream misses lines that arrived in the same chunk as an earlier one.
+    """
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [*KINLEARN, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True
+        [*KINLEARN, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env
     )
+    fd = proc.stdout.fileno()
     deadline = time.monotonic() + timeout
-    seen = []
+    seen = b""
     while time.monotonic() < deadline:
-        r, _, _ = select.select([proc.stdout], [], [], 0.2)
+        r, _, _ = select.select([fd], [], [], 0.2)
         if r:
-            line = proc.stdout.readline()
-            seen.append(line)
-            if ready in line:
+            chunk = os.read(fd, 65536)
+            seen += chunk
+            if ready.encode() in seen:
+                _reader_to_text(proc)
                 return proc
+            if not chunk:
+                break
         if proc.poll() is not None:
             break
+    _reader_to_text(proc)
     stop(proc)
-    raise RuntimeError(f"driver did not start: {''.join(seen)}")
+    raise RuntimeError(f"driver did not start: {seen.decode(errors='replace')}")
+
+
+def _reader_to_text(proc: subprocess.Popen) -> None:
+    """Let ``communicate()`` return text for the rest of the output, as before."""
+    import io
+
+    proc.stdout = io.TextIOWrapper(proc.stdout, errors="replace")
+    proc.text_mode = True
+    proc.universal_newlines = True
 
 
 def stop(proc: subprocess.Popen, *, sig=signal.SIGTERM) -> str:
