@@ -68,21 +68,27 @@ def robot_configs(tmp: Path, period: float, port: int, tracker: int, pty: str | 
 
 
 def start_driver(args: list[str], ready: str) -> subprocess.Popen:
+    # Raw reads on the pipe: select() on a buffered text stream misses a line that
+    # arrived in the same chunk as the one before it.
     proc = subprocess.Popen(
         [*KINLEARN, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
-        text=True,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
     )
+    fd = proc.stdout.fileno()
+    seen = b""
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
-        if select.select([proc.stdout], [], [], 0.2)[0]:
-            line = proc.stdout.readline()
-            if line:
+        if select.select([fd], [], [], 0.2)[0]:
+            chunk = os.read(fd, 65536)
+            for line in chunk.decode(errors="replace").splitlines():
                 print("  " + line.rstrip())
-            if ready in line:
+            seen += chunk
+            if ready.encode() in seen:
                 return proc
+            if not chunk:
+                break
         if proc.poll() is not None:
             break
     proc.kill()
