@@ -17,7 +17,7 @@ position, velocity, acceleration and jerk limits:
 
 Moves between rest states (home → path start, regulation targets) are
 single-target Ruckig segments; a stop brakes to zero velocity with Ruckig's
-velocity interface. Ruckig's ``intermediate_positions`` is never used (the
+velocity interface. Ruckig's intermediate-waypoint input is never used (the
 community build sends that problem to a remote service).
 """
 
