@@ -46,6 +46,7 @@ from kinlearn import metrics
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure
 from kinlearn.hal.description import RobotDescription, check_identity
 from kinlearn.ik import IKSettings, PathTracker, Regulator, gimbal_lock, pose_error
+from kinlearn.jsonable import to_jsonable
 from kinlearn.paths import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.rotations import rpy_from_matrix, wrap_angle
 from kinlearn.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
@@ -61,6 +62,15 @@ class ExecuteSettings:
     ik_period: float | None = None  # force the IK step (s, rounded to control periods)
     allow_extrapolation: bool = False
     lost_link_reads: int = 20  # this many invalid reads in a row = link lost
+
+    def ik_period_for(self, control_period: float, duration: float) -> float:
+        """The IK step: ``ik_period`` rounded to control periods, or the control period
+        coarsened so a path of ``duration`` takes at most ``max_ik_steps`` steps."""
+        if self.ik_period is not None:
+            return control_period * max(1, round(self.ik_period / control_period))
+        return control_period * max(
+            1, int(np.ceil(duration / (control_period * self.max_ik_steps)))
+        )
 
 
 @dataclass
@@ -198,10 +208,7 @@ class Executor:
         return plan
 
     def _ik_period(self, d: RobotDescription, duration: float) -> float:
-        if self.settings.ik_period is not None:
-            return d.control_period * max(1, round(self.settings.ik_period / d.control_period))
-        m = max(1, int(np.ceil(duration / (d.control_period * self.settings.max_ik_steps))))
-        return d.control_period * m
+        return self.settings.ik_period_for(d.control_period, duration)
 
     def _plan_path(self, spec: PathSpec, d: RobotDescription) -> Plan:
         path: DesiredPath = spec.task
@@ -663,22 +670,8 @@ def write_run_folder(
         }
     if evaluation is not None:
         result["evaluation"] = {k: v for k, v in evaluation.items() if k != "actual"}
-    (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2) + "\n")
+    (folder / "metrics.json").write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
     return folder
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 def plot_run(folder: str | Path, plan: Plan, evaluation: dict | None) -> list[Path]:

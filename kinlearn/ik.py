@@ -62,6 +62,11 @@ class IKSettings:
     max_step: float = 0.5  # regulation: largest change of one control per iteration
     tolerance: float = 1e-7  # regulation: stop when the weighted error is below (m)
 
+    def limit_box(self, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+        """The joint range the IK may use: the limits less ``limit_margin``."""
+        m = self.limit_margin
+        return np.asarray(lower, dtype=np.float64) + m, np.asarray(upper, dtype=np.float64) - m
+
 
 def pose_error(desired: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     """``desired − predicted`` with the three angles wrapped to (−π, π]."""
@@ -184,9 +189,7 @@ class Regulator:
     ) -> None:
         self.model = model
         self.settings = settings or IKSettings()
-        margin = self.settings.limit_margin
-        self.lower = np.asarray(lower, dtype=np.float64) + margin
-        self.upper = np.asarray(upper, dtype=np.float64) - margin
+        self.lower, self.upper = self.settings.limit_box(lower, upper)
 
     def solve(self, targets: np.ndarray, mask: np.ndarray, theta0: np.ndarray) -> RegulationResult:
         """Levenberg–Marquardt on every target at once, from ``theta0``.
@@ -265,9 +268,7 @@ class PathTracker:
     ) -> None:
         self.model = model
         self.settings = settings or IKSettings()
-        margin = self.settings.limit_margin
-        self.lower = np.asarray(lower, dtype=np.float64) + margin
-        self.upper = np.asarray(upper, dtype=np.float64) - margin
+        self.lower, self.upper = self.settings.limit_box(lower, upper)
         self._rows = None  # cached (key, controlled rows, their weights)
 
     def step(

@@ -66,6 +66,7 @@ if str(TOOLS) not in sys.path:
 
 from kinlearn import __version__  # noqa: E402
 from kinlearn.errors import ConfigError, KinlearnError  # noqa: E402
+from kinlearn.jsonable import to_jsonable  # noqa: E402
 
 log = logging.getLogger("reproduce")
 
@@ -393,7 +394,7 @@ def train_worker(job: dict) -> dict:
         "test_ground_truth": held_out,
         "final_train_loss": result.history[-1]["train_loss"] if result.history else None,
     }
-    Path(job["fit_file"]).write_text(json.dumps(_jsonable(record), indent=1))
+    Path(job["fit_file"]).write_text(json.dumps(to_jsonable(record), indent=1))
     return record
 
 
@@ -428,7 +429,7 @@ def execute_worker(job: dict) -> dict:
             record.update(status=status, message=message, **extra)
             out = Path(job["out_file"])
             out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(_jsonable(record), indent=1))
+            out.write_text(json.dumps(to_jsonable(record), indent=1))
             return record
 
         # The IK alone (what the executor's plan runs first), timed on its own.
@@ -437,11 +438,10 @@ def execute_worker(job: dict) -> dict:
         time_scale = 1.0
         if isinstance(spec.task, DesiredPath):
             path = spec.task
-            # the executor's IK step: the control period, coarsened to stay under max_ik_steps
-            m = max(1, math.ceil(path.duration / (d.control_period * settings.max_ik_steps)))
+            dt_ik = settings.ik_period_for(d.control_period, path.duration)  # the executor's
             start = reg.solve(path.poses[:1], path.mask, d.home)
             tracker = PathTracker(model, lower=d.lower, upper=d.upper, settings=ik)
-            track = tracker.track(path, start.theta[0], dt=d.control_period * m)
+            track = tracker.track(path, start.theta[0], dt=dt_ik)
             ik_steps = len(track.times) - 1
             ik_seconds = time.perf_counter() - t0
             if np.all(np.isfinite(track.theta)):
@@ -489,24 +489,8 @@ def execute_worker(job: dict) -> dict:
     )
     out = Path(job["out_file"])
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(_jsonable(record)))
+    out.write_text(json.dumps(to_jsonable(record)))
     return record
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 # -- the pool ---------------------------------------------------------------------------------
@@ -894,7 +878,7 @@ def _main(args: argparse.Namespace, argv: list[str] | None) -> int:
 
     def save_state() -> None:
         invocation["wall_seconds"] = time.perf_counter() - wall0
-        (run / STATE_FILE).write_text(json.dumps(_jsonable(state), indent=2))
+        (run / STATE_FILE).write_text(json.dumps(to_jsonable(state), indent=2))
 
     def stage(name: str, t0: float, **extra) -> None:
         invocation["stages"][name] = {"seconds": time.perf_counter() - t0, **extra}
