@@ -94,30 +94,68 @@ class Cell(nn.Module):
         return len(self.weights)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``x (B, in)`` shared by all copies → ``(copies, B, out)``."""
-        h = torch.einsum("bi,koi->kbo", x, self.weights[0]) + self.biases[0][:, None, :]
-        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = torch.baddbmm(b[:, None, :], self._act(h), w.transpose(1, 2))
-        return h
+        """``x (B, in)`` shared by all copies, or ``(copies, B, in)`` one per copy →
+        ``(copies, B, out)``."""
+        return cell_forward(x, list(self.weights), list(self.biases), self._act)
 
     def forward_tangent(
         self, x: torch.Tensor, dx: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Forward-mode differentiation by hand: ``(y, J·dx)``, each ``(copies, B, out)``.
 
-        Propagates the tangent with the primal, ``dz_l = W_l da_{l−1}``,
-        ``da_l = σ'(z_l) ⊙ dz_l``; primal and tangent share one batched matmul per layer.
+        See :func:`cell_forward_tangent`.
         """
-        B = x.shape[0]
-        z = torch.einsum("bi,koi->kbo", torch.cat([x, dx], dim=0), self.weights[0])
-        z, dz = z[:, :B] + self.biases[0][:, None, :], z[:, B:]
-        slope = activation_and_slope(self.activation)
-        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            a, s = slope(z)
-            h = torch.bmm(torch.cat([a, s * dz], dim=1), w.transpose(1, 2))
-            z, dz = h[:, :B] + b[:, None, :], h[:, B:]
-        return z, dz
+        return cell_forward_tangent(
+            x, dx, list(self.weights), list(self.biases), activation_and_slope(self.activation)
+        )
 
     def arrays(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """``[(W_l, b_l)]`` per layer, detached."""
         return [(w.detach(), b.detach()) for w, b in zip(self.weights, self.biases, strict=True)]
+
+
+def cell_forward(x: torch.Tensor, weights, biases, act) -> torch.Tensor:
+    """The MLP stack on ``x``: ``(B, in)`` shared by all copies or ``(copies, B, in)``.
+
+    ``weights[l] (copies, out, in)``, ``biases[l] (copies, out)``; returns
+    ``(copies, B, out)``. Functional so that stacked trainings can pass views of
+    one flat parameter (:class:`kinlearn.augnet.AugNetStack`).
+    """
+    if x.dim() == 2:
+        h = torch.einsum("bi,koi->kbo", x, weights[0]) + biases[0][:, None, :]
+    else:
+        h = torch.baddbmm(biases[0][:, None, :], x, weights[0].transpose(1, 2))
+    for w, b in zip(weights[1:], biases[1:], strict=True):
+        h = torch.baddbmm(b[:, None, :], act(h), w.transpose(1, 2))
+    return h
+
+
+def cell_forward_tangent(
+    x: torch.Tensor, dx: torch.Tensor, weights, biases, slope
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward-mode differentiation by hand: ``(y, J·dx)``, each ``(copies, B, out)``.
+
+    Propagates the tangent with the primal, ``dz_l = W_l da_{l−1}``,
+    ``da_l = σ'(z_l) ⊙ dz_l``. With ``x, dx (B, in)`` shared by all copies, primal and
+    tangent share one batched matmul per layer; with ``(copies, B, in)`` (stacks) they
+    take one each. ``slope`` from :func:`activation_and_slope`.
+    """
+    if x.dim() == 3:
+        # Per-copy inputs (stacks of many copies): primal and tangent in separate
+        # matmuls; concatenating them doubles the working set of every op beyond the
+        # CPU cache and its slices' backward zero-fills it (measured: tools/bench_fit.py).
+        z = torch.baddbmm(biases[0][:, None, :], x, weights[0].transpose(1, 2))
+        dz = torch.bmm(dx, weights[0].transpose(1, 2))
+        for w, b in zip(weights[1:], biases[1:], strict=True):
+            a, s = slope(z)
+            wt = w.transpose(1, 2)
+            z, dz = torch.baddbmm(b[:, None, :], a, wt), torch.bmm(s * dz, wt)
+        return z, dz
+    B = x.shape[0]
+    z = torch.einsum("bi,koi->kbo", torch.cat([x, dx], dim=0), weights[0])
+    z, dz = z[:, :B] + biases[0][:, None, :], z[:, B:]
+    for w, b in zip(weights[1:], biases[1:], strict=True):
+        a, s = slope(z)
+        h = torch.bmm(torch.cat([a, s * dz], dim=1), w.transpose(1, 2))
+        z, dz = h[:, :B] + b[:, None, :], h[:, B:]
+    return z, dz

@@ -14,6 +14,9 @@ The four cells are trained in one loop (same-shape cells as one batched stack),
 but the total loss is a plain sum of the cells' own losses and no parameter is
 shared, so each cell gets exactly the gradient of its own loss. Each cell also
 keeps its own checkpoint: the epoch with its lowest validation loss.
+Several seeds (:func:`fit_seeds`) train the same way as one stack of all their
+cells (:class:`~kinlearn.augnet.AugNetStack`, :class:`StackedAdam`), each seed with
+its own split, init, minibatches, schedule, loss and checkpoints.
 
 Learning code never sees ground truth: the test metrics here compare against
 the dataset's measured values only (``kinlearn.evaluate``).
@@ -25,7 +28,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +36,7 @@ import numpy as np
 import torch
 
 from kinlearn import __version__
-from kinlearn.augnet import CELL_NAMES, CELL_OUTPUTS, AugNet, AugNetSpec
+from kinlearn.augnet import CELL_NAMES, CELL_OUTPUTS, AugNet, AugNetSpec, AugNetStack
 from kinlearn.errors import DatasetError
 from kinlearn.learned_pose_model import LearnedPoseModel
 from kinlearn.presets import TrainSettings, with_overrides
@@ -44,6 +47,7 @@ from kinlearn.training_set import TrainingSet
 log = logging.getLogger(__name__)
 
 Progress = Callable[[int, int, float, float], None]  # (epoch, epochs, train loss, val loss)
+SeedProgress = Callable[[int, int, int, float, float], None]  # (seed, epoch, …)
 
 
 @dataclass
@@ -314,9 +318,10 @@ def fit(
     seed: int = 0,
     progress: Progress | None = None,
 ) -> FitResult:
-    """Train the four cells on ``training_set``; return the model and its test metrics."""
-    from kinlearn.evaluate import evaluate  # evaluation against measured data only
+    """Train the four cells on ``training_set``; return the model and its test metrics.
 
+    One seed; :func:`fit_seeds` trains several as one stack.
+    """
     weights = settings.loss_weights(method)
     check_training_set(training_set)
     split = split_indices(training_set, settings, seed=seed)
@@ -416,6 +421,41 @@ def fit(
     finally:
         torch.set_num_threads(old_threads)
 
+    return _finish_fit(
+        training_set,
+        method=method,
+        settings=settings,
+        weights=weights,
+        seed=seed,
+        split=split,
+        train_ts=train_ts,
+        spec=spec,
+        layers=_net_layers(net),
+        best=best,
+        history=history,
+        train_seconds=train_seconds,
+    )
+
+
+def _finish_fit(
+    training_set: TrainingSet,
+    *,
+    method: str,
+    settings: TrainSettings,
+    weights: tuple[float, float, float],
+    seed: int,
+    split: dict[str, np.ndarray],
+    train_ts: TrainingSet,
+    spec: AugNetSpec,
+    layers: dict,
+    best: dict[str, float],
+    history: list[dict],
+    train_seconds: float,
+    extra_meta: dict | None = None,
+) -> FitResult:
+    """The trained layers → model, metadata and test metrics (one seed)."""
+    from kinlearn.evaluate import evaluate  # evaluation against measured data only
+
     lo = np.min(train_ts.theta, axis=0)
     hi = np.max(train_ts.theta, axis=0)
     meta = {
@@ -446,10 +486,11 @@ def fit(
         "best_val_loss": {k: (v if math.isfinite(v) else None) for k, v in best.items()},
         "train_seconds": train_seconds,
         "software_version": __version__,
+        **(extra_meta or {}),
     }
     model = LearnedPoseModel(
         spec,
-        _net_layers(net),
+        layers,
         robot_identity=training_set.robot_identity,
         training_range=(lo, hi),
         meta=meta,
@@ -470,6 +511,410 @@ def fit(
     )
 
 
+# -- several seeds as one stack -----------------------------------------------------------
+class StackedAdam:
+    """Adam on stacked parameters ``(copies, …)`` with a learning rate and an on/off per copy.
+
+    The update is elementwise (``torch.optim.Adam``'s, β = (0.9, 0.999), ε = 1e-8), with
+    its own step count per copy: a copy that is off in a step keeps its moments and
+    count unchanged, exactly as if that step did not exist for it. That lets seeds with
+    fewer minibatches per epoch sit out the extra steps of the stack.
+    """
+
+    def __init__(self, params: list[torch.Tensor], *, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params = list(params)
+        self.b1, self.b2 = betas
+        self.eps = eps
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+        self.t = [torch.zeros(p.shape[0], dtype=torch.float64) for p in self.params]
+
+    @torch.no_grad()
+    def step(self, lrs: list[torch.Tensor], active: list[torch.Tensor]) -> None:
+        """``lrs[i]``, ``active[i]``: ``(copies,)`` float64 / bool for parameter ``i``."""
+        for p, m, v, t, lr, on in zip(
+            self.params, self.m, self.v, self.t, lrs, active, strict=True
+        ):
+            g = p.grad
+            shape = (-1,) + (1,) * (p.dim() - 1)
+            a = on.to(p.dtype).view(shape)
+            m.lerp_(g, (1.0 - self.b1) * a)
+            v.lerp_(g * g, (1.0 - self.b2) * a)
+            t += on
+            tt = torch.where(on, t, torch.ones_like(t))
+            step = torch.where(on, lr / (1.0 - self.b1**tt), torch.zeros_like(lr))
+            bc2 = torch.sqrt(1.0 - self.b2**tt)
+            denom = (v.sqrt() / bc2.to(p.dtype).view(shape)).add_(self.eps)
+            p.addcdiv_(m * step.to(p.dtype).view(shape), denom, value=-1.0)
+
+
+@dataclass
+class StackTargets:
+    """``S`` seeds' rows side by side, padded to one length; ``weight`` 0 marks padding.
+
+    Every seed's last row is padding, the row a gather's unused slots point to.
+
+    ``theta, dtheta (S, L, n)``, ``weight (S, L)``; per group ``y, dy (S·k, L, out)``,
+    ``mask (S·k, 1, out)``, ``angle (S·k,)``, ``rate_mask (S·k, L, 1)`` (seed-major).
+    """
+
+    theta: torch.Tensor
+    dtheta: torch.Tensor
+    weight: torch.Tensor
+    y: list[torch.Tensor]
+    dy: list[torch.Tensor]
+    mask: list[torch.Tensor]
+    angle: list[torch.Tensor]
+    rate_mask: list[torch.Tensor]
+
+    @classmethod
+    def stack(cls, parts: list[Targets]) -> StackTargets:
+        S = len(parts)
+        L = max(int(t.theta.shape[0]) for t in parts) + 1  # the last row: padding
+        n = parts[0].theta.shape[1]
+        dtype = parts[0].theta.dtype
+        theta = torch.zeros(S, L, n, dtype=dtype)
+        dtheta = torch.zeros(S, L, n, dtype=dtype)
+        weight = torch.zeros(S, L, dtype=dtype)
+        for s, t in enumerate(parts):
+            N = t.theta.shape[0]
+            theta[s, :N], dtheta[s, :N], weight[s, :N] = t.theta, t.dtheta, 1.0
+
+        def pad(tensors: list[torch.Tensor]) -> torch.Tensor:
+            out = []
+            for x in tensors:
+                z = torch.zeros(x.shape[0], L, *x.shape[2:], dtype=x.dtype)
+                z[:, : x.shape[1]] = x
+                out.append(z)
+            return torch.cat(out, dim=0)
+
+        G = len(parts[0].y)
+        return cls(
+            theta,
+            dtheta,
+            weight,
+            [pad([t.y[g] for t in parts]) for g in range(G)],
+            [pad([t.dy[g] for t in parts]) for g in range(G)],
+            [torch.cat([t.mask[g] for t in parts]) for g in range(G)],
+            [torch.cat([t.angle[g] for t in parts]) for g in range(G)],
+            [pad([t.rate_mask[g] for t in parts]) for g in range(G)],
+        )
+
+    def gather(self, index: torch.Tensor) -> StackTargets:
+        """Rows ``index (S, L')`` of each seed (its own permutation)."""
+        S = self.theta.shape[0]
+        seed = torch.arange(S)[:, None]
+
+        def per_copy(x: torch.Tensor) -> torch.Tensor:
+            k = x.shape[0] // S
+            return x[torch.arange(S * k)[:, None], index.repeat_interleave(k, dim=0)]
+
+        return StackTargets(
+            self.theta[seed, index],
+            self.dtheta[seed, index],
+            self.weight[seed, index],
+            [per_copy(y) for y in self.y],
+            [per_copy(d) for d in self.dy],
+            self.mask,
+            self.angle,
+            [per_copy(r) for r in self.rate_mask],
+        )
+
+    def rows(self, index: slice) -> StackTargets:
+        return StackTargets(
+            self.theta[:, index],
+            self.dtheta[:, index],
+            self.weight[:, index],
+            [y[:, index] for y in self.y],
+            [d[:, index] for d in self.dy],
+            self.mask,
+            self.angle,
+            [r[:, index] for r in self.rate_mask],
+        )
+
+
+def stack_cell_losses(
+    stack: AugNetStack,
+    batch: StackTargets,
+    *,
+    weights: tuple[float, float, float],
+    rate: str = "tangent",
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Per group ``(S·k,)``: each cell's own loss (as :func:`cell_losses`, means over
+    its seed's valid rows) and its mean squared value error alone (checkpointing)."""
+    w1, w2, w3 = weights
+    if rate == "none" or w2 == 0:
+        values, rates = stack(batch.theta), None
+    else:
+        values, rates = stack.value_and_rate(batch.theta, batch.dtheta, mode=rate)
+    count = batch.weight.sum(-1).clamp_min(1.0)  # (S,)
+    losses, value_terms = [], []
+    for g in range(len(stack.group_names)):
+        k = stack.copies(g)
+        w = batch.weight.repeat_interleave(k, dim=0)  # (S·k, B)
+        n = count.repeat_interleave(k)
+
+        def mean(x, w=w, n=n):
+            return (x * w).sum(-1) / n
+
+        mask = batch.mask[g]
+        value = mean((((values[g] - batch.y[g]) ** 2) * mask).sum(-1))
+        loss = w1 * value
+        if rates is not None:
+            sq = ((rates[g] - batch.dy[g]) ** 2) * mask * batch.rate_mask[g]
+            loss = loss + w2 * mean(sq.sum(-1))
+        circle = (values[g][..., 0] ** 2 + values[g][..., 1] ** 2 - 1.0) ** 2
+        loss = loss + w3 * batch.angle[g] * mean(circle)
+        losses.append(loss)
+        value_terms.append(value)
+    return losses, value_terms
+
+
+def fit_seeds(
+    training_set: TrainingSet,
+    *,
+    method: str = "augnet",
+    settings: TrainSettings,
+    seeds: Sequence[int] = (0,),
+    progress: SeedProgress | None = None,
+    stack_size: int | None = None,
+) -> list[FitResult]:
+    """Train one model per seed, the seeds as one stacked network; results in seed order.
+
+    Seed ``k`` gets what ``fit(..., seed=k)`` does: its own split, normalisation, init
+    (``Generator().manual_seed(k)``), minibatch order, learning-rate schedule, loss and
+    per-cell checkpoints. Only the arithmetic is shared: one batched forward/backward
+    and one :class:`StackedAdam` step per minibatch for all seeds. Seeds whose training
+    sets differ in size take their own number of steps per epoch (their own
+    ``ceil(N/batch)``): the stack runs the largest count, a seed's missing steps are
+    padded rows of weight 0 and that seed's copies sit the optimiser step out, so its
+    schedule and step count stay its own. A single seed calls :func:`fit` (the same path).
+    Measured (tools/bench_fit.py stack, 1 thread, 5 seeds, paper-size iiwa14): FFNet and the
+    paper preset's AugNet ~1.4x faster per seed; the default AugNet (compute-bound) no
+    faster than separate fits.
+    ``stack_size``: at most this many seeds per stack, stacks trained one after the
+    other (``None``: all in one). ``progress(seed, epoch, epochs, train loss, val loss)``.
+    """
+    seeds = [int(k) for k in seeds]
+    if not seeds:
+        raise ValueError("fit_seeds needs at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"repeated seeds in {seeds}")
+    if stack_size is not None and stack_size < 1:
+        raise ValueError("stack_size must be >= 1")
+    size = len(seeds) if stack_size is None else stack_size
+    results = []
+    for i in range(0, len(seeds), size):
+        results += _fit_stack(
+            training_set,
+            method=method,
+            settings=settings,
+            seeds=seeds[i : i + size],
+            progress=progress,
+        )
+    return results
+
+
+def _fit_stack(
+    training_set: TrainingSet,
+    *,
+    method: str,
+    settings: TrainSettings,
+    seeds: list[int],
+    progress: SeedProgress | None,
+) -> list[FitResult]:
+    """:func:`fit_seeds` for one stack."""
+    if len(seeds) == 1:
+        k = seeds[0]
+        cb = None if progress is None else (lambda *a: progress(k, *a))
+        return [fit(training_set, method=method, settings=settings, seed=k, progress=cb)]
+    weights = settings.loss_weights(method)
+    check_training_set(training_set)
+    S = len(seeds)
+    splits = [split_indices(training_set, settings, seed=k) for k in seeds]
+    train_sets = [training_set.subset(sp["train"]) for sp in splits]
+    specs = [make_spec(t, settings) for t in train_sets]
+    limit = settings.rate_pitch_limit_deg
+    old_threads = torch.get_num_threads()
+    if settings.threads > 0:
+        torch.set_num_threads(settings.threads)
+    try:
+        torch.manual_seed(seeds[0])
+        gens = [torch.Generator().manual_seed(k) for k in seeds]
+        nets = [AugNet(spec, generator=g) for spec, g in zip(specs, gens, strict=True)]
+        stack = AugNetStack(nets)
+        del nets
+        train = StackTargets.stack(
+            [
+                make_targets(t, spec, rate_gain=settings.rate_gain, rate_pitch_limit_deg=limit)
+                for t, spec in zip(train_sets, specs, strict=True)
+            ]
+        )
+        has_val = [len(sp["val"]) > 0 for sp in splits]
+        val = None
+        if any(has_val):
+            val = StackTargets.stack(
+                [
+                    make_targets(
+                        training_set.subset(sp["val"]),
+                        spec,
+                        rate_gain=settings.rate_gain,
+                        rate_pitch_limit_deg=limit,
+                    )
+                    for sp, spec in zip(splits, specs, strict=True)
+                ]
+            )
+        rate_mode = "none" if weights[1] == 0 else settings.rate_mode
+        params = list(stack.parameters())
+        opt = StackedAdam(params)
+        # which cell group each parameter belongs to (its copies: S·k rows)
+        param_group = [g for g, cell in enumerate(stack.cell_groups) for _ in cell.parameters()]
+        Ns = [len(t) for t in train_sets]
+        bss = [min(settings.batch_size, n) for n in Ns]
+        steps = [math.ceil(n / b) for n, b in zip(Ns, bss, strict=True)]
+        S_max, bs_max = max(steps), max(bss)
+        totals = [settings.epochs * st for st in steps]
+        lr0, lr1 = settings.lr, settings.lr_final
+        copies = [stack.copies(param_group[i]) for i in range(len(params))]
+
+        def lr_at(step: int, total: int) -> float:
+            if settings.schedule == "constant":
+                return lr0
+            return lr1 + 0.5 * (lr0 - lr1) * (1.0 + math.cos(math.pi * step / total))
+
+        # The rows of every step of an epoch, per seed: index (S, S_max, bs_max) into
+        # its own rows, padded (weight 0) where a seed's batch or epoch is shorter.
+        valid = torch.zeros(S, S_max, bs_max, dtype=torch.bool)
+        for s in range(S):
+            pos = torch.arange(Ns[s])
+            valid[s].view(-1)[((pos // bss[s]) * bs_max + pos % bss[s])] = True
+        counts = valid.sum(-1)  # (S, S_max) rows per seed and step
+        width = counts.max(0).values.tolist()  # columns needed per step
+        active = counts > 0
+        where = valid.view(S, -1)
+        pad_row = train.theta.shape[1] - 1
+
+        best = [{name: math.inf for name in CELL_NAMES} for _ in seeds]
+        best_params = [p.detach().clone() for p in params]
+        group_params = [
+            [j for j, gj in enumerate(param_group) if gj == g]
+            for g in range(len(stack.cell_groups))
+        ]
+        histories: list[list[dict]] = [[] for _ in seeds]
+        last_val = [math.nan] * S
+        step_of = [0] * S
+        t0 = time.perf_counter()
+        for epoch in range(1, settings.epochs + 1):
+            index = torch.full((S, S_max * bs_max), pad_row, dtype=torch.long)
+            for s in range(S):
+                index[s, where[s]] = torch.randperm(Ns[s], generator=gens[s])
+            data = train.gather(index)
+            running = torch.zeros(S, dtype=torch.float64)
+            for j in range(S_max):
+                lo = j * bs_max
+                batch = data.rows(slice(lo, lo + width[j]))
+                on = active[:, j]
+                lr = torch.tensor(
+                    [lr_at(step_of[s], totals[s]) if on[s] else 0.0 for s in range(S)],
+                    dtype=torch.float64,
+                )
+                losses, _ = stack_cell_losses(stack, batch, weights=weights, rate=rate_mode)
+                loss = sum(x.sum() for x in losses)
+                for p in params:
+                    p.grad = None
+                loss.backward()
+                opt.step(
+                    [lr.repeat_interleave(k) for k in copies],
+                    [on.repeat_interleave(k) for k in copies],
+                )
+                per_seed = sum(x.detach().view(S, -1).sum(1) for x in losses)
+                running += per_seed.double() * counts[:, j]
+                for s in range(S):
+                    step_of[s] += int(on[s])
+            train_loss = (running / torch.tensor(Ns, dtype=torch.float64)).tolist()
+            last = epoch == settings.epochs
+            if epoch % settings.eval_every == 0 or last or epoch == 1:
+                entries = [
+                    {"epoch": epoch, "train_loss": train_loss[s], "seconds": 0.0} for s in range(S)
+                ]
+                if val is not None:
+                    with torch.no_grad():
+                        vl, vv = stack_cell_losses(stack, val, weights=weights, rate=rate_mode)
+                    for g, names in enumerate(stack.group_names):
+                        k = len(names)
+                        for s in range(S):
+                            if not has_val[s]:
+                                continue
+                            e = entries[s]
+                            e.setdefault("val_cells", {})
+                            e.setdefault("val_value_cells", {})
+                            for i, name in enumerate(names):
+                                e["val_cells"][name] = float(vl[g][s * k + i])
+                                # value error alone, without the circle term (as fit()'s)
+                                e["val_value_cells"][name] = float(vv[g][s * k + i])
+                    key = "val_value_cells" if settings.checkpoint_on == "value" else "val_cells"
+                    for s in range(S):
+                        if not has_val[s]:
+                            continue
+                        e = entries[s]
+                        e["val_loss"] = float(sum(e["val_cells"].values()))
+                        for g, names in enumerate(stack.group_names):
+                            k = len(names)
+                            for i, name in enumerate(names):
+                                if e[key][name] < best[s][name]:
+                                    best[s][name] = e[key][name]
+                                    for j in group_params[g]:
+                                        best_params[j][s * k + i] = params[j].detach()[s * k + i]
+                seconds = time.perf_counter() - t0
+                for s in range(S):
+                    entries[s]["seconds"] = seconds
+                    histories[s].append(entries[s])
+                    last_val[s] = entries[s].get("val_loss", math.nan)
+            if progress is not None:
+                for s, k in enumerate(seeds):
+                    progress(k, epoch, settings.epochs, train_loss[s], last_val[s])
+        stack_seconds = time.perf_counter() - t0
+        with torch.no_grad():
+            for g, names in enumerate(stack.group_names):
+                k = len(names)
+                for s in range(S):
+                    if has_val[s]:
+                        for j in group_params[g]:
+                            params[j][s * k : (s + 1) * k] = best_params[j][s * k : (s + 1) * k]
+    finally:
+        torch.set_num_threads(old_threads)
+
+    results = []
+    for s, k in enumerate(seeds):
+        results.append(
+            _finish_fit(
+                training_set,
+                method=method,
+                settings=settings,
+                weights=weights,
+                seed=k,
+                split=splits[s],
+                train_ts=train_sets[s],
+                spec=specs[s],
+                layers=stack.member_layers(s),
+                best=best[s],
+                history=histories[s],
+                # the stack's wall time shared out: seconds of training per model
+                train_seconds=stack_seconds / S,
+                extra_meta={
+                    "stacked": {
+                        "seeds": seeds,
+                        "train_seconds_total": stack_seconds,
+                        "steps_per_epoch": steps[s],
+                        "why": "trained as one stack with the other seeds; train_seconds "
+                        "is the stack's wall time divided by the number of seeds",
+                    }
+                },
+            )
+        )
+    return results
+
+
 # -- a dataset folder → model folder(s) ------------------------------------------------
 @dataclass
 class SavedFit:
@@ -485,12 +930,15 @@ def fit_dataset(
     preset: str = "default",
     seeds: int = 1,
     overrides: dict | None = None,
-    progress: Callable[[int, int, int, float, float], None] | None = None,
+    progress: SeedProgress | None = None,
+    stack_size: int | None = None,
 ) -> list[SavedFit]:
     """Fit ``seeds`` models (seed 0..seeds−1) on a dataset folder and save each.
 
     One model in ``out_dir`` when ``seeds == 1``, otherwise ``out_dir/seed_<k>`` and
-    ``out_dir/summary.json``. ``progress(seed, epoch, epochs, train, val)``.
+    ``out_dir/summary.json``; several seeds train as one stack (:func:`fit_seeds`;
+    ``stack_size`` seeds at most per stack).
+    ``progress(seed, epoch, epochs, train, val)``.
     """
     from kinlearn.dataset import Dataset
     from kinlearn.model_io import save_model
@@ -505,9 +953,16 @@ def fit_dataset(
         ts = _with_checksum(ts, dataset)
     out_dir = Path(out_dir)
     saved = []
-    for k in range(seeds):
-        cb = None if progress is None else (lambda *a, k=k: progress(k, *a))
-        result = fit(ts, method=method, settings=settings, seed=k, progress=cb)
+    # One seed: fit() as ever; several: one stacked training (same per-seed results).
+    results = fit_seeds(
+        ts,
+        method=method,
+        settings=settings,
+        seeds=range(seeds),
+        progress=progress,
+        stack_size=stack_size,
+    )
+    for k, result in enumerate(results):
         result.meta["preset"] = preset
         result.meta["dataset_path"] = str(Path(dataset_path))
         folder = out_dir if seeds == 1 else out_dir / f"seed_{k}"

@@ -185,3 +185,90 @@ def test_pitch_limit_drops_angle_rate_terms_near_gimbal_lock():
     with pytest.raises(ConfigError):
         with_overrides(settings, {"rate_pitch_limit_deg": "120"})
     assert with_overrides(settings, {"rate_pitch_limit_deg": "none"}).rate_pitch_limit_deg is None
+
+
+def _uneven_training_set():
+    """8 motions of unequal length, so seeds' training sets differ in size."""
+    ts = dh_training_set(motions=8, samples=40, seed=5)
+    keep = np.ones(len(ts), dtype=bool)
+    for m, cut in enumerate((0, 7, 15, 3, 22, 11, 0, 30)):
+        keep[np.flatnonzero(ts.motion == m)[:cut]] = False
+    return ts.subset(np.flatnonzero(keep))
+
+
+@pytest.mark.parametrize("kind", ["default", "paper"])
+def test_stacked_seeds_train_exactly_like_separate_fits(kind):
+    """Two seeds trained as one stack = each seed trained alone (same split, init, batches,
+    schedule, checkpoints), to float tolerance. The seeds' training sets differ in size and
+    in steps per epoch, so the padding and the per-seed optimiser steps are exercised."""
+    from kinlearn.train import fit_seeds
+
+    ts = _uneven_training_set()
+    over = {"epochs": 3, "batch_size": 32, "threads": 1, "eval_every": 1}
+    if kind == "default":
+        over.update(position_layers=(8, 8), angle_layers=(8, 8))
+    else:  # two cell groups (position differs from the angle cells), random split, no val
+        over.update(position_layers=(8, 6), angle_layers=(5,))
+    settings = with_overrides(preset(kind), over)
+    seen = []
+    stacked = fit_seeds(ts, settings=settings, seeds=[0, 1], progress=lambda *a: seen.append(a[:2]))
+    alone = [fit(ts, settings=settings, seed=k) for k in (0, 1)]
+    n_train = [len(r.split["train"]) for r in alone]
+    if kind == "default":
+        assert n_train[0] != n_train[1]
+        assert len({-(-n // 32) for n in n_train}) == 2  # steps per epoch differ
+    assert sorted(seen) == [(k, e) for k in (0, 1) for e in (1, 2, 3)]
+    theta = ts.theta[::7]
+    for s, a in zip(stacked, alone, strict=True):
+        assert s.seed == a.seed
+        for part in ("train", "val", "test"):
+            assert np.array_equal(s.split[part], a.split[part])
+        assert s.model.spec == a.model.spec
+        assert s.model.layers.keys() == a.model.layers.keys()
+        for key in a.model.layers:
+            for (ws, bs), (wa, ba) in zip(s.model.layers[key], a.model.layers[key], strict=True):
+                np.testing.assert_allclose(ws, wa, rtol=0, atol=1e-6)
+                np.testing.assert_allclose(bs, ba, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(s.model.pose(theta), a.model.pose(theta), atol=1e-4)
+        assert len(s.history) == len(a.history) == 3
+        for hs, ha in zip(s.history, a.history, strict=True):
+            assert hs["train_loss"] == pytest.approx(ha["train_loss"], rel=1e-4)
+            if "val_cells" in ha:
+                for name, v in ha["val_cells"].items():
+                    assert hs["val_cells"][name] == pytest.approx(v, rel=1e-4)
+        assert s.meta["best_val_loss"].keys() == a.meta["best_val_loss"].keys()
+        assert s.meta["stacked"]["seeds"] == [0, 1]
+    # the two seeds really are different models
+    key = next(iter(stacked[0].model.layers))
+    assert not np.allclose(stacked[0].model.layers[key][0][0], stacked[1].model.layers[key][0][0])
+
+
+def test_stack_outputs_equal_its_members_in_both_forward_modes():
+    """AugNetStack on per-member inputs = each member AugNet on its own (float64), for
+    the values and the rate J·Δθ by the hand-written tangent and by torch.func.jvp; the
+    members have their own normalisation (different rows) and two cell groups."""
+    from kinlearn.augnet import AugNet, AugNetStack
+    from kinlearn.train import make_spec
+
+    ts = dh_training_set(motions=3, samples=20, seed=2)
+    settings = with_overrides(preset("paper"), {"position_layers": (6, 5), "angle_layers": (4,)})
+    nets, thetas, dthetas = [], [], []
+    for k, rows in enumerate((slice(0, 30), slice(20, 60))):
+        part = ts.subset(np.arange(len(ts))[rows])
+        spec = dataclasses.replace(make_spec(part, settings), sincos_inputs=True)
+        nets.append(AugNet(spec, generator=torch.Generator().manual_seed(k)).double())
+        thetas.append(torch.as_tensor(part.theta[:25]))
+        dthetas.append(torch.as_tensor(part.dtheta[:25]))
+    stack = AugNetStack(nets).double()
+    theta, dtheta = torch.stack(thetas), torch.stack(dthetas)
+    for mode in ("tangent", "jvp"):
+        values, rates = stack.value_and_rate(theta, dtheta, mode=mode)
+        for s, net in enumerate(nets):
+            v1, r1 = net.value_and_rate(thetas[s], dthetas[s])
+            for g, names in enumerate(net.group_names):
+                k = len(names)
+                rows = slice(s * k, (s + 1) * k)
+                torch.testing.assert_close(values[g][rows], v1[g], rtol=1e-12, atol=1e-12)
+                torch.testing.assert_close(rates[g][rows], r1[g], rtol=1e-12, atol=1e-12)
+    for g, names in enumerate(nets[0].group_names):  # the two members differ
+        assert not torch.allclose(stack(theta)[g][: len(names)], stack(theta)[g][len(names) :])

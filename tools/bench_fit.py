@@ -4,6 +4,8 @@
     .venv/bin/python tools/bench_fit.py fit     [--dataset DIR] [--epochs N]
                                                 [--methods augnet,ffnet] [--seeds 1]
     .venv/bin/python tools/bench_fit.py call
+    .venv/bin/python tools/bench_fit.py stack   [--dataset DIR] [--epochs 3] [--seeds 5]
+                                                [--threads 1] [--methods augnet,ffnet]
 
 ``epoch``: cost of one training epoch (all four cells) for AugNet (hand-written
 forward-mode tangent and ``torch.func.jvp``), FFNet, and the explicit way (each
@@ -11,6 +13,10 @@ sample's Jacobian by reverse mode, then J·Δθ; timed on a few batches and scal
 ``fit``: the default preset end to end, wall time and the held-out errors against
 the simulator's ground truth; with several methods/seeds also the Jacobian
 accuracy comparison. ``call``: the single-sample pose + Jacobian call.
+``stack``: ``--seeds`` K seeds trained as one stack (``fit_seeds``) vs K separate
+``fit`` calls, a few epochs each, both presets: training-loop seconds per epoch per
+seed, and the largest weight difference between the two ways (they train the same
+models).
 
 Without ``--dataset`` the data are a synthetic iiwa14 (analytic DH, 30 motions × 443
 samples, exact same-instant rates) from the test helpers.
@@ -34,7 +40,14 @@ sys.path.insert(0, str(ROOT / "tests"))
 from kinlearn.augnet import AugNet  # noqa: E402
 from kinlearn.evaluate import evaluate  # noqa: E402
 from kinlearn.presets import preset, with_overrides  # noqa: E402
-from kinlearn.train import cell_losses, fit, make_spec, make_targets, split_indices  # noqa: E402
+from kinlearn.train import (  # noqa: E402
+    cell_losses,
+    fit,
+    fit_seeds,
+    make_spec,
+    make_targets,
+    split_indices,
+)
 
 
 def load_data(path: str | None):
@@ -202,20 +215,119 @@ def bench_call(args):
             wall.append(t1 - t0)
             cpu.append(c1 - c0)
         us, cus = np.array(wall) / 1e3, np.array(cpu) / 1e3
+        import os  # noqa: PLC0415 (kept inside bench_call: other parts of this file are not mine)
+
+        load = "load avg {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
         print(
-            f"single pose+Jacobian, {label} {kw.get('layers')}: median {np.median(us):.1f} us "
-            f"wall (p95 {np.percentile(us, 95):.1f}), median {np.median(cus):.1f} us thread CPU "
-            "(the wall figure includes time lost to other processes on a loaded machine)"
+            f"single pose+Jacobian, {label} {kw.get('layers')} ({load}): median "
+            f"{np.median(us):.1f} us wall (p95 {np.percentile(us, 95):.1f}), median "
+            f"{np.median(cus):.1f} us thread CPU (target <= 20 us; the wall figure includes "
+            "time lost to other processes on a loaded machine)"
         )
-        th = np.random.default_rng(1).uniform(-1, 1, (1000, 7))
-        t0 = time.perf_counter()
-        model.pose_and_jacobian(th)
-        print(f"  batched 1000: {(time.perf_counter() - t0) * 1e3:.2f} ms")
+        for N in (100, 1000):
+            th = np.random.default_rng(1).uniform(-1, 1, (N, 7))
+            model.pose_and_jacobian(th)
+            ts = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                model.pose_and_jacobian(th)
+                ts.append(time.perf_counter() - t0)
+            print(f"  batched {N}: median {np.median(ts) * 1e3:.2f} ms over 5")
+
+
+def bench_stack(ts, args):
+    """K seeds as one stack vs K separate fits: seconds per epoch per seed.
+
+    Timed from the end of epoch 1 to the end of the last (the progress callback), so
+    setup, the first epoch's warm-up and the final evaluation are left out; wall and
+    process CPU both, the better of ``--repeats`` alternating rounds (the machine is
+    shared: CPU time is the steadier figure under load).
+    """
+    import os
+
+    K = args.seeds
+    epochs = max(args.epochs or 4, 2)
+    print(
+        f"{K} seeds (stacks of {args.stack_size or K}), {epochs} epochs each (timed: epochs "
+        f"2..{epochs}), {args.threads} torch "
+        f"thread(s); load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at start"
+    )
+
+    def timed(call, first_seeds):
+        """(result, wall, CPU) from epoch 1's end to the last epoch's, summed over stacks
+        (``first_seeds``: the first seed of each stack, trained one after the other)."""
+        marks = {}
+
+        def progress(*a):
+            seed = a[0] if len(a) == 5 else None
+            marks.setdefault((seed, a[-4]), (time.perf_counter(), time.process_time()))
+
+        out = call(progress)
+        wall = cpu = 0.0
+        for k in first_seeds:
+            (w1, c1), (w2, c2) = marks[(k, 1)], marks[(k, epochs)]
+            wall, cpu = wall + w2 - w1, cpu + c2 - c1
+        return out, wall, cpu
+
+    size = args.stack_size or K
+    first_seeds = list(range(0, K, size))
+
+    for name in args.presets.split(","):
+        for method in args.methods.split(","):
+            over = {"threads": args.threads, "epochs": epochs}
+            for item in args.set:
+                k, _, v = item.partition("=")
+                over[k] = v
+            s = with_overrides(preset(name), over)
+            sep, stk = [], []
+            for _ in range(args.repeats):
+                wall = cpu = 0.0
+                alone = []
+                for k in range(K):
+                    r, w, c = timed(
+                        lambda cb, k=k, m=method, s=s: fit(
+                            ts, method=m, settings=s, seed=k, progress=cb
+                        ),
+                        [None],
+                    )
+                    alone.append(r)
+                    wall, cpu = wall + w, cpu + c
+                sep.append((wall, cpu))
+                stacked, w, c = timed(
+                    lambda cb, m=method, s=s: fit_seeds(
+                        ts,
+                        method=m,
+                        settings=s,
+                        seeds=range(K),
+                        progress=cb,
+                        stack_size=args.stack_size,
+                    ),
+                    first_seeds,
+                )
+                stk.append((w, c))
+            diff = max(
+                float(np.max(np.abs(x - y)))
+                for a, b in zip(alone, stacked, strict=True)
+                for key in a.model.layers
+                for (x, _), (y, _) in zip(a.model.layers[key], b.model.layers[key], strict=True)
+            )
+            per = K * (epochs - 1)
+            ws, cs = min(x[0] for x in sep) / per, min(x[1] for x in sep) / per
+            wk, ck = min(x[0] for x in stk) / per, min(x[1] for x in stk) / per
+            n = len(alone[0].split["train"])
+            print(
+                f"[{name} {method}] {n} training rows, batch {s.batch_size}, seconds per epoch "
+                f"per seed: separate wall {ws:.3f} CPU {cs:.3f} | stacked wall {wk:.3f} CPU "
+                f"{ck:.3f} | separate/stacked: wall {ws / wk:.2f}, CPU {cs / ck:.2f} | max "
+                f"weight difference {diff:.1e}",
+                flush=True,
+            )
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at end")
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("part", choices=("epoch", "fit", "call"))
+    p.add_argument("part", choices=("epoch", "fit", "call", "stack"))
     p.add_argument("--dataset", default=None)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=2)
@@ -226,6 +338,8 @@ def main():
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--calls", type=int, default=20000)
     p.add_argument("--json", default=None)
+    p.add_argument("--stack-size", type=int, default=None, help="stack: seeds per stack")
+    p.add_argument("--presets", default="default,paper", help="stack: presets to time")
     args = p.parse_args()
     if args.part == "call":
         bench_call(args)
@@ -234,6 +348,8 @@ def main():
     print(f"data: {label}, {len(ts)} samples, {len(ts.motions())} motions")
     if args.part == "epoch":
         bench_epoch(ts, args)
+    elif args.part == "stack":
+        bench_stack(ts, args)
     else:
         bench_fit(ts, gt, args)
 

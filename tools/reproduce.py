@@ -37,7 +37,10 @@ Stages write into the run folder and are skipped when re-run with ``--resume``:
 ``datasets/<robot>-<clean|noisy>`` (collect resumes per motion), ``models/<condition>/
 <method>/seed_<k>`` (+ ``fit.json``), ``exec/<condition>/<method>/seed_<k>/<task>.json``,
 then ``report.md`` and ``figures/`` are rebuilt (:mod:`reproduce_report`).
-Trainings and executions run in ``--jobs`` processes, one torch thread each.
+Trainings and executions run in ``--jobs`` processes, one torch thread each; the
+seeds of one (condition, method) still to train are one job, trained as one stacked
+network (:func:`kinlearn.train.fit_seeds`: per seed the same model as a separate fit),
+so training resumes per (condition, method) job.
 """
 
 from __future__ import annotations
@@ -352,50 +355,65 @@ def _limit_threads() -> None:
 
 
 def train_worker(job: dict) -> dict:
-    """Fit one model, save it, and evaluate it on its held-out rows against ground truth."""
+    """Fit the job's seeds of one (condition, method) as one stack, then per seed: save the
+    model, evaluate it on its held-out rows against ground truth, write its ``fit.json``."""
     from kinlearn.dataset import Dataset
     from kinlearn.evaluate import evaluate
     from kinlearn.model_io import save_model
     from kinlearn.presets import TrainSettings
     from kinlearn.registry import open_robot
-    from kinlearn.train import fit
+    from kinlearn.train import fit_seeds
 
     _limit_threads()
     t0 = time.perf_counter()
     ds = Dataset.open(job["dataset"])
     ts = ds.training_set(smoothed=job["smoothed"])
     settings = TrainSettings.from_dict(job["settings"])
-    result = fit(ts, method=job["method"], settings=settings, seed=job["seed"])
-    meta = dict(result.meta)
-    meta.update(
-        preset=job["preset"],
-        dataset_path=job["dataset"],
-        smoothed=job["smoothed"],
-        condition=job["condition"],
-    )
+    results = fit_seeds(ts, method=job["method"], settings=settings, seeds=job["seeds"])
+    fit_wall = time.perf_counter() - t0
     config = robot_config(job["robot"], noisy=job["noisy"])
+    records = []
     with open_robot(config) as handle:
         gt = handle.robot.ground_truth()
-        held_out = evaluate(result.model, ts.subset(result.split["test"]), ground_truth=gt)
-    meta["metrics"] = {**meta.get("metrics", {}), "test_ground_truth": held_out}
-    save_model(job["model_dir"], result.model, meta=meta)
-    record = {
+        for result, model_dir, fit_file in zip(
+            results, job["model_dirs"], job["fit_files"], strict=True
+        ):
+            t1 = time.perf_counter()
+            meta = dict(result.meta)
+            meta.update(
+                preset=job["preset"],
+                dataset_path=job["dataset"],
+                smoothed=job["smoothed"],
+                condition=job["condition"],
+            )
+            held_out = evaluate(result.model, ts.subset(result.split["test"]), ground_truth=gt)
+            meta["metrics"] = {**meta.get("metrics", {}), "test_ground_truth": held_out}
+            save_model(model_dir, result.model, meta=meta)
+            record = {
+                "condition": job["condition"],
+                "method": job["method"],
+                "seed": result.seed,
+                "model_dir": model_dir,
+                # the stack's training time shared out over its seeds (fit_seeds)
+                "train_seconds": result.train_seconds,
+                "wall_seconds": fit_wall / len(results) + time.perf_counter() - t1,
+                "stacked_seeds": list(job["seeds"]),
+                "epochs": settings.epochs,
+                "samples": {k: int(len(v)) for k, v in result.split.items()},
+                "smoothed": job["smoothed"],
+                "preset": job["preset"],
+                "test_measured": result.test_metrics,
+                "test_ground_truth": held_out,
+                "final_train_loss": result.history[-1]["train_loss"] if result.history else None,
+            }
+            Path(fit_file).write_text(json.dumps(to_jsonable(record), indent=1))
+            records.append(record)
+    return {
         "condition": job["condition"],
         "method": job["method"],
-        "seed": job["seed"],
-        "model_dir": job["model_dir"],
-        "train_seconds": result.train_seconds,
-        "wall_seconds": time.perf_counter() - t0,
-        "epochs": settings.epochs,
-        "samples": {k: int(len(v)) for k, v in result.split.items()},
-        "smoothed": job["smoothed"],
-        "preset": job["preset"],
-        "test_measured": result.test_metrics,
-        "test_ground_truth": held_out,
-        "final_train_loss": result.history[-1]["train_loss"] if result.history else None,
+        "seed": ",".join(str(k) for k in job["seeds"]),
+        "records": records,
     }
-    Path(job["fit_file"]).write_text(json.dumps(to_jsonable(record), indent=1))
-    return record
 
 
 def execute_worker(job: dict) -> dict:
@@ -612,6 +630,7 @@ def training_jobs(
     for c in conds:
         settings = train_settings(c, s, threads=1)
         for method in METHODS:
+            seeds, model_dirs, fit_files = [], [], []
             for seed in range(s.seeds):
                 model_dir = run / "models" / c.key / method / f"seed_{seed}"
                 fit_file = model_dir.parent / f"seed_{seed}.fit.json"
@@ -622,21 +641,27 @@ def training_jobs(
                         continue
                     except (KinlearnError, json.JSONDecodeError):
                         pass
-                todo.append(
-                    {
-                        "condition": c.key,
-                        "robot": c.robot,
-                        "noisy": c.noisy,
-                        "method": method,
-                        "seed": seed,
-                        "preset": c.preset,
-                        "smoothed": c.smoothed,
-                        "dataset": str(run / "datasets" / c.dataset),
-                        "settings": settings.to_dict(),
-                        "model_dir": str(model_dir),
-                        "fit_file": str(fit_file),
-                    }
-                )
+                seeds.append(seed)
+                model_dirs.append(str(model_dir))
+                fit_files.append(str(fit_file))
+            if not seeds:
+                continue
+            # all missing seeds of one (condition, method) train as one stack
+            todo.append(
+                {
+                    "condition": c.key,
+                    "robot": c.robot,
+                    "noisy": c.noisy,
+                    "method": method,
+                    "seeds": seeds,
+                    "preset": c.preset,
+                    "smoothed": c.smoothed,
+                    "dataset": str(run / "datasets" / c.dataset),
+                    "settings": settings.to_dict(),
+                    "model_dirs": model_dirs,
+                    "fit_files": fit_files,
+                }
+            )
     # the longest first, so two workers finish together
     todo.sort(key=lambda j: (j["method"] != "augnet", j["preset"] != "default"))
     return todo, kept
@@ -896,9 +921,14 @@ def _main(args: argparse.Namespace, argv: list[str] | None) -> int:
 
     t0 = time.perf_counter()
     todo, kept = training_jobs(run, conds, s, resume=args.resume)
-    print(f"train: {len(todo)} models ({len(kept)} kept), {args.jobs} job(s)", flush=True)
+    n_models = sum(len(j["seeds"]) for j in todo)
+    print(
+        f"train: {n_models} models ({len(kept)} kept) in {len(todo)} job(s) (the seeds of "
+        f"a condition and method as one stack), {args.jobs} process(es)",
+        flush=True,
+    )
     run_jobs(train_worker, todo, workers=args.jobs, what="fit")
-    stage("train", t0, trained=len(todo), kept=len(kept))
+    stage("train", t0, trained=n_models, kept=len(kept), jobs=len(todo))
 
     t0 = time.perf_counter()
     todo, kept = execution_jobs(run, conds, s, tasks, resume=args.resume)
