@@ -41,6 +41,11 @@ import numpy as np
 from kinlearn.pose_model import PoseModel
 from kinlearn.rotations import wrap_angle
 
+try:  # LAPACK without numpy.linalg's per-call overhead (≈ 1 µs instead of 4–7 µs for 6 × 6)
+    from scipy.linalg.lapack import dposv, dpotrf, dsyev
+except ImportError:  # pragma: no cover - scipy is installed with kinlearn's dependencies
+    dposv = dpotrf = dsyev = None
+
 log = logging.getLogger(__name__)
 
 
@@ -103,16 +108,71 @@ def damped_pinv_solve(
     J: np.ndarray, e: np.ndarray, settings: IKSettings, *, scale: float = 1.0
 ) -> np.ndarray:
     """``Jᵀ(JJᵀ + λ²I)⁻¹ e`` for ``J (..., m, n)``, ``e (..., m)``, adaptive ``λ``."""
-    Jt = np.swapaxes(J, -1, -2)
-    # one eigendecomposition JJᵀ = Q diag(σ²) Qᵀ gives both σ_min and the solve
-    s2, Q = np.linalg.eigh(J @ Jt)
+    if J.ndim == 2 and dposv is not None:
+        return _dls_single(J, e, settings, scale)[0]
+    return _dls_eigh(J, e, settings, scale)
+
+
+def _inside(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+    """``lower ≤ x ≤ upper`` everywhere (``tolist`` + ``all``: faster than ``.all()`` on 7)."""
+    return all(((x <= upper) & (x >= lower)).tolist())
+
+
+def _damping(s2_min, settings: IKSettings, scale: float):
+    """``λ² = λ0² + λ1²·clip(1 − σ²_min/ε², 0, 1)`` (all relative to the length scale ℓ)."""
     eps2 = (settings.singular_value * scale) ** 2
-    ramp = np.clip(1.0 - np.maximum(s2[..., 0], 0.0) / eps2, 0.0, 1.0)
-    lam2 = (settings.damping * scale) ** 2 + (settings.max_damping * scale) ** 2 * ramp
+    ramp = np.clip(1.0 - np.maximum(s2_min, 0.0) / eps2, 0.0, 1.0)
+    return (settings.damping * scale) ** 2 + (settings.max_damping * scale) ** 2 * ramp
+
+
+def _dls_eigh(J: np.ndarray, e: np.ndarray, settings: IKSettings, scale: float) -> np.ndarray:
+    """The reference (and batched) way: one eigendecomposition ``JJᵀ = Q diag(σ²) Qᵀ``."""
+    Jt = np.swapaxes(J, -1, -2)
+    s2, Q = np.linalg.eigh(J @ Jt)
+    lam2 = _damping(s2[..., 0], settings, scale)
     if J.ndim == 2:
         return Jt @ (Q @ ((Q.T @ e) / (np.maximum(s2, 0.0) + lam2)))
     c = (np.swapaxes(Q, -1, -2) @ e[..., None])[..., 0] / (np.maximum(s2, 0.0) + lam2[..., None])
     return (Jt @ (Q @ c[..., None]))[..., 0]
+
+
+_DIAG_CACHE: dict[tuple[int, float, float], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _dls_single(
+    J: np.ndarray, e: np.ndarray, settings: IKSettings, scale: float, *, cholesky_first=True
+) -> tuple[np.ndarray, bool]:
+    """One ``J (m, n)``: the same ``λ`` and solve as :func:`_dls_eigh`, by Cholesky.
+
+    ``σ²_min > ε²`` ⇔ ``JJᵀ − ε²I`` is positive definite, so one Cholesky factorisation
+    decides whether the damping ramp is active; only then are the eigenvalues needed. The
+    system ``(JJᵀ + λ²I) y = e`` is symmetric positive definite (``λ > 0``): Cholesky again.
+    ``cholesky_first=False`` (the previous step needed the ramp) goes to the eigenvalues at
+    once; the result is the same. Returns ``(Jᵀy, ramp active)``.
+    """
+    m = J.shape[0]
+    eps2 = (settings.singular_value * scale) ** 2
+    lam2 = (settings.damping * scale) ** 2
+    key = (m, eps2, lam2)
+    diag = _DIAG_CACHE.get(key)
+    if diag is None:
+        if len(_DIAG_CACHE) > 64:
+            _DIAG_CACHE.clear()
+        diag = _DIAG_CACHE[key] = (eps2 * np.eye(m), lam2 * np.eye(m))
+    A = np.dot(J, J.T)
+    ramp = 0.0
+    if cholesky_first and dpotrf(A - diag[0], clean=0)[1] == 0:
+        A += diag[1]  # σ²_min > ε²: the constant damping λ0
+    else:
+        w, _, info = dsyev(A, compute_v=0)
+        if info != 0:
+            return _dls_eigh(J, e, settings, scale), True
+        ramp = min(max(1.0 - max(float(w[0]), 0.0) / eps2, 0.0), 1.0)  # as in _damping
+        A.reshape(-1)[:: m + 1] += lam2 + (settings.max_damping * scale) ** 2 * ramp
+    _, y, info = dposv(A, e)
+    if info != 0:  # not positive definite after all (non-finite J): the reference path
+        return _dls_eigh(J, e, settings, scale), True
+    return np.dot(J.T, y), ramp > 0.0
 
 
 def limit_aware_step(
@@ -132,8 +192,13 @@ def limit_aware_step(
     """
     step = damped_pinv_solve(J, v, settings, scale=scale)
     new = theta + step
-    if not ((new > upper) | (new < lower)).any():  # the usual case: no limit in the way
+    if _inside(new, lower, upper):  # the usual case: no limit in the way
         return step, False
+    return _saturate(theta, J, v, lower, upper, settings, scale)
+
+
+def _saturate(theta, J, v, lower, upper, settings: IKSettings, scale: float):
+    """The joints that would leave the box go onto their bound; the rest re-solve the task."""
     n = theta.shape[0]
     free = np.ones(n, dtype=bool)
     step = np.zeros(n)
@@ -255,6 +320,21 @@ def _dls_fixed(J: np.ndarray, e: np.ndarray, lam2: np.ndarray) -> np.ndarray:
     return (np.swapaxes(J, -1, -2) @ y)[..., 0]
 
 
+@dataclass
+class _StepCache:
+    """What one tracking step needs that only changes with the mask, ``ℓ`` or ``K·dt``."""
+
+    key: tuple  # (mask bytes, ℓ, K·dt)
+    mask: np.ndarray
+    w: np.ndarray  # weights of the controlled rows
+
+    def __post_init__(self) -> None:
+        mask = np.asarray(self.mask, dtype=bool)
+        self.rows = None if mask.all() else np.flatnonzero(mask)
+        self.w_col = self.w[:, None].copy()
+        self.coef = np.stack([self.key[2] * self.w, self.w], 1) if self.rows is None else None
+
+
 class PathTracker:
     """Velocity-level path tracking on the model (see the module docstring)."""
 
@@ -269,7 +349,8 @@ class PathTracker:
         self.model = model
         self.settings = settings or IKSettings()
         self.lower, self.upper = self.settings.limit_box(lower, upper)
-        self._rows = None  # cached (key, controlled rows, their weights)
+        self._rows = None  # _StepCache of the last mask, ℓ and K·dt
+        self._ramped = False  # the last step needed the singularity damping ramp
 
     def step(
         self,
@@ -284,18 +365,34 @@ class PathTracker:
         """One IK step: ``(θ_next, P̂(θ), error, limit hit)`` for one sample."""
         s = self.settings
         P, J = self.model.pose_and_jacobian(theta)
-        key = (mask.tobytes(), scale)
-        if self._rows is None or self._rows[0] != key:
-            self._rows = (key, np.flatnonzero(mask), row_weights(mask, s.angle_weight * scale))
-        _, rows, w = self._rows
-        err = desired - P
-        err[3:] = np.arctan2(np.sin(err[3:]), np.cos(err[3:]))
-        inc = desired_next - desired
-        inc[3:] = np.arctan2(np.sin(inc[3:]), np.cos(inc[3:]))
         k = min(s.gain, 1.0 / dt)
-        v = (inc + (k * dt) * err)[rows] * w
-        Jw = J[rows] * w[:, None]
-        step, hit = limit_aware_step(theta, Jw, v, self.lower, self.upper, s, scale=scale)
+        key = (mask.tobytes(), scale, k * dt)
+        c = self._rows
+        if c is None or c.key != key:
+            c = self._rows = _StepCache(key, mask, row_weights(mask, s.angle_weight * scale))
+        # columns [error, increment]: the six angle entries are one contiguous block,
+        # wrapped to (−π, π] at once
+        E = np.empty((6, 2))
+        np.subtract(desired, P, E[:, 0])
+        np.subtract(desired_next, desired, E[:, 1])
+        a = E[3:].reshape(-1)
+        np.arctan2(np.sin(a), np.cos(a), a)
+        err = E[:, 0]
+        if c.rows is None:  # all six components: v = w·(inc + k·dt·err) as one product
+            Ew = E * c.coef
+            v = np.add(Ew[:, 0], Ew[:, 1])
+            Jw = J * c.w_col
+        else:
+            v = (E[:, 1] + (k * dt) * err)[c.rows] * c.w
+            Jw = J[c.rows] * c.w_col
+        if dposv is not None:
+            step, self._ramped = _dls_single(Jw, v, s, scale, cholesky_first=not self._ramped)
+        else:
+            step = _dls_eigh(Jw, v, s, scale)
+        new = theta + step
+        if _inside(new, self.lower, self.upper):  # no limit in the way
+            return new, P, err, False
+        step, hit = _saturate(theta, Jw, v, self.lower, self.upper, s, scale)
         return theta + step, P, err, hit
 
     def track(self, path, theta0: np.ndarray, *, dt: float) -> TrackingResult:

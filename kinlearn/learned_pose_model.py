@@ -13,14 +13,68 @@ last layers. Pose and Jacobian (eq. 6, 9):
     P = y_pos,   α = atan2(s_α, c_α),   J_α = (c_α J_{s_α} − s_α J_{c_α}) / (s_α² + c_α²)
 
 and likewise for pitch β and yaw γ; rows ``[J_P; J_α; J_β; J_γ]`` (6 × n).
+
+Two implementations: batched calls use the reverse product above (one GEMM per layer
+for the whole batch, BLAS kept to one thread); a single configuration (the control
+loop) uses forward mode, ``∂a_l/∂θ = diag σ'(z_l) W_l ∂a_{l−1}/∂θ`` carried as extra
+rows next to the value, so each layer is one matmul (:class:`_ForwardPath`). Tests check
+that the two agree to 1e-12 and agree with the torch network.
 """
 
 from __future__ import annotations
+
+import contextlib
+import ctypes
+import glob
+import logging
+import os
 
 import numpy as np
 
 from kinlearn.augnet import CELL_NAMES, AugNetSpec
 from kinlearn.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def _find_openblas_local():
+    """numpy's bundled OpenBLAS ``openblas_set_num_threads_local`` (per calling thread), or None.
+
+    The same shared object numpy loaded (``dlopen`` of the same path returns its handle).
+    """
+    libdir = os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs")
+    for path in sorted(glob.glob(os.path.join(libdir, "*openblas*.so*"))):
+        try:
+            fn = ctypes.CDLL(path).openblas_set_num_threads_local
+        except (OSError, AttributeError):
+            continue
+        fn.argtypes = [ctypes.c_int]
+        fn.restype = ctypes.c_int
+        return fn
+    log.debug("no OpenBLAS thread-local setting found; batched calls use numpy's default")
+    return None
+
+
+_SET_BLAS_THREADS = _find_openblas_local()
+
+
+@contextlib.contextmanager
+def single_blas_thread():
+    """Run numpy's BLAS single-threaded in this thread (no-op if that cannot be set).
+
+    The batched evaluations here are many small GEMMs (64 × 64 per cell): OpenBLAS's
+    threads gain little on them even on an idle 2-core machine and lose badly when the
+    cores are shared (a 100-configuration pose + Jacobian call: 2.4 ms on one thread,
+    89 ms with OpenBLAS's two threads, at load average 2 on this machine).
+    """
+    if _SET_BLAS_THREADS is None:
+        yield
+        return
+    prev = _SET_BLAS_THREADS(1)
+    try:
+        yield
+    finally:
+        _SET_BLAS_THREADS(prev)
 
 
 def _act(name: str):
@@ -100,94 +154,197 @@ class _Group:
         return y, (G.reshape(k, N * o, -1) @ self.W[0]).reshape(k, N, o, -1)
 
 
-def _act_into(name: str):
-    """``f(z, a, da, tmp)``: activation and its derivative written into preallocated arrays."""
+# Sign conventions of the single-sample path, per activation: (σ, ρ). Each layer stores its
+# pre-activation times σ (so sigmoid-like activations get exp(−z) without a negation) and
+# feeds the next layer its activation times ρ; the signs are folded into the weights.
+_SIGNS = {"silu": (-1.0, -1.0), "sigmoid": (-1.0, 1.0), "tanh": (1.0, 1.0), "softplus": (1.0, 1.0)}
 
-    def sigmoid(z, a, da, tmp):
-        np.negative(z, out=tmp)
-        np.exp(tmp, out=tmp)
-        tmp += 1.0
-        np.reciprocal(tmp, out=a)
-        np.subtract(1.0, a, out=da)
-        da *= a
 
-    def tanh(z, a, da, tmp):
-        np.tanh(z, out=a)
-        np.multiply(a, a, out=da)
-        np.subtract(1.0, da, out=da)
+def _act_fwd(name: str):
+    """``f(Z0, ZT, t1, t2)``, in place: from ``Z0 = σz`` and ``ZT = σ·∂z/∂θ`` make
+    ``Z0 = ρ a`` and ``ZT = ρσ σ'(z) ∂z/∂θ`` (forward mode), with scratch arrays ``t1, t2``.
 
-    def silu(z, a, da, tmp):
-        np.negative(z, out=tmp)
-        np.exp(tmp, out=tmp)
-        tmp += 1.0
-        np.reciprocal(tmp, out=tmp)  # σ(z)
-        np.multiply(z, tmp, out=a)
-        # σ' of silu = σ (1 + z (1 − σ)) = σ + a (1 − σ)
-        np.subtract(1.0, tmp, out=da)
-        da *= a
-        da += tmp
+    In place (no separate output buffers): fewer cache lines, and no store/load aliasing
+    between two same-sized buffers. Positional ``out`` arguments and 0-d constants: the
+    arrays are tiny, so numpy's per-call overhead (keyword parsing, scalar conversion) is
+    a large part of the cost.
+    """
+    exp, add, sub, mul, rec = np.exp, np.add, np.subtract, np.multiply, np.reciprocal
+    one, zero = np.array(1.0), np.array(0.0)
 
-    def softplus(z, a, da, tmp):
-        np.logaddexp(0.0, z, out=a)
-        np.negative(z, out=tmp)
-        np.exp(tmp, out=tmp)
-        tmp += 1.0
-        np.reciprocal(tmp, out=da)
+    def silu(Z0, ZT, t1, t2):  # σ = ρ = −1
+        exp(Z0, t1)
+        add(t1, one, t1)
+        rec(t1, t1)  # s = sigmoid(z)
+        sub(one, t1, t2)  # 1 − s
+        mul(Z0, t1, Z0)  # −a = −z s
+        mul(t2, Z0, t2)
+        sub(t1, t2, t2)  # σ' = s + a (1 − s)
+        mul(ZT, t2, ZT)
+
+    def sigmoid(Z0, ZT, t1, t2):  # σ = −1, ρ = 1
+        exp(Z0, t1)
+        add(t1, one, t1)
+        rec(t1, Z0)  # s
+        sub(Z0, one, t2)
+        mul(t2, Z0, t2)  # −σ' = s (s − 1)
+        mul(ZT, t2, ZT)
+
+    def tanh(Z0, ZT, t1, t2):  # σ = ρ = 1
+        np.tanh(Z0, Z0)
+        mul(Z0, Z0, t2)
+        sub(one, t2, t2)
+        mul(ZT, t2, ZT)
+
+    def softplus(Z0, ZT, t1, t2):  # σ = ρ = 1
+        np.negative(Z0, t1)
+        exp(t1, t1)
+        add(t1, one, t1)
+        rec(t1, t1)  # σ' = sigmoid(z)
+        np.logaddexp(zero, Z0, Z0)
+        mul(ZT, t1, ZT)
 
     return {"sigmoid": sigmoid, "tanh": tanh, "silu": silu, "softplus": softplus}[name]
 
 
-class _FastGroup:
-    """Single-sample path of one group: stacked matrices, biases appended, buffers reused."""
+class _ForwardPath:
+    """Single-sample pose and Jacobian by forward mode: few numpy calls, preallocated buffers.
 
-    def __init__(self, grp: _Group):
-        k = grp.k
-        self.k = k
-        W, b = grp.W, grp.b
-        d = W[0].shape[2]
-        # Forward matrices with the bias as an extra column; inputs carry a trailing 1.
-        self.W1 = np.ascontiguousarray(
-            np.concatenate([grp.W1, b[0].reshape(-1, 1)], axis=1)
-        )  # (k·h1, d+1)
-        self.Wh = [
-            np.ascontiguousarray(np.concatenate([w, bb], axis=2))
-            for w, bb in zip(W[1:], b[1:], strict=True)
-        ]
-        # Backward matrices without biases.
-        self.Wb = [np.ascontiguousarray(w) for w in W]
-        self.sizes = [w.shape[1] for w in W[:-1]]
-        self.out = W[-1].shape[1]
-        self.u = np.ones(d + 1)
-        self.z = [np.empty((k, h, 1)) for h in self.sizes]
-        self.a = [np.ones((k, h + 1, 1)) for h in self.sizes]  # trailing 1 = bias input
-        self.da = [np.empty((k, h, 1)) for h in self.sizes]
-        self.tmp = [np.empty((k, h, 1)) for h in self.sizes]
-        self.y = np.empty((k, self.out, 1))
-        self.G = [np.empty((k, self.out, h)) for h in self.sizes]
-        self.Gu = np.empty((k, self.out, d))
-        self.act = _act_into(grp.act_name)
-        self.d = d
+    Every buffer has ``R = n + 1`` rows: the value, then its derivative by each control, so
+    the Jacobian comes out of the same matmul as the value, one per layer and stack (the
+    copies of a stack are one batched matmul; a stack's first layer, one matmul). The input
+    buffer ``X_in (R, ·)`` holds ``u(θ)`` and ``∂u/∂θ`` and a constant-1 column for the first
+    biases. With every control revolute and sin/cos inputs, ``u`` is stored interleaved as
+    ``[cos θ_j, sin θ_j]`` = ``exp(iθ_j)`` (one complex exp) and its derivative is
+    ``i·exp(iθ_j)`` on a diagonal. Each cell writes 4 output columns: ``[P, 0]`` for the
+    position cell, ``[c, s, s, c]`` for an angle cell; with ``z = c + i s``, ``atan2(s, c)`` is
+    the angle and ``1/z = (c − i s)/r²`` gives eq. 9's coefficients of ``∂s`` and ``∂c``
+    (written as one complex number under the ``[s, c]`` columns of ``M``), so the whole 6×n
+    Jacobian is one matmul ``M Yᵀ``, ``M = [I 0; 0 rows (c/r², −s/r²)]``. About 40 numpy
+    calls in all for three hidden layers; the results are new arrays, the buffers are not.
+    Not thread-safe: one model, one control loop.
+    """
 
-    def run(self, u: np.ndarray):
-        """``u (d,)`` → values ``(k, o, 1)`` and ``∂y/∂u (k, o, d)`` (buffers: copy to keep)."""
-        self.u[: self.d] = u
-        L = len(self.sizes)
-        z0 = self.z[0]
-        np.dot(self.W1, self.u, out=z0.reshape(-1))
-        self.act(z0, self.a[0][:, :-1], self.da[0], self.tmp[0])
-        for i in range(1, L):
-            np.matmul(self.Wh[i - 1], self.a[i - 1], out=self.z[i])
-            self.act(self.z[i], self.a[i][:, :-1], self.da[i], self.tmp[i])
-        np.matmul(self.Wh[L - 1], self.a[L - 1], out=self.y)
-        G = self.G[L - 1]
-        np.multiply(self.Wb[L], self.da[L - 1].transpose(0, 2, 1), out=G)
-        for i in range(L - 1, 0, -1):
-            Gn = self.G[i - 1]
-            np.matmul(G, self.Wb[i], out=Gn)
-            Gn *= self.da[i - 1].transpose(0, 2, 1)
-            G = Gn
-        np.matmul(G, self.Wb[0], out=self.Gu)
-        return self.y, self.Gu
+    def __init__(self, groups, spec: AugNetSpec) -> None:
+        n = spec.n_inputs
+        R = n + 1
+        d = spec.encoded_dim
+        self.n = n
+        rev = np.flatnonzero(np.asarray(spec.revolute)) if spec.sincos_inputs else np.zeros(0, int)
+        lin = np.setdiff1d(np.arange(n), rev)
+        nr = rev.size
+        self.mode = "complex" if nr == n else ("mixed" if nr else "raw")
+        if self.mode == "complex":
+            # x_in column c holds the encoded input perm[c] (−1: the bias input, −2: padding)
+            perm = np.empty(2 * n + 2, dtype=int)
+            perm[0 : 2 * n : 2] = n + np.arange(n)  # cos θ_j
+            perm[1 : 2 * n : 2] = np.arange(n)  # sin θ_j
+            perm[2 * n :] = (-1, -2)
+        else:
+            perm = np.append(np.arange(d), -1)
+        x_in = np.zeros((R, perm.size))
+        x_in[0, perm == -1] = 1.0
+        for m, j in enumerate(lin):  # ∂θ_j/∂θ_j = 1 (the normalisation is in the weights)
+            x_in[1 + j, 2 * nr + m] = 1.0
+        self.x_in = x_in
+        flat = x_in.reshape(-1)
+        if self.mode == "complex":
+            xc = flat.view(np.complex128)
+            w = perm.size // 2  # complex entries per row
+            self.z_in = xc[:n]  # exp(iθ)
+            self.dz_in = xc[w :: w + 1][:n]  # row 1 + j, entry j: i·exp(iθ_j)
+            self.itheta = np.empty(n, dtype=np.complex128)
+            self.i = np.array(1j)
+        else:
+            self.rev, self.lin = rev, lin
+            self.sin_v = x_in[0, :nr]
+            self.cos_v = x_in[0, nr : 2 * nr]
+            self.lin_v = x_in[0, 2 * nr : 2 * nr + lin.size]
+            self.didx = (
+                (1 + rev) * perm.size + np.arange(nr),  # ∂ sin θ_i/∂θ_i = cos θ_i
+                (1 + rev) * perm.size + nr + np.arange(nr),  # ∂ cos θ_i/∂θ_i = −sin θ_i
+            )
+            self.flat = flat
+        self.Y = np.zeros((R, 16))
+        sig, rho = _SIGNS[groups[0].act_name]
+        self.act = _act_fwd(groups[0].act_name)
+        self.stages = []  # per stack: (first layer, [hidden layers], output layer)
+        for grp in groups:
+            k = grp.k
+            hs = [w.shape[1] for w in grp.W[:-1]]
+            # Contiguous (R, k, h) buffers: the value row and the derivative rows are each one
+            # block, so the activation's ufuncs run on contiguous arrays.
+            Z = [np.empty((R, k, h)) for h in hs]
+            X = Z  # the activation works in place
+            # flat views: 1-D and 2-D operands keep numpy's iterator overhead low
+            acts = [
+                (z[0].reshape(-1), z[1:].reshape(n, -1), np.empty(k * h), np.empty(k * h))
+                for z, h in zip(Z, hs, strict=True)
+            ]
+            W1b = np.concatenate([grp.W1, grp.b1.reshape(-1, 1), np.zeros((grp.W1.shape[0], 1))], 1)
+            W1T = np.ascontiguousarray(sig * W1b[:, np.where(perm >= 0, perm, d + (perm == -2))].T)
+            first = (W1T, Z[0].reshape(R, -1), acts[0])
+            hidden = []
+            for i in range(1, len(hs)):
+                WT = np.ascontiguousarray(sig * rho * np.swapaxes(grp.W[i], 1, 2))  # (k, h', h)
+                b = np.ascontiguousarray(sig * grp.b[i][:, :, 0])  # (k, h)
+                hidden.append(
+                    (X[i - 1].transpose(1, 0, 2), WT, Z[i].transpose(1, 0, 2), Z[i][0], b, acts[i])
+                )
+            WoT = np.zeros((k, hs[-1], 4))
+            bo = np.zeros((k, 4))
+            for c, name in enumerate(grp.names):
+                sel = [0, 1, 2] if name == "position" else [1, 0, 0, 1]  # [P] or [c, s, s, c]
+                WoT[c, :, : len(sel)] = rho * grp.W[-1][c][sel].T
+                bo[c, : len(sel)] = grp.b[-1][c][sel, 0]
+            first_col = 4 * CELL_NAMES.index(grp.names[0])
+            yv = self.Y[:, first_col : first_col + 4 * k].reshape(R, k, 4)
+            out = (X[-1].transpose(1, 0, 2), WoT, yv.transpose(1, 0, 2), yv[0], bo)
+            self.stages.append((first, hidden, out))
+        y0 = self.Y[0]
+        self.pos_v = y0[:3]
+        self.s_v, self.c_v = y0[5::4], y0[4::4]
+        self.z_out = y0.view(np.complex128)[2::2]  # c + i s of the three angle cells
+        M = np.zeros((6, 16))
+        M[:3, :3] = np.eye(3)
+        self.M = M
+        # M[3+j, 6+4j] = c/r² (× ∂s), M[3+j, 7+4j] = −s/r² (× ∂c): complex entries 27 + 10 j.
+        self.M_z = M.reshape(-1).view(np.complex128)[27::10]
+        self.YT = self.Y[1:].T
+
+    def run(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mul, add, matmul = np.multiply, np.add, np.matmul
+        if self.mode == "complex":
+            mul(theta, self.i, self.itheta)
+            np.exp(self.itheta, self.z_in)
+            mul(self.z_in, self.i, self.dz_in)
+        elif self.mode == "mixed":
+            r = theta[self.rev]
+            np.sin(r, self.sin_v)
+            np.cos(r, self.cos_v)
+            self.lin_v[:] = theta[self.lin]
+            self.flat[self.didx[0]] = self.cos_v
+            self.flat[self.didx[1]] = -self.sin_v
+        else:
+            np.copyto(self.lin_v, theta)
+        act = self.act
+        x_in = self.x_in
+        for (W1T, z1, a1), hidden, (xl, WoT, y, y0, bo) in self.stages:
+            np.dot(x_in, W1T, z1)
+            act(*a1)
+            for x, WT, z, z0, b, a in hidden:
+                matmul(x, WT, z)
+                add(z0, b, z0)  # the bias enters the value row only
+                act(*a)
+            matmul(xl, WoT, y)
+            add(y0, bo, y0)
+        pose = np.empty(6)
+        J = np.empty((6, self.n))
+        pose[:3] = self.pos_v
+        np.arctan2(self.s_v, self.c_v, pose[3:])
+        np.reciprocal(self.z_out, self.M_z)
+        matmul(self.M, self.YT, J)
+        return pose, J
 
 
 class LearnedPoseModel:
@@ -225,18 +382,7 @@ class LearnedPoseModel:
         }
         self._rev = np.asarray(spec.revolute)
         self._nr = int(self._rev.sum()) if spec.sincos_inputs else 0
-        self._fast = [_FastGroup(g) for g in self._groups]
-        self._Y = np.zeros((4, 3))
-        self._G = np.zeros((4, 3, spec.n_inputs))
-        self._all_rev = bool(np.all(self._rev))
-        self._u = np.empty(spec.encoded_dim)
-        self._one_group = len(self._groups) == 1
-        self._rows = []
-        for grp in self._groups:
-            first = CELL_NAMES.index(grp.names[0])
-            self._rows.append(slice(first, first + grp.k))  # groups are contiguous in CELL_NAMES
-        self._rev_idx = np.flatnonzero(self._rev)
-        self._lin_idx = np.flatnonzero(~self._rev)
+        self._fast = _ForwardPath(self._groups, spec)
 
     @property
     def robot_identity(self) -> dict:
@@ -284,6 +430,10 @@ class LearnedPoseModel:
         return J
 
     def _evaluate(self, th: np.ndarray, *, jacobian: bool):
+        with single_blas_thread():
+            return self._evaluate_batch(th, jacobian=jacobian)
+
+    def _evaluate_batch(self, th: np.ndarray, *, jacobian: bool):
         u = self._encode(th)
         outs = []
         for grp in self._groups:
@@ -313,48 +463,8 @@ class LearnedPoseModel:
         return pose[0] if single else pose
 
     def _single(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The control-loop path: one configuration, preallocated buffers."""
-        n = self.spec.n_inputs
-        u = self._u
-        if self.spec.sincos_inputs:
-            nr = self._nr
-            if self._all_rev:
-                s_th = np.sin(theta, out=u[:n])
-                c_th = np.cos(theta, out=u[n:])
-            else:
-                r = theta[self._rev]
-                s_th = np.sin(r, out=u[:nr])
-                c_th = np.cos(r, out=u[nr : 2 * nr])
-                u[2 * nr :] = theta[~self._rev]
-        else:
-            u[:] = theta
-        if self._one_group and self.spec.sincos_inputs and self._all_rev:
-            # The default layout: one stack of the four cells, all controls revolute.
-            y, Gu = self._fast[0].run(u)
-            Y = y[:, :, 0]
-            G = Gu[:, :, :n] * c_th
-            G -= Gu[:, :, n:] * s_th
-        else:
-            Y, G = self._Y, self._G
-            for fast, rows in zip(self._fast, self._rows, strict=True):
-                y, Gu = fast.run(u)
-                o = min(fast.out, 3)
-                if self.spec.sincos_inputs:
-                    rev, lin = self._rev_idx, self._lin_idx
-                    G[rows, :o, rev] = Gu[:, :o, :nr] * c_th - Gu[:, :o, nr : 2 * nr] * s_th
-                    if lin.size:
-                        G[rows, :o, lin] = Gu[:, :o, 2 * nr :]
-                else:
-                    G[rows, :o] = Gu[:, :o]
-                Y[rows, :o] = y[:, :o, 0]
-        pose = np.empty(6)
-        J = np.empty((6, n))
-        pose[:3] = Y[0]
-        J[:3] = G[0]
-        s, c = Y[1:, 0], Y[1:, 1]
-        np.arctan2(s, c, out=pose[3:])
-        J[3:] = (c[:, None] * G[1:, 0] - s[:, None] * G[1:, 1]) / (s * s + c * c)[:, None]
-        return pose, J
+        """The control-loop path: one configuration, forward mode, preallocated buffers."""
+        return self._fast.run(theta)
 
     def pose_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if isinstance(theta, np.ndarray) and theta.shape == (self.spec.n_inputs,):
@@ -367,7 +477,8 @@ class LearnedPoseModel:
         """Raw angle-cell outputs ``(N, 3, 2)`` [sin, cos] (to check the unit circle)."""
         th, _ = self._check(theta)
         u = self._encode(th)
-        outs = [grp.run(u, jacobian=False)[0] for grp in self._groups]
+        with single_blas_thread():
+            outs = [grp.run(u, jacobian=False)[0] for grp in self._groups]
         res = np.empty((th.shape[0], 3, 2))
         for j, name in enumerate(CELL_NAMES[1:]):
             g, i = self._where[name]

@@ -65,7 +65,10 @@ class TrainSettings:
     eval_every: int = 10  # epochs between validation checks (checkpointing)
     checkpoint_on: str = "loss"  # per-cell checkpoint by validation "loss" or "value" error
     val_split: str = "samples"  # with split="motion": validation "samples" or whole "motion"s
-    threads: int = 2  # torch intra-op threads; 0 leaves torch's setting alone
+    # torch intra-op threads (0 leaves torch's setting alone). One: the layers are small, and
+    # with 2 threads on a 2-core machine whose other core is busy an epoch took 7-20x longer
+    # (spinning workers); `--set threads=2` can help on an idle machine.
+    threads: int = 1
 
     def __post_init__(self):
         problems = []

@@ -140,3 +140,61 @@ def test_gimbal_lock_is_detected_and_steps_stay_bounded(iiwa):
     assert res.gimbal_desired.size == path.times.size
     assert np.all(np.isfinite(res.theta))
     assert np.max(np.abs(np.diff(res.theta, axis=0))) < 0.2  # no blow-up
+
+
+# -- the fast single-sample solve and step equal the reference (eigendecomposition) way -------
+def _random_jacobians(rng, count):
+    for i in range(count):
+        J = rng.standard_normal((6, 7)) * rng.uniform(0.02, 1.0)
+        if i % 3:  # near or at a singularity: the damping ramp is active
+            U, S, Vt = np.linalg.svd(J, full_matrices=False)
+            S[-1] *= rng.uniform(0.0, 0.05) * (i % 2)
+            S[-2] *= rng.uniform(0.0, 1.0)
+            J = (U * S) @ Vt
+        m = int(rng.integers(2, 7))
+        yield J[:m]
+
+
+def test_cholesky_solve_equals_eigendecomposition_solve():
+    from kinlearn.ik import _dls_eigh, _dls_single
+
+    rng = np.random.default_rng(0)
+    s = IKSettings()
+    ramps = 0
+    for J in _random_jacobians(rng, 300):
+        e = rng.standard_normal(J.shape[0])
+        scale = float(rng.uniform(0.05, 1.0))
+        ref = _dls_eigh(J, e, s, scale)
+        for first in (True, False):
+            got, ramp = _dls_single(J, e, s, scale, cholesky_first=first)
+            np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-9 * np.abs(ref).max())
+        s2_min = np.linalg.eigvalsh(J @ J.T)[0]
+        assert ramp == (s2_min < (s.singular_value * scale) ** 2 - 1e-12)
+        ramps += ramp
+    assert 50 < ramps < 250  # both branches were exercised
+
+
+@pytest.mark.parametrize("mask", [("x", "y", "z", "roll", "pitch", "yaw"), ("x", "y", "yaw")])
+def test_fast_tracking_step_equals_the_reference_step(iiwa, mask, monkeypatch):
+    import kinlearn.ik as ik
+
+    d, gt = iiwa
+    path = _infinity(mask=mask)
+    rng = np.random.default_rng(1)
+    tracker = PathTracker(gt, lower=d.lower, upper=d.upper)
+    cases = [d.home.copy(), np.zeros(7)]  # θ6 = 0: the iiwa's wrist singularity
+    cases += [rng.uniform(d.lower, d.upper) * 0.9 for _ in range(6)]
+    near = d.upper - 0.02
+    cases.append(near)  # a step that runs into the limits
+    k0 = path.pose_at(np.array([0.5, 0.51]))
+    got = [tracker.step(th, k0[0], k0[1], path.mask, 0.01, scale=0.45) for th in cases]
+    monkeypatch.setattr(ik, "dposv", None)  # scipy absent: the eigendecomposition path
+    ref_tracker = PathTracker(gt, lower=d.lower, upper=d.upper)
+    for th, g in zip(cases, got, strict=True):
+        r = ref_tracker.step(th, k0[0], k0[1], path.mask, 0.01, scale=0.45)
+        np.testing.assert_allclose(g[0], r[0], rtol=0, atol=1e-9)  # θ_next
+        np.testing.assert_allclose(g[1], r[1], rtol=0, atol=1e-12)  # P̂(θ)
+        np.testing.assert_allclose(g[2], r[2], rtol=0, atol=1e-12)  # error
+        assert g[3] == r[3]
+        assert np.all(g[0] >= tracker.lower - 1e-12) and np.all(g[0] <= tracker.upper + 1e-12)
+    assert any(g[3] for g in got)  # the limit case was exercised

@@ -1,11 +1,15 @@
 """Benchmarks of the learned IK and the executor (prints figures; asserts nothing).
 
-    python tools/bench_ik.py [--model models/iiwa14-augnet] [--soft-model DIR] [--quick]
+    python tools/bench_ik.py [--model models/iiwa14-augnet] [--soft-model DIR]
+                             [--parts step,regulation,schemes]
 
 1. The IK step (pose + Jacobian + damped least squares + joint-limit step), one
-   sample, on the learned model: median µs (target ≤ 50 µs). Without ``--model`` a
-   model of the default preset's architecture is trained for one epoch on a small
-   dataset: the timing depends on the architecture only, not on the weights.
+   sample, on the learned model: median µs (target ≤ 50 µs), at one configuration (the
+   start of the infinity path) and over every step of tracking that path. Without
+   ``--model`` a model of the default preset's architecture is trained for one epoch on a
+   small dataset: the timing depends on the architecture only, not on the weights.
+   Wall time (perf_counter) and this thread's CPU time are both printed, with the load
+   average: on a shared machine the wall figure includes time lost to other processes.
 2. The 100-pose regulation batch (examples/iiwa14_regulation.yaml) solved as one
    batch from home: wall time (target ≤ 1 s), on the learned model and on the
    exact model.
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -25,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from kinlearn.executor import ExecuteSettings, Executor
-from kinlearn.ik import IKSettings, PathTracker, Regulator, damped_pinv_solve
+from kinlearn.ik import IKSettings, PathTracker, Regulator, damped_pinv_solve, length_scale
 from kinlearn.paths import load_path, parse_path
 from kinlearn.registry import load_robot_config, open_robot
 
@@ -33,15 +38,29 @@ ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
 
 
-def _timeit(fn, *, repeat: int) -> np.ndarray:
-    for _ in range(20):
+def _timeit(fn, *, repeat: int) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and thread-CPU seconds of ``repeat`` calls (after a warm-up)."""
+    for _ in range(200):
         fn()
-    out = np.empty(repeat)
+    wall, cpu = np.empty(repeat), np.empty(repeat)
     for i in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         fn()
-        out[i] = time.perf_counter() - t0
-    return out
+        c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+        wall[i], cpu[i] = (t1 - t0) * 1e-9, (c1 - c0) * 1e-9
+    return wall, cpu
+
+
+def _load() -> str:
+    return "load avg {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
+def _us(label: str, times: tuple[np.ndarray, np.ndarray], target: str = "") -> str:
+    wall, cpu = times
+    return (
+        f"    {label:20s} median {np.median(wall) * 1e6:6.1f} us wall"
+        f" (p95 {np.percentile(wall, 95) * 1e6:6.1f}), {np.median(cpu) * 1e6:6.1f} us CPU{target}"
+    )
 
 
 def _quick_model(robot: str):
@@ -70,21 +89,28 @@ def bench_step(model, label: str, repeat: int) -> None:
     )
     p0, p1 = path.pose_at(np.array([1.0, 1.005]))
     mask = path.mask
+    scale = length_scale(model, theta)
     t_pj = _timeit(lambda: model.pose_and_jacobian(theta), repeat=repeat)
     _, J = model.pose_and_jacobian(theta)
     e = np.full(6, 1e-3)
-    t_dls = _timeit(lambda: damped_pinv_solve(J, e, IKSettings()), repeat=repeat)
-    t_step = _timeit(lambda: tracker.step(theta, p0, p1, mask, 0.005), repeat=repeat)
-    print(f"[1] IK step, one sample, {label}:")
-    print(
-        f"    pose + Jacobian     median {np.median(t_pj) * 1e6:7.1f} us"
-        f"  p95 {np.percentile(t_pj, 95) * 1e6:7.1f} us"
-    )
-    print(f"    damped LS solve     median {np.median(t_dls) * 1e6:7.1f} us")
-    print(
-        f"    whole IK step       median {np.median(t_step) * 1e6:7.1f} us"
-        f"  p95 {np.percentile(t_step, 95) * 1e6:7.1f} us  (target <= 50 us)"
-    )
+    t_dls = _timeit(lambda: damped_pinv_solve(J, e, IKSettings(), scale=scale), repeat=repeat)
+    t_step = _timeit(lambda: tracker.step(theta, p0, p1, mask, 0.005, scale=scale), repeat=repeat)
+    print(f"[1] IK step, one sample, {label} ({_load()}):")
+    print(_us("pose + Jacobian", t_pj))
+    print(_us("damped LS solve", t_dls))
+    print(_us("whole IK step", t_step, "  (target <= 50 us)"))
+    # every step of tracking the infinity path at 1 kHz (the configurations a run meets)
+    dt = 1e-3
+    times = np.arange(0.0, path.duration + 1e-12, dt)
+    desired = path.pose_at(times)
+    th = theta.copy()
+    wall, cpu = np.empty(times.size - 1), np.empty(times.size - 1)
+    for k in range(times.size - 1):
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        th = tracker.step(th, desired[k], desired[k + 1], mask, dt, scale=scale)[0]
+        c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+        wall[k], cpu[k] = (t1 - t0) * 1e-9, (c1 - c0) * 1e-9
+    print(_us(f"along path ({wall.size})", (wall, cpu), "  (target <= 50 us)"))
 
 
 def bench_regulation(model, label: str, repeat: int = 5) -> None:
@@ -98,7 +124,7 @@ def bench_regulation(model, label: str, repeat: int = 5) -> None:
         sol = reg.solve(task.targets, task.mask, d.home)
         times.append(time.perf_counter() - t0)
     print(
-        f"[2] regulation, {task.targets.shape[0]} poses as one batch, {label}: median "
+        f"[2] regulation, {task.targets.shape[0]} poses as one batch, {label} ({_load()}): median "
         f"{np.median(times):.3f} s over {repeat} (target <= 1 s), {sol.iterations} iterations, "
         f"{int(sol.converged.sum())} converged, model-space residual median "
         f"{np.median(sol.position_error) * 1e3:.4f} mm"
@@ -158,8 +184,10 @@ def main() -> None:
     ap.add_argument("--model", help="a learned iiwa14 model folder")
     ap.add_argument("--paper7dof-model", help="a learned paper7dof model folder")
     ap.add_argument("--soft-model", help="a learned soft3cc model folder")
-    ap.add_argument("--repeat", type=int, default=2000)
+    ap.add_argument("--repeat", type=int, default=5000)
+    ap.add_argument("--parts", default="step,regulation,schemes", help="comma-separated")
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
     from kinlearn.model_io import load_model
 
     with open_robot("iiwa14") as h:
@@ -168,10 +196,14 @@ def main() -> None:
         learned, label = load_model(args.model), f"learned model {args.model}"
     else:
         learned, label = _quick_model("iiwa14"), "default-preset architecture (1-epoch weights)"
-    bench_step(learned, label, args.repeat)
-    bench_step(gt, "exact model (MuJoCo ground truth)", args.repeat)
-    bench_regulation(learned, label)
-    bench_regulation(gt, "exact model")
+    if "step" in parts:
+        bench_step(learned, label, args.repeat)
+        bench_step(gt, "exact model (MuJoCo ground truth)", args.repeat)
+    if "regulation" in parts:
+        bench_regulation(learned, label)
+        bench_regulation(gt, "exact model")
+    if "schemes" not in parts:
+        return
     models: dict = {"iiwa14": {"exact": gt}}
     if args.model:
         models["iiwa14"]["learned"] = learned
