@@ -58,6 +58,10 @@ log = logging.getLogger(__name__)
 class ExecuteSettings:
     ik: IKSettings = IKSettings()
     smoother_margin: float = 0.95  # fraction of each limit the smoother plans to
+    # s: the time warp differences accelerations and jerks on this grid (real time): fine
+    # enough to see a burst of a few IK steps (the path's 0.1 s samples hid a 0.2 rad step
+    # that Ruckig then rounded off by 0.37 rad), coarse enough to be a smooth estimate
+    warp_grid: float = 0.02
     max_ik_steps: int = 20000  # the IK step is a multiple of the control period under this
     ik_period: float | None = None  # force the IK step (s, rounded to control periods)
     allow_extrapolation: bool = False
@@ -87,7 +91,8 @@ class Plan:
     sample_rows: np.ndarray  # (N,) float: row of ``stream`` at which sample k is due
     mask: np.ndarray  # (6,)
     predicted: np.ndarray  # (N, 6) model pose of the planned commands at the samples
-    time_scale: float = 1.0
+    time_scale: float = 1.0  # stream duration of the path / the path's duration
+    max_local_time_scale: float = 1.0  # largest local slow-down (time warp, see smoother)
     max_deviation: float = 0.0
     ik_period: float = 0.0
     warnings: list[str] = field(default_factory=list)
@@ -106,6 +111,7 @@ class Plan:
             "gain": self.gain,
             "ik_period_s": self.ik_period,
             "time_scale": self.time_scale,
+            "max_local_time_scale": self.max_local_time_scale,
             "max_smoothing_deviation": self.max_deviation,
             "stream_duration_s": float(self.stream.duration),
             "phases": [{"name": n, "first": a, "last": b} for n, a, b in self.phases],
@@ -228,10 +234,11 @@ class Executor:
         e = pose_error(path.poses, predicted)
         _check_errors(e, path.mask, tol, spec.source, "path", path.times, unit="t = {:.3f} s")
         smoother = TrajectorySmoother(d, margin=s.smoother_margin)
-        coarse = float(np.min(np.diff(path.times))) if path.times.size > 1 else dt_ik
-        lam = smoother.time_scale(track.times, track.theta, coarse_period=coarse)
-        stream, report = smoother.follow(track.times, track.theta, scale=lam)
-        rows = path.times * lam / d.control_period
+        warped = smoother.time_warp(track.times, track.theta, coarse_period=s.warp_grid)
+        lam = float(warped[-1] / track.times[-1]) if track.times[-1] > 0 else 1.0
+        local = float(np.max(np.diff(warped) / np.diff(track.times), initial=1.0))
+        stream, report = smoother.follow(warped, track.theta)
+        rows = np.interp(path.times, track.times, warped) / d.control_period
         commanded_k = _interp_rows(rows, np.arange(len(stream)), stream.position)
         plan = Plan(
             kind="path",
@@ -245,14 +252,16 @@ class Executor:
             mask=path.mask,
             predicted=self.model.pose(commanded_k),
             time_scale=lam,
+            max_local_time_scale=local,
             max_deviation=report.max_deviation,
             ik_period=dt_ik,
             gain=min(s.ik.gain, 1.0 / dt_ik),
         )
         if lam > 1.0 + 1e-9:
             plan.warnings.append(
-                f"time scaling: the path is slowed by {lam:.3f}x to stay within the joint "
-                f"limits ({path.duration:.3f} s -> {path.duration * lam:.3f} s)"
+                f"time scaling: the path is slowed by {lam:.3f}x overall (up to {local:.3f}x "
+                f"locally) to stay within the joint limits ({path.duration:.3f} s -> "
+                f"{path.duration * lam:.3f} s)"
             )
         if report.max_deviation > 1e-6:
             plan.warnings.append(
@@ -494,6 +503,7 @@ class Executor:
         ok = np.all(np.isfinite(actual), axis=1)
         out.update(task_metrics(plan.desired[ok], actual[ok], plan.mask))
         out["time_scale"] = plan.time_scale
+        out["max_local_time_scale"] = plan.max_local_time_scale
         out["actual"] = actual
         return out
 

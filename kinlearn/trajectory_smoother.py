@@ -4,11 +4,18 @@ The IK gives joint positions on its own time grid. Before anything moves they
 are turned into commands at the robot's control period that respect the
 position, velocity, acceleration and jerk limits:
 
-1. **Time scaling.** The whole joint path is slowed uniformly by ``λ ≥ 1``
-   (``θ_ref(t) = θ_ik(t/λ)``: velocities scale by 1/λ, accelerations by 1/λ²,
-   jerks by 1/λ³) until its velocities (on the IK grid) and accelerations and
-   jerks (differenced on the path's sample grid, which does not see sharp
-   corners as infinite) are within ``margin`` × the limits. ``λ`` is reported.
+1. **Time scaling.** The joint path is slowed by ``λ ≥ 1`` (``θ_ref(t) = θ_ik(t/λ)``:
+   velocities scale by 1/λ, accelerations by 1/λ², jerks by 1/λ³) until its
+   velocities (on the IK grid) and accelerations and jerks (differenced on the path's
+   sample grid, which does not see sharp corners as infinite) are within ``margin`` ×
+   the limits. :meth:`TrajectorySmoother.time_scale` finds one uniform ``λ``;
+   :meth:`TrajectorySmoother.time_warp` (the executor's) lets ``λ(τ)`` vary along the
+   path, so a short burst (an ill-conditioned model Jacobian, a corner) slows only its
+   neighbourhood: real time ``t(τ) = ∫ λ(s) ds`` with ``λ`` the needed factor, spread
+   by a running maximum over ``±window`` and averaged over ``±window/2`` (so
+   ``λ(τ)`` never falls below the need and changes slowly), then checked on the warped
+   path with the uniform test and stretched as a whole if that still finds a
+   violation. Both are reported (overall ratio and largest local factor).
 2. **Following with Ruckig's online** ``update``: each control cycle the target is
    the reference's next state (position, velocity, acceleration, clipped to the
    limits) with ``minimum_duration`` = one period, so a feasible reference is
@@ -180,6 +187,68 @@ class TrajectorySmoother:
             lam = max(lam, float(np.sqrt(np.max(np.abs(acc) / self.amax))))
             lam = max(lam, float(np.cbrt(np.max(np.abs(jerk) / self.jmax))))
         return lam
+
+    def time_warp(
+        self,
+        times: np.ndarray,
+        theta: np.ndarray,
+        *,
+        coarse_period: float,
+        window: float | None = None,
+        passes: int = 8,
+    ) -> np.ndarray:
+        """Real times ``t_k ≥ τ_k`` for the IK samples ``(τ_k, θ_k)`` (see module, step 1).
+
+        Each pass measures, on the warped path, the factor every interval still needs
+        (velocity on the IK grid; acceleration and jerk differenced on a ``coarse_period``
+        grid in real time, each difference standing for the stretch it spans), spreads it
+        over ``±window`` of path time (default: one ``coarse_period``) and multiplies the
+        local factor by it. What is left after ``passes`` is removed by stretching the
+        whole warp (the uniform test). Where nothing needs slowing ``t_k = τ_k`` exactly.
+        """
+        tau = np.asarray(times, dtype=float)
+        theta = np.asarray(theta, dtype=float)
+        h = np.diff(tau)
+        if h.size == 0:
+            return tau - tau[0]
+        lam = np.ones_like(h)
+        w = max(1, int(round((window or coarse_period) / float(np.median(h)))))
+        half = max(1, w // 2)
+        kernel = np.ones(2 * half + 1) / (2 * half + 1)
+        warped = np.concatenate([[0.0], np.cumsum(h)])
+        for _ in range(passes):
+            need = self._interval_need(warped, theta, coarse_period)
+            if np.all(need <= 1.0 + 1e-9):
+                return warped
+            env = np.lib.stride_tricks.sliding_window_view(
+                np.pad(need, w, mode="edge"), 2 * w + 1
+            ).max(axis=1)
+            spread = np.convolve(np.pad(env, half, mode="edge"), kernel, mode="valid")
+            lam = lam * np.maximum(spread, need)
+            warped = np.concatenate([[0.0], np.cumsum(lam * h)])
+        for _ in range(4):  # what the local passes left: stretch the whole warp
+            g = self.time_scale(warped, theta, coarse_period=coarse_period)
+            if g <= 1.0 + 1e-9:
+                break
+            warped = warped * g
+        return warped
+
+    def _interval_need(self, t: np.ndarray, theta: np.ndarray, coarse: float) -> np.ndarray:
+        """Per interval of ``(t, θ)``: the slow-down factor ``≥ 1`` its limits need."""
+        dt = np.diff(t)
+        need = np.max(np.abs(np.diff(theta, axis=0)) / dt[:, None] / self.vmax, axis=1)
+        mid = (t[:-1] + t[1:]) / 2
+        hc = max(coarse, float(dt[0]))
+        tc = np.arange(t[0], t[-1] + 1e-12, hc)
+        if tc.size >= 4:
+            thc = np.stack([np.interp(tc, t, theta[:, i]) for i in range(self.n)], axis=1)
+            fa = np.sqrt(np.max(np.abs(np.diff(thc, 2, axis=0)) / hc**2 / self.amax, axis=1))
+            fj = np.cbrt(np.max(np.abs(np.diff(thc, 3, axis=0)) / hc**3 / self.jmax, axis=1))
+            for f, first, span in ((fa, tc[:-2], 2 * hc), (fj, tc[:-3], 3 * hc)):
+                for k in np.flatnonzero(f > 1.0):
+                    sel = (mid >= first[k]) & (mid <= first[k] + span)
+                    need[sel] = np.maximum(need[sel], f[k])
+        return np.maximum(need, 1.0)
 
     def follow(
         self, times: np.ndarray, theta: np.ndarray, *, scale: float = 1.0

@@ -76,6 +76,38 @@ def test_too_fast_path_is_time_scaled_and_reported():
     assert not _violations(d, traj, margin=0.95)
 
 
+def test_feasible_path_is_not_warped():
+    d = _description()
+    sm = TrajectorySmoother(d, margin=1.0)
+    t = np.arange(0, 4.0 + 1e-9, d.control_period)
+    theta = 0.3 * np.sin(np.pi * t / 4.0)[:, None] ** 2 * np.array([1.0, -0.5, 0.2])
+    assert np.array_equal(sm.time_warp(t, theta, coarse_period=0.02), t)
+
+
+def test_a_burst_is_slowed_locally_not_the_whole_path():
+    # A slow 10 s path with a 0.2 rad jump within 20 ms at t = 5 s (what an IK step on an
+    # ill-conditioned model Jacobian does): only its neighbourhood may be slowed, and the
+    # warped reference must be one Ruckig can follow (no rounding off by tenths of a rad).
+    d = _description(vel=1.5, acc=8.0, jerk=80.0)
+    sm = TrajectorySmoother(d, margin=0.95)
+    t = np.arange(0, 10.0 + 1e-9, d.control_period)
+    slow = 0.2 * np.sin(2 * np.pi * t / 10.0)
+    burst = 0.1 * (1 + np.tanh((t - 5.0) / 0.005))
+    theta = np.column_stack([slow + burst, -slow, 0.5 * slow])
+    uniform = sm.time_scale(t, theta, coarse_period=0.02)
+    warped = sm.time_warp(t, theta, coarse_period=0.02)
+    assert np.all(np.diff(warped) >= np.diff(t) * (1 - 1e-12))  # only ever slower
+    assert warped[-1] < 0.5 * uniform * t[-1]  # far shorter than slowing everything
+    far = (t < 4.0) | (t > 6.0)
+    assert np.allclose(np.diff(warped)[far[:-1]], np.diff(t)[far[:-1]])  # untouched far off
+    traj, report = sm.follow(warped, theta)
+    _, slowed = sm.follow(t, theta, scale=uniform)
+    # measured: uniform scaling (10.6x) still rounds the step off by 0.28 rad, the warp
+    # (1.24x overall) by 0.014 rad
+    assert report.max_deviation < 0.02 and report.max_deviation < 0.1 * slowed.max_deviation
+    assert not _violations(d, traj, margin=0.95)
+
+
 def test_move_to_and_stop_are_within_limits():
     d = _description()
     sm = TrajectorySmoother(d, margin=0.9)

@@ -464,8 +464,10 @@ def execute_worker(job: dict) -> dict:
             ik_seconds = time.perf_counter() - t0
             if np.all(np.isfinite(track.theta)):
                 smoother = TrajectorySmoother(d, margin=settings.smoother_margin)
-                coarse = float(np.min(np.diff(path.times)))
-                time_scale = smoother.time_scale(track.times, track.theta, coarse_period=coarse)
+                warped = smoother.time_warp(
+                    track.times, track.theta, coarse_period=settings.warp_grid
+                )  # the executor's
+                time_scale = float(warped[-1] / track.times[-1])
         else:
             sol = reg.solve(spec.task.targets, spec.task.mask, d.home)
             ik_steps = int(sol.iterations)
