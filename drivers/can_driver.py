@@ -38,6 +38,9 @@ from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 
 log = logging.getLogger(__name__)
 
+_ENABLED, _WATCHDOG = int(StateBit.ENABLED), int(StateBit.WATCHDOG)
+_FAULT, _VALID = int(StateBit.FAULT), int(StateBit.VALID)
+
 
 class CanDriver:
     def __init__(
@@ -66,7 +69,6 @@ class CanDriver:
         )
         self._own_bus = bus is None
         self._tx_lock = threading.Lock()
-        self.tx_errors = 0
         self._last_counter: list[int | None] = [None] * dof
         self._ack = [0] * dof
         self._cycle = 0
@@ -85,6 +87,7 @@ class CanDriver:
 
     # -- receive ------------------------------------------------------------------
     def _rx_loop(self) -> None:
+        in_row = 0  # receive errors without a good frame between them
         while not self._stop.is_set():
             try:
                 msg = self.bus.recv(timeout=0.05)
@@ -92,6 +95,10 @@ class CanDriver:
                 # a garbled serial frame, say: count it, go on
                 self.server.count_malformed()
                 log.debug("bus receive error: %s", err)
+                in_row += 1
+                # A hung-up port (EIO) fails at once, again and again: back off, never spin.
+                if in_row > 8:
+                    self._stop.wait(min(0.05, 0.001 * in_row))
                 continue
             except Exception:
                 if self._stop.is_set():
@@ -102,6 +109,7 @@ class CanDriver:
                 time.sleep(0.01)
                 continue
             if msg is not None:
+                in_row = 0
                 try:
                     self.handle(msg)
                 except Exception:  # never let a frame kill the driver
@@ -162,7 +170,7 @@ class CanDriver:
             try:
                 send_all(self.bus, list(msgs))
             except (can.CanError, OSError, ValueError) as err:
-                self.tx_errors += 1
+                self.server.stats.tx_errors += 1
                 log.debug("transmit failed: %s", err)
 
     def _send_heartbeat(self, j: int) -> None:
@@ -187,22 +195,23 @@ class CanDriver:
             self._pose_pub.put(codec.pose(self._cycle, p.t, p.position, p.rotation, valid=p.valid))
         self.server.publish_times[counter] = time.monotonic()
         frames = [self.proto.encode_sync(self._cycle, joints.t)]
+        # Plain ints: IntFlag arithmetic costs µs a call, 7 nodes a cycle.
+        common = _FAULT if cycle.fault else 0
+        can_be_valid = joints.valid and not cycle.fault
         for j, node in enumerate(self.node_ids):
-            state = 0
+            state = common
             if cycle.owner[j]:
-                state |= StateBit.ENABLED
+                state |= _ENABLED
             if cycle.watchdog[j]:
-                state |= StateBit.WATCHDOG
-            if cycle.fault:
-                state |= StateBit.FAULT
+                state |= _WATCHDOG
             value = float(joints.theta[j])
-            if joints.valid and not cycle.fault and value == value:
-                state |= StateBit.VALID
+            if can_be_valid and value == value:
+                state |= _VALID
             else:
                 value = float("nan")
             frames.append(
                 self.proto.encode_status(
-                    node, value, counter=counter, state=int(state), ack=self._ack[j]
+                    node, value, counter=counter, state=state, ack=self._ack[j]
                 )
             )
         self._send(*frames)

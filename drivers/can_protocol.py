@@ -27,6 +27,7 @@ from __future__ import annotations
 import enum
 import importlib.util
 import math
+import struct
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
@@ -81,6 +82,75 @@ def database() -> cantools.database.can.Database:
     return cantools.database.load_string(path.read_text(), database_format="dbc")
 
 
+_INT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h"}
+_INT_CODES |= {(32, False): "I", (32, True): "i"}
+
+
+def int_range(bits: int, *, signed: bool) -> tuple[int, int]:
+    """The values a ``bits``-bit two's-complement (or unsigned) integer holds."""
+    return (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signed else (0, (1 << bits) - 1)
+
+
+@dataclass(frozen=True)
+class FrameLayout:
+    """A DBC message compiled to a ``struct`` format: its signals in raw (unscaled) units.
+
+    cantools reads the DBC, and this layout is derived from what it read, so the DBC
+    stays the one declaration. cantools' own ``encode(strict=True)`` costs about 12 µs
+    a frame in Python (15 frames a cycle at 1 kHz: 0.2 ms of GIL time per side);
+    ``struct`` does the same in well under 1 µs. Only messages whose signals are whole
+    little-endian bytes compile (all of ``kinlearn.dbc``); ``of`` returns None otherwise,
+    and the caller falls back on cantools. Raw ranges are the DBC's minimum/maximum,
+    checked as cantools' strict mode does.
+    """
+
+    names: tuple[str, ...]
+    packer: struct.Struct
+    low: tuple[int, ...]
+    high: tuple[int, ...]
+
+    @classmethod
+    def of(cls, message) -> FrameLayout | None:
+        fmt, names, low, high, pos = "<", [], [], [], 0
+        for sig in sorted(message.signals, key=lambda s: s.start):
+            code = _INT_CODES.get((sig.length, bool(sig.is_signed)))
+            if (
+                code is None
+                or sig.byte_order != "little_endian"
+                or sig.is_float
+                or sig.is_multiplexer
+                or sig.multiplexer_ids
+                or sig.start % 8
+                or sig.start < pos
+            ):
+                return None
+            fmt += "x" * ((sig.start - pos) // 8) + code
+            pos = sig.start + sig.length
+            lo, hi = int_range(sig.length, signed=bool(sig.is_signed))
+            scale, offset = sig.scale, sig.offset
+            if sig.minimum is not None:
+                lo = max(lo, math.ceil((sig.minimum - offset) / scale - 1e-6))
+            if sig.maximum is not None:
+                hi = min(hi, math.floor((sig.maximum - offset) / scale + 1e-6))
+            names.append(sig.name)
+            low.append(lo)
+            high.append(hi)
+        if pos > 8 * message.length:
+            return None
+        fmt += "x" * (message.length - pos // 8)
+        return cls(tuple(names), struct.Struct(fmt), tuple(low), tuple(high))
+
+    def encode(self, fields: dict) -> bytearray:
+        values = [fields[name] for name in self.names]
+        for name, v, lo, hi in zip(self.names, values, self.low, self.high, strict=True):
+            if not lo <= v <= hi:
+                raise ValueError(f"signal {name}: raw value {v} outside [{lo}, {hi}]")
+        return bytearray(self.packer.pack(*values))
+
+    def decode(self, data: bytes) -> dict:
+        return dict(zip(self.names, self.packer.unpack(data), strict=True))
+
+
 @dataclass(frozen=True, slots=True)
 class Frame:
     """A decoded kinlearn frame: its DBC message name, node (0 for broadcasts), raw fields."""
@@ -104,12 +174,20 @@ class CanProtocol:
         self.time_scale = self.sync.get_signal_by_name("Time").scale
         pos = self.command.get_signal_by_name("Position")
         self.position_limit = (pos.minimum, pos.maximum)
+        self.layouts = {
+            m.name: FrameLayout.of(m)
+            for m in (self.enable, self.sync, self.status, self.command, self.heartbeat)
+        }
 
     # -- encode -------------------------------------------------------------------
     def _frame(self, message, frame_id: int, fields: dict, *, crc: bool) -> can.Message:
         if crc:
             fields["Crc"] = 0
-        data = bytearray(message.encode(fields, scaling=False, strict=True))
+        layout = self.layouts[message.name]
+        if layout is not None:
+            data = layout.encode(fields)
+        else:
+            data = bytearray(message.encode(fields, scaling=False, strict=True))
         if crc:
             data[-1] = crc8(frame_id, bytes(data[:-1]))
         return can.Message(arbitration_id=frame_id, data=bytes(data), is_extended_id=False)
@@ -187,8 +265,12 @@ class CanProtocol:
             raise CodecError(f"{message.name}: {len(data)} bytes, expected {message.length}")
         if crc and data[-1] != crc8(fid, data[:-1]):
             raise CodecError(f"{message.name}: CRC mismatch")
+        layout = self.layouts[message.name]
         try:
-            fields = message.decode(data, scaling=False, decode_choices=False)
+            if layout is not None:
+                fields = layout.decode(data)
+            else:
+                fields = message.decode(data, scaling=False, decode_choices=False)
         except Exception as err:  # cantools raises several types
             raise CodecError(f"{message.name}: {err}") from None
         if message is self.enable:
@@ -291,8 +373,8 @@ def open_bus(
     (python-can's serial framing, e.g. over a socat pty pair: classic frames only) and
     ``virtual`` (one process only) are the interfaces used here; any other python-can
     interface gets ``bitrate``/``fd``/``data_bitrate`` passed through. ``write_timeout``
-    (serial): a driver passes 0, so a pty nobody reads drops frames instead of
-    stalling its cycle, as an unacknowledged frame would on a real bus.
+    (serial): a driver passes 0, so a pty nobody reads drops whole frames instead of
+    stalling its cycle, as a full transmit queue would on a real bus.
     """
     from kinlearn.errors import LinkLostError
 
@@ -311,19 +393,19 @@ def open_bus(
         if fd:
             kwargs["data_bitrate"] = data_bitrate
     try:
-        if interface == "serial" and importlib.util.find_spec("serial") is None:
-            from kinlearn.drivers.pty_bus import PtyBus
+        if interface == "serial":
+            # python-can's serial framing, read in chunks and written in batches (see
+            # pty_bus); python-can's own SerialBus reads byte by byte.
+            from kinlearn.drivers import pty_bus
 
-            # Same bytes as python-can's serial interface, without pyserial.
-            return PtyBus(channel, write_timeout=write_timeout)
-        bus = can.Bus(**kwargs)
+            if importlib.util.find_spec("serial") is None:
+                return pty_bus.PtyBus(channel, write_timeout=write_timeout)
+            return pty_bus.BufferedSerialBus(
+                channel, timeout=kwargs["timeout"], write_timeout=write_timeout
+            )
+        return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as err:
         raise LinkLostError(f"cannot open CAN bus {interface}:{channel}: {err}") from None
-    ser = getattr(bus, "_ser", None)
-    if interface == "serial" and ser is not None:
-        # A pty nobody reads fills up: fail a write rather than block the cycle.
-        ser.write_timeout = write_timeout
-    return bus
 
 
 def send_all(bus: can.BusABC, msgs: list[can.Message]) -> None:

@@ -139,11 +139,16 @@ class CanRobot(Robot):
 
     # -- receive ------------------------------------------------------------------
     def _rx_loop(self) -> None:
+        in_row = 0  # receive errors without a good frame between them
         while not self._stop.is_set():
             try:
                 msg = self._bus.recv(timeout=0.05)
             except (can.CanError, ValueError, TypeError, struct.error):
                 self.malformed += 1
+                in_row += 1
+                # A hung-up port (EIO) fails at once, again and again: back off, never spin.
+                if in_row > 8:
+                    self._stop.wait(min(0.05, 0.001 * in_row))
                 continue
             except Exception:
                 if self._stop.is_set():
@@ -155,6 +160,7 @@ class CanRobot(Robot):
                 continue
             if msg is None:
                 continue
+            in_row = 0
             try:
                 frame = self.proto.decode(msg)
             except CodecError:

@@ -35,6 +35,24 @@ from kinlearn.hal.samples import JointSample, PoseSample
 
 log = logging.getLogger(__name__)
 
+_PR_SET_TIMERSLACK = 29
+
+
+def precise_timers(slack_ns: int = 1000) -> bool:
+    """Set this thread's timer slack to ``slack_ns`` (Linux ``prctl``); False elsewhere.
+
+    A normal thread's timed sleeps may end up to 50 µs late by design (the kernel
+    groups wake-ups); 1 µs makes a cycle's sleep end at its deadline plus the
+    scheduler's wake-up latency, without a busy-wait.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
 
 @dataclass
 class ServerStats:
@@ -53,6 +71,7 @@ class ServerStats:
     activations: int = 0
     watchdog_trips: int = 0
     faults: int = 0
+    tx_errors: int = 0  # frames the transport could not send (a full CAN transmit queue)
     rtt: list[float] = field(default_factory=list)  # state publish -> answering command, s
 
     def as_dict(self) -> dict:
@@ -87,7 +106,6 @@ class JointServer:
         watchdog: float = 0.2,
         max_step_periods: float = 4.0,
         late_tolerance: float = 0.5,
-        spin: float = 0.0003,
     ) -> None:
         self.robot = robot
         self.sensor = sensor
@@ -102,7 +120,6 @@ class JointServer:
         self.max_step = d.velocity * d.control_period * max_step_periods
         self.rate_step = d.velocity * d.control_period
         self.late_tolerance = late_tolerance * self.period
-        self.spin = spin
         self.stats = ServerStats()
         self._lock = threading.Lock()
         n = d.dof
@@ -127,7 +144,7 @@ class JointServer:
         j = self._joints(joints)
         with self._lock:
             owners = self._owner[j]
-            if np.any((owners != 0) & (owners != client)):
+            if ((owners != 0) & (owners != client)).any():
                 self.stats.refused_activations += 1
                 log.warning("client %x refused: joints owned by another client", client)
                 return False
@@ -136,7 +153,7 @@ class JointServer:
             self._target[j[fresh]] = self._sent[j[fresh]]
             self._watchdog[j[fresh]] = False
             self._last_cmd[j] = time.monotonic()
-            if np.any(fresh):
+            if fresh.any():
                 self.stats.activations += 1
                 log.info("client %x activated joints %s", client, j[fresh].tolist())
             return True
@@ -157,7 +174,11 @@ class JointServer:
 
     # -- commands -----------------------------------------------------------------
     def submit(self, client: int, values, joints=None, *, ack: int = 0) -> str | None:
-        """Accept target positions for ``joints`` from ``client``; returns a reason if refused."""
+        """Accept target positions for ``joints`` from ``client``; returns a reason if refused.
+
+        Called once a frame from the receive threads (7 times a cycle on CAN), so the
+        checks use ndarray methods: ``np.any``/``np.all`` cost several µs each here.
+        """
         j = self._joints(joints)
         values = np.asarray(values, dtype=np.float64).reshape(-1)
         d = self.description
@@ -165,19 +186,19 @@ class JointServer:
             if values.shape != j.shape:
                 self.stats.malformed += 1
                 return "wrong number of values"
-            if np.any(self._owner[j] != client):
+            if (self._owner[j] != client).any():
                 self.stats.rejected += 1
                 return "not activated by this client"
-            if not np.all(np.isfinite(values)):
+            if not np.isfinite(values).all():
                 self.stats.rejected += 1
                 return "not finite"
-            if np.any(values < d.lower[j] - 1e-9) or np.any(values > d.upper[j] + 1e-9):
+            if (values < d.lower[j] - 1e-9).any() or (values > d.upper[j] + 1e-9).any():
                 self.stats.rejected += 1
                 return "outside the position limits"
-            if np.any(np.abs(values - self._sent[j]) > self.max_step[j] + 1e-12):
+            if (np.abs(values - self._sent[j]) > self.max_step[j] + 1e-12).any():
                 self.stats.rejected += 1
                 return "jumps further than the velocity limit allows"
-            self.stats.superseded += int(np.any(self._pending[j]))
+            self.stats.superseded += int(self._pending[j].any())
             self._target[j] = values
             self._pending[j] = True
             self._last_cmd[j] = time.monotonic()
@@ -204,7 +225,7 @@ class JointServer:
         with self._lock:
             owned = self._owner != 0
             expired = owned & (now - self._last_cmd > self.watchdog)
-            if np.any(expired):
+            if expired.any():
                 self.stats.watchdog_trips += 1
                 log.warning("watchdog: no command for %.3f s; halting", self.watchdog)
                 self._owner[expired] = 0
@@ -230,7 +251,14 @@ class JointServer:
         return Cycle(joints, pose, self._owner.copy(), self._watchdog.copy(), fault, ack)
 
     def run(self, publish: Callable[[Cycle], None], *, duration: float | None = None) -> None:
-        """Step once a control period on a real-time clock until :meth:`stop` or ``duration`` s."""
+        """Step once a control period on a real-time clock until :meth:`stop` or ``duration`` s.
+
+        The thread sleeps until each deadline and never busy-waits: a spinning cycle
+        thread takes the GIL from the receive threads (each spin hands it back and
+        forth) and, under SCHED_FIFO, can starve the host. Lateness is what the sleep
+        overshoots; :func:`precise_timers` keeps that near the scheduler's wake-up time.
+        """
+        precise_timers()
         start = time.perf_counter()
         deadline = start
         end = None if duration is None else start + duration
@@ -250,12 +278,9 @@ class JointServer:
                 deadline = now
             if end is not None and now >= end:
                 break
-            # Sleep to just before the deadline, then spin: sleep alone overshoots ~0.1 ms.
-            rest = deadline - now - self.spin
+            rest = deadline - now
             if rest > 0:
                 self._stop.wait(rest)
-            while time.perf_counter() < deadline and not self._stop.is_set():
-                time.sleep(0)  # spin, but let the receive threads take the GIL
 
     def stop(self) -> None:
         self._stop.set()

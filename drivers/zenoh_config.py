@@ -7,7 +7,10 @@ otherwise, so both are set explicitly here):
   ``allow_remote: true``;
 - multicast scouting off, gossip off: a client reaches a driver only at the endpoint
   in its config;
-- a client opens a ``client``-mode session that listens on nothing.
+- a client opens a ``client``-mode session that listens on nothing;
+- zenoh's low-latency unicast transport (``low_latency``, on by default on both
+  ends): puts go straight to the socket instead of through a transmission queue
+  and its thread. It has no QoS, so publisher priorities are ignored.
 
 TLS (``tls/127.0.0.1:PORT`` endpoints) and user/password authentication, as a robot
 config's ``backend_options`` would state them::
@@ -68,6 +71,9 @@ class LinkOptions(_Strict):
     allow_remote: bool = Field(False, description="allow a non-loopback endpoint")
     tls: TlsOptions | None = None
     auth: AuthOptions | None = None
+    low_latency: bool = Field(
+        True, description="zenoh's low-latency transport (no QoS), used when both ends enable it"
+    )
 
     @field_validator("endpoint")
     @classmethod
@@ -106,6 +112,13 @@ def session_config(link: LinkOptions, *, listen: bool) -> zenoh.Config:
     _put(c, "scouting/gossip/enabled", False)
     _put(c, "listen/endpoints", [link.endpoint] if listen else [])
     _put(c, "connect/endpoints", [] if listen else [link.endpoint])
+    if link.low_latency:
+        # No transmission pipeline: a put is written to the socket by the caller, so
+        # no tx thread is woken on each side (measured here: 60-110 µs less median
+        # round trip). zenoh's low-latency transport has no QoS: priorities are ignored,
+        # which costs nothing on a session that carries one robot's traffic only.
+        _put(c, "transport/unicast/lowlatency", True)
+        _put(c, "transport/unicast/qos/enabled", False)
     if link.tls is not None:
         tls = link.tls
         if listen and (tls.certificate is None or tls.private_key is None):

@@ -112,7 +112,9 @@ class ZenohRobot(Robot):
         return ZenohPoseSensor(
             self.config,
             ZenohPoseSensor.Options(
-                **o.model_dump(include={"endpoint", "allow_remote", "tls", "auth", "prefix"}),
+                **o.model_dump(
+                    include={"endpoint", "allow_remote", "tls", "auth", "prefix", "low_latency"}
+                ),
                 timeout=o.timeout,
                 connect_timeout=o.connect_timeout,
             ),

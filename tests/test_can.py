@@ -3,6 +3,7 @@ processes over a socat pty pair with the ``serial`` framing (no SocketCAN here).
 
 from __future__ import annotations
 
+import os
 import shutil
 import signal
 import subprocess
@@ -13,8 +14,10 @@ import can
 import numpy as np
 import pytest
 from driver_helpers import KINLEARN, PtyPair, client_config, free_port, start, stop
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from kinlearn.drivers.can_driver import CanDriver
-from kinlearn.drivers.can_protocol import CanProtocol, StateBit
+from kinlearn.drivers.can_protocol import CanProtocol, StateBit, database, int_range
 from kinlearn.drivers.can_robot import CanRobot
 from kinlearn.drivers.joint_server import JointServer
 
@@ -214,3 +217,155 @@ def test_sigkill_can_driver_raises_link_lost(pty_driver, tmp_path):
         assert time.monotonic() - killed < timeout + 0.1
     finally:
         handle.close()
+
+
+# -- the fast paths: DBC layouts and the chunked serial framing ----------------------
+def _raw_fields(message, draw) -> dict:
+    """Random raw values for every signal of ``message``, in its type range."""
+    fields = {}
+    for sig in message.signals:
+        lo, hi = int_range(sig.length, signed=bool(sig.is_signed))
+        fields[sig.name] = draw(st.integers(lo, hi))
+    return fields
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_dbc_layouts_match_cantools(data):
+    """struct layouts compiled from the DBC encode/decode exactly as cantools (strict)."""
+    from cantools.database.errors import EncodeError
+
+    for name, layout in PROTO.layouts.items():
+        assert layout is not None, name  # every kinlearn frame is byte-aligned
+        message = database().get_message_by_name(name)
+        fields = _raw_fields(message, data.draw)
+        try:
+            want = message.encode(fields, scaling=False, strict=True)
+        except EncodeError:
+            with pytest.raises(ValueError):
+                layout.encode(fields)
+        else:
+            assert bytes(layout.encode(fields)) == want
+        raw = data.draw(st.binary(min_size=message.length, max_size=message.length))
+        assert layout.decode(raw) == message.decode(raw, scaling=False, decode_choices=False)
+
+
+def _drain(bus, n: int, timeout: float = 2.0) -> list:
+    got, deadline = [], time.monotonic() + timeout
+    while len(got) < n and time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.1)
+        if msg is not None:
+            got.append(msg)
+    return got
+
+
+def test_chunked_serial_bus_talks_to_python_can_serial():
+    """BufferedSerialBus <-> python-can's own SerialBus over socat: same bytes, both ways."""
+    from kinlearn.drivers.pty_bus import BufferedSerialBus
+
+    if shutil.which("socat") is None:
+        pytest.skip("socat missing: run tools/install_system_deps.sh")
+    pty = PtyPair()
+    ours = BufferedSerialBus(pty.a, timeout=0.05)
+    theirs = can.Bus(interface="serial", channel=pty.b, timeout=0.05)
+    try:
+        frames = [PROTO.encode_status(n, 0.1 * n, counter=n, state=9, ack=n) for n in range(1, 8)]
+        ours.send_batch(frames)  # one write
+        got = _drain(theirs, 7)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+            (m.arbitration_id, bytes(m.data)) for m in frames
+        ]
+        for m in frames:
+            theirs.send(m)
+        os.write(theirs.fileno(), b"\x01\x02")  # garbage: reported, then resynchronised
+        theirs.send(frames[0])
+        got, errors, deadline = [], 0, time.monotonic() + 2
+        while len(got) < 8 and time.monotonic() < deadline:
+            try:
+                msg = ours.recv(timeout=0.1)
+            except can.CanOperationError:
+                errors += 1
+                continue
+            if msg is not None:
+                got.append(msg)
+        assert errors >= 1
+        assert [bytes(m.data) for m in got] == [bytes(m.data) for m in [*frames, frames[0]]]
+    finally:
+        ours.shutdown()
+        theirs.shutdown()
+        pty.close()
+
+
+def test_full_pty_drops_whole_frames_never_half():
+    """write_timeout 0 (the driver) on a pty nobody reads: whole frames dropped, counted."""
+    from kinlearn.drivers.pty_bus import PtyBus
+
+    if shutil.which("socat") is None:
+        pytest.skip("socat missing: run tools/install_system_deps.sh")
+    pty = PtyPair()
+    tx = PtyBus(pty.a, write_timeout=0.0)
+    rx = PtyBus(pty.b)  # opened (and its input flushed) first; read only once full
+    try:
+        frame = PROTO.encode_command(1, 0.25, counter=1, master=3, ref=0)
+        failures = 0
+        for _ in range(20000):  # far more than the ptys and socat buffer
+            try:
+                tx.send_batch([frame] * 7)
+            except can.CanOperationError:
+                failures += 1
+        assert failures > 0 and tx.dropped_frames > 0
+        bad, good, resent = 0, 0, False
+        while True:
+            try:
+                msg = rx.recv(timeout=0.3)
+            except can.CanOperationError:
+                bad += 1
+                continue
+            if msg is None:
+                break
+            assert bytes(msg.data) == bytes(frame.data)
+            good += 1
+            if good % 100 == 0 and not resent:  # room again? a cut frame is finished first
+                try:
+                    tx.send_batch([frame])
+                    resent = True
+                except can.CanOperationError:
+                    pass
+        assert bad == 0 and good > 100 and resent
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+        pty.close()
+
+
+def test_hung_up_port_does_not_spin_the_receive_threads():
+    """socat gone: every read fails at once. The rx loops back off instead of spinning
+    (a spinning SCHED_FIFO thread starves the host); errors stay counted."""
+    from kinlearn.drivers.can_protocol import open_bus
+
+    if shutil.which("socat") is None:
+        pytest.skip("socat missing: run tools/install_system_deps.sh")
+    pty = PtyPair()
+    driver_bus, client_bus = open_bus("serial", pty.a), open_bus("serial", pty.b)
+    pty.close()  # both ends hang up
+    handle = open_robot("iiwa14")
+    server = JointServer(handle.robot, handle.sensor, watchdog=0.2)
+    driver = CanDriver(server, bus=driver_bus)  # its rx thread starts here
+    robot = CanRobot(
+        load_robot_config("iiwa14-can"),
+        CanRobot.Options(interface="serial", channel=pty.b),
+        bus=client_bus,
+    )
+    rx = threading.Thread(target=robot._rx_loop, daemon=True)
+    rx.start()
+    try:
+        time.sleep(0.5)
+    finally:
+        robot._stop.set()
+        rx.join(timeout=2)
+        driver.close()
+        driver_bus.shutdown()
+        client_bus.shutdown()
+    # A spin makes tens of thousands of attempts in 0.5 s; the back-off a few dozen.
+    assert 0 < robot.malformed < 1000
+    assert 0 < server.stats.malformed < 1000

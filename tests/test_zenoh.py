@@ -63,6 +63,17 @@ def test_security_defaults():
     assert json.loads(c.get_json("mode")) == "client"
 
 
+def test_low_latency_transport_by_default():
+    """Both ends use zenoh's low-latency transport (no tx queue thread) unless told not to."""
+    for listen in (True, False):
+        c = session_config(LinkOptions(endpoint="tcp/127.0.0.1:7447"), listen=listen)
+        assert json.loads(c.get_json("transport/unicast/lowlatency")) is True
+        assert json.loads(c.get_json("transport/unicast/qos/enabled")) is False
+    off = LinkOptions(endpoint="tcp/127.0.0.1:7447", low_latency=False)
+    c = session_config(off, listen=True)
+    assert json.loads(c.get_json("transport/unicast/lowlatency")) is False
+
+
 def test_collect_through_the_driver(shared_driver, tmp_path):
     """``kinlearn collect`` against the driver in another process: a consistent dataset."""
     cfg = client_config(
@@ -452,8 +463,12 @@ def test_execute_through_driver_then_sigkill(tmp_path):
         text=True,
     )
     try:
-        first = ex.stdout.readline()
-        assert first.startswith("plan:"), first
+        first = ""
+        for line in iter(ex.stdout.readline, ""):
+            first += line  # a warning may come first (stderr is merged)
+            if line.startswith("plan:"):
+                break
+        assert first.splitlines() and first.splitlines()[-1].startswith("plan:"), first
         time.sleep(1.0)  # streaming now (approach + 3 s path)
         proc.send_signal(signal.SIGKILL)
         out = first + ex.communicate(timeout=60)[0]

@@ -11,7 +11,13 @@ waits for the driver's next state and answers it at once. Printed figures:
 - late cycles: driver cycles that started more than half a period after their slot;
 - lost commands: sent by the client − received by the driver (accepted, refused or
   stale), and the driver's count of sequence gaps;
-- cycles without a fresh command (the driver held the previous one).
+- cycles without a fresh command (the driver held the previous one);
+- the host's load average before and after each run (the figures depend on it: the
+  machine may be shared with CPU-bound jobs).
+
+CAN runs twice by default: at ``--period`` (1 kHz, the stream the issue asks for; a
+pty has no bit timing, so it carries what a classic bus could not) and at the
+iiwa14 config's 5 ms period, the rate chosen for the bus load (drivers/README.md).
 
 Usage::
 
@@ -102,11 +108,13 @@ def stop_driver(proc: subprocess.Popen, stats_file: Path) -> dict:
 
 
 def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority: int) -> dict:
+    from kinlearn.cli.driver import set_realtime_priority
     from kinlearn.registry import load_robot_config, open_robot
 
     policy = os.sched_getscheduler(0), os.sched_getparam(0)
+    switch = sys.getswitchinterval()
     if rt_priority > 0:  # this client's threads (and the transport's, started below)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        set_realtime_priority(rt_priority)  # with the driver's RLIMIT_RTTIME guard
 
     handle = open_robot(load_robot_config(config))
     robot = handle.robot
@@ -129,6 +137,7 @@ def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority
     finally:
         handle.close()
         os.sched_setscheduler(0, *policy)
+        sys.setswitchinterval(switch)
     # writes + keep-alive holds (none expected while streaming)
     total = getattr(robot, "commands_sent", None) or getattr(robot, "_cmd_seq", sent)
     return {
@@ -138,7 +147,14 @@ def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority
     }
 
 
-def report(name: str, period: float, client: dict, stats: dict, joints: int) -> None:
+def load_average() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.2f} (1 min), {five:.2f} (5 min) on {os.cpu_count()} CPUs"
+
+
+def report(
+    name: str, period: float, client: dict, stats: dict, joints: int, load_before: str
+) -> None:
     received = stats["accepted"] + stats["rejected"] + stats["stale"]
     lost = client["sent"] - received
     cycles = stats["cycles"]
@@ -147,6 +163,7 @@ def report(name: str, period: float, client: dict, stats: dict, joints: int) -> 
         f"\n== {name}: {client['writes']} commands in {client['elapsed']:.1f} s "
         f"at a {period * 1e3:g} ms period =="
     )
+    print(f"host: before {load_before}; after {load_average()}")
     if stats.get("rtt_count"):
         print(
             f"state->command round trip: median {stats['rtt_median'] * 1e6:.0f} us, "
@@ -163,14 +180,24 @@ def report(name: str, period: float, client: dict, stats: dict, joints: int) -> 
         f"{received // joints}; sequence gaps {stats['command_gaps']}, refused "
         f"{stats['rejected']}, stale {stats['stale']})"
     )
-    print(f"driver cycles: {cycles}, commands accepted: {fresh:.0f}")
+    print(
+        f"driver cycles: {cycles}, commands accepted: {fresh:.0f}, malformed "
+        f"{stats['malformed']}, transmit errors {stats.get('tx_errors', 0)}"
+    )
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="stream length per transport")
     ap.add_argument("--period", type=float, default=0.001, help="driver control period, s")
-    ap.add_argument("--can-period", type=float, default=None, help="CAN period (default --period)")
+    ap.add_argument(
+        "--can-period",
+        type=float,
+        nargs="+",
+        default=None,
+        help="CAN period(s), s (default: --period, then the iiwa14 config's 0.005 = the "
+        "rate chosen for the bus load, see drivers/README.md)",
+    )
     ap.add_argument("--transport", choices=["zenoh", "can", "both"], default="both")
     ap.add_argument(
         "--rt-priority",
@@ -191,6 +218,7 @@ def main() -> int:
             port = free_port()
             sim, zen, _ = robot_configs(tmp, args.period, port, 0, None)
             stats_file = tmp / "zenoh-stats.json"
+            load_before = load_average()
             proc = start_driver(
                 [
                     "driver",
@@ -211,39 +239,43 @@ def main() -> int:
                 )
             finally:
                 stats = stop_driver(proc, stats_file)
-            report("Zenoh (tcp/127.0.0.1)", args.period, client, stats, 1)
+            report("Zenoh (tcp/127.0.0.1)", args.period, client, stats, 1, load_before)
         if args.transport in ("can", "both"):
             if rt:
-                # Seen here: the CAN driver under SCHED_FIFO starved the host; not resolved.
+                # The CAN driver under SCHED_FIFO starved this (shared) host in an
+                # earlier version that busy-waited; the busy-wait is gone and an
+                # RLIMIT_RTTIME guard is in place, but FIFO was not re-run for CAN here.
                 print("\n(CAN runs with normal scheduling: --rt-priority applies to Zenoh only)")
                 rt = []
-            socat = subprocess.Popen(
-                ["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"],
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-            names: list[str] = []
-            while len(names) < 2:
-                names += re.findall(r"PTY is (\S+)", socat.stderr.readline())
-            try:
-                can_run(args, tmp, names, rt)
-            finally:
-                if socat.poll() is None:
-                    socat.terminate()
-                    socat.wait(timeout=5)
+            default = [args.period] + ([0.005] if args.period != 0.005 else [])
+            for can_period in args.can_period or default:
+                socat = subprocess.Popen(
+                    ["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"],
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+                names: list[str] = []
+                while len(names) < 2:
+                    names += re.findall(r"PTY is (\S+)", socat.stderr.readline())
+                try:
+                    can_run(args, tmp, names, rt, can_period)
+                finally:
+                    if socat.poll() is None:
+                        socat.terminate()
+                        socat.wait(timeout=5)
     return 0
 
 
-def can_run(args, tmp: Path, names: list[str], rt: list[str]) -> None:
+def can_run(args, tmp: Path, names: list[str], rt: list[str], can_period: float) -> None:
     from kinlearn.drivers.can_protocol import bus_load
 
     tracker = free_port()
-    can_period = args.can_period or args.period
     sim, _, can_cfg = robot_configs(tmp, can_period, 0, tracker, names[1])
     stats_file = tmp / "can-stats.json"
     print("\n" + bus_load(7, 1 / can_period).summary())
     print(bus_load(7, 1 / can_period, fd=True).summary())
     print(bus_load(7, 200.0).summary() + "  <- the iiwa14 config's 5 ms period")
+    load_before = load_average()
     proc = start_driver(
         [
             "driver",
@@ -266,7 +298,7 @@ def can_run(args, tmp: Path, names: list[str], rt: list[str]) -> None:
         client = stream(can_cfg, args.seconds, joints_per_command=7, rt_priority=0)
     finally:
         stats = stop_driver(proc, stats_file)
-    report("CAN (serial framing over a socat pty pair)", can_period, client, stats, 7)
+    report("CAN (serial framing over a socat pty pair)", can_period, client, stats, 7, load_before)
 
 
 if __name__ == "__main__":

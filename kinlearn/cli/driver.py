@@ -37,6 +37,12 @@ def register(sub) -> None:
         p.add_argument("--stats", type=Path, default=None, help="write the counters here (JSON)")
         p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
         p.add_argument(
+            "--no-low-latency",
+            dest="low_latency",
+            action="store_false",
+            help="zenoh's queued transport with QoS (clients need low_latency: false too)",
+        )
+        p.add_argument(
             "--rt-priority",
             type=int,
             default=0,
@@ -69,21 +75,51 @@ def register(sub) -> None:
     c.set_defaults(func=run_can)
 
 
+RT_CPU_LIMIT = 0.2  # s a SCHED_FIFO thread may run without blocking before SIGXCPU
+
+
 def set_realtime_priority(priority: int) -> None:
     """SCHED_FIFO for this thread and the threads it starts later (transport threads).
 
     Also shortens Python's thread switch interval (5 ms by default): the cycle thread
     must get the GIL back from the receive threads well within one control period.
+
+    Under SCHED_FIFO a thread that never blocks starves every normal process on its
+    core (seen here: the host stalled). Nothing in the drivers busy-waits any more,
+    and as a guard ``RLIMIT_RTTIME`` caps the CPU time a real-time thread may take
+    without blocking: past ``RT_CPU_LIMIT`` s the process gets SIGXCPU and drops all
+    its threads to normal scheduling (logged); past 1 s the kernel kills it (the
+    client then sees a silent driver and stops).
     """
     sys.setswitchinterval(0.0002)
     if priority <= 0:
         return
     try:
+        import resource
+
+        soft = int(RT_CPU_LIMIT * 1e6)
+        resource.setrlimit(resource.RLIMIT_RTTIME, (soft, 1_000_000))
+        signal.signal(signal.SIGXCPU, _drop_realtime)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as err:
+    except (PermissionError, OSError, AttributeError, ValueError) as err:
         raise ConfigError(
             f"cannot set SCHED_FIFO priority {priority}: {err}", field="--rt-priority"
         ) from None
+
+
+def _drop_realtime(signum, frame) -> None:
+    """SIGXCPU: a real-time thread ran too long without blocking; demote every thread."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+    print(
+        f"driver: a SCHED_FIFO thread ran {RT_CPU_LIMIT:g} s without blocking; "
+        "all threads now use normal scheduling",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _open_sim(name: str):
@@ -144,7 +180,13 @@ def run_zenoh(args) -> int:
             user=args.auth_user, password=args.auth_password, dictionary_file=args.auth_dictionary
         )
     try:
-        link = LinkOptions(endpoint=args.listen, allow_remote=args.allow_remote, tls=tls, auth=auth)
+        link = LinkOptions(
+            endpoint=args.listen,
+            allow_remote=args.allow_remote,
+            tls=tls,
+            auth=auth,
+            low_latency=args.low_latency,
+        )
     except ValueError as err:
         raise ConfigError(str(err).splitlines()[-1], field="--listen") from None
     set_realtime_priority(args.rt_priority)
@@ -172,7 +214,9 @@ def run_can(args) -> int:
     node_ids = list(range(args.node_base, args.node_base + d.dof))
     tracker = None
     if args.tracker:
-        tracker = LinkOptions(endpoint=args.tracker, allow_remote=args.allow_remote)
+        tracker = LinkOptions(
+            endpoint=args.tracker, allow_remote=args.allow_remote, low_latency=args.low_latency
+        )
     driver = CanDriver(
         server,
         interface=args.interface,
