@@ -148,12 +148,13 @@ class ZenohDriver:
         payload = codec.state(
             self._seq, t, cycle.joints.theta, flags=int(flags), owner=owner, ack=cycle.ack
         )
-        times = self.server.publish_times
-        times[self._seq] = time.monotonic()
-        times.pop(self._seq - 256, None)
         if cycle.pose is not None:  # before the state: a reader of state k finds pose k
             p = cycle.pose
             self._pose_pub.put(codec.pose(self._seq, p.t, p.position, p.rotation, valid=p.valid))
+        # The round trip starts when the state is handed to zenoh (after the pose put).
+        times = self.server.publish_times
+        times[self._seq] = time.monotonic()
+        times.pop(self._seq - 256, None)
         self._state_pub.put(payload)
 
     def serve(self, *, duration: float | None = None) -> None:

@@ -13,7 +13,12 @@ Lifecycle on the wire:
   one the previous command answered, then publishes one command referring to it, so a
   loop of ``write()`` calls runs at the driver's control period. It raises
   ``LinkLostError`` when no state arrived for ``timeout`` s or the driver released
-  this client (watchdog);
+  this client (watchdog). The command is *armed* while ``write()`` waits: zenoh's
+  receive thread publishes it the moment the state arrives (if the state is the
+  newest and names this client as owner), before waking the waiting thread, so
+  that wake-up (tens of µs on a loaded host) is not in the state→command round
+  trip. A state that arrived before ``write()`` was called is answered by
+  ``write()`` itself, as is one the receive thread declined (``write()`` raises);
 - ``read()`` returns the newest state (``LinkLostError`` if older than ``timeout``).
 
 While active and idle (the caller computes, saves files, …) a keep-alive thread
@@ -91,6 +96,9 @@ class ZenohRobot(Robot):
         self._ctl_seq = 0
         self._last_read_seq = -1
         self._answered = 0  # state seq the last command answered
+        self._armed: np.ndarray | None = None  # write()'s command, until a state takes it
+        self._arm_lock = threading.Lock()  # _armed, _answered; taken before _send_lock
+        self.commands_on_receive = 0  # writes the receive thread answered
         self._send_lock = threading.Lock()
         self._last_sent = 0.0
         self._keepalive: threading.Thread | None = None
@@ -126,9 +134,7 @@ class ZenohRobot(Robot):
         dof = len(self.config.controls)
         self._session = open_session(o, listen=False)
         self._rx = LatestMessage(Kind.STATE, dof=dof, what=f"{self.keys['state']}")
-        self._handles.append(
-            self._session.declare_subscriber(self.keys["state"], self._rx.on_sample)
-        )
+        self._handles.append(self._session.declare_subscriber(self.keys["state"], self._on_state))
         # Commands must not be dropped under load (zenoh's default congestion control).
         self._command_pub = self._session.declare_publisher(
             self.keys["command"],
@@ -214,15 +220,65 @@ class ZenohRobot(Robot):
             )
             self._last_sent = time.monotonic()
 
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        """zenoh's receive thread: answer the armed command first, then store the state."""
+        if self._armed is not None:
+            try:
+                self._answer_armed(sample)
+            except Exception:  # never raise into zenoh; write() answers the state instead
+                log.exception("%s: answering the state failed", self.keys["state"])
+        self._rx.on_sample(sample)
+
+    def _answer_armed(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), dof=len(self.config.controls))
+        except CodecError:
+            return  # on_sample counts it
+        if msg.kind is not Kind.STATE or not (
+            msg.has(Flag.ACTIVE) and msg.client == self.client_id
+        ):
+            return  # write() wakes on it and raises if the driver released us
+        try:  # only the newest state: an out-of-order one is left to on_sample to drop
+            if msg.seq <= self._rx.latest(timeout=self.options.timeout).seq:
+                return
+        except LinkLostError:
+            return  # first state after a silence: write() decides
+        with self._arm_lock:
+            theta = self._armed
+            if theta is None or msg.seq <= self._answered or not self._active.is_set():
+                return
+            self._send_command(theta, msg.seq)  # raises: left armed for write()
+            self._armed = None
+            self._answered = msg.seq
+            self._theta_hold = theta
+            self.commands_on_receive += 1
+
     def _write(self, theta: np.ndarray) -> None:
-        msg = self._rx.wait_newer(self._answered, timeout=self.options.timeout)
-        if not (msg.has(Flag.ACTIVE) and msg.client == self.client_id):
-            why = "its watchdog stopped the robot" if msg.has(Flag.WATCHDOG) else "it released us"
-            self._active.clear()
-            raise LinkLostError(f"driver {self.keys['state']} no longer takes our commands: {why}")
-        self._answered = msg.seq
-        self._theta_hold = np.array(theta, dtype=np.float64)
-        self._send_command(self._theta_hold, msg.seq)
+        theta = np.array(theta, dtype=np.float64)
+        with self._arm_lock:
+            answered = self._answered
+            self._armed = theta
+        try:
+            msg = self._rx.wait_newer(answered, timeout=self.options.timeout)
+        finally:
+            with self._arm_lock:
+                sent = self._armed is not theta
+                self._armed = None
+        if sent:  # the receive thread answered a state with it
+            return
+        with self._arm_lock:
+            if not (msg.has(Flag.ACTIVE) and msg.client == self.client_id):
+                why = (
+                    "its watchdog stopped the robot" if msg.has(Flag.WATCHDOG) else "it released us"
+                )
+                self._active.clear()
+                raise LinkLostError(
+                    f"driver {self.keys['state']} no longer takes our commands: {why}"
+                )
+            # Not armed any more, so the receive thread left _answered alone: msg is newer.
+            self._answered = msg.seq
+            self._theta_hold = theta
+            self._send_command(theta, msg.seq)
 
     def _keep_alive(self) -> None:
         period = self.options.keepalive_period
@@ -240,6 +296,8 @@ class ZenohRobot(Robot):
 
     def _deactivate(self) -> None:
         self._active.clear()
+        with self._arm_lock:
+            self._armed = None
         if self._keepalive is not None:
             self._keepalive.join(timeout=1.0)
         self._send_control(False)

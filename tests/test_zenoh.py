@@ -129,6 +129,7 @@ def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
             q = q + 0.002
             robot.write(q)
         elapsed = time.monotonic() - start_t
+        assert robot.commands_on_receive > 0  # most writes wait and go out on arrival
         js = robot.read()
         ps = sensor.read_seq(js.seq) or sensor.read()
         assert ps.seq == js.seq and ps.t == js.t
@@ -137,6 +138,38 @@ def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
         time.sleep(0.1)
         assert np.max(np.abs(robot.read().theta - q)) < 2e-3
         robot.deactivate()
+
+
+def test_receive_thread_answers_only_the_newest_owned_state(tmp_path):
+    """The armed command goes out on zenoh's thread only for a fresh state naming us."""
+    from types import SimpleNamespace
+
+    from kinlearn.drivers.zenoh_link import LatestMessage
+    from kinlearn.drivers.zenoh_robot import ZenohRobot
+
+    robot = ZenohRobot(_config(tmp_path, 7447))
+    robot._rx = LatestMessage(codec.Kind.STATE, dof=7, what="state")
+    sent = []
+    robot._send_command = lambda theta, ref: sent.append((theta, ref))
+    robot._active.set()
+
+    def state(seq, owner=robot.client_id):
+        payload = codec.state(seq, 0.0, np.zeros(7), flags=int(Flag.ACTIVE), owner=owner, ack=0)
+        return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload))
+
+    robot._on_state(state(5))  # nothing armed: only stored
+    assert not sent and robot._rx.latest(timeout=1).seq == 5
+    theta = np.ones(7)
+    robot._answered, robot._armed = 3, theta  # the caller skipped state 4 and 5
+    robot._on_state(state(4))  # newer than the answered one, but out of order: not answered
+    robot._on_state(state(6, owner=12345))  # another owner: left for write()
+    assert not sent and robot._armed is theta
+    robot._on_state(state(7))
+    assert sent == [(theta, 7)] and robot._armed is None and robot._answered == 7
+    assert robot.commands_on_receive == 1 and robot._rx.latest(timeout=1).seq == 7
+    robot._armed = theta
+    robot._on_state(state(7))  # a repeat of the answered state: stale
+    assert len(sent) == 1 and robot._rx.stale == 2
 
 
 def test_second_client_cannot_command(shared_driver, tmp_path):

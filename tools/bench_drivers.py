@@ -6,8 +6,10 @@ simulated iiwa14 at ``--period`` (default 1 ms = 1 kHz), connect the HAL backend
 activate, and stream ``write()`` for ``--seconds`` (default 60): each ``write()``
 waits for the driver's next state and answers it at once. Printed figures:
 
-- state→command round trip, measured by the driver: from publishing a state to
-  receiving the command that refers to it (median, p99, max);
+- state→command round trip, measured by the driver on its monotonic clock: from
+  handing a state to zenoh (``put``, after the tracker's pose put) or to the CAN bus
+  to receiving the command that refers to it (median, p99, max); for Zenoh, how many
+  commands the client's receive thread sent on the state's arrival (see ZenohRobot);
 - late cycles: driver cycles that started more than half a period after their slot;
 - lost commands: sent by the client − received by the driver (accepted, refused or
   stale), and the driver's count of sequence gaps;
@@ -143,6 +145,7 @@ def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority
     return {
         "sent": total * joints_per_command,
         "writes": sent,
+        "on_receive": getattr(robot, "commands_on_receive", None),
         "elapsed": time.monotonic() - start,
     }
 
@@ -170,6 +173,8 @@ def report(
             f"p99 {stats['rtt_p99'] * 1e6:.0f} us, max {stats['rtt_max'] * 1e6:.0f} us "
             f"({stats['rtt_count']} samples)"
         )
+    if client.get("on_receive") is not None:
+        print(f"commands sent by the client's receive thread: {client['on_receive']}")
     print(
         f"late cycles: {stats['late_cycles']} of {cycles} "
         f"({100 * stats['late_cycles'] / max(cycles, 1):.3f}%), max lateness "
