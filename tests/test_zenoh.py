@@ -103,7 +103,11 @@ def test_collect_through_the_driver(shared_driver, tmp_path):
 
     ds = Dataset.open(out)
     rec = ds.motion(ds.motion_indices[0])
-    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 18
+    # A descheduled client can miss the driver's state at a sample instant (it keeps only
+    # the newest): that sample is marked invalid, never paired with an off-grid reading.
+    # On an idle host all 20 are valid; at load 3 on 2 cores 15 of 20 were.
+    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 10
+    assert np.all(np.abs(rec.align_theta[rec.theta_valid]) <= 0.5 * 0.005 + 1e-9)
     assert ds.robot_identity == load_robot_config("iiwa14").robot_description().identity()
     # Joints and tip were measured at the same driver cycle: FK(θ) matches the tip
     # to the noise level (0.5 mm tracker, 1e-4 rad encoders), not one cycle apart.
