@@ -65,10 +65,11 @@ class TrainSettings:
     eval_every: int = 10  # epochs between validation checks (checkpointing)
     checkpoint_on: str = "loss"  # per-cell checkpoint by validation "loss" or "value" error
     val_split: str = "samples"  # with split="motion": validation "samples" or whole "motion"s
-    # torch intra-op threads (0 leaves torch's setting alone). One: the layers are small, and
-    # with 2 threads on a 2-core machine whose other core is busy an epoch took 7-20x longer
-    # (spinning workers); `--set threads=2` can help on an idle machine.
-    threads: int = 1
+    # torch intra-op threads (0 leaves torch's setting alone). Two: on an idle 2-core
+    # machine the default fit takes 217 s with 2 threads, 320 s with 1. On a busy machine use
+    # `--set threads=1`: with 2 threads and the other core taken, an epoch took 7-20x longer
+    # (OpenMP workers spin-waiting); tools/reproduce.py runs its processes on 1 thread each.
+    threads: int = 2
 
     def __post_init__(self):
         problems = []
