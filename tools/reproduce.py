@@ -423,7 +423,6 @@ def execute_worker(job: dict) -> dict:
     from kinlearn.model_io import load_model, read_model_json
     from kinlearn.paths import DesiredPath, load_path
     from kinlearn.registry import open_robot
-    from kinlearn.trajectory_smoother import TrajectorySmoother
 
     _limit_threads()
     config = robot_config(job["robot"], noisy=job["noisy"])
@@ -453,7 +452,6 @@ def execute_worker(job: dict) -> dict:
         # The IK alone (what the executor's plan runs first), timed on its own.
         t0 = time.perf_counter()
         reg = Regulator(model, lower=d.lower, upper=d.upper, settings=ik)
-        time_scale = 1.0
         if isinstance(spec.task, DesiredPath):
             path = spec.task
             dt_ik = settings.ik_period_for(d.control_period, path.duration)  # the executor's
@@ -462,32 +460,28 @@ def execute_worker(job: dict) -> dict:
             track = tracker.track(path, start.theta[0], dt=dt_ik)
             ik_steps = len(track.times) - 1
             ik_seconds = time.perf_counter() - t0
-            if np.all(np.isfinite(track.theta)):
-                smoother = TrajectorySmoother(d, margin=settings.smoother_margin)
-                warped = smoother.time_warp(
-                    track.times, track.theta, coarse_period=settings.warp_grid
-                )  # the executor's
-                time_scale = float(warped[-1] / track.times[-1])
         else:
             sol = reg.solve(spec.task.targets, spec.task.mask, d.home)
             ik_steps = int(sol.iterations)
             ik_seconds = time.perf_counter() - t0
         record.update(ik_seconds=ik_seconds, ik_steps=ik_steps)
-        if time_scale > job["max_time_scale"]:
-            # A budget guard: such a joint solution means a model far off; streaming it
-            # would take minutes of simulated time and measure nothing of interest.
-            return give_up(
-                "skipped",
-                f"the IK solution on this model needs the path slowed "
-                f"{time_scale:.1f}x (> --max-time-scale {job['max_time_scale']:g}): not executed",
-                time_scale=time_scale,
-            )
         t0 = time.perf_counter()
         try:
             plan = executor.plan(spec)
         except KinlearnError as err:
             return give_up("plan_failed", str(err), plan_seconds=time.perf_counter() - t0)
         plan_seconds = time.perf_counter() - t0
+        if plan.time_scale > job["max_time_scale"]:
+            # A budget guard: such a joint solution means a model far off; streaming it
+            # would take minutes of simulated time and measure nothing of interest.
+            return give_up(
+                "skipped",
+                f"the IK solution on this model needs the path slowed "
+                f"{plan.time_scale:.1f}x (> --max-time-scale {job['max_time_scale']:g}): "
+                "not executed",
+                time_scale=plan.time_scale,
+                plan_seconds=plan_seconds,
+            )
         t0 = time.perf_counter()
         run = executor.run(plan)
         run_seconds = time.perf_counter() - t0
