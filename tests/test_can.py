@@ -189,8 +189,8 @@ def test_collect_over_can_pty(pty_driver, tmp_path):
 
     ds = Dataset.open(out)
     rec = ds.motion(ds.motion_indices[0])
-    # As over Zenoh: a state a loaded client misses is marked invalid, never mispaired.
-    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 10
+    # Each valid sample is the reading of the driver cycle at its instant (as over Zenoh).
+    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 18
     assert np.all(np.abs(rec.align_theta[rec.theta_valid]) <= 0.5 * 0.005 + 1e-9)
     # CAN joints and the Zenoh tracker's pose belong to the same driver cycle.
     handle = open_robot("iiwa14")

@@ -103,10 +103,10 @@ def test_collect_through_the_driver(shared_driver, tmp_path):
 
     ds = Dataset.open(out)
     rec = ds.motion(ds.motion_indices[0])
-    # A descheduled client can miss the driver's state at a sample instant (it keeps only
-    # the newest): that sample is marked invalid, never paired with an off-grid reading.
-    # On an idle host all 20 are valid; at load 3 on 2 cores 15 of 20 were.
-    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 10
+    # Each valid sample is the reading of the driver cycle at its instant, never an
+    # off-grid one. (A descheduled client misses states: the backends keep only the
+    # newest, so a loaded host loses samples here; known, not fixed.)
+    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 18
     assert np.all(np.abs(rec.align_theta[rec.theta_valid]) <= 0.5 * 0.005 + 1e-9)
     assert ds.robot_identity == load_robot_config("iiwa14").robot_description().identity()
     # Joints and tip were measured at the same driver cycle: FK(θ) matches the tip
