@@ -245,9 +245,12 @@ class TrajectorySmoother:
             fa = np.sqrt(np.max(np.abs(np.diff(thc, 2, axis=0)) / hc**2 / self.amax, axis=1))
             fj = np.cbrt(np.max(np.abs(np.diff(thc, 3, axis=0)) / hc**3 / self.jmax, axis=1))
             for f, first, span in ((fa, tc[:-2], 2 * hc), (fj, tc[:-3], 3 * hc)):
-                for k in np.flatnonzero(f > 1.0):
-                    sel = (mid >= first[k]) & (mid <= first[k] + span)
-                    need[sel] = np.maximum(need[sel], f[k])
+                k = np.flatnonzero(f > 1.0)
+                # the intervals whose midpoints lie in [first, first + span] (mid is sorted)
+                a = np.searchsorted(mid, first[k], side="left")
+                b = np.searchsorted(mid, first[k] + span, side="right")
+                for i, j, fk in zip(a, b, f[k], strict=True):
+                    np.maximum(need[i:j], fk, out=need[i:j])
         return np.maximum(need, 1.0)
 
     def follow(
