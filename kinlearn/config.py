@@ -72,6 +72,23 @@ class PoseSensorConfig(StrictModel):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class ModelHints(StrictModel):
+    """Training settings a robot's description suggests for the chain model.
+
+    Applied over the preset by ``kinlearn fit`` (``--set`` still wins): only the shape of
+    the chain (:mod:`kinlearn.chain_net`), which follows from the robot's kinematics, e.g.
+    ``chain_harmonics: 2`` for constant-curvature segments (second harmonics of the
+    bending-plane angle).
+    """
+
+    chain_harmonics: int | None = Field(None, ge=1, le=8)
+    chain_rank: int | None = Field(None, ge=1, le=128)
+    chain_columns: int | None = Field(None, ge=1, le=64)
+
+    def settings(self) -> dict[str, int]:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
 class RobotConfig(StrictModel):
     """A robot config file (``robots/<name>/robot.yaml`` or a user's file)."""
 
@@ -95,6 +112,7 @@ class RobotConfig(StrictModel):
         None, description="[[xmin, ymin, zmin], [xmax, ymax, zmax]] box for the tip, m"
     )
     summary: str = ""
+    model_hints: ModelHints = ModelHints()
 
     # set by the loader, not by the file
     source: Path | None = Field(default=None, exclude=True)

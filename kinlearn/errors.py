@@ -58,6 +58,10 @@ class RuntimeFailure(KinlearnError):
     exit_code = 1
 
 
+class TrainingDiverged(RuntimeFailure):
+    """A fit produced no finite validation loss."""
+
+
 class LifecycleError(RuntimeFailure):
     """A HAL call made in the wrong lifecycle state (e.g. ``write()`` before ``activate()``)."""
 

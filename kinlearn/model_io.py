@@ -1,7 +1,8 @@
 """Model folders: ``model.safetensors`` (weights) + ``model.json`` (everything else). No pickle.
 
-``model.json`` holds the architecture, the normalisation, the robot identity
-(name, control names, limits hash), the training range per control
+``model.json`` holds the architecture (``kind: "chain"`` for a
+:class:`~kinlearn.chain_net.ChainNet`, else the paper's cells), the normalisation, the
+robot identity (name, control names, limits hash), the training range per control
 (``training_range: {lower, upper}``), the dataset checksum, the training
 settings, the metrics, the software version and ``weights_sha256`` (of the
 weights file). The weights file's safetensors header in turn stores the SHA-256
@@ -22,6 +23,8 @@ import numpy as np
 
 from kinlearn import __version__
 from kinlearn.augnet import AugNetSpec
+from kinlearn.chain_net import ChainSpec
+from kinlearn.chain_pose_model import ChainPoseModel
 from kinlearn.errors import InputError, ModelError
 from kinlearn.hal.description import check_identity
 from kinlearn.learned_pose_model import LearnedPoseModel
@@ -98,7 +101,7 @@ def _expected_shapes(spec: AugNetSpec) -> dict[str, list[int]]:
     return shapes
 
 
-def save_model(folder: str | Path, model: LearnedPoseModel, *, meta: dict) -> Path:
+def save_model(folder: str | Path, model: LearnedPoseModel | ChainPoseModel, *, meta: dict) -> Path:
     """Write ``model`` and ``meta`` (method, settings, metrics, dataset checksum…) to ``folder``."""
     from safetensors.numpy import save_file
 
@@ -106,10 +109,13 @@ def save_model(folder: str | Path, model: LearnedPoseModel, *, meta: dict) -> Pa
     folder.mkdir(parents=True, exist_ok=True)
     spec_d = model.spec.to_dict()
     tensors = {}
-    for key, layers in model.layers.items():
-        for layer, (w, b) in enumerate(layers):
-            tensors[_tensor_name(key, "W", layer)] = np.ascontiguousarray(w)
-            tensors[_tensor_name(key, "b", layer)] = np.ascontiguousarray(b)
+    if isinstance(model, ChainPoseModel):
+        tensors = {k: np.ascontiguousarray(v) for k, v in model.tensors.items()}
+    else:
+        for key, layers in model.layers.items():
+            for layer, (w, b) in enumerate(layers):
+                tensors[_tensor_name(key, "W", layer)] = np.ascontiguousarray(w)
+                tensors[_tensor_name(key, "b", layer)] = np.ascontiguousarray(b)
     lo, hi = model.training_range
     meta = _jsonable(dict(meta))
     doc = {
@@ -163,7 +169,9 @@ def read_model_json(folder: str | Path) -> dict:
     return doc
 
 
-def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> LearnedPoseModel:
+def load_model(
+    folder: str | Path, *, robot_identity: dict | None = None
+) -> LearnedPoseModel | ChainPoseModel:
     """Load and verify a model folder; ``robot_identity`` (if given) must match the model's."""
     from safetensors import SafetensorError, safe_open
 
@@ -189,11 +197,14 @@ def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> Lea
             "metadata was edited after saving (hash differs from the weights file's record)",
             file=jpath,
         )
+    arch = doc["architecture"]
+    chain = isinstance(arch, dict) and arch.get("kind") == "chain"
     try:
-        spec = AugNetSpec.from_dict({**doc["architecture"], **doc["normalization"]})
+        kind = ChainSpec if chain else AugNetSpec
+        spec = kind.from_dict({**arch, **doc["normalization"]})
     except (TypeError, ValueError) as err:
         raise ModelError(f"bad architecture ({err})", file=jpath, field="architecture") from None
-    expected = _expected_shapes(spec)
+    expected = spec.tensor_shapes() if chain else _expected_shapes(spec)
     got = {name: list(a.shape) for name, a in arrays.items()}
     if got != expected or doc["tensors"] != expected:
         raise ModelError("weights do not fit the architecture", file=wpath, field="tensors")
@@ -218,6 +229,10 @@ def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> Lea
         raise ModelError("bad shape or order", file=jpath, field="training_range")
     if doc["software_version"] != __version__:
         log.warning("model %s was saved by kinlearn %s", folder, doc["software_version"])
+    if chain:
+        return ChainPoseModel(
+            spec, arrays, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
+        )
     layers = {}
     for names, hidden, _ in spec.groups():
         key = "+".join(names)

@@ -6,13 +6,20 @@ position [100, 50, 50], angles [100, 50]; smaller robots such as the soft one:
 authors' code; the paper states none), a seeded 70/30 random split of samples
 and no validation set (the last epoch is kept).
 
-``default`` is the same AugNet method (same losses and weights) with
-[sin θ, cos θ] inputs for revolute controls, SiLU, Adam 3e-3 with a cosine
-schedule, batch 512 (FACTS.md's fastest recipe) and four [64, 64, 64] cells,
-sized so that all four cells train as one batched stack within the time budget
-(tools/bench_fit.py). Whole motions are held out for the test set; a separate
-validation set of rows from the training motions (``val_split="samples"``) picks each
-cell's checkpoint (its lowest validation loss). Whole validation motions
+``default`` is the same AugNet method (the same loss, eq. 4, with the same weights) on a
+model of the whole pose built like a kinematic chain (``architecture="chain"``,
+:mod:`kinlearn.chain_net`): a learned product of one trigonometric matrix per control,
+rank 16, first harmonics (robots whose description says otherwise, such as the
+constant-curvature one, set ``chain_harmonics`` in their ``model_hints``). Adam 3e-3,
+5 % linear warm-up then cosine, batch 512, 600 epochs. Why not the paper's four MLP
+cells: on whole motions held out they do not generalise from 13,290 samples (iiwa14,
+tools/fit_scaling.py: 40 mm / 50° with the best MLP recipe we found, against 0.6 mm /
+0.12° for the chain in less time; the MLP's error falls only as N^-1.6 with more data).
+``--set architecture=cells --set epochs=2000`` gives the MLP recipe of earlier versions:
+[sin θ, cos θ] inputs for revolute controls, SiLU, four [64, 64, 64] cells.
+Whole motions are held out for the test set; a separate
+validation set of rows from the training motions (``val_split="samples"``) picks the
+checkpoint (each cell's, or the chain's, lowest validation loss). Whole validation motions
 (``val_split="motion"``) made the angle cells keep near-untrained checkpoints: on an
 unseen motion an untrained [sin, cos] output (≈ 0) has a smaller squared error than a
 confident wrong one, although its angle is worse (iiwa14, 600 epochs: 104° vs 57°).
@@ -28,12 +35,15 @@ unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared p
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 from kinlearn.cell import ACTIVATIONS
 from kinlearn.errors import ConfigError
 
 METHODS = ("augnet", "ffnet")
+ARCHITECTURES = ("cells", "chain")
 METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
 
 
@@ -41,6 +51,12 @@ METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
 class TrainSettings:
     """Every training setting. ``None`` layer sizes are chosen by the robot (see module)."""
 
+    # "cells": the paper's four independent MLP cells (kinlearn.augnet); "chain": one learned
+    # product of per-control matrices for the whole pose (kinlearn.chain_net).
+    architecture: str = "cells"
+    chain_rank: int = 16
+    chain_columns: int = 4
+    chain_harmonics: int = 1
     position_layers: tuple[int, ...] | None = None
     angle_layers: tuple[int, ...] | None = None
     activation: str = "silu"
@@ -59,6 +75,7 @@ class TrainSettings:
     lr: float = 3e-3
     lr_final: float = 0.0  # cosine schedule ends here
     schedule: str = "cosine"  # "cosine" | "constant"
+    warmup: float = 0.0  # fraction of the steps with a linear ramp up to lr
     split: str = "motion"  # "motion": whole motions held out; "random": samples
     test_fraction: float = 0.2
     val_fraction: float = 0.1
@@ -75,6 +92,13 @@ class TrainSettings:
         problems = []
         if self.activation not in ACTIVATIONS:
             problems.append(f"activation: {self.activation!r} not in {ACTIVATIONS}")
+        if self.architecture not in ARCHITECTURES:
+            problems.append(f"architecture: {self.architecture!r} not in {ARCHITECTURES}")
+        for key in ("chain_rank", "chain_columns", "chain_harmonics"):
+            if getattr(self, key) < 1:
+                problems.append(f"{key}: must be >= 1")
+        if not 0 <= self.warmup < 1:
+            problems.append("warmup: must be in [0, 1)")
         if self.schedule not in ("cosine", "constant"):
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
         if self.rate_mode not in ("tangent", "jvp"):
@@ -115,6 +139,23 @@ class TrainSettings:
             self.w3,
         )
 
+    def lr_schedule(self, total: int) -> Callable[[int], float]:
+        """``lr(step)`` over ``total`` steps: a linear warm-up, then constant or cosine.
+
+        The cosine runs over all ``total`` steps (the warm-up overlays its start), so with
+        no warm-up it is the plain cosine of earlier versions, step for step.
+        """
+        lr0, lr1, ramp = self.lr, self.lr_final, int(self.warmup * total)
+
+        def lr_at(step: int) -> float:
+            if step < ramp:
+                return lr0 * (step + 1) / ramp
+            if self.schedule == "constant":
+                return lr0
+            return lr1 + 0.5 * (lr0 - lr1) * (1.0 + math.cos(math.pi * step / total))
+
+        return lr_at
+
     def layers_for(self, dof: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Layer sizes, the paper's by number of controls when not set."""
         arm = dof >= 7
@@ -138,11 +179,16 @@ class TrainSettings:
 
 PRESETS: dict[str, TrainSettings] = {
     "default": TrainSettings(
+        architecture="chain",
+        chain_rank=16,
+        chain_columns=4,
+        chain_harmonics=1,
+        warmup=0.05,
         position_layers=(64, 64, 64),
         angle_layers=(64, 64, 64),
         activation="silu",
         sincos_inputs=True,
-        epochs=2000,
+        epochs=600,
         batch_size=512,
         lr=3e-3,
         schedule="cosine",

@@ -37,6 +37,7 @@ import torch
 
 from kinlearn import __version__
 from kinlearn.augnet import CELL_NAMES, CELL_OUTPUTS, AugNet, AugNetSpec, AugNetStack
+from kinlearn.chain_pose_model import ChainPoseModel
 from kinlearn.errors import DatasetError
 from kinlearn.learned_pose_model import LearnedPoseModel
 from kinlearn.presets import TrainSettings, with_overrides
@@ -52,7 +53,7 @@ SeedProgress = Callable[[int, int, int, float, float], None]  # (seed, epoch, â€
 
 @dataclass
 class FitResult:
-    model: LearnedPoseModel
+    model: LearnedPoseModel | ChainPoseModel
     method: str
     seed: int
     settings: TrainSettings
@@ -320,8 +321,16 @@ def fit(
 ) -> FitResult:
     """Train the four cells on ``training_set``; return the model and its test metrics.
 
-    One seed; :func:`fit_seeds` trains several as one stack.
+    One seed; :func:`fit_seeds` trains several as one stack. With
+    ``settings.architecture == "chain"`` the model is a :class:`~kinlearn.chain_net.ChainNet`
+    (:func:`kinlearn.chain_train.fit_chain`).
     """
+    if settings.architecture == "chain":
+        from kinlearn.chain_train import fit_chain
+
+        return fit_chain(
+            training_set, method=method, settings=settings, seed=seed, progress=progress
+        )
     weights = settings.loss_weights(method)
     check_training_set(training_set)
     split = split_indices(training_set, settings, seed=seed)
@@ -352,12 +361,7 @@ def fit(
         bs = min(settings.batch_size, N)
         steps_per_epoch = math.ceil(N / bs)
         total = settings.epochs * steps_per_epoch
-        lr0, lr1 = settings.lr, settings.lr_final
-
-        def lr_at(step: int) -> float:
-            if settings.schedule == "constant":
-                return lr0
-            return lr1 + 0.5 * (lr0 - lr1) * (1.0 + math.cos(math.pi * step / total))
+        lr_at = settings.lr_schedule(total)
 
         # Per-cell checkpoints: parameters of each cell at its best validation loss.
         best = {name: math.inf for name in CELL_NAMES}
@@ -702,6 +706,18 @@ def fit_seeds(
         raise ValueError(f"repeated seeds in {seeds}")
     if stack_size is not None and stack_size < 1:
         raise ValueError("stack_size must be >= 1")
+    if settings.architecture == "chain":
+        # A chain fit is small and fast: the seeds run one after the other.
+        return [
+            fit(
+                training_set,
+                method=method,
+                settings=settings,
+                seed=k,
+                progress=None if progress is None else _seed_progress(progress, k),
+            )
+            for k in seeds
+        ]
     size = len(seeds) if stack_size is None else stack_size
     results = []
     for i in range(0, len(seeds), size):
@@ -713,6 +729,10 @@ def fit_seeds(
             progress=progress,
         )
     return results
+
+
+def _seed_progress(progress: SeedProgress, seed: int) -> Progress:
+    return lambda epoch, epochs, train, val: progress(seed, epoch, epochs, train, val)
 
 
 def _fit_stack(
@@ -774,13 +794,8 @@ def _fit_stack(
         steps = [math.ceil(n / b) for n, b in zip(Ns, bss, strict=True)]
         S_max, bs_max = max(steps), max(bss)
         totals = [settings.epochs * st for st in steps]
-        lr0, lr1 = settings.lr, settings.lr_final
         copies = [stack.copies(param_group[i]) for i in range(len(params))]
-
-        def lr_at(step: int, total: int) -> float:
-            if settings.schedule == "constant":
-                return lr0
-            return lr1 + 0.5 * (lr0 - lr1) * (1.0 + math.cos(math.pi * step / total))
+        schedules = [settings.lr_schedule(t) for t in totals]
 
         # The rows of every step of an epoch, per seed: index (S, S_max, bs_max) into
         # its own rows, padded (weight 0) where a seed's batch or epoch is shorter.
@@ -815,7 +830,7 @@ def _fit_stack(
                 batch = data.rows(slice(lo, lo + width[j]))
                 on = active[:, j]
                 lr = torch.tensor(
-                    [lr_at(step_of[s], totals[s]) if on[s] else 0.0 for s in range(S)],
+                    [schedules[s](step_of[s]) if on[s] else 0.0 for s in range(S)],
                     dtype=torch.float64,
                 )
                 losses, _ = stack_cell_losses(stack, batch, weights=weights, rate=rate_mode)
@@ -943,11 +958,12 @@ def fit_dataset(
     from kinlearn.dataset import Dataset
     from kinlearn.model_io import save_model
 
-    settings = with_overrides(get_preset(preset), overrides)
-    settings.loss_weights(method)  # validates the method name early
     if seeds < 1:
         raise DatasetError("seeds must be >= 1", field="--seeds")
     dataset = Dataset.open(dataset_path)
+    hints = model_hints(dataset.meta)
+    settings = with_overrides(get_preset(preset), {**hints, **(overrides or {})})
+    settings.loss_weights(method)  # validates the method name early
     ts = dataset.training_set(smoothed=True)
     if not ts.checksum:
         ts = _with_checksum(ts, dataset)
@@ -972,6 +988,15 @@ def fit_dataset(
     if seeds > 1:
         write_summary(out_dir, saved)
     return saved
+
+
+def model_hints(dataset_meta: dict) -> dict[str, int]:
+    """The chain-shape settings the dataset's robot config suggests (``model_hints``)."""
+    from kinlearn.config import ModelHints, validate_model
+
+    config = dataset_meta.get("robot_config")
+    raw = (config.get("model_hints") if isinstance(config, dict) else None) or {}
+    return validate_model(ModelHints, raw, file=None, prefix="robot_config.model_hints").settings()
 
 
 def _with_checksum(ts: TrainingSet, dataset) -> TrainingSet:

@@ -69,9 +69,11 @@ def test_presets_and_overrides():
 
 
 def _tiny():
+    # The paper's cells with the default recipe (the chain has its own tests).
     return with_overrides(
         preset("default"),
         {
+            "architecture": "cells",
             "epochs": 2,
             "position_layers": (8,),
             "angle_layers": (8,),
@@ -111,8 +113,9 @@ def test_fit_records_method_settings_and_identity_is_checked():
         evaluate(r.model, other)
 
 
-def test_small_default_fit_learns_against_ground_truth():
-    """A real learning run: 16 motions × 50 samples, held-out motions, vs the exact arm.
+def test_small_cells_fit_learns_against_ground_truth():
+    """A real learning run of the MLP cells (default recipe, ``architecture=cells``):
+    16 motions × 50 samples, held-out motions, vs the exact arm.
 
     Bound: median held-out tip error < 40 mm and orientation < 15° (reached here: 21 mm,
     7.3°; an untrained model is ~700 mm / ~120°), and the position Jacobian within 25 %
@@ -122,6 +125,7 @@ def test_small_default_fit_learns_against_ground_truth():
     settings = with_overrides(
         preset("default"),
         {
+            "architecture": "cells",
             "epochs": 150,
             "position_layers": (32, 32),
             "angle_layers": (32, 32),
@@ -205,8 +209,8 @@ def test_stacked_seeds_train_exactly_like_separate_fits(kind):
 
     ts = _uneven_training_set()
     over = {"epochs": 3, "batch_size": 32, "threads": 1, "eval_every": 1}
-    if kind == "default":
-        over.update(position_layers=(8, 8), angle_layers=(8, 8))
+    if kind == "default":  # the default recipe on the cells (the chain does not stack)
+        over.update(architecture="cells", position_layers=(8, 8), angle_layers=(8, 8))
     else:  # two cell groups (position differs from the angle cells), random split, no val
         over.update(position_layers=(8, 6), angle_layers=(5,))
     settings = with_overrides(preset(kind), over)

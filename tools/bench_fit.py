@@ -7,16 +7,20 @@
     .venv/bin/python tools/bench_fit.py stack   [--dataset DIR] [--epochs 3] [--seeds 5]
                                                 [--threads 1] [--methods augnet,ffnet]
 
-``epoch``: cost of one training epoch (all four cells) for AugNet (hand-written
-forward-mode tangent and ``torch.func.jvp``), FFNet, and the explicit way (each
-sample's Jacobian by reverse mode, then J·Δθ; timed on a few batches and scaled).
-``fit``: the default preset end to end, wall time and the held-out errors against
-the simulator's ground truth; with several methods/seeds also the Jacobian
-accuracy comparison. ``call``: the single-sample pose + Jacobian call.
+``epoch``: cost of one training epoch for AugNet (hand-written forward-mode tangent
+and ``torch.func.jvp``), FFNet, and the explicit way (each sample's Jacobian by reverse
+mode, then J·Δθ; timed on a few batches and scaled): for the default preset's chain
+(``ChainNet``, :mod:`kinlearn.chain_train`) and for the four cells (``AugNet``) of
+``default --set architecture=cells`` and of ``paper``.
+``fit``: a preset end to end (``--preset``, default ``default``), wall time and the
+held-out errors against the simulator's ground truth; with several methods/seeds also
+the Jacobian accuracy comparison. ``call``: the single-sample pose + Jacobian call
+(and batches of 100 and 1,000) of the default chain and of the two cell layouts.
 ``stack``: ``--seeds`` K seeds trained as one stack (``fit_seeds``) vs K separate
-``fit`` calls, a few epochs each, both presets: training-loop seconds per epoch per
-seed, and the largest weight difference between the two ways (they train the same
-models).
+``fit`` calls, a few epochs each (``--presets``; ``cells`` means ``default --set
+architecture=cells``): training-loop seconds per epoch per seed, and the largest weight
+difference between the two ways (they train the same models). A chain preset is skipped:
+``fit_seeds`` fits a chain's seeds one after another, there is no stack.
 
 Without ``--dataset`` the data are a synthetic iiwa14 (analytic DH, 30 motions × 443
 samples, exact same-instant rates) from the test helpers.
@@ -26,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -38,6 +43,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from kinlearn.augnet import AugNet  # noqa: E402
+from kinlearn.chain_net import ChainNet, ChainSpec  # noqa: E402
+from kinlearn.chain_pose_model import ChainPoseModel  # noqa: E402
+from kinlearn.chain_train import ChainTargets, chain_loss, make_chain_spec  # noqa: E402
 from kinlearn.evaluate import evaluate  # noqa: E402
 from kinlearn.presets import preset, with_overrides  # noqa: E402
 from kinlearn.train import (  # noqa: E402
@@ -64,64 +72,124 @@ def load_data(path: str | None):
     return ds.training_set(smoothed=True), gt, f"dataset {path}"
 
 
+def _load():
+    return "load avg {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
+def settings_for(name: str):
+    """A preset by name; ``cells`` is ``default --set architecture=cells --set epochs=2000``."""
+    if name == "cells":
+        return with_overrides(preset("default"), {"architecture": "cells", "epochs": 2000})
+    return preset(name)
+
+
 def bench_epoch(ts, args):
     torch.set_num_threads(args.threads)
-    for name in ("default", "paper"):
-        _bench_epoch_preset(ts, name, args)
+    print(f"{args.threads} torch thread(s), {_load()} at start")
+    _bench_epoch_chain(ts, "[default: chain]", preset("default"), args)
+    _bench_epoch_cells(ts, "[cells: default --set architecture=cells]", settings_for("cells"), args)
+    _bench_epoch_cells(ts, "[paper]", preset("paper"), args)
+    print(f"{_load()} at end")
 
 
-def _bench_epoch_preset(ts, name, args):
-    s = with_overrides(preset(name), {"threads": args.threads})
-    split = split_indices(ts, s, seed=0)
-    train = ts.subset(split["train"])
-    spec = make_spec(train, s)
-    net = AugNet(spec, generator=torch.Generator().manual_seed(0))
-    data = make_targets(train, spec, rate_gain=1.0)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
-    N, bs = len(train), s.batch_size
+def _timer(N, bs, repeats):
+    """``epoch_time(step, *, max_steps)``: the best of ``repeats`` epochs of ``step(rows)``
+    over batches of ``bs`` (with ``max_steps``, that many batches scaled to an epoch)."""
     steps = -(-N // bs)
 
-    def step(batch, w, mode):
-        loss = sum(cell_losses(net, batch, weights=w, rate=mode).values())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-    def epoch_time(w, mode, *, max_steps=None):
+    def epoch_time(step, *, max_steps=None):
         times = []
-        for _ in range(args.repeats):
+        for _ in range(repeats):
             t0 = time.perf_counter()
             n = 0
             for start in range(0, N, bs):
-                step(data.rows(slice(start, start + bs)), w, mode)
+                step(slice(start, start + bs))
                 n += 1
                 if max_steps and n >= max_steps:
                     break
             times.append((time.perf_counter() - t0) * steps / n)
         return min(times)
 
-    aug = (0.1, 1.0, 1e-2)
-    ff = (1.0, 0.0, 1e-2)
-    t_ff = epoch_time(ff, "none")
-    t_tan = epoch_time(aug, "tangent")
-    t_jvp = epoch_time(aug, "jvp")
-    # The explicit way on small batches (a per-sample loop): time 2 batches, scale.
-    old = data
-    data = old.rows(slice(0, 64 * 2))
-    N_small, bs_small = 128, 64
-    t0 = time.perf_counter()
-    for start in range(0, N_small, bs_small):
-        step(data.rows(slice(start, start + bs_small)), aug, "explicit")
-    t_exp = (time.perf_counter() - t0) / N_small * N
-    data = old
-    print(
-        f"[{name}] {N} training samples, batch {bs}, layers {spec.position_layers}/"
-        f"{spec.angle_layers}, {args.threads} thread(s): seconds per epoch"
-    )
+    return epoch_time
+
+
+def _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp):
+    print(f"{label} {head}: seconds per epoch")
     print(f"  FFNet                      {t_ff:8.3f}")
     print(f"  AugNet (tangent, default)  {t_tan:8.3f}   = {t_tan / t_ff:.2f} x FFNet")
     print(f"  AugNet (torch.func.jvp)    {t_jvp:8.3f}   = {t_jvp / t_ff:.2f} x FFNet")
     print(f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)")
+
+
+def _bench_epoch_chain(ts, label, settings, args):
+    """One epoch of the chain (``chain_loss``) by rate mode, as ``fit_chain`` steps."""
+    s = with_overrides(settings, {"threads": args.threads})
+    split = split_indices(ts, s, seed=0)
+    train = ts.subset(split["train"])
+    spec = make_chain_spec(train, s)
+    net = ChainNet(spec, generator=torch.Generator().manual_seed(0))
+    data = ChainTargets(
+        train, spec, rate_gain=s.rate_gain, rate_pitch_limit_deg=s.rate_pitch_limit_deg
+    )
+    cols = (data.theta, data.dtheta, data.y, data.dy, data.rate_mask)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
+    N, bs = len(train), s.batch_size
+    aug, ff = s.loss_weights("augnet"), s.loss_weights("ffnet")
+
+    def stepper(w, mode):
+        def step(rows):
+            loss = chain_loss(net, *(c[rows] for c in cols), weights=w, rate=mode)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        return step
+
+    epoch_time = _timer(N, bs, args.repeats)
+    t_ff = epoch_time(stepper(ff, "none"))
+    t_tan = epoch_time(stepper(aug, "tangent"))
+    t_jvp = epoch_time(stepper(aug, "jvp"))
+    # The explicit way (vmap of per-sample reverse-mode Jacobians) on 2 batches of 64, scaled.
+    t_exp = _timer(128, 64, 1)(stepper(aug, "explicit")) / 128 * N
+    head = (
+        f"{N} training samples, batch {bs}, rank {spec.rank}, columns {spec.columns}, "
+        f"harmonics {spec.harmonics}, {args.threads} thread(s)"
+    )
+    _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp)
+
+
+def _bench_epoch_cells(ts, label, settings, args):
+    s = with_overrides(settings, {"threads": args.threads})
+    split = split_indices(ts, s, seed=0)
+    train = ts.subset(split["train"])
+    spec = make_spec(train, s)
+    net = AugNet(spec, generator=torch.Generator().manual_seed(0))
+    data = make_targets(train, spec, rate_gain=s.rate_gain)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
+    N, bs = len(train), s.batch_size
+    aug, ff = s.loss_weights("augnet"), s.loss_weights("ffnet")
+
+    def stepper(w, mode, rows_of=data):
+        def step(rows):
+            loss = sum(cell_losses(net, rows_of.rows(rows), weights=w, rate=mode).values())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        return step
+
+    epoch_time = _timer(N, bs, args.repeats)
+    t_ff = epoch_time(stepper(ff, "none"))
+    t_tan = epoch_time(stepper(aug, "tangent"))
+    t_jvp = epoch_time(stepper(aug, "jvp"))
+    # The explicit way on small batches (a per-sample loop): time 2 batches of 64, scale.
+    small = data.rows(slice(0, 128))
+    t_exp = _timer(128, 64, 1)(stepper(aug, "explicit", small)) / 128 * N
+    head = (
+        f"{N} training samples, batch {bs}, layers {spec.position_layers}/"
+        f"{spec.angle_layers}, {args.threads} thread(s)"
+    )
+    _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp)
 
 
 def _progress(method, t0):
@@ -146,7 +214,7 @@ def bench_fit(ts, gt, args):
             for item in args.set:
                 k, _, v = item.partition("=")
                 over[k] = v
-            s = with_overrides(preset(args.preset), over)
+            s = with_overrides(settings_for(args.preset), over)
             t0, c0 = time.perf_counter(), time.process_time()
             r = fit(ts, method=method, settings=s, seed=seed, progress=_progress(method, t0))
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -190,20 +258,47 @@ def bench_fit(ts, gt, args):
             )
 
 
+def chain_model(settings, *, n_inputs: int = 7, seed: int = 0) -> ChainPoseModel:
+    """A random chain of ``settings``' rank/columns/harmonics for ``n_inputs`` revolute inputs."""
+    from test_model import IIWA_IDENTITY
+
+    spec = ChainSpec(
+        n_inputs=n_inputs,
+        revolute=(True,) * n_inputs,
+        rank=settings.chain_rank,
+        columns=settings.chain_columns,
+        harmonics=settings.chain_harmonics,
+    )
+    net = ChainNet(spec, generator=torch.Generator().manual_seed(seed))
+    tensors = {k: v.detach().numpy().copy() for k, v in net.tensors().items()}
+    lim = np.full(n_inputs, np.pi)
+    return ChainPoseModel(spec, tensors, robot_identity=IIWA_IDENTITY, training_range=(-lim, lim))
+
+
 def bench_call(args):
     from test_model import random_model
 
-    for label, kw in [
+    d = preset("default")
+    cells = settings_for("cells")
+    models = [
         (
-            "default layers (sin/cos, SiLU)",
-            dict(sincos=True, layers=tuple(preset("default").position_layers)),
+            f"default chain (rank {d.chain_rank}, columns {d.chain_columns}, harmonics "
+            f"{d.chain_harmonics}, 7 revolute)",
+            chain_model(d),
         ),
         (
-            "paper layers (raw θ, sigmoid)",
-            dict(sincos=False, layers=(100, 50, 50), angle_layers=(100, 50), activation="sigmoid"),
+            f"cells layers (default --set architecture=cells: sin/cos, SiLU) "
+            f"{tuple(cells.position_layers)}",
+            random_model(sincos=True, layers=tuple(cells.position_layers))[0],
         ),
-    ]:
-        model, _ = random_model(**kw)
+        (
+            "paper layers (raw θ, sigmoid) (100, 50, 50)",
+            random_model(
+                sincos=False, layers=(100, 50, 50), angle_layers=(100, 50), activation="sigmoid"
+            )[0],
+        ),
+    ]
+    for label, model in models:
         theta = np.random.default_rng(0).uniform(-1, 1, 7)
         for _ in range(200):
             model.pose_and_jacobian(theta)
@@ -215,11 +310,8 @@ def bench_call(args):
             wall.append(t1 - t0)
             cpu.append(c1 - c0)
         us, cus = np.array(wall) / 1e3, np.array(cpu) / 1e3
-        import os  # noqa: PLC0415 (kept inside bench_call: other parts of this file are not mine)
-
-        load = "load avg {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
         print(
-            f"single pose+Jacobian, {label} {kw.get('layers')} ({load}): median "
+            f"single pose+Jacobian, {label} ({_load()}): median "
             f"{np.median(us):.1f} us wall (p95 {np.percentile(us, 95):.1f}), median "
             f"{np.median(cus):.1f} us thread CPU (target <= 20 us; the wall figure includes "
             "time lost to other processes on a loaded machine)"
@@ -243,8 +335,6 @@ def bench_stack(ts, args):
     process CPU both, the better of ``--repeats`` alternating rounds (the machine is
     shared: CPU time is the steadier figure under load).
     """
-    import os
-
     K = args.seeds
     epochs = max(args.epochs or 4, 2)
     print(
@@ -273,12 +363,18 @@ def bench_stack(ts, args):
     first_seeds = list(range(0, K, size))
 
     for name in args.presets.split(","):
+        if settings_for(name).architecture == "chain":
+            print(
+                f"[{name}] skipped: architecture=chain, whose seeds fit_seeds fits one after "
+                "another (no stack), so stacking does not apply"
+            )
+            continue
         for method in args.methods.split(","):
             over = {"threads": args.threads, "epochs": epochs}
             for item in args.set:
                 k, _, v = item.partition("=")
                 over[k] = v
-            s = with_overrides(preset(name), over)
+            s = with_overrides(settings_for(name), over)
             sep, stk = [], []
             for _ in range(args.repeats):
                 wall = cpu = 0.0
@@ -332,14 +428,18 @@ def main():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--preset", default="default")
+    p.add_argument("--preset", default="default", help="fit: a preset, or cells")
     p.add_argument("--methods", default="augnet")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--calls", type=int, default=20000)
     p.add_argument("--json", default=None)
     p.add_argument("--stack-size", type=int, default=None, help="stack: seeds per stack")
-    p.add_argument("--presets", default="default,paper", help="stack: presets to time")
+    p.add_argument(
+        "--presets",
+        default="default,cells,paper",
+        help="stack: presets to time (cells: default --set architecture=cells)",
+    )
     args = p.parse_args()
     if args.part == "call":
         bench_call(args)

@@ -219,9 +219,11 @@ def robot_config(robot: str, *, noisy: bool):
 
 def train_settings(cond: Condition, s: RunSettings, *, threads: int):
     from kinlearn.presets import preset, with_overrides
+    from kinlearn.registry import load_robot_config
 
     epochs = s.epochs_paper if cond.preset == "paper" else s.epochs_default
-    overrides: dict = {"threads": threads}
+    # the robot's model_hints, as `kinlearn fit` applies them (chain shape only)
+    overrides: dict = {**load_robot_config(cond.robot).model_hints.settings(), "threads": threads}
     if epochs is not None:
         overrides["epochs"] = int(epochs)
     if s.batch_size is not None:

@@ -34,6 +34,11 @@ noise:
   orientation_sigma: 0.005   # rad, per axis of a random small rotation
   drop_rate: 0.005           # 0.5 % of samples dropped
   seed: 0
+# A constant-curvature segment's rotation Rz(psi) Ry(rho) Rz(-psi) has second harmonics
+# of psi, which the chain model (kinlearn.chain_net) represents only with 2 harmonics
+# (measured with tools/bench_fit.py chain: see its output in the README).
+model_hints:
+  chain_harmonics: 2
 excitation:
   motions: 20
   samples_per_motion: 443

@@ -1,0 +1,285 @@
+"""Training a :class:`~kinlearn.chain_net.ChainNet` with the AugNet loss.
+
+On normalised outputs ``y = [P̃; R]`` (:mod:`kinlearn.chain_net`), eq. 4 with the
+paper's weights (AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0):
+
+    L = w1 · mean_i ‖y_i − y(θ_i)‖² + w2 · mean_i ‖Δy_i − J(θ_i)·Δθ_i‖²
+        + w3 · mean_i ‖R(θ_i) R(θ_i)ᵀ − I‖²_F
+
+The last term plays eq. 5's part (there the [sin, cos] outputs are held to the unit
+circle; here the rotation is held to SO(3)). The rotation targets come from the
+measured RPY, ``R = Rz(γ) Ry(β) Rx(α)``, and their increments are
+``ΔR = Σ_k ∂R/∂ψ_k Δψ_k`` (paired with ``Δθ`` at the same instant, as every rate
+here). With ``rate_pitch_limit_deg`` the rotation rows of the rate term are dropped
+where ``|pitch|`` exceeds it, as for the angle cells (the measured roll and yaw rates
+there are noise-dominated). The split, the validation rows, the schedule and the
+checkpoint (lowest validation loss, one for the whole network since all outputs share
+it) follow the same settings as the cell networks (:mod:`kinlearn.train`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from kinlearn import __version__
+from kinlearn.chain_net import ChainNet, ChainSpec
+from kinlearn.chain_pose_model import ChainPoseModel
+from kinlearn.errors import TrainingDiverged
+from kinlearn.presets import TrainSettings
+from kinlearn.rotations import RPY_CONVENTION, matrix_from_rpy
+from kinlearn.training_set import TrainingSet
+
+
+def make_chain_spec(ts: TrainingSet, settings: TrainSettings) -> ChainSpec:
+    """Architecture + normalisation from the training rows ``ts``.
+
+    Revolute controls enter as the angle itself; the others have their training range
+    mapped onto [−π/2, π/2] (so the Fourier features see half a period).
+    """
+    rev = np.asarray(ts.revolute, dtype=bool)
+    lo, hi = np.min(ts.theta, axis=0), np.max(ts.theta, axis=0)
+    half = np.where(hi - lo > 1e-9, (hi - lo) / 2, 1.0)
+    off = np.where(rev, 0.0, (lo + hi) / 2)
+    scale = np.where(rev, 1.0, half / (math.pi / 2))
+    s = np.std(ts.position, axis=0)
+    return ChainSpec(
+        n_inputs=ts.theta.shape[1],
+        revolute=tuple(bool(r) for r in rev),
+        rank=settings.chain_rank,
+        columns=settings.chain_columns,
+        harmonics=settings.chain_harmonics,
+        input_offset=tuple(off),
+        input_scale=tuple(scale),
+        position_offset=tuple(np.mean(ts.position, axis=0)),
+        position_scale=tuple(np.where(s > 1e-9, s, 1.0)),
+    )
+
+
+def rotation_targets(rpy: np.ndarray, drpy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``R (N, 9)`` row-major and its increment ``ΔR = dR/dψ · Δψ`` (central difference)."""
+    h = 1e-6
+    R = matrix_from_rpy(rpy)
+    dR = (matrix_from_rpy(rpy + h * drpy) - matrix_from_rpy(rpy - h * drpy)) / (2 * h)
+    return R.reshape(-1, 9), dR.reshape(-1, 9)
+
+
+class ChainTargets:
+    """Inputs and normalised targets of a chain fit, as tensors."""
+
+    def __init__(
+        self,
+        ts: TrainingSet,
+        spec: ChainSpec,
+        *,
+        rate_gain: float,
+        rate_pitch_limit_deg: float | None,
+        dtype=torch.float32,
+    ) -> None:
+        from kinlearn.train import pitch_rate_mask
+
+        off, scale = np.asarray(spec.position_offset), np.asarray(spec.position_scale)
+        R, dR = rotation_targets(ts.rpy, ts.drpy)
+        y = np.concatenate([(ts.position - off) / scale, R], axis=1)
+        dy = np.concatenate([ts.dposition / scale, dR], axis=1) * rate_gain
+        keep = pitch_rate_mask(ts, rate_pitch_limit_deg).astype(np.float64)
+        mask = np.ones_like(dy)
+        mask[:, 3:] = keep[:, None]
+        self.theta = torch.as_tensor(ts.theta, dtype=dtype)
+        self.dtheta = torch.as_tensor(ts.dtheta * rate_gain, dtype=dtype)
+        self.y = torch.as_tensor(y, dtype=dtype)
+        self.dy = torch.as_tensor(dy, dtype=dtype)
+        self.rate_mask = torch.as_tensor(mask, dtype=dtype)
+
+    def __len__(self) -> int:
+        return int(self.theta.shape[0])
+
+    def magnitudes(self) -> dict:
+        """Mean squared targets of the value and rate terms (how the two compare)."""
+        return {
+            part: {
+                "value_ms": float((self.y[:, sl] ** 2).sum(-1).mean()),
+                "rate_ms": float(((self.dy[:, sl] ** 2) * self.rate_mask[:, sl]).sum(-1).mean()),
+            }
+            for part, sl in (("position", slice(0, 3)), ("rotation", slice(3, 12)))
+        }
+
+
+def chain_loss(
+    net: ChainNet,
+    theta: torch.Tensor,
+    dtheta: torch.Tensor,
+    y: torch.Tensor,
+    dy: torch.Tensor,
+    rate_mask: torch.Tensor,
+    *,
+    weights: tuple[float, float, float],
+    rate: str = "tangent",
+) -> torch.Tensor:
+    """The loss of the module docstring on one batch (``rate="none"`` skips the rate term)."""
+    w1, w2, w3 = weights
+    if rate == "none" or w2 == 0:
+        out, jv = net(theta), None
+    elif rate == "explicit":
+        out, jv = net(theta), net.explicit_rate(theta, dtheta)
+    else:
+        out, jv = net.value_and_rate(theta, dtheta, mode=rate)
+    loss = w1 * ((out - y) ** 2).sum(-1).mean()
+    if jv is not None:
+        loss = loss + w2 * (((jv - dy) ** 2) * rate_mask).sum(-1).mean()
+    R = out[:, 3:].reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=out.dtype)
+    return loss + w3 * ((R @ R.transpose(1, 2) - eye) ** 2).sum((-1, -2)).mean()
+
+
+def fit_chain(
+    training_set: TrainingSet,
+    *,
+    method: str,
+    settings: TrainSettings,
+    seed: int,
+    progress=None,
+):
+    """One seed of a chain fit: the same contract as :func:`kinlearn.train.fit`."""
+    from kinlearn.evaluate import evaluate
+    from kinlearn.train import FitResult, check_training_set, pitch_rate_mask, split_indices
+
+    weights = settings.loss_weights(method)
+    check_training_set(training_set)
+    split = split_indices(training_set, settings, seed=seed)
+    train_ts = training_set.subset(split["train"])
+    spec = make_chain_spec(train_ts, settings)
+    old_threads = torch.get_num_threads()
+    if settings.threads > 0:
+        torch.set_num_threads(settings.threads)
+    try:
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        net = ChainNet(spec, generator=gen)
+        limit = settings.rate_pitch_limit_deg
+        train = ChainTargets(
+            train_ts, spec, rate_gain=settings.rate_gain, rate_pitch_limit_deg=limit
+        )
+        val = None
+        if len(split["val"]):
+            val = ChainTargets(
+                training_set.subset(split["val"]),
+                spec,
+                rate_gain=settings.rate_gain,
+                rate_pitch_limit_deg=limit,
+            )
+        rate_mode = "none" if weights[1] == 0 else settings.rate_mode
+        params = list(net.parameters())
+        opt = torch.optim.Adam(params, lr=settings.lr, foreach=True)
+        N = len(train)
+        bs = min(settings.batch_size, N)
+        total = settings.epochs * math.ceil(N / bs)
+        lr_at = settings.lr_schedule(total)
+        best = math.inf
+        best_params = [p.detach().clone() for p in params]
+        history: list[dict] = []
+        last_val = math.nan
+        step = 0
+        t0 = time.perf_counter()
+        for epoch in range(1, settings.epochs + 1):
+            perm = torch.randperm(N, generator=gen)
+            running = 0.0
+            for start in range(0, N, bs):
+                idx = perm[start : start + bs]
+                for group in opt.param_groups:
+                    group["lr"] = lr_at(step)
+                loss = chain_loss(
+                    net,
+                    train.theta[idx],
+                    train.dtheta[idx],
+                    train.y[idx],
+                    train.dy[idx],
+                    train.rate_mask[idx],
+                    weights=weights,
+                    rate=rate_mode,
+                )
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                running += float(loss.detach()) * len(idx)
+                step += 1
+            train_loss = running / N
+            last = epoch == settings.epochs
+            if epoch % settings.eval_every == 0 or last or epoch == 1:
+                entry = {"epoch": epoch, "train_loss": train_loss}
+                if val is not None:
+                    with torch.no_grad():
+                        vt = (val.theta, val.dtheta, val.y, val.dy, val.rate_mask)
+                        vl = float(chain_loss(net, *vt, weights=weights, rate=rate_mode))
+                        vv = float(chain_loss(net, *vt, weights=(1.0, 0.0, 0.0), rate="none"))
+                    entry["val_loss"], entry["val_value"] = vl, vv
+                    score = vv if settings.checkpoint_on == "value" else vl
+                    if score < best:
+                        best = score
+                        for b, p in zip(best_params, params, strict=True):
+                            b.copy_(p.detach())
+                entry["seconds"] = time.perf_counter() - t0
+                history.append(entry)
+                last_val = entry.get("val_loss", math.nan)
+            if progress is not None:
+                progress(epoch, settings.epochs, train_loss, last_val)
+        train_seconds = time.perf_counter() - t0
+        if val is not None and not math.isfinite(best):
+            raise TrainingDiverged("the validation loss was never finite (training diverged)")
+        if val is not None:
+            with torch.no_grad():
+                for p, b in zip(params, best_params, strict=True):
+                    p.copy_(b)
+    finally:
+        torch.set_num_threads(old_threads)
+
+    tensors = {k: v.detach().numpy().copy() for k, v in net.tensors().items()}
+    lo, hi = np.min(train_ts.theta, axis=0), np.max(train_ts.theta, axis=0)
+    meta = {
+        "method": method,
+        "seed": seed,
+        "settings": settings.to_dict(),
+        "loss_weights": {"w1": weights[0], "w2": weights[1], "w3": weights[2]},
+        "rate_gain": settings.rate_gain,
+        "term_magnitudes": train.magnitudes(),
+        "rate_pitch_limit_deg": limit,
+        "rate_rows_dropped": {
+            "rotation": int(np.sum(~pitch_rate_mask(train_ts, limit))),
+            "of": len(train_ts),
+            "why": "|pitch| above rate_pitch_limit_deg (ZYX gimbal lock): rotation rate "
+            "term zeroed, value term kept",
+        },
+        "control_names": list(training_set.control_names),
+        "sample_period": training_set.sample_period,
+        "rpy": RPY_CONVENTION,
+        "dataset_checksum": training_set.checksum,
+        "split": {k: int(len(v)) for k, v in split.items()},
+        "split_kind": settings.split,
+        "best_val_loss": best if math.isfinite(best) else None,
+        "train_seconds": train_seconds,
+        "software_version": __version__,
+    }
+    model = ChainPoseModel(
+        spec,
+        tensors,
+        robot_identity=training_set.robot_identity,
+        training_range=(lo, hi),
+        meta=meta,
+    )
+    test_metrics = evaluate(model, training_set.subset(split["test"]))
+    meta["metrics"] = {"test_measured": test_metrics}
+    model.meta = meta
+    return FitResult(
+        model=model,
+        method=method,
+        seed=seed,
+        settings=settings,
+        history=history,
+        split=split,
+        test_metrics=test_metrics,
+        train_seconds=train_seconds,
+        meta=meta,
+    )
