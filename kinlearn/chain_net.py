@@ -154,10 +154,15 @@ class ChainNet(nn.Module):
         dphi = torch.cat([torch.zeros_like(u)[..., None], -s * kdu, c * kdu], -1)
         return phi, dphi
 
-    def _cores(self, phi: torch.Tensor) -> torch.Tensor:
-        """``(B, n, F)`` → ``M (n, B, r, r)``."""
+    def _cores(self, phi: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(B, n, F)`` → ``n`` cores ``M_i (B, r, r)``.
+
+        Unbound once: indexing ``M[i]`` in the loop would make autograd write a full-size
+        zero gradient per control (measured: 3x slower steps).
+        """
         n, F, r = self.G.shape[0], self.G.shape[1], self.G.shape[2]
-        return torch.bmm(phi.transpose(0, 1), self.G.reshape(n, F, r * r)).reshape(n, -1, r, r)
+        M = torch.bmm(phi.transpose(0, 1), self.G.reshape(n, F, r * r))
+        return M.reshape(n, -1, r, r).unbind(0)
 
     def _readout(self, h: torch.Tensor) -> torch.Tensor:
         return h.flatten(1) @ self.W.T
@@ -166,7 +171,7 @@ class ChainNet(nn.Module):
         phi, _ = self._features(theta)
         M = self._cores(phi)
         h = self.V.expand(theta.shape[0], -1, -1)
-        for i in range(M.shape[0] - 1, -1, -1):
+        for i in range(len(M) - 1, -1, -1):
             h = M[i] @ h
         return self._readout(h) + self.b
 
@@ -182,7 +187,7 @@ class ChainNet(nn.Module):
         M, dM = self._cores(phi), self._cores(dphi)
         h = self.V.expand(theta.shape[0], -1, -1)
         dh = torch.zeros_like(h)
-        for i in range(M.shape[0] - 1, -1, -1):
+        for i in range(len(M) - 1, -1, -1):
             dh = dM[i] @ h + M[i] @ dh
             h = M[i] @ h
         return self._readout(h) + self.b, self._readout(dh)

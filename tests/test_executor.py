@@ -358,10 +358,12 @@ def _local_training_set(gt, d, path, *, motions=8, samples=200, seed=0):
 
 @pytest.mark.slow
 def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
-    """A small AugNet (default preset's method, 2×64 cells, 150 epochs, 1,600 samples near
-    the task) drives the simulated iiwa14 open loop along the shipped infinity path with a
-    mean tip error below 40 mm (the paper's median was 35.56 mm) and a mean geodesic
-    orientation error below 8 degrees."""
+    """A small AugNet (the default preset's chain model, 400 epochs at batch 128, 1,600
+    samples near the task) drives the simulated iiwa14 open loop along the shipped infinity
+    path with a mean tip error below 15 mm (reached: 6.3 mm; the paper's median was
+    35.56 mm) and a mean geodesic orientation error below 2 degrees (reached: 0.70°). The
+    data span a narrow band of joint space, so the error is the model's extrapolation
+    along the arm's redundancy (a full-range dataset gives 0.63 mm, tools/demo.sh)."""
     import dataclasses
 
     import torch
@@ -376,9 +378,7 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
         d = h.robot.configure()
         gt = h.robot.ground_truth()
     ts = _local_training_set(gt, d, load_path(file).task)
-    settings = dataclasses.replace(
-        PRESETS["default"], epochs=150, position_layers=(64, 64), angle_layers=(64, 64)
-    )
+    settings = dataclasses.replace(PRESETS["default"], epochs=400, batch_size=128, threads=1)
     result = fit(ts, method="augnet", settings=settings, seed=0)
     folder = save_model(tmp_path / "model", result.model, meta=result.meta)
     out = tmp_path / "run"
@@ -391,8 +391,8 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
     assert code == 0, printed
     ev = json.loads((out / "metrics.json").read_text())["evaluation"]
     assert ev["samples_reached"] == 100
-    assert ev["eps_p_mm"]["mean"] < 40.0, ev
-    assert ev["geodesic_deg"]["mean"] < 8.0, ev
+    assert ev["eps_p_mm"]["mean"] < 15.0, ev
+    assert ev["geodesic_deg"]["mean"] < 2.0, ev
     assert "mean eps_P" in printed
 
 

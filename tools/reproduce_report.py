@@ -366,6 +366,15 @@ def tracking_plots(run: Path, data: dict, agg: dict) -> list[Path]:
 # -- the Markdown -----------------------------------------------------------------------------
 
 
+def _model_kind(preset_name: str) -> str:
+    from kinlearn.presets import preset
+
+    s = preset(preset_name)
+    if s.architecture == "chain":
+        return f"chain model, rank {s.chain_rank}, {s.chain_columns} columns"
+    return "the paper's four MLP cells"
+
+
 def _condition_section(key: str, block: dict, agg: dict) -> list[str]:
     c = block["condition"]
     robot = c["robot"]
@@ -373,7 +382,7 @@ def _condition_section(key: str, block: dict, agg: dict) -> list[str]:
     lines = [f"### {c['label']}", ""]
     lines.append(
         f"Dataset `{c['dataset']}` ({'default noise' if c['noisy'] else 'noise-free'}), "
-        f"preset `{c['preset']}`, training rates: "
+        f"preset `{c['preset']}` ({_model_kind(c['preset'])}), training rates: "
         f"{'RTS-smoothed' if c['smoothed'] else 'raw central differences'}, "
         f"IK gain K = {c['gain']:g} 1/s."
     )

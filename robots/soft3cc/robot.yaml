@@ -35,8 +35,11 @@ noise:
   drop_rate: 0.005           # 0.5 % of samples dropped
   seed: 0
 # A constant-curvature segment's rotation Rz(psi) Ry(rho) Rz(-psi) has second harmonics
-# of psi, which the chain model (kinlearn.chain_net) represents only with 2 harmonics
-# (measured with tools/bench_fit.py chain: see its output in the README).
+# of psi, which the chain model (kinlearn.chain_net) represents only with 2 harmonics.
+# Held out (10 motions of another seed, 20 training motions, AugNet): 1 harmonic
+# 1.39 mm / 5.3 deg (tools/fit_scaling.py, 9,000 steps); 2 harmonics 0.49 mm / 1.35 deg
+# (8,000 steps, a scratch script of the same model). The MLP cells scored 0.86 mm / 8.8 deg
+# on held-out motions of their own dataset (tools/reproduce.py, previous default).
 model_hints:
   chain_harmonics: 2
 excitation:
