@@ -177,10 +177,11 @@ class _ChainForward:
 
     ``Z (r, q·(n+1))`` holds the value ``h`` and the tangents ``∂h/∂θ_j`` interleaved
     (column ``c·(n+1) + b``: block ``b`` = 0 for the value, ``j+1`` for control ``j``), so
-    each control is two matmuls into fixed views (``Z' = M_i Z`` and its own tangent
-    ``Z'_{i+1} = M'_i Z_0``), and ``Z.reshape(r·q, n+1)`` makes the readout of value and
-    Jacobian one matmul ``W Z``. The RPY rows are one more: ``J = C(y) ∂y/∂θ`` with the
-    6 × 12 coefficients of the module docstring. About 30 numpy calls in all; the
+    each control is one matmul into a fixed buffer (``[M_i; M'_i] Z`` gives ``Z' = M_i Z``
+    and, in its block 0, control i's own tangent ``M'_i h``, copied into place), and
+    ``Z.reshape(r·q, n+1)`` makes the readout of value and Jacobian one matmul ``W Z``.
+    The RPY rows are one more: ``J = C(y) ∂y/∂θ`` with the 6 × 12 coefficients of the
+    module docstring. About 25 numpy calls in all; the
     results are new arrays, the buffers are not. Not thread-safe: one model, one loop.
     """
 
@@ -202,18 +203,18 @@ class _ChainForward:
         self.cos_v, self.sin_v = PH[:, 0, 1 : 1 + H], PH[:, 0, 1 + H :]
         self.dcos_v, self.dsin_v = PH[:, 1, 1 : 1 + H], PH[:, 1, 1 + H :]
         self.MM = np.empty((n, 2, r * r))
-        self.M = [self.MM[i, 0].reshape(r, r) for i in range(n)]
-        self.dM = [self.MM[i, 1].reshape(r, r) for i in range(n)]
         B = n + 1
-        self.Z = [np.zeros((r, q * B)), np.zeros((r, q * B))]
+        # Two (2r, q·B) buffers: rows [0, r) the value and tangents, rows [r, 2r) scratch
+        # for M'_i Z (one matmul with the stacked [M_i; M'_i], whose block 0 is M'_i h).
+        self.Z = [np.zeros((2 * r, q * B)), np.zeros((2 * r, q * B))]
         self.V = model._V
-        self.value0 = self.Z[0][:, 0::B]
-        # Step k (control i = n−1−k) reads buffer k % 2 and writes the other.
-        self.steps = []
+        self.value0 = self.Z[0][:r, 0::B]
+        self.steps = []  # step k (control i = n−1−k) reads buffer k % 2, writes the other
         for k, i in enumerate(range(n - 1, -1, -1)):
             src, dst = self.Z[k % 2], self.Z[(k + 1) % 2]
-            self.steps.append((self.M[i], self.dM[i], src, dst, src[:, 0::B], dst[:, i + 1 :: B]))
-        self.out = self.Z[n % 2].reshape(r * q, B)
+            MdM = self.MM[i].reshape(2 * r, r)  # [M_i; M'_i]
+            self.steps.append((MdM, src[:r], dst, dst[r:, 0::B], dst[:r, i + 1 :: B]))
+        self.out = self.Z[n % 2][:r].reshape(r * q, B)
         C = np.zeros((6, OUTPUTS))
         C[:3, :3] = np.eye(3)
         self.C = C
@@ -231,9 +232,10 @@ class _ChainForward:
         np.multiply(self.cos_v, self.dk, self.dsin_v)
         matmul(self.PH, self.G, self.MM)
         self.value0[...] = self.V
-        for M, dM, src, dst, h, dh in self.steps:
-            matmul(M, src, dst)
-            matmul(dM, h, dh)  # the tangent of control i: M'_i h, h before M_i
+        copyto = np.copyto
+        for MdM, src, dst, dh_new, dh in self.steps:
+            matmul(MdM, src, dst)
+            copyto(dh, dh_new)  # the tangent of control i: M'_i h, h before M_i
         Y = self.W @ self.out  # (12, n+1)
         y = (Y[:, 0] + self.b).tolist()
         r11, r21, r31, r32, r33 = y[3], y[6], y[9], y[10], y[11]
