@@ -11,7 +11,9 @@ model of the whole pose built like a kinematic chain (``architecture="chain"``,
 :mod:`kinlearn.chain_net`): a learned product of one trigonometric matrix per control,
 rank 16, first harmonics (robots whose description says otherwise, such as the
 constant-curvature one, set ``chain_harmonics`` in their ``model_hints``). Adam 3e-3,
-5 % linear warm-up then cosine, batch 512, 600 epochs. Why not the paper's four MLP
+5 % linear warm-up then cosine, batch 512, 1,000 epochs (iiwa14: 19,000 steps, 200 s on 2
+threads; the soft robot's smaller set, at 600 epochs, was under-trained: 1.04 mm held out
+against 0.28 mm at 1,800). Why not the paper's four MLP
 cells: on whole motions held out they do not generalise from 13,290 samples (iiwa14,
 tools/fit_scaling.py: 40 mm / 50° with the best MLP recipe we found, against 0.6 mm /
 0.12° for the chain in less time; the MLP's error falls only as N^-1.6 with more data).
@@ -188,7 +190,7 @@ PRESETS: dict[str, TrainSettings] = {
         angle_layers=(64, 64, 64),
         activation="silu",
         sincos_inputs=True,
-        epochs=600,
+        epochs=1000,
         batch_size=512,
         lr=3e-3,
         schedule="cosine",
