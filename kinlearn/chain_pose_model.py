@@ -29,10 +29,10 @@ import math
 import numpy as np
 
 from kinlearn.chain_net import OUTPUTS, ChainSpec
-from kinlearn.errors import InputError
+from kinlearn.trained_pose_model import TrainedPoseModel
 
 
-class ChainPoseModel:
+class ChainPoseModel(TrainedPoseModel):
     """Pose ``[x, y, z, roll, pitch, yaw]`` and its 6×n Jacobian from a trained chain."""
 
     def __init__(
@@ -44,14 +44,10 @@ class ChainPoseModel:
         training_range: tuple[np.ndarray, np.ndarray],
         meta: dict | None = None,
     ) -> None:
-        self.spec = spec
+        super().__init__(
+            spec, robot_identity=robot_identity, training_range=training_range, meta=meta
+        )
         self.tensors = {k: np.asarray(v) for k, v in tensors.items()}
-        self._identity = dict(robot_identity)
-        lo, hi = (np.asarray(v, dtype=np.float64).copy() for v in training_range)
-        lo.setflags(write=False)
-        hi.setflags(write=False)
-        self._range = (lo, hi)
-        self.meta = dict(meta or {})
         n, F, r, q = spec.n_inputs, spec.n_features, spec.rank, spec.columns
         G = self.tensors["chain.G"].astype(np.float64).reshape(n, F, r * r)
         self._G = G  # (n, F, r²)
@@ -68,30 +64,6 @@ class ChainPoseModel:
         self._k = np.arange(1, spec.harmonics + 1, dtype=np.float64)
         self._r, self._q = r, q
         self._fast = None  # built on the first single-configuration call
-
-    @property
-    def robot_identity(self) -> dict:
-        return dict(self._identity)
-
-    @property
-    def training_range(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._range
-
-    @property
-    def n_inputs(self) -> int:
-        return self.spec.n_inputs
-
-    def _check(self, theta) -> tuple[np.ndarray, bool]:
-        theta = np.asarray(theta, dtype=np.float64)
-        single = theta.ndim == 1
-        th = theta[None, :] if single else theta
-        if th.ndim != 2 or th.shape[1] != self.spec.n_inputs:
-            raise InputError(
-                f"theta must have shape ({self.spec.n_inputs},) or (N, {self.spec.n_inputs}), "
-                f"got {theta.shape}",
-                field="theta",
-            )
-        return th, single
 
     def raw(self, th: np.ndarray, *, jacobian: bool):
         """``y (N, 12)`` (de-normalised ``[P; R]``) and ``∂y/∂θ (N, 12, n)``."""

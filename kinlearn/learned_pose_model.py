@@ -33,6 +33,7 @@ import numpy as np
 
 from kinlearn.augnet import CELL_NAMES, AugNetSpec
 from kinlearn.errors import InputError
+from kinlearn.trained_pose_model import TrainedPoseModel
 
 log = logging.getLogger(__name__)
 
@@ -347,7 +348,7 @@ class _ForwardPath:
         return pose, J
 
 
-class LearnedPoseModel:
+class LearnedPoseModel(TrainedPoseModel):
     """Pose ``[x, y, z, roll, pitch, yaw]`` and its 6×n Jacobian from trained cells."""
 
     def __init__(
@@ -360,13 +361,9 @@ class LearnedPoseModel:
         meta: dict | None = None,
     ) -> None:
         """``layers``: per group key (``"+".join(cell names)``) the list of ``(W, b)``."""
-        self.spec = spec
-        self._identity = dict(robot_identity)
-        lo, hi = (np.asarray(v, dtype=np.float64).copy() for v in training_range)
-        lo.setflags(write=False)
-        hi.setflags(write=False)
-        self._range = (lo, hi)
-        self.meta = dict(meta or {})
+        super().__init__(
+            spec, robot_identity=robot_identity, training_range=training_range, meta=meta
+        )
         self.layers = {k: [(np.asarray(w), np.asarray(b)) for w, b in v] for k, v in layers.items()}
         self._groups = []
         for names, _, _ in spec.groups():
@@ -384,30 +381,7 @@ class LearnedPoseModel:
         self._nr = int(self._rev.sum()) if spec.sincos_inputs else 0
         self._fast = _ForwardPath(self._groups, spec)
 
-    @property
-    def robot_identity(self) -> dict:
-        return dict(self._identity)
-
-    @property
-    def training_range(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._range
-
-    @property
-    def n_inputs(self) -> int:
-        return self.spec.n_inputs
-
     # -- evaluation ---------------------------------------------------------------
-    def _check(self, theta) -> tuple[np.ndarray, bool]:
-        theta = np.asarray(theta, dtype=np.float64)
-        single = theta.ndim == 1
-        th = theta[None, :] if single else theta
-        if th.ndim != 2 or th.shape[1] != self.spec.n_inputs:
-            raise InputError(
-                f"theta must have shape ({self.spec.n_inputs},) or (N, {self.spec.n_inputs}), "
-                f"got {theta.shape}",
-                field="theta",
-            )
-        return th, single
 
     def _encode(self, th: np.ndarray) -> np.ndarray:
         """``(N, n)`` → ``u (d, N)``: [sin θ_r; cos θ_r; θ_p] or θ (normalisation folded)."""
