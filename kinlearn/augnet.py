@@ -30,6 +30,29 @@ CELL_NAMES = ("position", "roll", "pitch", "yaw")
 CELL_OUTPUTS = {"position": 3, "roll": 2, "pitch": 2, "yaw": 2}
 
 
+def normalise_spec(spec) -> None:
+    """Check and fill a frozen spec's ``revolute`` and normalisation fields in place.
+
+    Shared by :class:`AugNetSpec` and :class:`~kinlearn.chain_net.ChainSpec`: one entry per
+    input for ``revolute``, ``input_offset`` (default 0) and ``input_scale`` (default 1),
+    three for ``position_offset`` and ``position_scale``, every scale positive.
+    """
+    n = spec.n_inputs
+    object.__setattr__(spec, "revolute", tuple(bool(r) for r in spec.revolute))
+    for key in ("input_offset", "input_scale", "position_offset", "position_scale"):
+        object.__setattr__(spec, key, tuple(float(v) for v in getattr(spec, key)))
+    if not spec.input_offset:
+        object.__setattr__(spec, "input_offset", (0.0,) * n)
+    if not spec.input_scale:
+        object.__setattr__(spec, "input_scale", (1.0,) * n)
+    if len(spec.revolute) != n or len(spec.input_offset) != n or len(spec.input_scale) != n:
+        raise ValueError("revolute, input_offset and input_scale need one entry per input")
+    if len(spec.position_offset) != 3 or len(spec.position_scale) != 3:
+        raise ValueError("position_offset and position_scale need 3 entries")
+    if min(spec.input_scale + spec.position_scale) <= 0:
+        raise ValueError("normalisation scales must be positive")
+
+
 @dataclass(frozen=True)
 class AugNetSpec:
     """Architecture and normalisation: everything needed to rebuild the network."""
@@ -47,22 +70,9 @@ class AugNetSpec:
     cells: tuple[str, ...] = field(default=CELL_NAMES)
 
     def __post_init__(self):
-        n = self.n_inputs
-        object.__setattr__(self, "revolute", tuple(bool(r) for r in self.revolute))
         for key in ("position_layers", "angle_layers"):
             object.__setattr__(self, key, tuple(int(v) for v in getattr(self, key)))
-        for key in ("input_offset", "input_scale", "position_offset", "position_scale"):
-            object.__setattr__(self, key, tuple(float(v) for v in getattr(self, key)))
-        if not self.input_offset:
-            object.__setattr__(self, "input_offset", (0.0,) * n)
-        if not self.input_scale:
-            object.__setattr__(self, "input_scale", (1.0,) * n)
-        if len(self.revolute) != n or len(self.input_offset) != n or len(self.input_scale) != n:
-            raise ValueError("revolute, input_offset and input_scale need one entry per input")
-        if len(self.position_offset) != 3 or len(self.position_scale) != 3:
-            raise ValueError("position_offset and position_scale need 3 entries")
-        if min(self.input_scale + self.position_scale) <= 0:
-            raise ValueError("normalisation scales must be positive")
+        normalise_spec(self)
         if tuple(self.cells) != CELL_NAMES:
             raise ValueError(f"cells must be {CELL_NAMES}")
 

@@ -45,6 +45,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from kinlearn.augnet import normalise_spec
+
 OUTPUTS = 12  # P (3), R row-major (9)
 
 
@@ -64,20 +66,7 @@ class ChainSpec:
     kind: str = "chain"
 
     def __post_init__(self):
-        n = self.n_inputs
-        object.__setattr__(self, "revolute", tuple(bool(r) for r in self.revolute))
-        for key in ("input_offset", "input_scale", "position_offset", "position_scale"):
-            object.__setattr__(self, key, tuple(float(v) for v in getattr(self, key)))
-        if not self.input_offset:
-            object.__setattr__(self, "input_offset", (0.0,) * n)
-        if not self.input_scale:
-            object.__setattr__(self, "input_scale", (1.0,) * n)
-        if len(self.revolute) != n or len(self.input_offset) != n or len(self.input_scale) != n:
-            raise ValueError("revolute, input_offset and input_scale need one entry per input")
-        if len(self.position_offset) != 3 or len(self.position_scale) != 3:
-            raise ValueError("position_offset and position_scale need 3 entries")
-        if min(self.input_scale + self.position_scale) <= 0:
-            raise ValueError("normalisation scales must be positive")
+        normalise_spec(self)
         if min(self.rank, self.columns, self.harmonics) < 1:
             raise ValueError("rank, columns and harmonics must be >= 1")
         if self.kind != "chain":

@@ -25,12 +25,11 @@ import time
 import numpy as np
 import torch
 
-from kinlearn import __version__
 from kinlearn.chain_net import ChainNet, ChainSpec
 from kinlearn.chain_pose_model import ChainPoseModel
 from kinlearn.errors import TrainingDiverged
 from kinlearn.presets import TrainSettings
-from kinlearn.rotations import RPY_CONVENTION, matrix_from_rpy
+from kinlearn.rotations import matrix_from_rpy
 from kinlearn.training_set import TrainingSet
 
 
@@ -144,18 +143,22 @@ def fit_chain(
     progress=None,
 ):
     """One seed of a chain fit: the same contract as :func:`kinlearn.train.fit`."""
-    from kinlearn.evaluate import evaluate
-    from kinlearn.train import FitResult, check_training_set, pitch_rate_mask, split_indices
+    from kinlearn.train import (
+        check_training_set,
+        fit_meta,
+        fit_result,
+        pitch_rate_mask,
+        split_indices,
+        torch_threads,
+        training_range,
+    )
 
     weights = settings.loss_weights(method)
     check_training_set(training_set)
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
     spec = make_chain_spec(train_ts, settings)
-    old_threads = torch.get_num_threads()
-    if settings.threads > 0:
-        torch.set_num_threads(settings.threads)
-    try:
+    with torch_threads(settings.threads):
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
         net = ChainNet(spec, generator=gen)
@@ -233,53 +236,41 @@ def fit_chain(
             with torch.no_grad():
                 for p, b in zip(params, best_params, strict=True):
                     p.copy_(b)
-    finally:
-        torch.set_num_threads(old_threads)
 
     tensors = {k: v.detach().numpy().copy() for k, v in net.tensors().items()}
-    lo, hi = np.min(train_ts.theta, axis=0), np.max(train_ts.theta, axis=0)
     meta = {
-        "method": method,
-        "seed": seed,
-        "settings": settings.to_dict(),
-        "loss_weights": {"w1": weights[0], "w2": weights[1], "w3": weights[2]},
-        "rate_gain": settings.rate_gain,
+        **fit_meta(
+            training_set,
+            method=method,
+            seed=seed,
+            settings=settings,
+            weights=weights,
+            split=split,
+            train_seconds=train_seconds,
+        ),
         "term_magnitudes": train.magnitudes(),
-        "rate_pitch_limit_deg": limit,
         "rate_rows_dropped": {
             "rotation": int(np.sum(~pitch_rate_mask(train_ts, limit))),
             "of": len(train_ts),
             "why": "|pitch| above rate_pitch_limit_deg (ZYX gimbal lock): rotation rate "
             "term zeroed, value term kept",
         },
-        "control_names": list(training_set.control_names),
-        "sample_period": training_set.sample_period,
-        "rpy": RPY_CONVENTION,
-        "dataset_checksum": training_set.checksum,
-        "split": {k: int(len(v)) for k, v in split.items()},
-        "split_kind": settings.split,
         "best_val_loss": best if math.isfinite(best) else None,
-        "train_seconds": train_seconds,
-        "software_version": __version__,
     }
     model = ChainPoseModel(
         spec,
         tensors,
         robot_identity=training_set.robot_identity,
-        training_range=(lo, hi),
+        training_range=training_range(train_ts),
         meta=meta,
     )
-    test_metrics = evaluate(model, training_set.subset(split["test"]))
-    meta["metrics"] = {"test_measured": test_metrics}
-    model.meta = meta
-    return FitResult(
-        model=model,
+    return fit_result(
+        model,
+        training_set,
         method=method,
         seed=seed,
         settings=settings,
         history=history,
         split=split,
-        test_metrics=test_metrics,
         train_seconds=train_seconds,
-        meta=meta,
     )

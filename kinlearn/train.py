@@ -24,6 +24,7 @@ the dataset's measured values only (``kinlearn.evaluate``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -336,10 +337,7 @@ def fit(
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
     spec = make_spec(train_ts, settings)
-    old_threads = torch.get_num_threads()
-    if settings.threads > 0:
-        torch.set_num_threads(settings.threads)
-    try:
+    with torch_threads(settings.threads):
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
         net = AugNet(spec, generator=gen)
@@ -422,8 +420,6 @@ def fit(
             with torch.no_grad():
                 for p, b in zip(params, best_params, strict=True):
                     p.copy_(b)
-    finally:
-        torch.set_num_threads(old_threads)
 
     return _finish_fit(
         training_set,
@@ -458,50 +454,110 @@ def _finish_fit(
     extra_meta: dict | None = None,
 ) -> FitResult:
     """The trained layers → model, metadata and test metrics (one seed)."""
-    from kinlearn.evaluate import evaluate  # evaluation against measured data only
-
-    lo = np.min(train_ts.theta, axis=0)
-    hi = np.max(train_ts.theta, axis=0)
+    limit = settings.rate_pitch_limit_deg
     meta = {
-        "method": method,
-        "seed": seed,
-        "settings": settings.to_dict(),
-        "loss_weights": {"w1": weights[0], "w2": weights[1], "w3": weights[2]},
-        "rate_gain": settings.rate_gain,
-        "term_magnitudes": term_magnitudes(
-            train_ts,
-            spec,
-            rate_gain=settings.rate_gain,
-            rate_pitch_limit_deg=settings.rate_pitch_limit_deg,
+        **fit_meta(
+            training_set,
+            method=method,
+            seed=seed,
+            settings=settings,
+            weights=weights,
+            split=split,
+            train_seconds=train_seconds,
         ),
-        "rate_pitch_limit_deg": settings.rate_pitch_limit_deg,
+        "term_magnitudes": term_magnitudes(
+            train_ts, spec, rate_gain=settings.rate_gain, rate_pitch_limit_deg=limit
+        ),
         "rate_rows_dropped": {
-            "angle_cells": int(np.sum(~pitch_rate_mask(train_ts, settings.rate_pitch_limit_deg))),
+            "angle_cells": int(np.sum(~pitch_rate_mask(train_ts, limit))),
             "of": len(train_ts),
             "why": "|pitch| above rate_pitch_limit_deg (ZYX gimbal lock): angle-cell rate "
             "term zeroed, value term kept",
         },
-        "control_names": list(training_set.control_names),
-        "sample_period": training_set.sample_period,
-        "rpy": RPY_CONVENTION,
-        "dataset_checksum": training_set.checksum,
-        "split": {k: int(len(v)) for k, v in split.items()},
-        "split_kind": settings.split,
         "best_val_loss": {k: (v if math.isfinite(v) else None) for k, v in best.items()},
-        "train_seconds": train_seconds,
-        "software_version": __version__,
         **(extra_meta or {}),
     }
     model = LearnedPoseModel(
         spec,
         layers,
         robot_identity=training_set.robot_identity,
-        training_range=(lo, hi),
+        training_range=training_range(train_ts),
         meta=meta,
     )
+    return fit_result(
+        model,
+        training_set,
+        method=method,
+        seed=seed,
+        settings=settings,
+        history=history,
+        split=split,
+        train_seconds=train_seconds,
+    )
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's intra-op threads set to ``n`` inside (``n <= 0``: left alone), then restored."""
+    old = torch.get_num_threads()
+    if n > 0:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def training_range(train_ts: TrainingSet) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest and highest value of each control in the training rows."""
+    return np.min(train_ts.theta, axis=0), np.max(train_ts.theta, axis=0)
+
+
+def fit_meta(
+    training_set: TrainingSet,
+    *,
+    method: str,
+    seed: int,
+    settings: TrainSettings,
+    weights: tuple[float, float, float],
+    split: dict[str, np.ndarray],
+    train_seconds: float,
+) -> dict:
+    """The metadata every fit records, whatever its model."""
+    return {
+        "method": method,
+        "seed": seed,
+        "settings": settings.to_dict(),
+        "loss_weights": {"w1": weights[0], "w2": weights[1], "w3": weights[2]},
+        "rate_gain": settings.rate_gain,
+        "rate_pitch_limit_deg": settings.rate_pitch_limit_deg,
+        "control_names": list(training_set.control_names),
+        "sample_period": training_set.sample_period,
+        "rpy": RPY_CONVENTION,
+        "dataset_checksum": training_set.checksum,
+        "split": {k: int(len(v)) for k, v in split.items()},
+        "split_kind": settings.split,
+        "train_seconds": train_seconds,
+        "software_version": __version__,
+    }
+
+
+def fit_result(
+    model,
+    training_set: TrainingSet,
+    *,
+    method: str,
+    seed: int,
+    settings: TrainSettings,
+    history: list[dict],
+    split: dict[str, np.ndarray],
+    train_seconds: float,
+) -> FitResult:
+    """Score ``model`` on its test rows (measured data only), record it, wrap it up."""
+    from kinlearn.evaluate import evaluate  # evaluation against measured data only
+
     test_metrics = evaluate(model, training_set.subset(split["test"]))
-    meta["metrics"] = {"test_measured": test_metrics}
-    model.meta = meta
+    model.meta["metrics"] = {"test_measured": test_metrics}
     return FitResult(
         model=model,
         method=method,
@@ -511,7 +567,7 @@ def _finish_fit(
         split=split,
         test_metrics=test_metrics,
         train_seconds=train_seconds,
-        meta=meta,
+        meta=model.meta,
     )
 
 
@@ -755,10 +811,7 @@ def _fit_stack(
     train_sets = [training_set.subset(sp["train"]) for sp in splits]
     specs = [make_spec(t, settings) for t in train_sets]
     limit = settings.rate_pitch_limit_deg
-    old_threads = torch.get_num_threads()
-    if settings.threads > 0:
-        torch.set_num_threads(settings.threads)
-    try:
+    with torch_threads(settings.threads):
         torch.manual_seed(seeds[0])
         gens = [torch.Generator().manual_seed(k) for k in seeds]
         nets = [AugNet(spec, generator=g) for spec, g in zip(specs, gens, strict=True)]
@@ -896,8 +949,6 @@ def _fit_stack(
                     if has_val[s]:
                         for j in group_params[g]:
                             params[j][s * k : (s + 1) * k] = best_params[j][s * k : (s + 1) * k]
-    finally:
-        torch.set_num_threads(old_threads)
 
     results = []
     for s, k in enumerate(seeds):
