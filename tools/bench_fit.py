@@ -121,6 +121,28 @@ def _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp):
     print(f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)")
 
 
+def _epoch_times(loss_of, opt, s, N, args):
+    """Seconds per epoch of FFNet, AugNet (tangent, jvp) and the explicit way (timed on
+    2 batches of 64 rows, ``loss_of(..., True)``, and scaled to ``N``)."""
+    aug, ff = s.loss_weights("augnet"), s.loss_weights("ffnet")
+
+    def stepper(w, mode, small=False):
+        def step(rows):
+            loss = loss_of(rows, w, mode, small)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        return step
+
+    epoch_time = _timer(N, s.batch_size, args.repeats)
+    t_ff = epoch_time(stepper(ff, "none"))
+    t_tan = epoch_time(stepper(aug, "tangent"))
+    t_jvp = epoch_time(stepper(aug, "jvp"))
+    t_exp = _timer(128, 64, 1)(stepper(aug, "explicit", True)) / 128 * N
+    return t_ff, t_tan, t_jvp, t_exp
+
+
 def _bench_epoch_chain(ts, label, settings, args):
     """One epoch of the chain (``chain_loss``) by rate mode, as ``fit_chain`` steps."""
     s = with_overrides(settings, {"threads": args.threads})
@@ -134,28 +156,17 @@ def _bench_epoch_chain(ts, label, settings, args):
     cols = (data.theta, data.dtheta, data.y, data.dy, data.rate_mask)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
     N, bs = len(train), s.batch_size
-    aug, ff = s.loss_weights("augnet"), s.loss_weights("ffnet")
 
-    def stepper(w, mode):
-        def step(rows):
-            loss = chain_loss(net, *(c[rows] for c in cols), weights=w, rate=mode)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    def loss_of(rows, w, mode, _small=False):
+        return chain_loss(net, *(c[rows] for c in cols), weights=w, rate=mode)
 
-        return step
-
-    epoch_time = _timer(N, bs, args.repeats)
-    t_ff = epoch_time(stepper(ff, "none"))
-    t_tan = epoch_time(stepper(aug, "tangent"))
-    t_jvp = epoch_time(stepper(aug, "jvp"))
     # The explicit way (vmap of per-sample reverse-mode Jacobians) on 2 batches of 64, scaled.
-    t_exp = _timer(128, 64, 1)(stepper(aug, "explicit")) / 128 * N
+    times = _epoch_times(loss_of, opt, s, N, args)
     head = (
         f"{N} training samples, batch {bs}, rank {spec.rank}, columns {spec.columns}, "
         f"harmonics {spec.harmonics}, {args.threads} thread(s)"
     )
-    _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp)
+    _print_epoch(label, head, *times)
 
 
 def _bench_epoch_cells(ts, label, settings, args):
@@ -167,29 +178,19 @@ def _bench_epoch_cells(ts, label, settings, args):
     data = make_targets(train, spec, rate_gain=s.rate_gain)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
     N, bs = len(train), s.batch_size
-    aug, ff = s.loss_weights("augnet"), s.loss_weights("ffnet")
-
-    def stepper(w, mode, rows_of=data):
-        def step(rows):
-            loss = sum(cell_losses(net, rows_of.rows(rows), weights=w, rate=mode).values())
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-
-        return step
-
-    epoch_time = _timer(N, bs, args.repeats)
-    t_ff = epoch_time(stepper(ff, "none"))
-    t_tan = epoch_time(stepper(aug, "tangent"))
-    t_jvp = epoch_time(stepper(aug, "jvp"))
-    # The explicit way on small batches (a per-sample loop): time 2 batches of 64, scale.
     small = data.rows(slice(0, 128))
-    t_exp = _timer(128, 64, 1)(stepper(aug, "explicit", small)) / 128 * N
+
+    def loss_of(rows, w, mode, small_set=False):
+        batch = (small if small_set else data).rows(rows)
+        return sum(cell_losses(net, batch, weights=w, rate=mode).values())
+
+    # The explicit way on small batches (a per-sample loop): time 2 batches of 64, scale.
+    times = _epoch_times(loss_of, opt, s, N, args)
     head = (
         f"{N} training samples, batch {bs}, layers {spec.position_layers}/"
         f"{spec.angle_layers}, {args.threads} thread(s)"
     )
-    _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp)
+    _print_epoch(label, head, *times)
 
 
 def _progress(method, t0):
