@@ -1012,7 +1012,7 @@ def fit_dataset(
     if seeds < 1:
         raise DatasetError("seeds must be >= 1", field="--seeds")
     dataset = Dataset.open(dataset_path)
-    hints = model_hints(dataset.meta)
+    hints = model_hints(dataset.meta, file=Path(dataset_path) / "meta.json")
     settings = with_overrides(get_preset(preset), {**hints, **(overrides or {})})
     settings.loss_weights(method)  # validates the method name early
     ts = dataset.training_set(smoothed=True)
@@ -1041,13 +1041,14 @@ def fit_dataset(
     return saved
 
 
-def model_hints(dataset_meta: dict) -> dict[str, int]:
-    """The chain-shape settings the dataset's robot config suggests (``model_hints``)."""
+def model_hints(dataset_meta: dict, *, file: str | Path | None = None) -> dict[str, int]:
+    """The chain-shape settings the dataset's robot config suggests (``model_hints``);
+    ``file`` (the dataset's ``meta.json``) is named in the error if they are invalid."""
     from kinlearn.config import ModelHints, validate_model
 
     config = dataset_meta.get("robot_config")
     raw = (config.get("model_hints") if isinstance(config, dict) else None) or {}
-    return validate_model(ModelHints, raw, file=None, prefix="robot_config.model_hints").settings()
+    return validate_model(ModelHints, raw, file=file, prefix="robot_config.model_hints").settings()
 
 
 def _with_checksum(ts: TrainingSet, dataset) -> TrainingSet:
