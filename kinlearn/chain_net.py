@@ -5,17 +5,24 @@ A serial chain's forward kinematics is a product of one transform per joint,
 joint's ``Rot(θ)`` is ``a + b cos θ + c sin θ``. ``ChainNet`` learns that form with
 no robot constants, only the structure (a tensor train with trigonometric cores):
 
-    M_i(θ_i) = Σ_f φ_f(u_i) G_{i,f}                 (r × r, learned G)
-    φ(u)     = [1, cos u, sin u, …, cos H u, sin H u]
-    H(θ)     = M_1(θ_1) M_2(θ_2) ⋯ M_n(θ_n) V        (r × q, learned V)
+    M_k(θ) = Σ_f φ_f(u_{c(k)}) G_{k,f}              (r × r, learned G; core k, control c(k))
+    φ(u)   = [1, cos u, sin u, …, cos H u, sin H u]
+    H(θ)   = M_1(θ) M_2(θ) ⋯ M_K(θ) V               (r × q, learned V)
     y(θ)     = W vec H(θ) + b = [P̃ (3); R (9, row-major)]
 
 with ``u_i = θ_i`` for revolute controls and ``u_i = (θ_i − μ_i)/s_i`` otherwise (the
 training range mapped onto [−π/2, π/2]). With ``r = 4, q = 4, H = 1`` (``V = I``) this
 contains every revolute serial chain exactly: ``H`` is then the tip's homogeneous
 transform (tests/test_chain_net.py builds the iiwa14 so); a larger rank is easier to
-optimise and ``H = 2`` also covers a constant-curvature segment's rotation
-``Rz(ψ) Ry(ρ) Rz(−ψ)`` (second harmonics of ψ). ``P̃ = (P − μ_P)/s_P`` as in
+optimise.
+
+A control may drive more than one core (``slots``: the control of each core, in product
+order; by default each control once, in order). A constant-curvature segment is
+``Rz(ψ) A(ρ) Rz(−ψ)``: with the slots ``ψ, ρ, ψ`` it is a product of three one-control
+matrices of rank 4, while with ``ρ, ψ`` alone the bending plane has to be carried through
+the rank (on the soft robot rank 16 fitted its own training rows to 0.8 mm and 2.3°). The
+rate needs no change: a repeated control's tangent enters each of its cores, and forward
+mode sums them. ``P̃ = (P − μ_P)/s_P`` as in
 :mod:`kinlearn.augnet`, so ``Δy = J Δθ`` still holds on normalised quantities; the
 rotation entries are used as they are. The pose is read from ``y``: ``P`` and the ZYX
 angles of ``R`` (:mod:`kinlearn.chain_pose_model`).
@@ -63,6 +70,7 @@ class ChainSpec:
     input_scale: tuple[float, ...] = ()
     position_offset: tuple[float, ...] = (0.0, 0.0, 0.0)
     position_scale: tuple[float, ...] = (1.0, 1.0, 1.0)
+    slots: tuple[int, ...] = ()  # control of each core in product order; () = 0 … n−1
     kind: str = "chain"
 
     def __post_init__(self):
@@ -71,15 +79,31 @@ class ChainSpec:
             raise ValueError("rank, columns and harmonics must be >= 1")
         if self.kind != "chain":
             raise ValueError("kind must be 'chain'")
+        if self.slots:
+            object.__setattr__(self, "slots", tuple(int(i) for i in self.slots))
+            if set(self.slots) != set(range(self.n_inputs)):
+                raise ValueError(
+                    f"slots must name every control 0..{self.n_inputs - 1} (at least once), "
+                    f"got {list(self.slots)}"
+                )
 
     @property
     def n_features(self) -> int:
         return 1 + 2 * self.harmonics
 
+    @property
+    def core_controls(self) -> tuple[int, ...]:
+        """The control of each core, in product order."""
+        return self.slots or tuple(range(self.n_inputs))
+
+    @property
+    def n_cores(self) -> int:
+        return len(self.core_controls)
+
     def tensor_shapes(self) -> dict[str, list[int]]:
         r, q = self.rank, self.columns
         return {
-            "chain.G": [self.n_inputs, self.n_features, r, r],
+            "chain.G": [self.n_cores, self.n_features, r, r],
             "chain.V": [r, q],
             "chain.W": [OUTPUTS, r * q],
             "chain.b": [OUTPUTS],
@@ -109,7 +133,7 @@ class ChainNet(nn.Module):
     ) -> None:
         super().__init__()
         self.spec = spec
-        n, F, r, q = spec.n_inputs, spec.n_features, spec.rank, spec.columns
+        n, F, r, q = spec.n_cores, spec.n_features, spec.rank, spec.columns
 
         def randn(*shape):
             return torch.randn(*shape, generator=generator, dtype=dtype)
@@ -127,12 +151,19 @@ class ChainNet(nn.Module):
 
         self.W = nn.Parameter(uniform(OUTPUTS, r * q))
         self.b = nn.Parameter(uniform(OUTPUTS))
-        self.register_buffer("offset", torch.tensor(spec.input_offset, dtype=dtype))
-        self.register_buffer("scale", torch.tensor(spec.input_scale, dtype=dtype))
+        # Per core (a control's normalisation repeated on each of its cores).
+        c = list(spec.core_controls)
+        self.register_buffer("slots", torch.tensor(c, dtype=torch.long))
+        self._reorder = bool(spec.slots) and c != list(range(spec.n_inputs))
+        self.register_buffer("offset", torch.tensor(spec.input_offset, dtype=dtype)[c])
+        self.register_buffer("scale", torch.tensor(spec.input_scale, dtype=dtype)[c])
         self.register_buffer("k", torch.arange(1, spec.harmonics + 1, dtype=dtype))
 
     def _features(self, theta: torch.Tensor, dtheta: torch.Tensor | None = None):
-        """``φ(u) (B, n, F)`` and, with ``dtheta``, its increment ``φ'(u) Δu``."""
+        """``φ(u) (B, K, F)`` per core and, with ``dtheta``, its increment ``φ'(u) Δu``."""
+        if self._reorder:
+            theta = theta[..., self.slots]
+            dtheta = None if dtheta is None else dtheta[..., self.slots]
         u = (theta - self.offset) / self.scale
         ku = u[..., None] * self.k
         c, s = torch.cos(ku), torch.sin(ku)
@@ -144,7 +175,7 @@ class ChainNet(nn.Module):
         return phi, dphi
 
     def _cores(self, phi: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``(B, n, F)`` → ``n`` cores ``M_i (B, r, r)``.
+        """``(B, K, F)`` → ``K`` cores ``M_k (B, r, r)``.
 
         Unbound once: indexing ``M[i]`` in the loop would make autograd write a full-size
         zero gradient per control (measured: 3x slower steps).

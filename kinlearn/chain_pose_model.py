@@ -15,8 +15,10 @@ onto SO(3)), the ZYX angles and their rows of the Jacobian (eq. 9 in this form):
     dβ = (−h dR₃₁ + R₃₁ dh)/(R₃₁² + h²),   h = √(R₃₂² + R₃₃²),  dh = (R₃₂ dR₃₂ + R₃₃ dR₃₃)/h
     dγ = (R₁₁ dR₂₁ − R₂₁ dR₁₁)/(R₁₁² + R₂₁²)
 
-A batch uses the prefix/suffix form (a handful of batched matmuls over the ``n``
-controls, independent of the batch size). One configuration (the control loop) uses
+With repeated slots (a control driving several cores, :class:`~kinlearn.chain_net.ChainSpec`)
+the products run over the cores and a control's Jacobian column is the sum of its cores'.
+A batch uses the prefix/suffix form (a handful of batched matmuls over the cores,
+independent of the batch size). One configuration (the control loop) uses
 forward mode: the value ``h`` and its ``n`` tangents ``∂h/∂θ_j`` ride as column blocks of
 one ``r × (n+1)q`` matrix ``Z``, so each control costs one matmul ``Z ← M_i Z`` plus its own
 tangent block ``M'_i h``, and the readout of value and Jacobian is one matmul.
@@ -48,9 +50,14 @@ class ChainPoseModel(TrainedPoseModel):
             spec, robot_identity=robot_identity, training_range=training_range, meta=meta
         )
         self.tensors = {k: np.asarray(v) for k, v in tensors.items()}
-        n, F, r, q = spec.n_inputs, spec.n_features, spec.rank, spec.columns
-        G = self.tensors["chain.G"].astype(np.float64).reshape(n, F, r * r)
-        self._G = G  # (n, F, r²)
+        K, F, r, q = spec.n_cores, spec.n_features, spec.rank, spec.columns
+        G = self.tensors["chain.G"].astype(np.float64).reshape(K, F, r * r)
+        self._G = G  # (K, F, r²)
+        # Core k reads control c(k); ``_P (K, n)`` sums the cores' Jacobian columns per control.
+        self._slots = np.asarray(spec.core_controls)
+        self._reorder = list(spec.core_controls) != list(range(spec.n_inputs))
+        self._P = np.zeros((K, spec.n_inputs))
+        self._P[np.arange(K), self._slots] = 1.0
         self._V = self.tensors["chain.V"].astype(np.float64)
         W = self.tensors["chain.W"].astype(np.float64).copy()
         b = self.tensors["chain.b"].astype(np.float64).copy()
@@ -59,14 +66,16 @@ class ChainPoseModel(TrainedPoseModel):
         W[:3] *= ps[:, None]
         b[:3] = po + ps * b[:3]
         self._W, self._b = W, b
-        self._off = np.asarray(spec.input_offset)
-        self._inv_scale = 1.0 / np.asarray(spec.input_scale)
+        self._off = np.asarray(spec.input_offset)[self._slots]  # per core
+        self._inv_scale = 1.0 / np.asarray(spec.input_scale)[self._slots]
         self._k = np.arange(1, spec.harmonics + 1, dtype=np.float64)
         self._r, self._q = r, q
         self._fast = None  # built on the first single-configuration call
 
     def raw(self, th: np.ndarray, *, jacobian: bool):
         """``y (N, 12)`` (de-normalised ``[P; R]``) and ``∂y/∂θ (N, 12, n)``."""
+        if self._reorder:
+            th = th[:, self._slots]  # one column per core
         N, n = th.shape
         r, q = self._r, self._q
         u = (th - self._off) * self._inv_scale
@@ -93,8 +102,8 @@ class ChainPoseModel(TrainedPoseModel):
         for i in range(1, n):
             np.matmul(L[i - 1], M[i - 1], L[i])
         dH = L @ dM @ S[1:]  # (n, N, r, q): ∂H/∂θ_i
-        dy = self._W @ dH.reshape(n, N, r * q).transpose(1, 2, 0)  # (N, 12, n)
-        return y, dy
+        dy = self._W @ dH.reshape(n, N, r * q).transpose(1, 2, 0)  # (N, 12, K)
+        return y, (dy @ self._P if self._reorder else dy)
 
     def _single(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One configuration by forward mode (:class:`_ChainForward`)."""
@@ -149,8 +158,9 @@ class _ChainForward:
 
     ``Z (r, q·(n+1))`` holds the value ``h`` and the tangents ``∂h/∂θ_j`` interleaved
     (column ``c·(n+1) + b``: block ``b`` = 0 for the value, ``j+1`` for control ``j``), so
-    each control is one matmul into a fixed buffer (``[M_i; M'_i] Z`` gives ``Z' = M_i Z``
-    and, in its block 0, control i's own tangent ``M'_i h``, copied into place), and
+    each core is one matmul into a fixed buffer (``[M_k; M'_k] Z`` gives ``Z' = M_k Z``
+    and, in its block 0, the core's own tangent ``M'_k h``, copied into its control's
+    block, or added there when a core to its right already drives that control), and
     ``Z.reshape(r·q, n+1)`` makes the readout of value and Jacobian one matmul ``W Z``.
     The RPY rows are one more: ``J = C(y) ∂y/∂θ`` with the 6 × 12 coefficients of the
     module docstring. About 25 numpy calls in all; the
@@ -159,34 +169,46 @@ class _ChainForward:
 
     def __init__(self, model: ChainPoseModel) -> None:
         spec = model.spec
-        n, r, q, H = spec.n_inputs, model._r, model._q, spec.harmonics
+        n, K, r, q, H = spec.n_inputs, spec.n_cores, model._r, model._q, spec.harmonics
         F = 1 + 2 * H
-        self.n, self.H = n, H
-        self.G = model._G
+        self.slots = model._slots if model._reorder else None
+        # Features in the order [1, cos u…cos Hu, sin Hu…sin u] (G's axis permuted to match):
+        # then all 2H harmonics are one sin() of ``kθ·a + c`` (cos x = sin(x + π/2)), and
+        # φ' is that row reversed times ``[−k…, k…]·∂u/∂θ`` — 4 numpy calls, not 8.
+        perm = [0, *range(1, H + 1), *range(2 * H, H, -1)]
+        self.G = np.ascontiguousarray(model._G[:, perm])
         self.W, self.b = model._W, model._b
-        self.identity_input = bool(np.all(model._off == 0) and np.all(model._inv_scale == 1))
-        self.off, self.inv_scale = model._off, model._inv_scale
-        self.k = model._k
-        self.dk = self.k[None, :] * model._inv_scale[:, None]  # (n, H): ∂(k u)/∂θ
-        self.ku = np.empty((n, H))
-        PH = np.zeros((n, 2, F))  # per control: [φ; φ'] rows
+        a = model._k[None, :] * model._inv_scale[:, None]  # (K, H): ∂(k u)/∂θ
+        c = -a * model._off[:, None]
+        self.a2 = np.concatenate([a, a[:, ::-1]], axis=1)  # (K, 2H)
+        self.c2 = np.concatenate([c + math.pi / 2, c[:, ::-1]], axis=1)
+        self.d2 = np.concatenate([-a, a[:, ::-1]], axis=1)
+        self.x = np.empty((K, 2 * H))
+        PH = np.zeros((K, 2, F))  # per core: [φ; φ'] rows
         PH[:, 0, 0] = 1.0
         self.PH = PH
-        self.cos_v, self.sin_v = PH[:, 0, 1 : 1 + H], PH[:, 0, 1 + H :]
-        self.dcos_v, self.dsin_v = PH[:, 1, 1 : 1 + H], PH[:, 1, 1 + H :]
-        self.MM = np.empty((n, 2, r * r))
-        B = n + 1
+        self.phi, self.phi_rev, self.dphi = PH[:, 0, 1:], PH[:, 0, :0:-1], PH[:, 1, 1:]
+        self.MM = np.empty((K, 2, r * r))
+        B = n + 1  # value + one tangent block per control (a repeated control's cores add)
         # Two (2r, q·B) buffers: rows [0, r) the value and tangents, rows [r, 2r) scratch
-        # for M'_i Z (one matmul with the stacked [M_i; M'_i], whose block 0 is M'_i h).
-        self.Z = [np.zeros((2 * r, q * B)), np.zeros((2 * r, q * B))]
-        self.V = model._V
-        self.value0 = self.Z[0][:r, 0::B]
-        self.steps = []  # step k (control i = n−1−k) reads buffer k % 2, writes the other
-        for k, i in enumerate(range(n - 1, -1, -1)):
-            src, dst = self.Z[k % 2], self.Z[(k + 1) % 2]
-            MdM = self.MM[i].reshape(2 * r, r)  # [M_i; M'_i]
-            self.steps.append((MdM, src[:r], dst, dst[r:, 0::B], dst[:r, i + 1 :: B]))
-        self.out = self.Z[n % 2][:r].reshape(r * q, B)
+        # for M'_j Z (one matmul with the stacked [M_j; M'_j], whose block 0 is M'_j h).
+        # The first step reads a constant buffer: V as the value, no tangents yet.
+        start = np.zeros((r, q * B))
+        start[:, 0::B] = model._V
+        Z = [np.zeros((2 * r, q * B)), np.zeros((2 * r, q * B))]
+        self.steps = []  # step k (core j = K−1−k) writes buffer k % 2
+        seen: set[int] = set()
+        src = start
+        for k, j in enumerate(range(K - 1, -1, -1)):
+            i = int(model._slots[j])  # the core's control
+            dst = Z[k % 2]
+            MdM = self.MM[j].reshape(2 * r, r)  # [M_j; M'_j]
+            # A control's first core (from the right) writes its tangent; later ones add.
+            put = np.add if i in seen else None
+            seen.add(i)
+            self.steps.append((MdM, src[:r], dst, dst[r:, 0::B], dst[:r, i + 1 :: B], put))
+            src = dst
+        self.out = src[:r].reshape(r * q, B)
         C = np.zeros((6, OUTPUTS))
         C[:3, :3] = np.eye(3)
         self.C = C
@@ -196,18 +218,20 @@ class _ChainForward:
 
     def run(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         matmul = np.matmul
-        u = theta if self.identity_input else (theta - self.off) * self.inv_scale
-        np.multiply(u[:, None], self.k, self.ku)
-        np.cos(self.ku, self.cos_v)
-        np.sin(self.ku, self.sin_v)
-        np.multiply(self.sin_v, -self.dk, self.dcos_v)
-        np.multiply(self.cos_v, self.dk, self.dsin_v)
+        if self.slots is not None:
+            theta = theta[self.slots]
+        np.multiply(theta[:, None], self.a2, self.x)
+        np.add(self.x, self.c2, self.x)
+        np.sin(self.x, self.phi)
+        np.multiply(self.phi_rev, self.d2, self.dphi)
         matmul(self.PH, self.G, self.MM)
-        self.value0[...] = self.V
         copyto = np.copyto
-        for MdM, src, dst, dh_new, dh in self.steps:
+        for MdM, src, dst, dh_new, dh, put in self.steps:
             matmul(MdM, src, dst)
-            copyto(dh, dh_new)  # the tangent of control i: M'_i h, h before M_i
+            if put is None:
+                copyto(dh, dh_new)  # the tangent of core j's control: M'_j h, h before M_j
+            else:
+                put(dh, dh_new, out=dh)
         Y = self.W @ self.out  # (12, n+1)
         y = (Y[:, 0] + self.b).tolist()
         r11, r21, r31, r32, r33 = y[3], y[6], y[9], y[10], y[11]

@@ -27,7 +27,7 @@ import torch
 
 from kinlearn.chain_net import ChainNet, ChainSpec
 from kinlearn.chain_pose_model import ChainPoseModel
-from kinlearn.errors import TrainingDiverged
+from kinlearn.errors import ConfigError, TrainingDiverged
 from kinlearn.presets import TrainSettings
 from kinlearn.rotations import matrix_from_rpy
 from kinlearn.training_set import TrainingSet
@@ -45,6 +45,17 @@ def make_chain_spec(ts: TrainingSet, settings: TrainSettings) -> ChainSpec:
     off = np.where(rev, 0.0, (lo + hi) / 2)
     scale = np.where(rev, 1.0, half / (math.pi / 2))
     s = np.std(ts.position, axis=0)
+    slots: tuple[int, ...] = ()
+    if settings.chain_order is not None:
+        names = list(ts.control_names)
+        bad = sorted(set(settings.chain_order) - set(names))
+        missing = [c for c in names if c not in settings.chain_order]
+        if bad or missing:
+            raise ConfigError(
+                f"unknown controls {bad}, missing {missing} (controls: {', '.join(names)})",
+                field="settings.chain_order",
+            )
+        slots = tuple(names.index(c) for c in settings.chain_order)
     return ChainSpec(
         n_inputs=ts.theta.shape[1],
         revolute=tuple(bool(r) for r in rev),
@@ -55,6 +66,7 @@ def make_chain_spec(ts: TrainingSet, settings: TrainSettings) -> ChainSpec:
         input_scale=tuple(scale),
         position_offset=tuple(np.mean(ts.position, axis=0)),
         position_scale=tuple(np.where(s > 1e-9, s, 1.0)),
+        slots=slots,
     )
 
 

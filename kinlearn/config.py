@@ -77,16 +77,21 @@ class ModelHints(StrictModel):
 
     Applied over the preset by ``kinlearn fit`` (``--set`` still wins): only the shape of
     the chain (:mod:`kinlearn.chain_net`), which follows from the robot's kinematics, e.g.
-    ``chain_harmonics: 2`` for constant-curvature segments (second harmonics of the
-    bending-plane angle).
+    ``chain_order: [psi1, rho1, psi1, …]`` for constant-curvature segments
+    ``Rz(ψ) A(ρ) Rz(−ψ)`` (the control of each core, in product order; a control may
+    drive several cores).
     """
 
     chain_harmonics: int | None = Field(None, ge=1, le=8)
     chain_rank: int | None = Field(None, ge=1, le=128)
     chain_columns: int | None = Field(None, ge=1, le=64)
+    chain_order: list[str] | None = Field(None, min_length=1, max_length=256)
 
-    def settings(self) -> dict[str, int]:
-        return {k: v for k, v in self.model_dump().items() if v is not None}
+    def settings(self) -> dict[str, object]:
+        out = {k: v for k, v in self.model_dump().items() if v is not None}
+        if "chain_order" in out:
+            out["chain_order"] = tuple(out["chain_order"])
+        return out
 
 
 class RobotConfig(StrictModel):
@@ -135,6 +140,15 @@ class RobotConfig(StrictModel):
             value = getattr(self, key)
             if isinstance(value, list) and len(value) != n:
                 raise ValueError(f"{key} has {len(value)} entries, controls has {n}")
+        order = self.model_hints.chain_order
+        if order is not None:
+            unknown = sorted(set(order) - set(self.controls))
+            missing = [c for c in self.controls if c not in order]
+            if unknown or missing:
+                raise ValueError(
+                    f"model_hints.chain_order: unknown controls {unknown}, missing {missing} "
+                    "(each control at least once)"
+                )
         lo, hi = np.array(self.limits.lower), np.array(self.limits.upper)
         home = np.array(self.home)
         if np.any(home < lo) or np.any(home > hi):

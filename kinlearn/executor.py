@@ -12,6 +12,10 @@ Order of work (nothing moves before step 4):
    path file's tolerance are input errors. Ruckig smoothing
    (:mod:`kinlearn.trajectory_smoother`) with time scaling; the whole command
    stream is checked against every limit as the HAL checks it.
+   The IK searches only the model's training range (intersected with the joint
+   limits) unless ``ik_range="limits"``: a redundant robot has many solutions, and
+   the one the IK drifts to need not lie where the model was trained (on the soft
+   robot, regulation targets solved at the limits were off by up to 12 mm).
 3. **Warnings before motion**: gimbal lock on the desired or planned path, and
    joint values outside the model's training range (refused unless
    ``allow_extrapolation``: the model has never seen them, so its commands there
@@ -65,6 +69,8 @@ class ExecuteSettings:
     max_ik_steps: int = 20000  # the IK step is a multiple of the control period under this
     ik_period: float | None = None  # force the IK step (s, rounded to control periods)
     allow_extrapolation: bool = False
+    # "trained": the IK's box is the model's training range ∩ the limits; "limits": the limits
+    ik_range: str = "trained"
     lost_link_reads: int = 20  # this many invalid reads in a row = link lost
 
     def ik_period_for(self, control_period: float, duration: float) -> float:
@@ -213,6 +219,24 @@ class Executor:
             )
         return plan
 
+    def ik_box(self, d: RobotDescription) -> tuple[np.ndarray, np.ndarray]:
+        """The joint range the IK may search: the limits, narrowed to the model's training
+        range unless ``ik_range == "limits"`` (or the model records none)."""
+        if self.settings.ik_range not in ("trained", "limits"):
+            raise ValueError(f"ik_range: 'trained' or 'limits', not {self.settings.ik_range!r}")
+        lower, upper = np.asarray(d.lower, dtype=float), np.asarray(d.upper, dtype=float)
+        rng = getattr(self.model, "training_range", None)
+        if self.settings.ik_range == "limits" or rng is None:
+            return lower, upper
+        lo, hi = (np.asarray(a, dtype=float) for a in rng)
+        return np.maximum(lower, lo), np.minimum(upper, hi)
+
+    def _unreachable_hint(self) -> str:
+        trained = getattr(self.model, "training_range", None)
+        if self.settings.ik_range == "limits" or trained is None:
+            return ""
+        return " within the model's training range (--ik-range limits searches all limits)"
+
     def _ik_period(self, d: RobotDescription, duration: float) -> float:
         return self.settings.ik_period_for(d.control_period, duration)
 
@@ -220,10 +244,14 @@ class Executor:
         path: DesiredPath = spec.task
         s = self.settings
         tol = path.tolerance
-        reg = Regulator(self.model, lower=d.lower, upper=d.upper, settings=s.ik)
+        lower, upper = self.ik_box(d)
+        hint = self._unreachable_hint()
+        reg = Regulator(self.model, lower=lower, upper=upper, settings=s.ik)
         start = reg.solve(path.poses[:1], path.mask, d.home)
-        _check_reached(start, tol, file=spec.source, field="path", what="the path's first pose")
-        tracker = PathTracker(self.model, lower=d.lower, upper=d.upper, settings=s.ik)
+        _check_reached(
+            start, tol, file=spec.source, field="path", what="the path's first pose", hint=hint
+        )
+        tracker = PathTracker(self.model, lower=lower, upper=upper, settings=s.ik)
         dt_ik = self._ik_period(d, path.duration)
         track = tracker.track(path, start.theta[0], dt=dt_ik)
         if not np.all(np.isfinite(track.theta)):
@@ -232,7 +260,9 @@ class Executor:
         th_k = _interp_rows(path.times, track.times, track.theta)
         predicted = self.model.pose(th_k)
         e = pose_error(path.poses, predicted)
-        _check_errors(e, path.mask, tol, spec.source, "path", path.times, unit="t = {:.3f} s")
+        _check_errors(
+            e, path.mask, tol, spec.source, "path", path.times, unit="t = {:.3f} s", hint=hint
+        )
         smoother = TrajectorySmoother(d, margin=s.smoother_margin)
         warped = smoother.time_warp(track.times, track.theta, coarse_period=s.warp_grid)
         lam = float(warped[-1] / track.times[-1]) if track.times[-1] > 0 else 1.0
@@ -284,14 +314,20 @@ class Executor:
     def _plan_regulation(self, spec: PathSpec, d: RobotDescription) -> Plan:
         task: RegulationTask = spec.task
         s = self.settings
-        reg = Regulator(self.model, lower=d.lower, upper=d.upper, settings=s.ik)
+        lower, upper = self.ik_box(d)
+        reg = Regulator(self.model, lower=lower, upper=upper, settings=s.ik)
         sol = reg.solve(task.targets, task.mask, d.home)
         if not np.all(np.isfinite(sol.theta)):
             raise IKError("regulation diverged (non-finite joint values)")
         unreached: list[str] = []
         try:
             _check_reached(
-                sol, task.tolerance, file=spec.source, field="regulation.targets", what=None
+                sol,
+                task.tolerance,
+                file=spec.source,
+                field="regulation.targets",
+                what=None,
+                hint=self._unreachable_hint(),
             )
         except ConfigError as err:
             if task.on_unreachable != "run":
@@ -532,7 +568,7 @@ def _check_reported(expected: RobotDescription, reported: RobotDescription, *, f
         raise ConfigError("the robot reports another home than its config", file=file, field="home")
 
 
-def _check_reached(result, tol, *, file, field: str, what: str | None) -> None:
+def _check_reached(result, tol, *, file, field: str, what: str | None, hint: str = "") -> None:
     bad = np.flatnonzero(
         (result.position_error > tol.position) | (result.angle_error > np.radians(tol.angle_deg))
     )
@@ -543,7 +579,7 @@ def _check_reached(result, tol, *, file, field: str, what: str | None) -> None:
     fld = field if what else f"{field}.{i}"
     more = f" ({bad.size} targets in all)" if what is None and bad.size > 1 else ""
     raise ConfigError(
-        f"{where} is unreachable on the model: IK residual "
+        f"{where} is unreachable on the model{hint}: IK residual "
         f"{result.position_error[i] * 1e3:.1f} mm, "
         f"{np.degrees(result.angle_error[i]):.2f} deg (tolerance {tol.position * 1e3:g} mm, "
         f"{tol.angle_deg:g} deg){more}",
@@ -552,7 +588,7 @@ def _check_reached(result, tol, *, file, field: str, what: str | None) -> None:
     )
 
 
-def _check_errors(e, mask, tol, file, field, times, *, unit: str) -> None:
+def _check_errors(e, mask, tol, file, field, times, *, unit: str, hint: str = "") -> None:
     mask = np.asarray(mask, dtype=bool)
     pe = np.linalg.norm(e[:, :3][:, mask[:3]], axis=1) if mask[:3].any() else np.zeros(len(e))
     ae = np.max(np.abs(e[:, 3:][:, mask[3:]]), axis=1) if mask[3:].any() else np.zeros(len(e))
@@ -560,7 +596,7 @@ def _check_errors(e, mask, tol, file, field, times, *, unit: str) -> None:
     if bad.size:
         i = int(bad[0])
         raise ConfigError(
-            f"the path is unreachable on the model from {unit.format(times[i])} on: "
+            f"the path is unreachable on the model{hint} from {unit.format(times[i])} on: "
             f"IK error {pe[i] * 1e3:.1f} mm, {np.degrees(ae[i]):.2f} deg "
             f"(tolerance {tol.position * 1e3:g} mm, {tol.angle_deg:g} deg)",
             file=file,

@@ -9,8 +9,13 @@ and no validation set (the last epoch is kept).
 ``default`` is the same AugNet method (the same loss, eq. 4, with the same weights) on a
 model of the whole pose built like a kinematic chain (``architecture="chain"``,
 :mod:`kinlearn.chain_net`): a learned product of one trigonometric matrix per control,
-rank 16, first harmonics (robots whose description says otherwise, such as the
-constant-curvature one, set ``chain_harmonics`` in their ``model_hints``). Adam 3e-3,
+rank 4, first harmonics (robots whose description says otherwise, such as the
+constant-curvature one, set ``chain_*`` in their ``model_hints``). Rank 4 is a homogeneous
+transform's, which a revolute chain is exactly: on the iiwa14 (seed 0, whole motions held
+out, 1,000 epochs) rank 4 reached 0.029 mm / 0.009° (max 0.08 mm), rank 8 0.16 mm / 0.016°,
+rank 16 0.30 mm / 0.056°, and the single-sample call is cheapest at 4. The soft robot's
+position is not a finite trigonometric product, and it keeps rank 16 (0.21 mm against
+0.31 mm at 8). Adam 3e-3,
 5 % linear warm-up then cosine, batch 512, 1,000 epochs (iiwa14: 19,000 steps, 200 s on 2
 threads; the soft robot's smaller set, at 600 epochs, was under-trained: 1.04 mm held out
 against 0.28 mm at 1,800). Why not the paper's four MLP
@@ -59,6 +64,8 @@ class TrainSettings:
     chain_rank: int = 16
     chain_columns: int = 4
     chain_harmonics: int = 1
+    # the control of each chain core, in product order (None: each control once, in order)
+    chain_order: tuple[str, ...] | None = None
     position_layers: tuple[int, ...] | None = None
     angle_layers: tuple[int, ...] | None = None
     activation: str = "silu"
@@ -182,7 +189,7 @@ class TrainSettings:
 PRESETS: dict[str, TrainSettings] = {
     "default": TrainSettings(
         architecture="chain",
-        chain_rank=16,
+        chain_rank=4,
         chain_columns=4,
         chain_harmonics=1,
         warmup=0.05,
@@ -224,6 +231,9 @@ def preset(name: str) -> TrainSettings:
 def _parse_value(name: str, text: str, current):
     kind = type(current)
     try:
+        if name == "chain_order":
+            names = tuple(v for v in text.replace(" ", "").strip("[]()").split(",") if v)
+            return None if text.lower() == "none" else names
         if name in ("position_layers", "angle_layers"):
             return tuple(int(v) for v in text.replace(" ", "").strip("[]()").split(",") if v)
         if isinstance(current, bool) or name == "sincos_inputs":

@@ -18,10 +18,12 @@ from test_model import IIWA_ALPHA, IIWA_D, IIWA_IDENTITY, DHArm, dh_training_set
 from kinlearn.chain_net import ChainNet, ChainSpec
 from kinlearn.chain_pose_model import ChainPoseModel
 from kinlearn.chain_train import ChainTargets, chain_loss, make_chain_spec, rotation_targets
+from kinlearn.config import validate_model
 from kinlearn.errors import ConfigError, InputError, ModelError
 from kinlearn.evaluate import evaluate
 from kinlearn.model_io import load_model, save_model
 from kinlearn.presets import TrainSettings, preset, with_overrides
+from kinlearn.registry import load_robot_config
 from kinlearn.rotations import matrix_from_rpy, rpy_from_matrix
 from kinlearn.train import fit, model_hints, pitch_rate_mask
 
@@ -30,15 +32,23 @@ torch.set_num_threads(1)
 N_IN = 7
 # Two controls that are not revolute (their range is mapped onto [-pi/2, pi/2]).
 MIXED = (True, False, True, True, False, True, True)
+# Cores -> controls with repeats and a swap (every control at least once).
+SLOTS = (1, 0, 1, 2, 4, 3, 4, 5, 6, 5)
+CASES = [(1, (True,) * N_IN, ()), (2, MIXED, ()), (2, MIXED, SLOTS)]
+CASE_IDS = ["revolute", "mixed", "mixed, repeated slots"]
 
 
 # -- helpers -----------------------------------------------------------------------------
-def _targets(*, harmonics=2, rank=5, columns=3, pitch_limit=None, seed=0):
+def _targets(*, harmonics=2, rank=5, columns=3, pitch_limit=None, seed=0, order=None):
     """A small float64 net and its targets on a synthetic arm with two non-revolute controls."""
     ts = dh_training_set(motions=2, samples=30, seed=seed)
     ts = dataclasses.replace(ts, revolute=MIXED)
     settings = TrainSettings(
-        architecture="chain", chain_rank=rank, chain_columns=columns, chain_harmonics=harmonics
+        architecture="chain",
+        chain_rank=rank,
+        chain_columns=columns,
+        chain_harmonics=harmonics,
+        chain_order=None if order is None else tuple(ts.control_names[i] for i in order),
     )
     spec = make_chain_spec(ts, settings)
     net = ChainNet(spec, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
@@ -53,7 +63,7 @@ def _batch(data, rows=None):
     return (data.theta[sl], data.dtheta[sl], data.y[sl], data.dy[sl], data.rate_mask[sl])
 
 
-def _spec(*, harmonics=2, rank=5, columns=3, revolute=MIXED):
+def _spec(*, harmonics=2, rank=5, columns=3, revolute=MIXED, slots=()):
     off = tuple(0.0 if r else 0.3 * (i - 2) for i, r in enumerate(revolute))
     scale = tuple(1.0 if r else 0.4 + 0.1 * i for i, r in enumerate(revolute))
     return ChainSpec(
@@ -66,6 +76,7 @@ def _spec(*, harmonics=2, rank=5, columns=3, revolute=MIXED):
         input_scale=scale,
         position_offset=(0.1, -0.2, 0.9),
         position_scale=(0.4, 0.5, 0.3),
+        slots=slots,
     )
 
 
@@ -196,8 +207,10 @@ def test_rate_term_gradient_nonzero_and_matches_finite_differences(mode):
                 assert abs(fd - g[idx].item()) <= 1e-6 * max(1.0, abs(fd)), (name, idx, fd, g[idx])
 
 
-def test_rate_mode_equals_explicit_and_same_gradients():
-    _, _, net, data = _targets()
+@pytest.mark.parametrize("order", [None, SLOTS], ids=["in order", "repeated slots"])
+def test_rate_mode_equals_explicit_and_same_gradients(order):
+    _, spec, net, data = _targets(order=order)
+    assert spec.core_controls == (tuple(range(N_IN)) if order is None else SLOTS)
     theta, dtheta, y, dy, mask = _batch(data, rows=12)
     y_t, r_t = net.value_and_rate(theta, dtheta, mode="tangent")
     y_j, r_j = net.value_and_rate(theta, dtheta, mode="jvp")
@@ -248,9 +261,9 @@ def test_chain_targets_rotation_rates_and_pitch_mask():
 
 
 # -- the numpy model -----------------------------------------------------------------------
-@pytest.mark.parametrize("harmonics,revolute", [(1, (True,) * N_IN), (2, MIXED)])
-def test_numpy_model_matches_torch(harmonics, revolute):
-    model, net = _random_model(harmonics=harmonics, revolute=revolute)
+@pytest.mark.parametrize("harmonics,revolute,slots", CASES, ids=CASE_IDS)
+def test_numpy_model_matches_torch(harmonics, revolute, slots):
+    model, net = _random_model(harmonics=harmonics, revolute=revolute, slots=slots)
     theta = np.random.default_rng(2).uniform(-2.5, 2.5, (9, N_IN))
     th = torch.as_tensor(theta)
     y = net(th).detach().numpy()
@@ -268,9 +281,9 @@ def test_numpy_model_matches_torch(harmonics, revolute):
     np.testing.assert_allclose(dy, Jt, rtol=0, atol=1e-12 * max(1.0, np.abs(Jt).max()))
 
 
-@pytest.mark.parametrize("harmonics,revolute", [(1, (True,) * N_IN), (2, MIXED)])
-def test_pose_jacobian_matches_finite_differences(harmonics, revolute):
-    model, _ = _random_model(harmonics=harmonics, revolute=revolute, seed=3)
+@pytest.mark.parametrize("harmonics,revolute,slots", CASES, ids=CASE_IDS)
+def test_pose_jacobian_matches_finite_differences(harmonics, revolute, slots):
+    model, _ = _random_model(harmonics=harmonics, revolute=revolute, slots=slots, seed=3)
     rng = np.random.default_rng(3)
     thetas = rng.uniform(-2.5, 2.5, (4, N_IN))
     # Controls at ±π (a full turn of a revolute joint, a large value for the others).
@@ -309,9 +322,9 @@ def test_pose_jacobian_near_pi_output(which):
     np.testing.assert_allclose(JJ, [J, J2], rtol=0, atol=1e-10)
 
 
-@pytest.mark.parametrize("harmonics,revolute", [(1, (True,) * N_IN), (2, MIXED)])
-def test_single_sample_path_equals_batched(harmonics, revolute):
-    model, _ = _random_model(harmonics=harmonics, revolute=revolute, seed=5)
+@pytest.mark.parametrize("harmonics,revolute,slots", CASES, ids=CASE_IDS)
+def test_single_sample_path_equals_batched(harmonics, revolute, slots):
+    model, _ = _random_model(harmonics=harmonics, revolute=revolute, slots=slots, seed=5)
     th = np.random.default_rng(5).uniform(-3, 3, (6, N_IN))
     P, JJ = model.pose_and_jacobian(th)
     for k in range(len(th)):
@@ -359,17 +372,56 @@ def test_exact_dh_chain_gives_the_arm_pose_rpy_and_jacobian():
     np.testing.assert_allclose(y[:, 3:].reshape(-1, 3, 3), R_true, rtol=0, atol=1e-13)
 
 
+def test_repeated_slots_make_a_constant_curvature_rotation_exact():
+    """The soft robot's rotation, ``Π_k Rz(ψ_k) Ry(ρ_k) Rz(−ψ_k)``, is a chain of rank 3
+    with first harmonics once ψ drives two cores (``ψ, ρ, ψ``): the model's ZYX angles equal
+    the simulator's."""
+    from kinlearn.registry import open_robot
+
+    with open_robot("soft3cc") as h:
+        gt = h.robot.ground_truth()
+    # Rot(a) = G0 + cos a G1 + sin a G2 about z (sign −1: Rz(−a)) and about y.
+    rz = [np.diag([0.0, 0.0, 1.0]), np.diag([1.0, 1.0, 0.0])]
+    Sz = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    ry = [np.diag([0.0, 1.0, 0.0]), np.diag([1.0, 0.0, 1.0])]
+    Sy = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    slots, cores = [], []
+    for seg in range(3):  # controls rho_k = 2k, psi_k = 2k + 1
+        rho, psi = 2 * seg, 2 * seg + 1
+        slots += [psi, rho, psi]
+        cores += [np.stack([*rz, Sz]), np.stack([*ry, Sy]), np.stack([*rz, -Sz])]
+    spec = ChainSpec(n_inputs=6, revolute=(True,) * 6, rank=3, columns=3, slots=tuple(slots))
+    W = np.zeros((12, 9))
+    W[3:] = np.eye(9)  # y[3:] = vec(H) = R (row-major), no position
+    tensors = {"chain.G": np.stack(cores), "chain.V": np.eye(3), "chain.W": W,
+               "chain.b": np.zeros(12)}  # fmt: skip
+    model = ChainPoseModel(
+        spec, tensors, robot_identity=gt.robot_identity,
+        training_range=(np.full(6, -1.6), np.full(6, 1.6)),
+    )  # fmt: skip
+    theta = np.random.default_rng(9).uniform(-1.5, 1.5, (25, 6))
+    R_true = matrix_from_rpy(gt.pose(theta)[:, 3:])
+    np.testing.assert_allclose(model.rotation(theta), R_true, rtol=0, atol=1e-12)
+    pose, J = model.pose_and_jacobian(theta)
+    _, J_true = gt.pose_and_jacobian(theta)
+    np.testing.assert_allclose(J[:, 3:], J_true[:, 3:], rtol=0, atol=1e-9)
+    p1, j1 = model.pose_and_jacobian(theta[0])  # the single-sample path sums the slots too
+    np.testing.assert_allclose(j1[3:], J_true[0, 3:], rtol=0, atol=1e-9)
+
+
 # -- save / load -----------------------------------------------------------------------------
 def _meta():
     return {"method": "augnet", "seed": 0, "dataset_checksum": "sha256:test", "metrics": {}}
 
 
-def test_save_load_bit_identical(tmp_path):
-    model, _ = _random_model(seed=7)
+@pytest.mark.parametrize("slots", [(), SLOTS], ids=["in order", "repeated slots"])
+def test_save_load_bit_identical(tmp_path, slots):
+    model, _ = _random_model(seed=7, slots=slots)
     save_model(tmp_path / "m", model, meta=_meta())
     doc = json.loads((tmp_path / "m" / "model.json").read_text())
     assert doc["architecture"]["kind"] == "chain"
     assert doc["architecture"]["rank"] == 5 and doc["architecture"]["harmonics"] == 2
+    assert doc["architecture"]["slots"] == list(slots)
     assert doc["normalization"]["input_scale"] == list(model.spec.input_scale)
     loaded = load_model(tmp_path / "m")
     assert isinstance(loaded, ChainPoseModel) and loaded.spec == model.spec
@@ -447,27 +499,30 @@ def test_weights_that_do_not_fit_the_spec_are_refused(tmp_path, change):
 
 # -- a real learning run ---------------------------------------------------------------------
 def test_small_default_fit_learns_against_ground_truth(tmp_path):
-    """The default preset (the chain) on 16 motions × 50 samples, held-out whole motions,
-    against the exact arm. 570 training rows, 150 short epochs (about 6 s on 1 thread).
+    """The default preset (the chain, rank 4) on 16 motions × 50 samples, held-out whole
+    motions, against the exact arm. 570 training rows, 600 short epochs (about 8 s on 1
+    thread).
 
-    Measured here (seed 0): median tip error 13.0 mm, orientation 4.5°, position Jacobian
-    9.6 % off (fit seeds 1-3: 10.8-14.6 mm, 4.4-5.0°, 9.1-11.3 %); after 1 epoch: 202 mm,
-    47°, 98 %. Bounds with about 2.3x margin: 30 mm, 10°, 25 %.
+    Measured here (fit seeds 0-3): median tip error 12.9-19.7 mm, orientation 6.3-8.3°,
+    position Jacobian 10.5-13.5 % off; after 1 epoch: 202 mm, 47°, 98 %. Bounds with about
+    2x margin: 40 mm, 17°, 30 %. (So little data is a poor regime for rank 4: rank 16 gets
+    6-9 mm here, but on the iiwa14's 13,290 samples rank 4 reaches 0.03 mm where rank 16
+    stays at 0.3 mm, see kinlearn.presets.)
     """
     assert preset("default").architecture == "chain"
     ts = dh_training_set(motions=16, samples=50, seed=7)
     settings = with_overrides(
-        preset("default"), {"epochs": 150, "batch_size": 128, "eval_every": 5, "threads": 1}
+        preset("default"), {"epochs": 600, "batch_size": 128, "eval_every": 5, "threads": 1}
     )
     r = fit(ts, method="augnet", settings=settings, seed=0)
-    assert isinstance(r.model, ChainPoseModel)
+    assert isinstance(r.model, ChainPoseModel) and r.model.spec.rank == 4
     test = ts.subset(r.split["test"])
     assert set(test.motion).isdisjoint(ts.subset(r.split["train"]).motion)
     rep = evaluate(r.model, test, ground_truth=DHArm())
     print(rep["tip_error_mm"], rep["orientation_deg"], rep["jacobian_position_rel_error"])
-    assert rep["tip_error_mm"]["median"] < 30.0
-    assert rep["orientation_deg"]["median"] < 10.0
-    assert rep["jacobian_position_rel_error"]["median"] < 0.25
+    assert rep["tip_error_mm"]["median"] < 40.0
+    assert rep["orientation_deg"]["median"] < 17.0
+    assert rep["jacobian_position_rel_error"]["median"] < 0.30
     assert r.history[-1]["train_loss"] < r.history[0]["train_loss"] / 10
     assert r.meta["loss_weights"] == {"w1": 0.1, "w2": 1.0, "w3": 1e-2}
     # The fitted model round-trips through save/load.
@@ -490,6 +545,32 @@ def test_model_hints():
         model_hints({"robot_config": {"model_hints": {"chain_harmonic": 2}}})
     with pytest.raises(ConfigError):
         model_hints({"robot_config": {"model_hints": {"chain_harmonics": 0}}})
+    order = {"robot_config": {"model_hints": {"chain_order": ["b", "a", "b"]}}}
+    assert model_hints(order) == {"chain_order": ("b", "a", "b")}
+
+
+def test_chain_order_is_checked():
+    """An order that misses or invents a control is refused where it is written: the robot
+    config (file and field), the training settings (``settings.chain_order``)."""
+    from kinlearn.config import RobotConfig
+
+    cfg = load_robot_config("soft3cc").to_dict()
+    assert cfg["model_hints"]["chain_order"][:3] == ["psi1", "rho1", "psi1"]
+    for bad in (["psi1", "rho1"], [*cfg["controls"], "rho9"]):
+        data = {**cfg, "model_hints": {"chain_order": bad}}
+        with pytest.raises(ConfigError, match="robot.yaml.*chain_order"):
+            validate_model(RobotConfig, data, file="robot.yaml")
+    ts = dh_training_set(motions=1, samples=10, seed=0)
+    names = ts.control_names
+    spec = make_chain_spec(ts, TrainSettings(chain_order=(names[1], *names)))
+    assert spec.core_controls == (1, *range(N_IN)) and spec.n_cores == N_IN + 1
+    with pytest.raises(ConfigError, match="settings.chain_order"):
+        make_chain_spec(ts, TrainSettings(chain_order=names[:-1]))
+    s = with_overrides(preset("default"), {"chain_order": ",".join(names[::-1])})
+    assert s.chain_order == names[::-1]
+    assert TrainSettings.from_dict(s.to_dict()) == s
+    with pytest.raises(ValueError, match="every control"):
+        _spec(slots=(0, 1, 2))
 
 
 def test_settings_architecture_and_chain_shape_are_checked():

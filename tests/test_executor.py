@@ -214,14 +214,43 @@ def test_training_range_is_checked_before_motion(tmp_path):
     narrow = _RangeModel(_ground_truth(), d.lower * 0.1, d.upper * 0.1)
     spec = parse_path(SHORT, file="short.yaml")
     with open_robot("iiwa14") as h:
-        ex = Executor(h, narrow)
+        ex = Executor(h, narrow)  # default: the IK stays inside the training range
         ex.connect()
+        with pytest.raises(ConfigError, match="short.yaml.*within the model's training range"):
+            ex.plan(spec)
+        ex = Executor(h, narrow, settings=ExecuteSettings(ik_range="limits"))
         with pytest.raises(ConfigError, match="training range.*--allow-extrapolation"):
             ex.plan(spec)
-        ex = Executor(h, narrow, settings=ExecuteSettings(allow_extrapolation=True))
-        plan = ex.plan(spec)
+        limits = ExecuteSettings(ik_range="limits", allow_extrapolation=True)
+        plan = Executor(h, narrow, settings=limits).plan(spec)
         assert "joint2" in plan.extrapolation
         assert any("outside the training range" in w for w in plan.warnings)
+
+
+def test_ik_searches_only_the_training_range():
+    """A redundant robot (soft3cc, 6 controls for 3 coordinates) whose model was trained on
+    90 % of each range: free to use the limits, the IK drifts out of that range to reach
+    its targets; by default it reaches them all from inside it."""
+    spec = load_path(EXAMPLES / "soft3cc_regulation.yaml")
+    content = dict(spec.content)
+    content["regulation"] = {**content["regulation"],
+                             "targets": content["regulation"]["targets"][:12]}  # fmt: skip
+    spec = parse_path(content)
+    d = load_robot_config("soft3cc").robot_description()
+    lo, hi = 0.9 * d.lower, 0.9 * d.upper
+    model = _RangeModel(_ground_truth("soft3cc"), lo, hi)
+    with open_robot("soft3cc") as h:
+        free = ExecuteSettings(ik_range="limits", allow_extrapolation=True)
+        ex = Executor(h, model, settings=free)
+        ex.connect()
+        assert ex.plan(spec).extrapolation  # the unrestricted solution leaves the range
+        ex = Executor(h, model)
+        ex.connect()
+        plan = ex.plan(spec)
+    assert not plan.extrapolation and not plan.warnings
+    q = plan.stream.position
+    assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9)
+    assert plan.model_errors()["eps_p_mm"]["max"] < 1e-3  # every target reached
 
 
 # -- lost link and Ctrl-C -----------------------------------------------------------------
@@ -358,12 +387,16 @@ def _local_training_set(gt, d, path, *, motions=8, samples=200, seed=0):
 
 @pytest.mark.slow
 def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
-    """A small AugNet (the default preset's chain model, 400 epochs at batch 128, 1,600
-    samples near the task) drives the simulated iiwa14 open loop along the shipped infinity
+    """A small AugNet (the default preset's chain model at rank 16, 400 epochs at batch 128,
+    1,600 samples near the task) drives the simulated iiwa14 open loop along the shipped infinity
     path with a mean tip error below 15 mm (reached: 6.3 mm; the paper's median was
     35.56 mm) and a mean geodesic orientation error below 2 degrees (reached: 0.70°). The
     data span a narrow band of joint space, so the error is the model's extrapolation
-    along the arm's redundancy (a full-range dataset gives 0.63 mm, tools/demo.sh)."""
+    along the arm's redundancy (a full-range dataset gives 0.63 mm, tools/demo.sh).
+
+    Rank 16, not the preset's 4: on so little, so narrow data rank 4 learns slowly (15.8 mm
+    at 400 epochs, 9.0 mm and 1.8° at 1,000), although on a full dataset it is 10x more
+    accurate than rank 16 (kinlearn.presets)."""
     import dataclasses
 
     import torch
@@ -378,7 +411,9 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
         d = h.robot.configure()
         gt = h.robot.ground_truth()
     ts = _local_training_set(gt, d, load_path(file).task)
-    settings = dataclasses.replace(PRESETS["default"], epochs=400, batch_size=128, threads=1)
+    settings = dataclasses.replace(
+        PRESETS["default"], epochs=400, batch_size=128, threads=1, chain_rank=16
+    )
     result = fit(ts, method="augnet", settings=settings, seed=0)
     folder = save_model(tmp_path / "model", result.model, meta=result.meta)
     out = tmp_path / "run"

@@ -27,7 +27,9 @@ medians and the execute issue's targets are typed in, in ``reproduce_report``):
   measured with the simulator's ground truth.
 
 Nothing is refused for being inaccurate: the path files' tolerances are wide (the
-model-space IK residual is recorded instead) and extrapolation is allowed (reported).
+model-space IK residual is recorded instead) and extrapolation is allowed (reported;
+the IK searches each model's training range within the limits, as ``kinlearn execute``
+does by default).
 One budget guard: a path whose IK solution would have to be slowed more than
 ``--max-time-scale`` (a model far off; minutes of streaming for nothing) is not
 streamed and is listed as skipped. ``--quick`` (the CI smoke test): 8 arm / 6 soft
@@ -453,12 +455,13 @@ def execute_worker(job: dict) -> dict:
 
         # The IK alone (what the executor's plan runs first), timed on its own.
         t0 = time.perf_counter()
-        reg = Regulator(model, lower=d.lower, upper=d.upper, settings=ik)
+        lower, upper = executor.ik_box(d)  # the executor's (training range within limits)
+        reg = Regulator(model, lower=lower, upper=upper, settings=ik)
         if isinstance(spec.task, DesiredPath):
             path = spec.task
             dt_ik = settings.ik_period_for(d.control_period, path.duration)  # the executor's
             start = reg.solve(path.poses[:1], path.mask, d.home)
-            tracker = PathTracker(model, lower=d.lower, upper=d.upper, settings=ik)
+            tracker = PathTracker(model, lower=lower, upper=upper, settings=ik)
             track = tracker.track(path, start.theta[0], dt=dt_ik)
             ik_steps = len(track.times) - 1
             ik_seconds = time.perf_counter() - t0

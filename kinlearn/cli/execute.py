@@ -4,9 +4,11 @@ Exit codes: 0 done; 2 bad path file, model or robot (nothing moved); 1 a failure
 while running (link lost, IK diverged; the partial run is saved); 130 Ctrl-C
 (after a controlled stop; the partial run is saved).
 
-Joint solutions outside the model's training range are listed before anything
-moves and refused (exit 2) unless ``--allow-extrapolation`` is given; with
-``--dry-run`` they are listed and nothing is refused or moved.
+The IK searches the model's training range (within the limits); with
+``--ik-range limits`` it may use the whole joint range, and joint solutions
+outside the training range are then listed before anything moves and refused
+(exit 2) unless ``--allow-extrapolation`` is given; with ``--dry-run`` they are
+listed and nothing is refused or moved.
 """
 
 from __future__ import annotations
@@ -51,6 +53,13 @@ def register(sub) -> None:
         action="store_true",
         help="run even if the joint solution leaves the model's training range",
     )
+    p.add_argument(
+        "--ik-range",
+        choices=("trained", "limits"),
+        default=ExecuteSettings.ik_range,
+        help="joint range the IK searches: the model's training range within the limits "
+        "(default) or the whole limits (then --allow-extrapolation may be needed)",
+    )
     p.add_argument("--plot", action="store_true", help="write path.png and error.png")
     p.add_argument("--render", action="store_true", help="write a few MuJoCo frames")
     p.add_argument("-o", "--output", help="run folder (default runs/<path>-<UTC time>)")
@@ -84,6 +93,7 @@ def run(args) -> int:
     settings = ExecuteSettings(
         ik=dataclasses.replace(IKSettings(), gain=args.gain),
         allow_extrapolation=args.allow_extrapolation or args.dry_run,
+        ik_range=args.ik_range,
     )
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.output or f"runs/{Path(args.path).stem}-{stamp}")
@@ -99,6 +109,7 @@ def run(args) -> int:
             "ik": dataclasses.asdict(settings.ik),
             "dry_run": args.dry_run,
             "allow_extrapolation": args.allow_extrapolation,
+            "ik_range": args.ik_range,
         },
     }
     with open_robot(config) as handle:

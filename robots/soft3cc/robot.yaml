@@ -34,14 +34,19 @@ noise:
   orientation_sigma: 0.005   # rad, per axis of a random small rotation
   drop_rate: 0.005           # 0.5 % of samples dropped
   seed: 0
-# A constant-curvature segment's rotation Rz(psi) Ry(rho) Rz(-psi) has second harmonics
-# of psi, which the chain model (kinlearn.chain_net) represents only with 2 harmonics.
-# Held out (10 motions of another seed, 20 training motions, AugNet): 1 harmonic
-# 1.39 mm / 5.3 deg (tools/fit_scaling.py, 9,000 steps); 2 harmonics 0.49 mm / 1.35 deg
-# (8,000 steps, a scratch script of the same model). The MLP cells scored 0.86 mm / 8.8 deg
-# on held-out motions of their own dataset (tools/reproduce.py, previous default).
+# The chain model (kinlearn.chain_net) needs two hints here. A segment is
+# Rz(psi) A(rho) Rz(-psi): psi acts on both sides of rho, so psi drives two cores
+# (chain_order psi, rho, psi; the rotation is then exact at rank 3, tests/test_chain_net.py),
+# and the position's (1 - cos rho)/rho needs second harmonics of rho (max. error 0.3 mm
+# per segment at 2, 1.9 mm at 1). Whole motions of another seed held out, 20 training
+# motions, AugNet, 12,000 steps (tools/fit_scaling.py): rho, psi once each, 2 harmonics
+# 1.43 mm / 4.9 deg (its own training rows 0.77 mm / 2.3 deg: the form, not the data);
+# psi, rho, psi 0.21 mm / 0.67 deg (training rows 0.11 mm / 0.25 deg) at rank 16,
+# 0.31 mm / 0.59 deg at rank 8 (the default preset's rank 4 is an arm's).
 model_hints:
+  chain_rank: 16
   chain_harmonics: 2
+  chain_order: [psi1, rho1, psi1, psi2, rho2, psi2, psi3, rho3, psi3]
 excitation:
   motions: 20
   samples_per_motion: 443
