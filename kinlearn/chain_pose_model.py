@@ -163,7 +163,7 @@ class _ChainForward:
     block, or added there when a core to its right already drives that control), and
     ``Z.reshape(r·q, n+1)`` makes the readout of value and Jacobian one matmul ``W Z``.
     The RPY rows are one more: ``J = C(y) ∂y/∂θ`` with the 6 × 12 coefficients of the
-    module docstring. About 25 numpy calls in all; the
+    module docstring. About 22 numpy calls in all; the
     results are new arrays, the buffers are not. Not thread-safe: one model, one loop.
     """
 

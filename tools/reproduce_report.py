@@ -366,12 +366,18 @@ def tracking_plots(run: Path, data: dict, agg: dict) -> list[Path]:
 # -- the Markdown -----------------------------------------------------------------------------
 
 
-def _model_kind(preset_name: str) -> str:
-    from kinlearn.presets import preset
+def _model_kind(preset_name: str, robot: str) -> str:
+    """The model a preset trains for ``robot`` (its model_hints applied, as reproduce does)."""
+    from kinlearn.presets import preset, with_overrides
+    from kinlearn.registry import load_robot_config
 
-    s = preset(preset_name)
+    s = with_overrides(preset(preset_name), load_robot_config(robot).model_hints.settings())
     if s.architecture == "chain":
-        return f"chain model, rank {s.chain_rank}, {s.chain_columns} columns"
+        text = f"chain model, rank {s.chain_rank}, {s.chain_columns} columns"
+        text += f", harmonics {s.chain_harmonics}"
+        if s.chain_order:
+            text += f", cores {', '.join(s.chain_order)}"
+        return text
     return "the paper's four MLP cells"
 
 
@@ -382,7 +388,7 @@ def _condition_section(key: str, block: dict, agg: dict) -> list[str]:
     lines = [f"### {c['label']}", ""]
     lines.append(
         f"Dataset `{c['dataset']}` ({'default noise' if c['noisy'] else 'noise-free'}), "
-        f"preset `{c['preset']}` ({_model_kind(c['preset'])}), training rates: "
+        f"preset `{c['preset']}` ({_model_kind(c['preset'], robot)}), training rates: "
         f"{'RTS-smoothed' if c['smoothed'] else 'raw central differences'}, "
         f"IK gain K = {c['gain']:g} 1/s."
     )
