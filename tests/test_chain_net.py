@@ -500,19 +500,19 @@ def test_weights_that_do_not_fit_the_spec_are_refused(tmp_path, change):
 # -- a real learning run ---------------------------------------------------------------------
 def test_small_default_fit_learns_against_ground_truth(tmp_path):
     """The default preset (the chain, rank 4) on 16 motions × 50 samples, held-out whole
-    motions, against the exact arm. 570 training rows, 600 short epochs (about 8 s on 1
-    thread).
+    motions, against the exact arm. 570 training rows, 2,000 short epochs (about 25 s on 1
+    thread): rank 4 learns slowly from so little data (600 epochs: 13-20 mm, 6-8°, where
+    rank 16 had 6-9 mm), although on the iiwa14's 13,290 samples it reaches 0.03 mm where
+    rank 16 stays at 0.3 mm (kinlearn.presets).
 
-    Measured here (fit seeds 0-3): median tip error 12.9-19.7 mm, orientation 6.3-8.3°,
-    position Jacobian 10.5-13.5 % off; after 1 epoch: 202 mm, 47°, 98 %. Bounds with about
-    2x margin: 40 mm, 17°, 30 %. (So little data is a poor regime for rank 4: rank 16 gets
-    6-9 mm here, but on the iiwa14's 13,290 samples rank 4 reaches 0.03 mm where rank 16
-    stays at 0.3 mm, see kinlearn.presets.)
+    Measured here (fit seeds 0, 1): median tip error 9.3, 10.8 mm, orientation 4.6°, 4.8°,
+    position Jacobian 7.2 %, 9.7 % off; after 1 epoch: 202 mm, 47°, 98 %. Bounds (those of
+    the rank-16 preset before, about 2x margin): 30 mm, 10°, 25 %.
     """
     assert preset("default").architecture == "chain"
     ts = dh_training_set(motions=16, samples=50, seed=7)
     settings = with_overrides(
-        preset("default"), {"epochs": 600, "batch_size": 128, "eval_every": 5, "threads": 1}
+        preset("default"), {"epochs": 2000, "batch_size": 128, "eval_every": 10, "threads": 1}
     )
     r = fit(ts, method="augnet", settings=settings, seed=0)
     assert isinstance(r.model, ChainPoseModel) and r.model.spec.rank == 4
@@ -520,9 +520,9 @@ def test_small_default_fit_learns_against_ground_truth(tmp_path):
     assert set(test.motion).isdisjoint(ts.subset(r.split["train"]).motion)
     rep = evaluate(r.model, test, ground_truth=DHArm())
     print(rep["tip_error_mm"], rep["orientation_deg"], rep["jacobian_position_rel_error"])
-    assert rep["tip_error_mm"]["median"] < 40.0
-    assert rep["orientation_deg"]["median"] < 17.0
-    assert rep["jacobian_position_rel_error"]["median"] < 0.30
+    assert rep["tip_error_mm"]["median"] < 30.0
+    assert rep["orientation_deg"]["median"] < 10.0
+    assert rep["jacobian_position_rel_error"]["median"] < 0.25
     assert r.history[-1]["train_loss"] < r.history[0]["train_loss"] / 10
     assert r.meta["loss_weights"] == {"w1": 0.1, "w2": 1.0, "w3": 1e-2}
     # The fitted model round-trips through save/load.
