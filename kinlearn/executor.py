@@ -49,7 +49,7 @@ import numpy as np
 from kinlearn import metrics
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure
 from kinlearn.hal.description import RobotDescription, check_identity
-from kinlearn.ik import IKSettings, PathTracker, Regulator, gimbal_lock, pose_error
+from kinlearn.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
 from kinlearn.jsonable import to_jsonable
 from kinlearn.paths import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.rotations import rpy_from_matrix, wrap_angle
@@ -231,6 +231,14 @@ class Executor:
         lo, hi = (np.asarray(a, dtype=float) for a in rng)
         return np.maximum(lower, lo), np.minimum(upper, hi)
 
+    def regulate(self, targets: np.ndarray, mask: np.ndarray, d: RobotDescription):
+        """Targets from home inside :meth:`ik_box` (:func:`kinlearn.ik.solve_within`)."""
+        box = self.ik_box(d)
+        limits = (np.asarray(d.lower, dtype=float), np.asarray(d.upper, dtype=float))
+        return solve_within(
+            self.model, targets, mask, d.home, box=box, limits=limits, settings=self.settings.ik
+        )
+
     def _unreachable_hint(self) -> str:
         trained = getattr(self.model, "training_range", None)
         if self.settings.ik_range == "limits" or trained is None:
@@ -246,8 +254,7 @@ class Executor:
         tol = path.tolerance
         lower, upper = self.ik_box(d)
         hint = self._unreachable_hint()
-        reg = Regulator(self.model, lower=lower, upper=upper, settings=s.ik)
-        start = reg.solve(path.poses[:1], path.mask, d.home)
+        start = self.regulate(path.poses[:1], path.mask, d)
         _check_reached(
             start, tol, file=spec.source, field="path", what="the path's first pose", hint=hint
         )
@@ -314,9 +321,7 @@ class Executor:
     def _plan_regulation(self, spec: PathSpec, d: RobotDescription) -> Plan:
         task: RegulationTask = spec.task
         s = self.settings
-        lower, upper = self.ik_box(d)
-        reg = Regulator(self.model, lower=lower, upper=upper, settings=s.ik)
-        sol = reg.solve(task.targets, task.mask, d.home)
+        sol = self.regulate(task.targets, task.mask, d)
         if not np.all(np.isfinite(sol.theta)):
             raise IKError("regulation diverged (non-finite joint values)")
         unreached: list[str] = []

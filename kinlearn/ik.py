@@ -257,7 +257,8 @@ class Regulator:
         self.lower, self.upper = self.settings.limit_box(lower, upper)
 
     def solve(self, targets: np.ndarray, mask: np.ndarray, theta0: np.ndarray) -> RegulationResult:
-        """Levenberg–Marquardt on every target at once, from ``theta0``.
+        """Levenberg–Marquardt on every target at once, from ``theta0`` (one start for all,
+        or one row per target; ℓ is taken at the first).
 
         Per target: ``Δθ = Ĵᵀ(ĴĴᵀ + μI)⁻¹ W e``, bounded by ``max_step`` and the limits;
         accepted (μ ÷ 3) if the model's error falls, else rejected (μ × 4). A target stops
@@ -268,10 +269,10 @@ class Regulator:
         targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
         mask = np.asarray(mask, dtype=bool)
         theta0 = np.clip(np.asarray(theta0, dtype=np.float64), self.lower, self.upper)
-        scale = length_scale(self.model, theta0)
+        scale = length_scale(self.model, theta0 if theta0.ndim == 1 else theta0[0])
         w = row_weights(mask, s.angle_weight * scale)
         N = targets.shape[0]
-        theta = np.tile(theta0, (N, 1))
+        theta = np.tile(theta0, (N, 1)) if theta0.ndim == 1 else theta0.copy()
         mu = np.full(N, (0.01 * scale) ** 2)
         mu_max = (10.0 * scale) ** 2
         tol = s.tolerance * scale
@@ -287,12 +288,26 @@ class Regulator:
             P, J = self.model.pose_and_jacobian(theta[idx])
             e = pose_error(targets[idx], P)[:, mask] * w
             Jw = J[:, mask, :] * w[None, :, None]
-            step = _dls_fixed(Jw, e, mu[idx])
-            big = np.max(np.abs(step), axis=1, keepdims=True)
-            step *= np.minimum(1.0, s.max_step / np.maximum(big, 1e-300))
+            step = self._bounded(_dls_fixed(Jw, e, mu[idx]))
             trial = np.clip(theta[idx] + step, self.lower, self.upper)
             e_trial = pose_error(targets[idx], self.model.pose(trial))[:, mask] * w
             n_trial = np.linalg.norm(e_trial, axis=1)
+            # A step that crosses the box is clipped, which can undo its progress and stall
+            # the target on the bound. Also try it with those joints held on the bound and the
+            # others re-solved for what is left (one active-set pass); keep the better.
+            new = theta[idx] + step
+            out = (new > self.upper) | (new < self.lower)
+            rows = np.flatnonzero(out.any(axis=1))
+            if rows.size:
+                held = np.where(out[rows], trial[rows] - theta[idx[rows]], 0.0)
+                rest = e[rows] - np.einsum("kij,kj->ki", Jw[rows], held)
+                free = Jw[rows] * ~out[rows][:, None, :]
+                step2 = held + self._bounded(_dls_fixed(free, rest, mu[idx[rows]]))
+                trial2 = np.clip(theta[idx[rows]] + step2, self.lower, self.upper)
+                e2 = pose_error(targets[idx[rows]], self.model.pose(trial2))[:, mask] * w
+                n2 = np.linalg.norm(e2, axis=1)
+                use = n2 < n_trial[rows]
+                trial[rows[use]], n_trial[rows[use]] = trial2[use], n2[use]
             ok = n_trial < err[idx]
             theta[idx[ok]] = trial[ok]
             err[idx[ok]] = n_trial[ok]
@@ -310,6 +325,60 @@ class Regulator:
         ang_err = np.max(np.abs(e[:, 3:][:, ang_rows]), axis=1) if ang_rows.any() else np.zeros(N)
         converged = np.linalg.norm(e[:, mask] * w, axis=1) < max(s.tolerance, 1e-6) * scale
         return RegulationResult(theta, P, pos_err, ang_err, iterations, converged)
+
+    def _bounded(self, step: np.ndarray) -> np.ndarray:
+        """``step`` scaled per row so no joint moves more than ``max_step``."""
+        big = np.max(np.abs(step), axis=1, keepdims=True)
+        return step * np.minimum(1.0, self.settings.max_step / np.maximum(big, 1e-300))
+
+
+def solve_within(
+    model: PoseModel,
+    targets: np.ndarray,
+    mask: np.ndarray,
+    theta0: np.ndarray,
+    *,
+    box: tuple[np.ndarray, np.ndarray],
+    limits: tuple[np.ndarray, np.ndarray],
+    settings: IKSettings | None = None,
+    restarts: int = 8,
+    seed: int = 0,
+) -> RegulationResult:
+    """Regulation inside ``box`` (e.g. the model's training range), a sub-box of ``limits``.
+
+    From ``theta0`` first. A local solver that starts at home can stall on the box's faces
+    although a solution inside exists: on the iiwa14, targets made from controls well
+    inside the box led it to joints 3 and 5 near their limits, another branch of the
+    arm's inverse. The targets it leaves unreached are solved again from more starts, all
+    at once: the solution within the limits clipped into the box, and ``restarts`` seeded
+    random points of the box. Per target the best is kept (converged first, then the
+    smaller residual).
+    """
+    inner = Regulator(model, lower=box[0], upper=box[1], settings=settings)
+    first = inner.solve(targets, mask, theta0)
+    miss = np.flatnonzero(~first.converged)
+    if miss.size == 0 or all(np.array_equal(a, b) for a, b in zip(box, limits, strict=True)):
+        return first
+    outer = Regulator(model, lower=limits[0], upper=limits[1], settings=settings)
+    wide = outer.solve(targets[miss], mask, theta0)
+    rng = np.random.default_rng(seed)
+    lo, hi = inner.lower, inner.upper
+    starts = [wide.theta] + [rng.uniform(lo, hi, (miss.size, lo.size)) for _ in range(restarts)]
+    again = inner.solve(np.tile(targets[miss], (len(starts), 1)), mask, np.concatenate(starts))
+    # residual in metres + radians: a tie-break between unconverged solutions only
+    cand_err = (again.position_error + again.angle_error).reshape(len(starts), miss.size)
+    cand_ok = again.converged.reshape(len(starts), miss.size)
+    pick = np.argmin(np.where(cand_ok, -1.0, cand_err), axis=0)  # any converged, else best
+    rows = pick * miss.size + np.arange(miss.size)
+    err0 = first.position_error[miss] + first.angle_error[miss]
+    better = (again.converged[rows] & ~first.converged[miss]) | (
+        cand_err[pick, range(miss.size)] < err0
+    )
+    k, rows = miss[better], rows[better]
+    for name in ("theta", "predicted", "position_error", "angle_error", "converged"):
+        getattr(first, name)[k] = getattr(again, name)[rows]
+    first.iterations += wide.iterations + again.iterations
+    return first
 
 
 def _dls_fixed(J: np.ndarray, e: np.ndarray, lam2: np.ndarray) -> np.ndarray:

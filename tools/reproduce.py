@@ -423,7 +423,7 @@ def train_worker(job: dict) -> dict:
 def execute_worker(job: dict) -> dict:
     """Plan on a model (or the exact model), stream to the simulated robot, evaluate."""
     from kinlearn.executor import ExecuteSettings, Executor
-    from kinlearn.ik import IKSettings, PathTracker, Regulator
+    from kinlearn.ik import IKSettings, PathTracker
     from kinlearn.model_io import load_model, read_model_json
     from kinlearn.paths import DesiredPath, load_path
     from kinlearn.registry import open_robot
@@ -456,17 +456,16 @@ def execute_worker(job: dict) -> dict:
         # The IK alone (what the executor's plan runs first), timed on its own.
         t0 = time.perf_counter()
         lower, upper = executor.ik_box(d)  # the executor's (training range within limits)
-        reg = Regulator(model, lower=lower, upper=upper, settings=ik)
         if isinstance(spec.task, DesiredPath):
             path = spec.task
             dt_ik = settings.ik_period_for(d.control_period, path.duration)  # the executor's
-            start = reg.solve(path.poses[:1], path.mask, d.home)
+            start = executor.regulate(path.poses[:1], path.mask, d)
             tracker = PathTracker(model, lower=lower, upper=upper, settings=ik)
             track = tracker.track(path, start.theta[0], dt=dt_ik)
             ik_steps = len(track.times) - 1
             ik_seconds = time.perf_counter() - t0
         else:
-            sol = reg.solve(spec.task.targets, spec.task.mask, d.home)
+            sol = executor.regulate(spec.task.targets, spec.task.mask, d)
             ik_steps = int(sol.iterations)
             ik_seconds = time.perf_counter() - t0
         record.update(ik_seconds=ik_seconds, ik_steps=ik_steps)
