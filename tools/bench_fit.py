@@ -123,7 +123,7 @@ def _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp):
 
 def _epoch_times(loss_of, opt, s, N, args):
     """Seconds per epoch of FFNet, AugNet (tangent, jvp) and the explicit way (timed on
-    2 batches of 64 rows, ``loss_of(..., True)``, and scaled to ``N``)."""
+    4 batches of 64 rows after a warm-up batch, ``loss_of(..., True)``, scaled to ``N``)."""
     aug, ff = s.loss_weights("augnet"), s.loss_weights("ffnet")
 
     def stepper(w, mode, small=False):
@@ -139,7 +139,12 @@ def _epoch_times(loss_of, opt, s, N, args):
     t_ff = epoch_time(stepper(ff, "none"))
     t_tan = epoch_time(stepper(aug, "tangent"))
     t_jvp = epoch_time(stepper(aug, "jvp"))
-    t_exp = _timer(128, 64, 1)(stepper(aug, "explicit", True)) / 128 * N
+    # The explicit way on 4 batches of 64 rows, scaled to N: one batch first as a warm-up
+    # (vmap/jacrev's first call traces), then the best of ``repeats`` (at least 3), as the
+    # others are timed; a single cold shot varied 1.5-2.6 s per epoch between runs.
+    explicit = stepper(aug, "explicit", True)
+    explicit(slice(0, 64))
+    t_exp = _timer(256, 64, max(args.repeats, 3))(explicit) / 256 * N
     return t_ff, t_tan, t_jvp, t_exp
 
 
@@ -160,7 +165,7 @@ def _bench_epoch_chain(ts, label, settings, args):
     def loss_of(rows, w, mode, _small=False):
         return chain_loss(net, *(c[rows] for c in cols), weights=w, rate=mode)
 
-    # The explicit way (vmap of per-sample reverse-mode Jacobians) on 2 batches of 64, scaled.
+    # The explicit way (vmap of per-sample reverse-mode Jacobians) on batches of 64, scaled.
     times = _epoch_times(loss_of, opt, s, N, args)
     head = (
         f"{N} training samples, batch {bs}, rank {spec.rank}, columns {spec.columns}, "

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kinlearn.errors import ConfigError
 from kinlearn.executor import ExecuteSettings, Executor
 from kinlearn.ik import IKSettings, PathTracker, Regulator, damped_pinv_solve, length_scale
 from kinlearn.paths import load_path, parse_path
@@ -131,11 +132,12 @@ def bench_regulation(model, label: str, repeat: int = 5) -> None:
     )
 
 
-def _run(model, robot: str, file: Path, gain: float, ik_period=None) -> dict:
+def _run(model, robot: str, file: Path, gain: float, ik_period=None, ik_range="trained") -> dict:
     settings = ExecuteSettings(
         ik=dataclasses.replace(IKSettings(), gain=gain),
         allow_extrapolation=True,
         ik_period=ik_period,
+        ik_range=ik_range,
     )
     spec = load_path(file)
     if ik_period is not None:  # the paper's coarse step drifts: measure it, do not refuse
@@ -174,7 +176,15 @@ def bench_schemes(models: dict, tasks: list[tuple[str, str]]) -> None:
             for gain, ik_period, what in variants:
                 try:
                     line = _fmt(_run(model, robot, file, gain, ik_period))
-                except Exception as err:  # a task a poor model cannot do is a result too
+                except ConfigError as err:
+                    # Unreachable inside the training range (the executor's default): the
+                    # schemes are still compared, with the IK free to use the whole limits.
+                    try:
+                        ev = _run(model, robot, file, gain, ik_period, ik_range="limits")
+                        line = _fmt(ev) + " (IK over the whole limits: " + err.message + ")"
+                    except Exception as err2:  # a task a poor model cannot do is a result too
+                        line = f"refused: {err2}"
+                except Exception as err:
                     line = f"refused: {err}"
                 print(f"    {name:26s} {label:8s} {what:30s}: {line}")
 
