@@ -292,22 +292,6 @@ class Regulator:
             trial = np.clip(theta[idx] + step, self.lower, self.upper)
             e_trial = pose_error(targets[idx], self.model.pose(trial))[:, mask] * w
             n_trial = np.linalg.norm(e_trial, axis=1)
-            # A step that crosses the box is clipped, which can undo its progress and stall
-            # the target on the bound. Also try it with those joints held on the bound and the
-            # others re-solved for what is left (one active-set pass); keep the better.
-            new = theta[idx] + step
-            out = (new > self.upper) | (new < self.lower)
-            rows = np.flatnonzero(out.any(axis=1))
-            if rows.size:
-                held = np.where(out[rows], trial[rows] - theta[idx[rows]], 0.0)
-                rest = e[rows] - np.einsum("kij,kj->ki", Jw[rows], held)
-                free = Jw[rows] * ~out[rows][:, None, :]
-                step2 = held + self._bounded(_dls_fixed(free, rest, mu[idx[rows]]))
-                trial2 = np.clip(theta[idx[rows]] + step2, self.lower, self.upper)
-                e2 = pose_error(targets[idx[rows]], self.model.pose(trial2))[:, mask] * w
-                n2 = np.linalg.norm(e2, axis=1)
-                use = n2 < n_trial[rows]
-                trial[rows[use]], n_trial[rows[use]] = trial2[use], n2[use]
             ok = n_trial < err[idx]
             theta[idx[ok]] = trial[ok]
             err[idx[ok]] = n_trial[ok]
