@@ -20,7 +20,6 @@ it) follow the same settings as the cell networks (:mod:`kinlearn.train`).
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import torch
@@ -160,6 +159,7 @@ def fit_chain(
         fit_meta,
         fit_result,
         pitch_rate_mask,
+        run_epochs,
         split_indices,
         torch_threads,
         training_range,
@@ -191,57 +191,44 @@ def fit_chain(
         opt = torch.optim.Adam(params, lr=settings.lr, foreach=True)
         N = len(train)
         bs = min(settings.batch_size, N)
-        total = settings.epochs * math.ceil(N / bs)
-        lr_at = settings.lr_schedule(total)
         best = math.inf
         best_params = [p.detach().clone() for p in params]
-        history: list[dict] = []
-        last_val = math.nan
-        step = 0
-        t0 = time.perf_counter()
-        for epoch in range(1, settings.epochs + 1):
-            perm = torch.randperm(N, generator=gen)
-            running = 0.0
+
+        def batches(perm):
             for start in range(0, N, bs):
                 idx = perm[start : start + bs]
-                for group in opt.param_groups:
-                    group["lr"] = lr_at(step)
-                loss = chain_loss(
-                    net,
-                    train.theta[idx],
-                    train.dtheta[idx],
-                    train.y[idx],
-                    train.dy[idx],
-                    train.rate_mask[idx],
-                    weights=weights,
-                    rate=rate_mode,
-                )
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                running += float(loss.detach()) * len(idx)
-                step += 1
-            train_loss = running / N
-            last = epoch == settings.epochs
-            if epoch % settings.eval_every == 0 or last or epoch == 1:
-                entry = {"epoch": epoch, "train_loss": train_loss}
-                if val is not None:
-                    with torch.no_grad():
-                        vt = (val.theta, val.dtheta, val.y, val.dy, val.rate_mask)
-                        vl = float(chain_loss(net, *vt, weights=weights, rate=rate_mode))
-                        vv = float(chain_loss(net, *vt, weights=(1.0, 0.0, 0.0), rate="none"))
-                    entry["val_loss"], entry["val_value"] = vl, vv
-                    score = vv if settings.checkpoint_on == "value" else vl
-                    if score < best:
-                        best = score
-                        for b, p in zip(best_params, params, strict=True):
-                            b.copy_(p.detach())
-                entry["seconds"] = time.perf_counter() - t0
-                history.append(entry)
-                last_val = entry.get("val_loss", math.nan)
-            if progress is not None:
-                progress(epoch, settings.epochs, train_loss, last_val)
-        train_seconds = time.perf_counter() - t0
+                yield len(idx), idx
+
+        def loss_of(idx):
+            rows = (train.theta, train.dtheta, train.y, train.dy, train.rate_mask)
+            return chain_loss(net, *(c[idx] for c in rows), weights=weights, rate=rate_mode)
+
+        def evaluate(entry: dict) -> None:
+            nonlocal best
+            if val is None:
+                return
+            with torch.no_grad():
+                vt = (val.theta, val.dtheta, val.y, val.dy, val.rate_mask)
+                vl = float(chain_loss(net, *vt, weights=weights, rate=rate_mode))
+                vv = float(chain_loss(net, *vt, weights=(1.0, 0.0, 0.0), rate="none"))
+            entry["val_loss"], entry["val_value"] = vl, vv
+            score = vv if settings.checkpoint_on == "value" else vl
+            if score < best:
+                best = score
+                for b, p in zip(best_params, params, strict=True):
+                    b.copy_(p.detach())
+
+        history, train_seconds = run_epochs(
+            opt,
+            settings=settings,
+            generator=gen,
+            n_rows=N,
+            batch_size=bs,
+            batches=batches,
+            loss_of=loss_of,
+            evaluate=evaluate,
+            progress=progress,
+        )
         if val is not None and not math.isfinite(best):
             raise TrainingDiverged("the validation loss was never finite (training diverged)")
         if val is not None:

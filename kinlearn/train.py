@@ -357,9 +357,6 @@ def fit(
         opt = torch.optim.Adam(net.parameters(), lr=settings.lr, foreach=True)
         N = len(train_ts)
         bs = min(settings.batch_size, N)
-        steps_per_epoch = math.ceil(N / bs)
-        total = settings.epochs * steps_per_epoch
-        lr_at = settings.lr_schedule(total)
 
         # Per-cell checkpoints: parameters of each cell at its best validation loss.
         best = {name: math.inf for name in CELL_NAMES}
@@ -370,52 +367,45 @@ def fit(
             ids = [i for i, p in enumerate(params) if any(p is q for q in cell.parameters())]
             cell_slices.append((names, ids))
 
-        history: list[dict] = []
-        last_val = math.nan
-        step = 0
-        t0 = time.perf_counter()
-        for epoch in range(1, settings.epochs + 1):
-            perm = torch.randperm(N, generator=gen)
+        def batches(perm):
             data = train.rows(perm)
-            running = 0.0
             for start in range(0, N, bs):
-                batch = data.rows(slice(start, start + bs))
-                for group in opt.param_groups:
-                    group["lr"] = lr_at(step)
-                losses = cell_losses(net, batch, weights=weights, rate=rate_mode)
-                loss = sum(losses.values())
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                running += float(loss.detach()) * (min(start + bs, N) - start)
-                step += 1
-            train_loss = running / N
-            last = epoch == settings.epochs
-            if epoch % settings.eval_every == 0 or last or epoch == 1:
-                entry = {"epoch": epoch, "train_loss": train_loss, "seconds": 0.0}
-                if val is not None:
-                    with torch.no_grad():
-                        vl = cell_losses(net, val, weights=weights, rate=rate_mode)
-                        # Checkpoints follow the held-out *value* error: on unseen motions
-                        # the rate term of an untrained cell (J ≈ 0) is small, so the full
-                        # loss picked near-untrained angle cells (measured: 104° vs 50°).
-                        vv = cell_losses(net, val, weights=(1.0, 0.0, 0.0), rate="none")
-                    entry["val_loss"] = float(sum(vl.values()))
-                    entry["val_cells"] = {k: float(v) for k, v in vl.items()}
-                    entry["val_value_cells"] = {k: float(v) for k, v in vv.items()}
-                    key = "val_value_cells" if settings.checkpoint_on == "value" else "val_cells"
-                    for names, ids in cell_slices:
-                        for i, name in enumerate(names):
-                            if entry[key][name] < best[name]:
-                                best[name] = entry[key][name]
-                                for j in ids:
-                                    best_params[j][i] = params[j].detach()[i]
-                entry["seconds"] = time.perf_counter() - t0
-                history.append(entry)
-                last_val = entry.get("val_loss", math.nan)
-            if progress is not None:
-                progress(epoch, settings.epochs, train_loss, last_val)
-        train_seconds = time.perf_counter() - t0
+                yield min(start + bs, N) - start, data.rows(slice(start, start + bs))
+
+        def loss_of(batch):
+            return sum(cell_losses(net, batch, weights=weights, rate=rate_mode).values())
+
+        def evaluate(entry: dict) -> None:
+            if val is None:
+                return
+            with torch.no_grad():
+                vl = cell_losses(net, val, weights=weights, rate=rate_mode)
+                # Checkpoints follow the held-out *value* error: on unseen motions
+                # the rate term of an untrained cell (J ≈ 0) is small, so the full
+                # loss picked near-untrained angle cells (measured: 104° vs 50°).
+                vv = cell_losses(net, val, weights=(1.0, 0.0, 0.0), rate="none")
+            entry["val_loss"] = float(sum(vl.values()))
+            entry["val_cells"] = {k: float(v) for k, v in vl.items()}
+            entry["val_value_cells"] = {k: float(v) for k, v in vv.items()}
+            key = "val_value_cells" if settings.checkpoint_on == "value" else "val_cells"
+            for names, ids in cell_slices:
+                for i, name in enumerate(names):
+                    if entry[key][name] < best[name]:
+                        best[name] = entry[key][name]
+                        for j in ids:
+                            best_params[j][i] = params[j].detach()[i]
+
+        history, train_seconds = run_epochs(
+            opt,
+            settings=settings,
+            generator=gen,
+            n_rows=N,
+            batch_size=bs,
+            batches=batches,
+            loss_of=loss_of,
+            evaluate=evaluate,
+            progress=progress,
+        )
         if val is not None:
             with torch.no_grad():
                 for p, b in zip(params, best_params, strict=True):
@@ -435,6 +425,54 @@ def fit(
         history=history,
         train_seconds=train_seconds,
     )
+
+
+def run_epochs(
+    opt: torch.optim.Optimizer,
+    *,
+    settings: TrainSettings,
+    generator: torch.Generator,
+    n_rows: int,
+    batch_size: int,
+    batches: Callable,
+    loss_of: Callable,
+    evaluate: Callable[[dict], None],
+    progress: Progress | None,
+) -> tuple[list[dict], float]:
+    """The epoch loop of one fit (cells and chain): ``(history, seconds)``.
+
+    Each epoch shuffles the rows (``generator``), takes ``batches(perm)`` — ``(rows,
+    batch)`` pairs — and steps ``opt`` on ``loss_of(batch)`` with the preset's learning-rate
+    schedule over all steps. On the first, every ``eval_every``-th and the last epoch it
+    records ``{"epoch", "train_loss"}``, lets ``evaluate(entry)`` add the validation
+    losses (and checkpoint), and stamps the seconds since the start.
+    """
+    lr_at = settings.lr_schedule(settings.epochs * math.ceil(n_rows / batch_size))
+    history: list[dict] = []
+    last_val = math.nan
+    step = 0
+    t0 = time.perf_counter()
+    for epoch in range(1, settings.epochs + 1):
+        running = 0.0
+        for rows, batch in batches(torch.randperm(n_rows, generator=generator)):
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step)
+            loss = loss_of(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            running += float(loss.detach()) * rows
+            step += 1
+        train_loss = running / n_rows
+        if epoch % settings.eval_every == 0 or epoch == settings.epochs or epoch == 1:
+            entry = {"epoch": epoch, "train_loss": train_loss}
+            evaluate(entry)
+            entry["seconds"] = time.perf_counter() - t0
+            history.append(entry)
+            last_val = entry.get("val_loss", math.nan)
+        if progress is not None:
+            progress(epoch, settings.epochs, train_loss, last_val)
+    return history, time.perf_counter() - t0
 
 
 def _finish_fit(
