@@ -26,6 +26,7 @@ import torch
 
 from kinlearn.chain_net import ChainNet, ChainSpec
 from kinlearn.chain_pose_model import ChainPoseModel
+from kinlearn.config import chain_order_problem
 from kinlearn.errors import ConfigError, TrainingDiverged
 from kinlearn.presets import TrainSettings
 from kinlearn.rotations import matrix_from_rpy
@@ -47,12 +48,10 @@ def make_chain_spec(ts: TrainingSet, settings: TrainSettings) -> ChainSpec:
     slots: tuple[int, ...] = ()
     if settings.chain_order is not None:
         names = list(ts.control_names)
-        bad = sorted(set(settings.chain_order) - set(names))
-        missing = [c for c in names if c not in settings.chain_order]
-        if bad or missing:
+        problem = chain_order_problem(settings.chain_order, names)
+        if problem:
             raise ConfigError(
-                f"unknown controls {bad}, missing {missing} (controls: {', '.join(names)})",
-                field="settings.chain_order",
+                f"{problem} (controls: {', '.join(names)})", field="settings.chain_order"
             )
         slots = tuple(names.index(c) for c in settings.chain_order)
     return ChainSpec(

@@ -94,6 +94,19 @@ class ModelHints(StrictModel):
         return out
 
 
+def chain_order_problem(order, controls) -> str | None:
+    """What is wrong with a chain order (the control of each core) for ``controls``, or
+    ``None``: every name must be a control and every control must appear at least once."""
+    unknown = sorted(set(order) - set(controls))
+    missing = [c for c in controls if c not in order]
+    parts = []
+    if unknown:
+        parts.append(f"names unknown controls {', '.join(unknown)}")
+    if missing:
+        parts.append(f"misses {', '.join(missing)} (each control at least once)")
+    return "; ".join(parts) or None
+
+
 class RobotConfig(StrictModel):
     """A robot config file (``robots/<name>/robot.yaml`` or a user's file)."""
 
@@ -141,14 +154,9 @@ class RobotConfig(StrictModel):
             if isinstance(value, list) and len(value) != n:
                 raise ValueError(f"{key} has {len(value)} entries, controls has {n}")
         order = self.model_hints.chain_order
-        if order is not None:
-            unknown = sorted(set(order) - set(self.controls))
-            missing = [c for c in self.controls if c not in order]
-            if unknown or missing:
-                raise ValueError(
-                    f"model_hints.chain_order: unknown controls {unknown}, missing {missing} "
-                    "(each control at least once)"
-                )
+        problem = None if order is None else chain_order_problem(order, self.controls)
+        if problem:
+            raise ValueError(f"model_hints.chain_order {problem}")
         lo, hi = np.array(self.limits.lower), np.array(self.limits.upper)
         home = np.array(self.home)
         if np.any(home < lo) or np.any(home > hi):

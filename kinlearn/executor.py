@@ -73,6 +73,10 @@ class ExecuteSettings:
     ik_range: str = "trained"
     lost_link_reads: int = 20  # this many invalid reads in a row = link lost
 
+    def __post_init__(self) -> None:
+        if self.ik_range not in ("trained", "limits"):
+            raise ValueError(f"ik_range: 'trained' or 'limits', not {self.ik_range!r}")
+
     def ik_period_for(self, control_period: float, duration: float) -> float:
         """The IK step: ``ik_period`` rounded to control periods, or the control period
         coarsened so a path of ``duration`` takes at most ``max_ik_steps`` steps."""
@@ -222,8 +226,6 @@ class Executor:
     def ik_box(self, d: RobotDescription) -> tuple[np.ndarray, np.ndarray]:
         """The joint range the IK may search: the limits, narrowed to the model's training
         range unless ``ik_range == "limits"`` (or the model records none)."""
-        if self.settings.ik_range not in ("trained", "limits"):
-            raise ValueError(f"ik_range: 'trained' or 'limits', not {self.settings.ik_range!r}")
         lower, upper = np.asarray(d.lower, dtype=float), np.asarray(d.upper, dtype=float)
         rng = getattr(self.model, "training_range", None)
         if self.settings.ik_range == "limits" or rng is None:

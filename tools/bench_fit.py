@@ -165,7 +165,7 @@ def _bench_epoch_chain(ts, label, settings, args):
     def loss_of(rows, w, mode, _small=False):
         return chain_loss(net, *(c[rows] for c in cols), weights=w, rate=mode)
 
-    # The explicit way (vmap of per-sample reverse-mode Jacobians) on batches of 64, scaled.
+    # The explicit way: vmap of per-sample reverse-mode Jacobians (see _epoch_times).
     times = _epoch_times(loss_of, opt, s, N, args)
     head = (
         f"{N} training samples, batch {bs}, rank {spec.rank}, columns {spec.columns}, "
@@ -189,7 +189,7 @@ def _bench_epoch_cells(ts, label, settings, args):
         batch = (small if small_set else data).rows(rows)
         return sum(cell_losses(net, batch, weights=w, rate=mode).values())
 
-    # The explicit way on small batches (a per-sample loop): time 2 batches of 64, scale.
+    # The explicit way on small batches (a per-sample loop): see _epoch_times.
     times = _epoch_times(loss_of, opt, s, N, args)
     head = (
         f"{N} training samples, batch {bs}, layers {spec.position_layers}/"
