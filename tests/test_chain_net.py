@@ -13,7 +13,14 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_model import IIWA_ALPHA, IIWA_D, IIWA_IDENTITY, DHArm, dh_training_set
+from test_model import (
+    IIWA_ALPHA,
+    IIWA_D,
+    IIWA_IDENTITY,
+    DHArm,
+    _fd_pose_jacobian,
+    dh_training_set,
+)
 
 from kinlearn.chain_net import ChainNet, ChainSpec
 from kinlearn.chain_pose_model import ChainPoseModel
@@ -119,17 +126,6 @@ def _rz(a):
 def _rx(a):
     c, s = math.cos(a), math.sin(a)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _fd_pose_jacobian(model, theta, h=1e-6):
-    J = np.zeros((6, theta.size))
-    for j in range(theta.size):
-        e = np.zeros_like(theta)
-        e[j] = h
-        d = model.pose(theta + e) - model.pose(theta - e)
-        d[3:] = np.arctan2(np.sin(d[3:]), np.cos(d[3:]))  # wrap across ±π
-        J[:, j] = d / (2 * h)
-    return J
 
 
 def _dh_chain_model() -> ChainPoseModel:
