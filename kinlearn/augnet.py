@@ -30,6 +30,22 @@ CELL_NAMES = ("position", "roll", "pitch", "yaw")
 CELL_OUTPUTS = {"position": 3, "roll": 2, "pitch": 2, "yaw": 2}
 
 
+class SpecDict:
+    """JSON round trip of a frozen spec dataclass (tuples as lists), shared by
+    :class:`AugNetSpec` and :class:`~kinlearn.chain_net.ChainSpec`."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        unknown = set(data) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown architecture fields {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
 def normalise_spec(spec) -> None:
     """Check and fill a frozen spec's ``revolute`` and normalisation fields in place.
 
@@ -54,7 +70,7 @@ def normalise_spec(spec) -> None:
 
 
 @dataclass(frozen=True)
-class AugNetSpec:
+class AugNetSpec(SpecDict):
     """Architecture and normalisation: everything needed to rebuild the network."""
 
     n_inputs: int
@@ -87,17 +103,6 @@ class AugNetSpec:
         if self.position_layers == self.angle_layers:
             return [(CELL_NAMES, self.position_layers, 3)]
         return [(("position",), self.position_layers, 3), (CELL_NAMES[1:], self.angle_layers, 2)]
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> AugNetSpec:
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown architecture fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 def encode_numpy(spec: AugNetSpec, theta: np.ndarray) -> np.ndarray:

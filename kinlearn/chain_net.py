@@ -47,18 +47,18 @@ architecture=chain`` measures the shipped model the same way).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from kinlearn.augnet import normalise_spec
+from kinlearn.augnet import SpecDict, normalise_spec
 
 OUTPUTS = 12  # P (3), R row-major (9)
 
 
 @dataclass(frozen=True)
-class ChainSpec:
+class ChainSpec(SpecDict):
     """Architecture and normalisation of a :class:`ChainNet`."""
 
     n_inputs: int
@@ -108,17 +108,6 @@ class ChainSpec:
             "chain.W": [OUTPUTS, r * q],
             "chain.b": [OUTPUTS],
         }
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> ChainSpec:
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown architecture fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 class ChainNet(nn.Module):
