@@ -223,12 +223,18 @@ class Executor:
             )
         return plan
 
+    def _kept_range(self):
+        """The model's training range when the IK keeps to it, else ``None``."""
+        if self.settings.ik_range == "limits":
+            return None
+        return getattr(self.model, "training_range", None)
+
     def ik_box(self, d: RobotDescription) -> tuple[np.ndarray, np.ndarray]:
         """The joint range the IK may search: the limits, narrowed to the model's training
         range unless ``ik_range == "limits"`` (or the model records none)."""
         lower, upper = np.asarray(d.lower, dtype=float), np.asarray(d.upper, dtype=float)
-        rng = getattr(self.model, "training_range", None)
-        if self.settings.ik_range == "limits" or rng is None:
+        rng = self._kept_range()
+        if rng is None:
             return lower, upper
         lo, hi = (np.asarray(a, dtype=float) for a in rng)
         return np.maximum(lower, lo), np.minimum(upper, hi)
@@ -242,8 +248,7 @@ class Executor:
         )
 
     def _unreachable_hint(self) -> str:
-        trained = getattr(self.model, "training_range", None)
-        if self.settings.ik_range == "limits" or trained is None:
+        if self._kept_range() is None:
             return ""
         return " within the model's training range (--ik-range limits searches all limits)"
 
