@@ -193,7 +193,6 @@ class CanDriver:
         if self._tracker is not None and cycle.pose is not None:
             p = cycle.pose
             self._pose_pub.put(codec.pose(self._cycle, p.t, p.position, p.rotation, valid=p.valid))
-        self.server.publish_times[counter] = time.monotonic()
         frames = [self.proto.encode_sync(self._cycle, joints.t)]
         # Plain ints: IntFlag arithmetic costs µs a call, 7 nodes a cycle.
         common = _FAULT if cycle.fault else 0
@@ -214,6 +213,8 @@ class CanDriver:
                     node, value, counter=counter, state=state, ack=self._ack[j]
                 )
             )
+        # The round trip starts when the state is handed to the bus, as on Zenoh.
+        self.server.publish_times[counter] = time.monotonic()
         self._send(*frames)
         now = time.monotonic()
         if now >= self._next_heartbeat:

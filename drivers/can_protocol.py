@@ -34,6 +34,7 @@ from importlib import resources
 
 import can
 import cantools
+import numpy as np
 from kinlearn.drivers.codec import CodecError
 
 ENABLE_ID = 0x010
@@ -231,6 +232,10 @@ class CanProtocol:
         }
         return self._frame(self.command, COMMAND_BASE + node, fields, crc=True)
 
+    def prepare_commands(self, node_ids, theta, *, master: int) -> PreparedCommands:
+        """``Command`` frames for ``node_ids`` at ``theta``, but for Counter, Ref and CRC."""
+        return PreparedCommands(self, node_ids, theta, master=master)
+
     def encode_heartbeat(
         self, node: int, *, nmt: int, owner: int, rejected: int, malformed: int
     ) -> can.Message:
@@ -288,6 +293,36 @@ class CanProtocol:
 
     def time(self, ticks: int) -> float:
         return ticks * self.time_scale
+
+
+class PreparedCommands:
+    """One cycle's ``Command`` frames, encoded (and range-checked) ahead of time.
+
+    The client arms these before it waits for a cycle; its receive thread then only
+    sets the Counter and Ref bytes and the CRC (offsets from the DBC) of each frame:
+    :meth:`finish` gives byte for byte what ``encode_command`` would.
+    """
+
+    __slots__ = ("theta", "_frames", "_counter", "_ref", "_crc")
+
+    def __init__(self, proto: CanProtocol, node_ids, theta, *, master: int):
+        self.theta = np.array(theta, dtype=np.float64)
+        sig = proto.command.get_signal_by_name
+        self._counter, self._ref, self._crc = (sig(n).start // 8 for n in ("Counter", "Ref", "Crc"))
+        self._frames = [
+            (COMMAND_BASE + node, bytearray(m.data))
+            for node, value in zip(node_ids, self.theta, strict=True)
+            for m in [proto.encode_command(node, float(value), counter=0, master=master, ref=0)]
+        ]
+
+    def finish(self, counter: int, ref: int) -> list[can.Message]:
+        out = []
+        for fid, data in self._frames:
+            data[self._counter] = counter & 0xFF
+            data[self._ref] = ref & 0xFF
+            data[self._crc] = crc8(fid, data[: self._crc])
+            out.append(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False))
+        return out
 
 
 def newer(counter: int, last: int | None) -> bool:

@@ -14,7 +14,9 @@ interface over one end of a socat pty pair (the driver on the other end), or
   node's heartbeat naming it; a node owned by another master refuses (``LifecycleError``).
 - ``write()`` waits for the next complete cycle, then sends one ``Command`` per node;
   ``LinkLostError`` when no cycle completes within ``timeout`` or a node stopped
-  following (watchdog, another master).
+  following (watchdog, another master). The frames are encoded first and *armed*: the
+  receive thread sends them as the cycle's last ``Status`` arrives, before it wakes
+  the writing thread (as ``ZenohRobot`` does with its command).
 - ``read()`` returns the newest complete cycle as a ``JointSample`` (robot time from
   the ``Sync`` frame, ``seq`` = cycle number).
 
@@ -29,12 +31,14 @@ import random
 import struct
 import threading
 import time
+from collections import deque
 
 import can
 import numpy as np
 from kinlearn.drivers.can_protocol import (
     HEARTBEAT_PERIOD,
     CanProtocol,
+    PreparedCommands,
     StateBit,
     open_bus,
     send_all,
@@ -79,6 +83,7 @@ class CanRobot(Robot):
         connect_timeout: float = Field(5.0, gt=0)
         keepalive_period: float = Field(0.05, gt=0, description="s idle before holding")
         tracker_endpoint: str = Field("tcp/127.0.0.1:7448", description="Zenoh tip tracker")
+        history: int = Field(64, ge=1, description="cycles kept for read_since()")
 
     def __init__(self, config: RobotConfig, options: Options | None = None, *, bus=None) -> None:
         super().__init__()
@@ -97,6 +102,7 @@ class CanRobot(Robot):
         self._rx_failures = 0
         self._cond = threading.Condition()
         self._latest: _CycleState | None = None
+        self._history: deque[_CycleState] = deque(maxlen=o.history)
         self._sync: tuple[int, float] | None = None
         self._positions = np.full(n, np.nan)
         self._states = np.zeros(n, dtype=int)
@@ -107,6 +113,9 @@ class CanRobot(Robot):
         self._last_ticks: int | None = None
         self.malformed = 0
         self._tx_lock = threading.Lock()
+        self._arm_lock = threading.Lock()  # _armed, _answered, _hold; taken before _tx_lock
+        self._armed: PreparedCommands | None = None  # write()'s, until a cycle takes them
+        self.commands_on_receive = 0  # writes the receive thread answered
         self._counter = 0
         self.commands_sent = 0  # command cycles sent (writes + keep-alive holds)
         self._answered = 0
@@ -188,13 +197,20 @@ class CanRobot(Robot):
             self._seen[j] = True
             if self._seen.all():
                 cycle, t = self._sync
+                self._seen[:] = False
+                # Only this thread writes _latest, so it reads it without the lock.
+                latest = self._latest
+                if latest is not None and cycle <= latest.seq and cycle >= 16:
+                    return  # stale (a restarted driver counts from 1 again)
                 valid = self._states & StateBit.VALID
                 theta = np.where(valid, self._positions, np.nan)
+                c = _CycleState(cycle, t, theta, self._states.copy())
+                if self._armed is not None:
+                    self._answer_armed(c)
                 with self._cond:
-                    if self._latest is None or cycle > self._latest.seq or cycle < 16:
-                        self._latest = _CycleState(cycle, t, theta, self._states.copy())
-                        self._cond.notify_all()
-                self._seen[:] = False
+                    self._latest = c
+                    self._history.append(c)
+                    self._cond.notify_all()
         elif frame.name == "Heartbeat":
             j = self.joint_of.get(frame.node)
             if j is not None:
@@ -202,6 +218,32 @@ class CanRobot(Robot):
                     self._beat_time[j] = time.monotonic()
                     self._beat_owner[j] = f["Owner"]
                     self._cond.notify_all()
+
+    def _answer_armed(self, c: _CycleState) -> None:
+        """The receive thread: send write()'s armed commands the moment cycle ``c`` completes.
+
+        This saves the wake-up of the writing thread (tens of µs here) in the
+        status→command round trip. Anything write() would refuse (nodes not enabled,
+        another owner, late heartbeats, a send error) is left armed for write() to
+        raise on.
+        """
+        if not (c.state & StateBit.ENABLED).all() or (self._beat_owner != self.master_id).any():
+            return
+        limit = max(self.options.timeout, 3 * HEARTBEAT_PERIOD)
+        if (c.received - self._beat_time > limit).any():
+            return
+        with self._arm_lock:
+            armed = self._armed
+            if armed is None or c.seq <= self._answered or not self._active.is_set():
+                return
+            try:
+                self._send_prepared(armed, c.seq)
+            except (can.CanError, OSError, ValueError):
+                return
+            self._armed = None
+            self._answered = c.seq
+            self._hold = armed.theta
+            self.commands_on_receive += 1
 
     def _check_heartbeats(self) -> None:
         age = time.monotonic() - self._beat_time
@@ -261,7 +303,19 @@ class CanRobot(Robot):
         if c.seq == self._last_read_seq and self._last_read_invalid:
             c = self._wait_newer(c.seq, self.options.timeout)  # retry on the next cycle
         self._last_read_seq = c.seq
-        self._last_read_invalid = not bool(np.all(c.state & StateBit.VALID))
+        sample = self._sample(c)
+        self._last_read_invalid = not sample.valid
+        return sample
+
+    def _read_since(self, seq: int) -> list[JointSample]:
+        self._check_heartbeats()
+        self._latest_cycle()  # raises after a silence
+        with self._cond:
+            cycles = [c for c in self._history if c.seq > seq]
+        return [self._sample(c) for c in cycles]
+
+    @staticmethod
+    def _sample(c: _CycleState) -> JointSample:
         valid = bool(np.all(c.state & StateBit.VALID))
         return JointSample(t=c.t, theta=c.theta, valid=valid, seq=c.seq)
 
@@ -298,21 +352,32 @@ class CanRobot(Robot):
         self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
         self._keepalive.start()
 
-    def _send_commands(self, theta: np.ndarray, ref: int) -> None:
+    def _send_prepared(self, prepared: PreparedCommands, ref: int) -> None:
         with self._tx_lock:
             self._counter = (self._counter + 1) & 0xFF
-            frames = [
-                self.proto.encode_command(
-                    node, float(theta[j]), counter=self._counter, master=self.master_id, ref=ref
-                )
-                for j, node in enumerate(self.node_ids)
-            ]
-            send_all(self._bus, frames)
+            send_all(self._bus, prepared.finish(self._counter, ref))
             self.commands_sent += 1
             self._last_sent = time.monotonic()
 
+    def _send_commands(self, theta: np.ndarray, ref: int) -> None:
+        prepared = self.proto.prepare_commands(self.node_ids, theta, master=self.master_id)
+        self._send_prepared(prepared, ref)
+
     def _write(self, theta: np.ndarray) -> None:
-        c = self._wait_newer(self._answered, self.options.timeout)
+        # Encoded (and range-checked) now, sent by the receive thread when the cycle
+        # completes; a cycle that completed before this call is answered below.
+        prepared = self.proto.prepare_commands(self.node_ids, theta, master=self.master_id)
+        with self._arm_lock:
+            answered = self._answered
+            self._armed = prepared
+        try:
+            c = self._wait_newer(answered, self.options.timeout)
+        finally:
+            with self._arm_lock:
+                sent = self._armed is not prepared
+                self._armed = None
+        if sent:
+            return
         self._check_heartbeats()
         if not np.all(c.state & StateBit.ENABLED):
             self._active.clear()
@@ -322,13 +387,14 @@ class CanRobot(Robot):
         if np.any(self._beat_owner != self.master_id):
             self._active.clear()
             raise LinkLostError("CAN nodes report another owner")
-        self._answered = c.seq
-        self._hold = np.array(theta, dtype=np.float64)
-        try:
-            self._send_commands(self._hold, c.seq)
-        except (can.CanError, OSError) as err:
-            self._active.clear()
-            raise LinkLostError(f"CAN {self.options.channel}: cannot send: {err}") from None
+        with self._arm_lock:
+            self._answered = c.seq
+            self._hold = prepared.theta
+            try:
+                self._send_prepared(prepared, c.seq)
+            except (can.CanError, OSError) as err:
+                self._active.clear()
+                raise LinkLostError(f"CAN {self.options.channel}: cannot send: {err}") from None
 
     def _keep_alive(self) -> None:
         period = self.options.keepalive_period
@@ -344,6 +410,8 @@ class CanRobot(Robot):
 
     def _deactivate(self) -> None:
         self._active.clear()
+        with self._arm_lock:
+            self._armed = None
         if self._keepalive is not None:
             self._keepalive.join(timeout=1.0)
         try:

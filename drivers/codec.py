@@ -46,6 +46,7 @@ import math
 import struct
 import zlib
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -120,12 +121,25 @@ def encode(message: Message) -> bytes:
 _VALUE_COUNT = {Kind.CONTROL: 0, Kind.POSE: 12}
 
 
-def decode(payload: bytes, *, dof: int | None = None) -> Message:
-    """Decode one cyclic message or raise :class:`CodecError`.
+class Header(NamedTuple):
+    """The fixed fields of a checked cyclic message (``decode_header``)."""
 
-    ``dof``: when given, state and command messages must carry exactly that many values.
+    kind: Kind
+    flags: int
+    n: int
+    seq: int
+    client: int
+    ref: int
+    t: float
+
+
+def decode_header(data: bytes, *, dof: int | None = None) -> Header:
+    """Check everything but the values and return the header, or raise :class:`CodecError`.
+
+    The checks of :func:`decode` up to the timestamp (length, magic, version, kind,
+    n against the length, CRC, value count, finite ``t``), without building the value
+    array: the client's receive thread answers a state from its header alone.
     """
-    data = bytes(payload)
     if len(data) < HEADER.size + CRC.size:
         raise CodecError(f"truncated: {len(data)} bytes, the header alone is {HEADER.size}")
     magic, version, kind, flags, n, seq, client, ref, t = HEADER.unpack_from(data)
@@ -148,13 +162,24 @@ def decode(payload: bytes, *, dof: int | None = None) -> Message:
         raise CodecError(f"{kind.name.lower()} carries {n} values, expected {want}")
     if not math.isfinite(t):
         raise CodecError("timestamp is not finite")
-    values = np.frombuffer(data, dtype="<f8", count=n, offset=HEADER.size).astype(np.float64)
+    return Header(kind, flags, n, seq, client, ref, t)
+
+
+def decode(payload: bytes, *, dof: int | None = None) -> Message:
+    """Decode one cyclic message or raise :class:`CodecError`.
+
+    ``dof``: when given, state and command messages must carry exactly that many values.
+    """
+    data = bytes(payload)
+    h = decode_header(data, dof=dof)
+    kind, flags = h.kind, h.flags
+    values = np.frombuffer(data, dtype="<f8", count=h.n, offset=HEADER.size).astype(np.float64)
     must_be_finite = kind is Kind.COMMAND or (kind is Kind.POSE and flags & Flag.VALID)
     if must_be_finite and not np.all(np.isfinite(values)):
         raise CodecError(f"{kind.name.lower()} contains NaN or inf")
     if kind is Kind.CONTROL and bool(flags & Flag.ACTIVATE) == bool(flags & Flag.DEACTIVATE):
         raise CodecError("control must set exactly one of ACTIVATE, DEACTIVATE")
-    return Message(kind, seq, t, values, flags, client, ref)
+    return Message(kind, h.seq, h.t, values, flags, h.client, h.ref)
 
 
 # -- typed helpers ---------------------------------------------------------------
@@ -164,6 +189,32 @@ def state(seq: int, t: float, theta, *, flags: int, owner: int, ack: int) -> byt
 
 def command(seq: int, t: float, theta, *, client: int, ref: int = 0) -> bytes:
     return encode(Message(Kind.COMMAND, seq, t, np.asarray(theta), 0, client, ref))
+
+
+class PreparedCommand:
+    """A command encoded ahead of time; :meth:`finish` fills in ``seq``, ``t`` and ``ref``.
+
+    The client arms one before it waits for a state, so the receive thread only
+    patches three header fields and the CRC (bytes 8, 24 and 32, see the layout above)
+    before it publishes: the result is byte for byte ``command(seq, t, theta, …)``.
+    """
+
+    __slots__ = ("theta", "_body")
+
+    def __init__(self, theta, *, client: int):
+        self.theta = np.asarray(theta, dtype=np.float64)
+        self._body = bytearray(command(0, 0.0, self.theta, client=client)[: -CRC.size])
+
+    def finish(self, seq: int, t: float, ref: int) -> bytes:
+        body = self._body
+        _U64.pack_into(body, 8, seq)
+        _U64.pack_into(body, 24, ref)
+        _F64.pack_into(body, 32, t)
+        return bytes(body) + CRC.pack(zlib.crc32(body))
+
+
+_U64 = struct.Struct("<Q")
+_F64 = struct.Struct("<d")
 
 
 def control(seq: int, t: float, *, client: int, activate: bool) -> bytes:

@@ -45,7 +45,10 @@ class ZenohDriver:
         self._state_pub = s.declare_publisher(self.keys["state"], **rt)
         self._pose_pub = s.declare_publisher(self.keys["pose"], **rt)
         self._subs = [
-            s.declare_subscriber(self.keys["command"], self._on_command),
+            # Direct (on zenoh's receive thread): one thread wake-up less per command.
+            s.declare_subscriber(
+                self.keys["command"], zenoh.handlers.Callback(self._on_command, indirect=False)
+            ),
             s.declare_subscriber(self.keys["control"], self._on_control),
         ]
         self._queryables = [

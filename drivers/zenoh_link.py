@@ -34,8 +34,12 @@ class LatestMessage:
         self._history: deque[codec.Message] = deque(maxlen=history or 1)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        self.on_payload(sample.payload.to_bytes())
+
+    def on_payload(self, data: bytes) -> None:
+        """Decode, check freshness and keep ``data`` (zenoh's receive thread; never raises)."""
         try:
-            msg = codec.decode(sample.payload.to_bytes(), dof=self.dof)
+            msg = codec.decode(data, dof=self.dof)
             if msg.kind is not self.kind:
                 raise CodecError(f"unexpected {msg.kind.name.lower()} message")
         except CodecError as err:
@@ -63,6 +67,17 @@ class LatestMessage:
                 raise LinkLostError(f"{self.what}: no message for {timeout:g} s (link lost)")
             return self._latest
 
+    def newest_seq(self, *, timeout: float) -> int | None:
+        """``seq`` of the newest message, None if none arrived within ``timeout`` s.
+
+        Lock-free, for the receive thread itself: it is the only writer (``on_payload``),
+        so it reads a consistent pair.
+        """
+        latest = self._latest
+        if latest is None or time.monotonic() - self._received > timeout:
+            return None
+        return latest.seq
+
     def wait_newer(self, seq: int, *, timeout: float) -> codec.Message:
         """Block until a message with ``seq`` above the given one; ``LinkLostError`` on timeout."""
         deadline = time.monotonic() + timeout
@@ -77,9 +92,24 @@ class LatestMessage:
                     )
             return self._latest
 
-    def find(self, seq: int) -> codec.Message | None:
+    def since(self, seq: int, *, timeout: float) -> list[codec.Message]:
+        """Kept messages with ``seq`` above the given one, oldest first; ``LinkLostError``
+        if none arrived within ``timeout`` s."""
         with self._cond:
-            for msg in reversed(self._history):
-                if msg.seq == seq:
-                    return msg
-        return None
+            if self._latest is None or time.monotonic() - self._received > timeout:
+                raise LinkLostError(f"{self.what}: no message for {timeout:g} s (link lost)")
+            return [m for m in self._history if m.seq > seq]
+
+    def find(self, seq: int, *, timeout: float = 0.0) -> codec.Message | None:
+        """The kept message numbered ``seq``, waiting up to ``timeout`` s for it to arrive."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for msg in reversed(self._history):
+                    if msg.seq == seq:
+                        return msg
+                newest = self._latest.seq if self._latest is not None else -1
+                left = deadline - time.monotonic()
+                if newest >= seq or left <= 0:
+                    return None
+                self._cond.wait(left)

@@ -31,7 +31,7 @@ class ZenohPoseSensor(PoseSensor):
         robot: str | None = Field(None, description="key name; default: the config's name")
         timeout: float = Field(0.25, gt=0, description="s without a pose before LinkLostError")
         connect_timeout: float = Field(5.0, gt=0)
-        history: int = Field(64, ge=1, description="poses kept for read_seq()")
+        history: int = Field(64, ge=1, description="poses kept for read_seq(), read_since()")
 
     def __init__(self, config: RobotConfig, options: Options | None = None) -> None:
         super().__init__()
@@ -69,9 +69,16 @@ class ZenohPoseSensor(PoseSensor):
     def _read(self) -> PoseSample:
         return self._sample(self._latest.latest(timeout=self.options.timeout))
 
-    def read_seq(self, seq: int) -> PoseSample | None:
-        """The pose of driver cycle ``seq`` if still in the history, else None."""
-        msg = self._latest.find(seq)
+    def _read_since(self, seq: int) -> list[PoseSample]:
+        return [self._sample(m) for m in self._latest.since(seq, timeout=self.options.timeout)]
+
+    def read_seq(self, seq: int, *, timeout: float = 0.0) -> PoseSample | None:
+        """The pose of driver cycle ``seq``, waiting up to ``timeout`` s; None if not held.
+
+        The pose travels on its own connection, so it may arrive just after the
+        state of its cycle.
+        """
+        msg = self._latest.find(seq, timeout=timeout)
         return None if msg is None else self._sample(msg)
 
     def _close(self) -> None:

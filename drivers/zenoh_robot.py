@@ -81,6 +81,7 @@ class ZenohRobot(Robot):
         timeout: float = Field(0.25, gt=0, description="s without state before LinkLostError")
         connect_timeout: float = Field(5.0, gt=0, description="s to wait for the driver")
         keepalive_period: float = Field(0.05, gt=0, description="s idle before holding")
+        history: int = Field(64, ge=1, description="states kept for read_since()")
         pose_sensor: bool = Field(True, description="pose_sensor() uses the driver's tracker")
 
     def __init__(self, config: RobotConfig, options: Options | None = None) -> None:
@@ -89,6 +90,7 @@ class ZenohRobot(Robot):
         self.options = options or self.Options()
         self.client_id = secrets.randbits(63) | 1
         self.keys = keys(config.name, self.options.prefix)
+        self._dof = len(config.controls)
         self._session = None
         self._handles: list = []
         self._rx: LatestMessage | None = None
@@ -96,7 +98,7 @@ class ZenohRobot(Robot):
         self._ctl_seq = 0
         self._last_read_seq = -1
         self._answered = 0  # state seq the last command answered
-        self._armed: np.ndarray | None = None  # write()'s command, until a state takes it
+        self._armed: codec.PreparedCommand | None = None  # write()'s, until a state takes it
         self._arm_lock = threading.Lock()  # _armed, _answered; taken before _send_lock
         self.commands_on_receive = 0  # writes the receive thread answered
         self._send_lock = threading.Lock()
@@ -131,10 +133,15 @@ class ZenohRobot(Robot):
     # -- hooks --------------------------------------------------------------------
     def _configure(self) -> RobotDescription:
         o = self.options
-        dof = len(self.config.controls)
+        dof = self._dof
         self._session = open_session(o, listen=False)
-        self._rx = LatestMessage(Kind.STATE, dof=dof, what=f"{self.keys['state']}")
-        self._handles.append(self._session.declare_subscriber(self.keys["state"], self._on_state))
+        self._rx = LatestMessage(
+            Kind.STATE, dof=dof, what=f"{self.keys['state']}", history=o.history
+        )
+        # Direct: _on_state runs on zenoh's receive thread, not on a Python thread fed
+        # by a channel; one thread wake-up less in the state→command round trip.
+        state_handler = zenoh.handlers.Callback(self._on_state, indirect=False)
+        self._handles.append(self._session.declare_subscriber(self.keys["state"], state_handler))
         # Commands must not be dropped under load (zenoh's default congestion control).
         self._command_pub = self._session.declare_publisher(
             self.keys["command"],
@@ -177,7 +184,14 @@ class ZenohRobot(Robot):
         if msg.seq == self._last_read_seq and not msg.has(Flag.VALID):
             msg = self._rx.wait_newer(msg.seq, timeout=self.options.timeout)  # next cycle
         self._last_read_seq = msg.seq
+        return self._sample(msg)
+
+    @staticmethod
+    def _sample(msg: codec.Message) -> JointSample:
         return JointSample(t=msg.t, theta=msg.values, valid=msg.has(Flag.VALID), seq=msg.seq)
+
+    def _read_since(self, seq: int) -> list[JointSample]:
+        return [self._sample(m) for m in self._rx.since(seq, timeout=self.options.timeout)]
 
     def _send_control(self, activate: bool) -> None:
         with self._send_lock:
@@ -222,47 +236,58 @@ class ZenohRobot(Robot):
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         """zenoh's receive thread: answer the armed command first, then store the state."""
+        data = sample.payload.to_bytes()
         if self._armed is not None:
             try:
-                self._answer_armed(sample)
+                self._answer_armed(data)
             except Exception:  # never raise into zenoh; write() answers the state instead
                 log.exception("%s: answering the state failed", self.keys["state"])
-        self._rx.on_sample(sample)
+        self._rx.on_payload(data)
 
-    def _answer_armed(self, sample: zenoh.Sample) -> None:
+    def _answer_armed(self, data: bytes) -> None:
+        """Publish the armed command for this state, from its checked header alone.
+
+        The state→command round trip runs through here: on this machine every
+        Python line after a wake-up costs several µs, so no value array, no lock
+        but the arm lock, and the command is pre-encoded (``PreparedCommand``).
+        """
         try:
-            msg = codec.decode(sample.payload.to_bytes(), dof=len(self.config.controls))
+            head = codec.decode_header(data, dof=self._dof)
         except CodecError:
-            return  # on_sample counts it
-        if msg.kind is not Kind.STATE or not (
-            msg.has(Flag.ACTIVE) and msg.client == self.client_id
+            return  # on_payload counts it
+        if head.kind is not Kind.STATE or not (
+            head.flags & Flag.ACTIVE and head.client == self.client_id
         ):
             return  # write() wakes on it and raises if the driver released us
-        try:  # only the newest state: an out-of-order one is left to on_sample to drop
-            if msg.seq <= self._rx.latest(timeout=self.options.timeout).seq:
-                return
-        except LinkLostError:
-            return  # first state after a silence: write() decides
+        # Only the newest state: an out-of-order one is left to on_payload to drop.
+        # After a silence there is no newest: write() decides.
+        newest = self._rx.newest_seq(timeout=self.options.timeout)
+        if newest is None or head.seq <= newest:
+            return
         with self._arm_lock:
-            theta = self._armed
-            if theta is None or msg.seq <= self._answered or not self._active.is_set():
+            armed = self._armed
+            if armed is None or head.seq <= self._answered or not self._active.is_set():
                 return
-            self._send_command(theta, msg.seq)  # raises: left armed for write()
+            with self._send_lock:  # raises: left armed for write()
+                self._cmd_seq += 1
+                self._command_pub.put(armed.finish(self._cmd_seq, time.monotonic(), head.seq))
+                self._last_sent = time.monotonic()
             self._armed = None
-            self._answered = msg.seq
-            self._theta_hold = theta
+            self._answered = head.seq
+            self._theta_hold = armed.theta
             self.commands_on_receive += 1
 
     def _write(self, theta: np.ndarray) -> None:
         theta = np.array(theta, dtype=np.float64)
+        prepared = codec.PreparedCommand(theta, client=self.client_id)
         with self._arm_lock:
             answered = self._answered
-            self._armed = theta
+            self._armed = prepared
         try:
             msg = self._rx.wait_newer(answered, timeout=self.options.timeout)
         finally:
             with self._arm_lock:
-                sent = self._armed is not theta
+                sent = self._armed is not prepared
                 self._armed = None
         if sent:  # the receive thread answered a state with it
             return

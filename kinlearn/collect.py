@@ -248,13 +248,26 @@ class Collector:
             self._stream(robot, self.excitation.move(robot.last_command, motion.theta[0]))
             merger: SampleMerger | None = None
             realtime = robot.realtime
+            seen = [0, 0]  # seq of the newest joint and pose reading merged
+
+            def merge_new() -> None:
+                # Everything since the last tick: a collector descheduled for a few
+                # cycles loses none, and a pose that arrived after its cycle's state
+                # (another connection) still lands in its slot.
+                joints, poses = robot.read_since(seen[0]), sensor.read_since(seen[1])
+                for js in joints:
+                    merger.add_joint(js)
+                for ps in poses:
+                    merger.add_pose(ps)
+                seen[0] = joints[-1].seq if joints else seen[0]
+                seen[1] = poses[-1].seq if poses else seen[1]
 
             def on_tick(k: int) -> None:
                 nonlocal merger
                 if not realtime and k % stride:
                     return
-                js, ps = robot.read(), sensor.read()
                 if merger is None:
+                    js, ps = robot.read(), sensor.read()
                     merger = SampleMerger(
                         self.description.dof,
                         t0=js.t,
@@ -263,12 +276,19 @@ class Collector:
                         tolerance=0.5 * self.config.control_period,
                     )
                     merger.context = f"motion {index}: "
-                merger.add_joint(js)
-                merger.add_pose(ps)
+                    merger.add_joint(js)
+                    merger.add_pose(ps)
+                    # seen stays 0: the next tick merges the whole history, so the first
+                    # instant's pose still lands if it arrived after this read.
+                else:
+                    merge_new()
                 if progress is not None and k % r == 0:
                     progress(CollectProgress("sample", index, self.motions, k // r + 1, N))
 
             self._stream(robot, motion.theta, on_tick)
+            if realtime and merger is not None:
+                time.sleep(3 * self.config.control_period)  # the last cycles' late poses
+                merge_new()
             robot.deactivate()
         assert merger is not None
         record = self._record(index, motion, merger)

@@ -62,8 +62,13 @@ def test_virtual_stream_and_second_master(virtual_driver):
         for _ in range(40):
             q = q + 0.002
             a.write(q)
+        assert a.commands_on_receive > 0  # armed frames go out as the cycle completes
         time.sleep(0.05)
-        assert np.max(np.abs(a.read().theta - q)) < 2e-3
+        js = a.read()
+        assert np.max(np.abs(js.theta - q)) < 2e-3
+        # read_since: every kept cycle after a given one, in order
+        cycles = [c.seq for c in a.read_since(js.seq - 5)]
+        assert cycles[:5] == list(range(js.seq - 4, js.seq + 1))
         # master 2's frames on the bus, bypassing its HAL: refused and counted, no motion
         rejected = server.stats.rejected
         raw = can.Bus(interface="virtual", channel=channel)
@@ -189,8 +194,13 @@ def test_collect_over_can_pty(pty_driver, tmp_path):
 
     ds = Dataset.open(out)
     rec = ds.motion(ds.motion_indices[0])
-    # Each valid sample is the reading of the driver cycle at its instant (as over Zenoh).
-    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 18
+    # Each sample is the reading of the driver cycle at its instant, none lost (as over Zenoh).
+    # A reading that arrived has its time offset in align_* (NaN: none arrived), valid
+    # or not: the simulated sensors drop 0.5 % of readings on purpose.
+    assert rec.theta_raw.shape == (20, 7)
+    lost = [np.flatnonzero(np.isnan(a)).tolist() for a in (rec.align_theta, rec.align_pose)]
+    assert lost == [[], []], f"samples without a joint / pose reading: {lost}"
+    assert rec.theta_valid.sum() >= 18 and rec.pose_valid.sum() >= 18
     assert np.all(np.abs(rec.align_theta[rec.theta_valid]) <= 0.5 * 0.005 + 1e-9)
     # CAN joints and the Zenoh tracker's pose belong to the same driver cycle.
     handle = open_robot("iiwa14")

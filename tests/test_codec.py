@@ -7,6 +7,8 @@ check that every one is rejected and counted, nothing raises, and nothing moves.
 
 from __future__ import annotations
 
+import re
+
 import can
 import numpy as np
 import pytest
@@ -89,6 +91,46 @@ def test_fuzz_random_payloads_are_rejected(data):
     assert msg.values.shape[0] in (0, DOF, 12)
 
 
+@given(st.binary(max_size=200))
+def test_fuzz_header_check_is_decode_without_the_values(data):
+    """decode_header (the client's receive-thread path) refuses what decode refuses,
+    but for the checks on the values themselves (finite command values, control flags)."""
+    try:
+        head = codec.decode_header(data, dof=DOF)
+    except CodecError as err:
+        with pytest.raises(CodecError, match=re.escape(str(err))):
+            codec.decode(data, dof=DOF)
+        return
+    try:
+        msg = codec.decode(data, dof=DOF)
+    except CodecError as err:
+        assert "NaN" in str(err) or "control must" in str(err)
+        return
+    assert (msg.kind, msg.flags, msg.seq, msg.client, msg.ref) == (
+        head.kind,
+        head.flags,
+        head.seq,
+        head.client,
+        head.ref,
+    )
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.integers(0, 2**64 - 1),
+    st.integers(0, 2**64 - 1),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.lists(st.floats(-10, 10), min_size=DOF, max_size=DOF),
+)
+def test_prepared_command_is_the_encoded_command(seq, ref, t, theta):
+    prepared = codec.PreparedCommand(theta, client=77)
+    assert prepared.finish(seq, t, ref) == codec.command(seq, t, theta, client=77, ref=ref)
+    # reusable: a second finish overwrites every patched field
+    assert prepared.finish(1, 0.5, 2) == codec.command(1, 0.5, theta, client=77, ref=2)
+    h = codec.decode_header(prepared.finish(seq, t, ref), dof=DOF)
+    assert (h.kind, h.seq, h.ref, h.client) == (Kind.COMMAND, seq, ref, 77)
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.integers(0, 99), st.integers(0, 8 * 100 - 1))
 def test_fuzz_truncation_and_bit_flips(cut, bit):
@@ -125,6 +167,36 @@ def test_can_crc_covers_the_frame_id():
     with pytest.raises(CodecError, match="CRC"):
         PROTO.decode(moved)
     assert crc8(ENABLE_ID, b"\x01\x00\x03") != crc8(ENABLE_ID + 1, b"\x01\x00\x03")
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.floats(-3, 3), min_size=1, max_size=7),
+    st.integers(0, 10_000),
+    st.integers(0, 10_000),
+    st.integers(1, 255),
+)
+def test_prepared_can_commands_are_the_encoded_frames(theta, counter, ref, master):
+    nodes = list(range(1, len(theta) + 1))
+    prepared = PROTO.prepare_commands(nodes, theta, master=master)
+    for _ in range(2):  # reusable
+        got = prepared.finish(counter, ref)
+        want = [
+            PROTO.encode_command(n, float(v), counter=counter & 0xFF, master=master, ref=ref)
+            for n, v in zip(nodes, theta, strict=True)
+        ]
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+            (m.arbitration_id, bytes(m.data)) for m in want
+        ]
+        assert all(PROTO.decode(m).fields["Ref"] == ref & 0xFF for m in got)
+        counter += 1
+
+
+def test_prepared_can_commands_refuse_what_encode_refuses():
+    with pytest.raises(ValueError, match="not finite"):
+        PROTO.prepare_commands([1, 2], [0.0, float("nan")], master=3)
+    with pytest.raises(ValueError, match="outside"):
+        PROTO.prepare_commands([1], [1e4], master=3)
 
 
 def test_rolling_counter():

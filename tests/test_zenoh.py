@@ -74,6 +74,37 @@ def test_low_latency_transport_by_default():
     assert json.loads(c.get_json("transport/unicast/lowlatency")) is False
 
 
+def test_cpu_latency_request_holds_until_closed(tmp_path):
+    """The PM QoS request writes the limit as a 32-bit integer and holds the file open."""
+    import os
+    import struct
+
+    from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+
+    device = tmp_path / "cpu_dma_latency"  # a regular file stands in for the device
+    device.touch()
+    with CpuLatencyRequest(7, device=str(device)) as request:
+        assert request.held and struct.unpack("=i", device.read_bytes()) == (7,)
+        fd = request._fd
+        os.fstat(fd)  # open while held
+    assert not request.held
+    with pytest.raises(OSError):
+        os.fstat(fd)  # closed: the kernel drops the request
+    with pytest.raises(ConfigError, match="--cpu-latency: .*missing"):
+        CpuLatencyRequest(0, device=str(tmp_path / "missing"))
+    with pytest.raises(ConfigError, match="--cpu-latency: -1 µs: must be >= 0"):
+        CpuLatencyRequest(-1, device=str(device))
+    # the driver CLI refuses it in one line, exit 2, before serving anything
+    run = subprocess.run(
+        [*KINLEARN, "driver", "zenoh", "--robot", "iiwa14", "--cpu-latency", "-5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 2 and "--cpu-latency" in run.stderr, run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
+
+
 def test_collect_through_the_driver(shared_driver, tmp_path):
     """``kinlearn collect`` against the driver in another process: a consistent dataset."""
     cfg = client_config(
@@ -103,10 +134,15 @@ def test_collect_through_the_driver(shared_driver, tmp_path):
 
     ds = Dataset.open(out)
     rec = ds.motion(ds.motion_indices[0])
-    # Each valid sample is the reading of the driver cycle at its instant, never an
-    # off-grid one. (A descheduled client misses states: the backends keep only the
-    # newest, so a loaded host loses samples here; known, not fixed.)
-    assert rec.theta_raw.shape == (20, 7) and rec.theta_valid.sum() >= 18
+    # Every sample is the reading of the driver cycle at its instant, never an off-grid
+    # one, and none is lost: collect drains the backends' histories (read_since), so a
+    # descheduled collector or a pose arriving after its state still fills its slot.
+    # A reading that arrived has its time offset in align_* (NaN: none arrived), valid
+    # or not: the simulated sensors drop 0.5 % of readings on purpose.
+    assert rec.theta_raw.shape == (20, 7)
+    lost = [np.flatnonzero(np.isnan(a)).tolist() for a in (rec.align_theta, rec.align_pose)]
+    assert lost == [[], []], f"samples without a joint / pose reading: {lost}"
+    assert rec.theta_valid.sum() >= 18 and rec.pose_valid.sum() >= 18
     assert np.all(np.abs(rec.align_theta[rec.theta_valid]) <= 0.5 * 0.005 + 1e-9)
     assert ds.robot_identity == load_robot_config("iiwa14").robot_description().identity()
     # Joints and tip were measured at the same driver cycle: FK(θ) matches the tip
@@ -135,8 +171,12 @@ def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
         elapsed = time.monotonic() - start_t
         assert robot.commands_on_receive > 0  # most writes wait and go out on arrival
         js = robot.read()
-        ps = sensor.read_seq(js.seq) or sensor.read()
-        assert ps.seq == js.seq and ps.t == js.t
+        ps = sensor.read_seq(js.seq, timeout=0.05)  # its own connection: may come just after
+        assert ps is not None and ps.seq == js.seq and ps.t == js.t
+        # and read_since() gives every kept cycle after a given one, oldest first
+        states = robot.read_since(js.seq - 5)
+        assert [s.seq for s in states][:5] == list(range(js.seq - 4, js.seq + 1))
+        assert all(a.t < b.t for a, b in zip(states, states[1:], strict=False))
         # paced by the driver: 40 writes take about 40 control periods
         assert elapsed > 30 * robot.description.control_period
         time.sleep(0.1)
@@ -153,8 +193,8 @@ def test_receive_thread_answers_only_the_newest_owned_state(tmp_path):
 
     robot = ZenohRobot(_config(tmp_path, 7447))
     robot._rx = LatestMessage(codec.Kind.STATE, dof=7, what="state")
-    sent = []
-    robot._send_command = lambda theta, ref: sent.append((theta, ref))
+    sent = []  # what went on the wire, decoded
+    robot._command_pub = SimpleNamespace(put=lambda p: sent.append(codec.decode(p, dof=7)))
     robot._active.set()
 
     def state(seq, owner=robot.client_id):
@@ -163,15 +203,20 @@ def test_receive_thread_answers_only_the_newest_owned_state(tmp_path):
 
     robot._on_state(state(5))  # nothing armed: only stored
     assert not sent and robot._rx.latest(timeout=1).seq == 5
-    theta = np.ones(7)
-    robot._answered, robot._armed = 3, theta  # the caller skipped state 4 and 5
+    theta = np.linspace(-1, 1, 7)
+    armed = codec.PreparedCommand(theta, client=robot.client_id)
+    robot._answered, robot._armed = 3, armed  # the caller skipped state 4 and 5
     robot._on_state(state(4))  # newer than the answered one, but out of order: not answered
     robot._on_state(state(6, owner=12345))  # another owner: left for write()
-    assert not sent and robot._armed is theta
+    assert not sent and robot._armed is armed
     robot._on_state(state(7))
-    assert sent == [(theta, 7)] and robot._armed is None and robot._answered == 7
+    assert len(sent) == 1 and robot._armed is None and robot._answered == 7
+    cmd = sent[0]
+    assert cmd.kind is codec.Kind.COMMAND and cmd.ref == 7 and cmd.client == robot.client_id
+    assert cmd.seq == 1 and np.array_equal(cmd.values, theta)
+    np.testing.assert_array_equal(robot._theta_hold, theta)
     assert robot.commands_on_receive == 1 and robot._rx.latest(timeout=1).seq == 7
-    robot._armed = theta
+    robot._armed = armed
     robot._on_state(state(7))  # a repeat of the answered state: stale
     assert len(sent) == 1 and robot._rx.stale == 2
 

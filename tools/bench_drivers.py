@@ -17,6 +17,11 @@ waits for the driver's next state and answers it at once. Printed figures:
 - the host's load average before and after each run (the figures depend on it: the
   machine may be shared with CPU-bound jobs).
 
+By default the drivers hold a 0 µs CPU wake-up latency limit (``--cpu-latency 0``,
+see ``drivers/cpu_latency.py``), as a real-time controller host is set up: on this
+VM an idle CPU's halt costs more than the whole round trip's work. ``--cpu-latency -1``
+measures the host as it is.
+
 CAN runs twice by default: at ``--period`` (1 kHz, the stream the issue asks for; a
 pty has no bit timing, so it carries what a classic bus could not) and at the
 iiwa14 config's 5 ms period, the rate chosen for the bus load (drivers/README.md).
@@ -25,6 +30,7 @@ Usage::
 
     python tools/bench_drivers.py                 # 60 s per transport at 1 kHz
     python tools/bench_drivers.py --seconds 10 --transport zenoh
+    python tools/bench_drivers.py --cpu-latency -1  # CPUs free to halt when idle
 """
 
 from __future__ import annotations
@@ -210,11 +216,26 @@ def main() -> int:
         default=0,
         help="SCHED_FIFO priority for the driver and this client (0 = normal scheduling)",
     )
+    ap.add_argument(
+        "--cpu-latency",
+        type=int,
+        default=0,
+        metavar="US",
+        help="the drivers hold this CPU wake-up latency limit (µs, /dev/cpu_dma_latency, "
+        "system-wide, so it covers this client too); -1 = leave the host's idle policy",
+    )
     args = ap.parse_args()
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
+    if args.cpu_latency >= 0:
+        rt += ["--cpu-latency", str(args.cpu_latency)]
+    scheduling = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority > 0 else "normal scheduling"
     print(
-        f"host: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
-        f"{'SCHED_FIFO ' + str(args.rt_priority) if rt else 'normal scheduling'}"
+        f"host: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, {scheduling}, "
+        + (
+            f"CPU wake-up latency limit {args.cpu_latency} us held by the drivers"
+            if args.cpu_latency >= 0
+            else "CPU idle policy untouched"
+        )
     )
     os.environ.setdefault("MUJOCO_GL", "egl")
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -246,12 +267,6 @@ def main() -> int:
                 stats = stop_driver(proc, stats_file)
             report("Zenoh (tcp/127.0.0.1)", args.period, client, stats, 1, load_before)
         if args.transport in ("can", "both"):
-            if rt:
-                # The CAN driver under SCHED_FIFO starved this (shared) host in an
-                # earlier version that busy-waited; the busy-wait is gone and an
-                # RLIMIT_RTTIME guard is in place, but FIFO was not re-run for CAN here.
-                print("\n(CAN runs with normal scheduling: --rt-priority applies to Zenoh only)")
-                rt = []
             default = [args.period] + ([0.005] if args.period != 0.005 else [])
             for can_period in args.can_period or default:
                 socat = subprocess.Popen(
@@ -300,7 +315,7 @@ def can_run(args, tmp: Path, names: list[str], rt: list[str], can_period: float)
         "bus load:",
     )
     try:
-        client = stream(can_cfg, args.seconds, joints_per_command=7, rt_priority=0)
+        client = stream(can_cfg, args.seconds, joints_per_command=7, rt_priority=args.rt_priority)
     finally:
         stats = stop_driver(proc, stats_file)
     report("CAN (serial framing over a socat pty pair)", can_period, client, stats, 7, load_before)

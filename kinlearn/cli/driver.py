@@ -48,6 +48,14 @@ def register(sub) -> None:
             default=0,
             help="run under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE)",
         )
+        p.add_argument(
+            "--cpu-latency",
+            type=int,
+            default=None,
+            metavar="US",
+            help="hold the CPUs' wake-up latency at most US µs while serving "
+            "(/dev/cpu_dma_latency, system-wide; 0 = idle CPUs poll; default: untouched)",
+        )
 
     z = kinds.add_parser("zenoh", help="serve over Zenoh (state/command/control/description)")
     common(z)
@@ -136,7 +144,16 @@ def _open_sim(name: str):
     return config, open_robot(config)
 
 
-def _serve(server, serve, close, args, banner: str) -> int:
+def _hold_cpu_latency(args):
+    """The PM QoS request of ``--cpu-latency`` (None if not asked); dropped on exit."""
+    if args.cpu_latency is None:
+        return None
+    from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+
+    return CpuLatencyRequest(args.cpu_latency)
+
+
+def _serve(server, serve, close, args, banner: str, *, latency=None) -> int:
     stop = threading.Event()
 
     def on_term(signum, frame):  # SIGTERM: stop cleanly and report, like Ctrl-C
@@ -151,11 +168,19 @@ def _serve(server, serve, close, args, banner: str) -> int:
         pass
     finally:
         stats = server.stats.as_dict()
-        close()
+        try:
+            close()
+        finally:
+            if latency is not None:
+                latency.close()
     if args.stats is not None:
         args.stats.write_text(json.dumps(stats, indent=2))
     print("driver stats: " + json.dumps(stats), flush=True)
     return 0
+
+
+def _latency_note(latency) -> str:
+    return "" if latency is None else f"; CPU latency limit {latency.microseconds} us"
 
 
 def run_zenoh(args) -> int:
@@ -190,15 +215,17 @@ def run_zenoh(args) -> int:
     except ValueError as err:
         raise ConfigError(str(err).splitlines()[-1], field="--listen") from None
     set_realtime_priority(args.rt_priority)
+    latency = _hold_cpu_latency(args)
     config, handle = _open_sim(args.robot)
     server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
     driver = ZenohDriver(server, link, prefix=args.prefix)
     d = server.description
     banner = (
         f"kinlearn driver zenoh: serving {d.name} on {args.listen} under {args.prefix}/{d.name} "
-        f"(period {d.control_period * 1e3:g} ms, watchdog {args.watchdog:g} s)"
+        f"(period {d.control_period * 1e3:g} ms, watchdog {args.watchdog:g} s"
+        f"{_latency_note(latency)})"
     )
-    return _serve(server, driver.serve, driver.close, args, banner)
+    return _serve(server, driver.serve, driver.close, args, banner, latency=latency)
 
 
 def run_can(args) -> int:
@@ -208,6 +235,7 @@ def run_can(args) -> int:
     from kinlearn.drivers.zenoh_config import LinkOptions
 
     set_realtime_priority(args.rt_priority)
+    latency = _hold_cpu_latency(args)
     config, handle = _open_sim(args.robot)
     server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
     d = server.description
@@ -237,9 +265,10 @@ def run_can(args) -> int:
     banner = (
         f"kinlearn driver can: {d.name} as nodes {node_ids[0]}..{node_ids[-1]} on "
         f"{args.interface}:{args.channel} (period {d.control_period * 1e3:g} ms, "
-        f"watchdog {args.watchdog:g} s; tracker on {args.tracker or 'none'})\n{load.summary()}"
+        f"watchdog {args.watchdog:g} s; tracker on {args.tracker or 'none'}"
+        f"{_latency_note(latency)})\n{load.summary()}"
     )
-    return _serve(server, driver.serve, driver.close, args, banner)
+    return _serve(server, driver.serve, driver.close, args, banner, latency=latency)
 
 
 if __name__ == "__main__":  # pragma: no cover

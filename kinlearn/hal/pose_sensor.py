@@ -31,6 +31,12 @@ class PoseSensor(ABC):
             raise LifecycleError("pose sensor read() before configure() or after close()")
         return self._read()
 
+    def read_since(self, seq: int) -> list[PoseSample]:
+        """Every pose with a ``seq`` above ``seq`` still held, oldest first (see ``Robot``)."""
+        if not self._configured or self._closed:
+            raise LifecycleError("pose sensor read_since() before configure() or after close()")
+        return self._read_since(seq)
+
     def close(self) -> None:
         if not self._closed:
             self._close()
@@ -48,6 +54,10 @@ class PoseSensor(ABC):
 
     @abstractmethod
     def _read(self) -> PoseSample: ...
+
+    def _read_since(self, seq: int) -> list[PoseSample]:
+        """Default: no history, the newest pose."""
+        return [self._read()]
 
     def _close(self) -> None:
         """Release the transport (default: nothing to do)."""

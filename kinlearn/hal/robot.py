@@ -103,6 +103,18 @@ class Robot(ABC):
             raise LifecycleError(f"read() in state {self._state.value}")
         return self._read()
 
+    def read_since(self, seq: int) -> list[JointSample]:
+        """Every reading with a ``seq`` above ``seq`` that the backend still holds, oldest first.
+
+        A streaming backend (a driver) keeps a short history, so a caller that was
+        descheduled for a few control periods still gets each cycle's reading; one
+        without a history returns its newest reading (which may be one already seen:
+        callers merge by time, see ``SampleMerger``).
+        """
+        if self._state not in (LifecycleState.INACTIVE, LifecycleState.ACTIVE):
+            raise LifecycleError(f"read_since() in state {self._state.value}")
+        return self._read_since(seq)
+
     def write(self, command: Command | np.ndarray) -> None:
         if self._state is not LifecycleState.ACTIVE:
             raise LifecycleError(
@@ -194,6 +206,10 @@ class Robot(ABC):
 
     @abstractmethod
     def _write(self, theta: np.ndarray) -> None: ...
+
+    def _read_since(self, seq: int) -> list[JointSample]:
+        """Default: no history, the newest reading."""
+        return [self._read()]
 
     def _deactivate(self) -> None:
         """Stop following commands and hold position (default: nothing to do)."""
