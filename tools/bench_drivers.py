@@ -15,7 +15,9 @@ waits for the driver's next state and answers it at once. Printed figures:
   stale), and the driver's count of sequence gaps;
 - cycles without a fresh command (the driver held the previous one);
 - the host's load average before and after each run (the figures depend on it: the
-  machine may be shared with CPU-bound jobs).
+  machine may be shared with CPU-bound jobs);
+- first, the machine's own floor: late cycles of a bare sleep-until-deadline loop
+  with the same scheduling and CPU latency limit and nothing else running.
 
 By default the drivers hold a 0 µs CPU wake-up latency limit (``--cpu-latency 0``,
 see ``drivers/cpu_latency.py``), as a real-time controller host is set up: on this
@@ -156,6 +158,47 @@ def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority
     }
 
 
+def machine_floor(seconds: float, period: float, *, rt_priority: int, cpu_latency: int) -> str:
+    """Late cycles of a bare sleep-until-deadline loop (cyclictest-like), nothing else running.
+
+    The same clock, timer slack, scheduling and CPU latency limit as the driver's cycle
+    thread, without a robot, a transport or a client: what this machine allows.
+    """
+    import threading
+
+    from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+    from kinlearn.drivers.joint_server import precise_timers
+
+    policy = os.sched_getscheduler(0), os.sched_getparam(0)
+    request = CpuLatencyRequest(cpu_latency) if cpu_latency >= 0 else None
+    try:
+        if rt_priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        precise_timers()
+        wake = threading.Event()
+        late = cycles = 0
+        worst = 0.0
+        start = deadline = time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            lateness = time.perf_counter() - deadline
+            late += lateness > period / 2
+            worst = max(worst, lateness)
+            cycles += 1
+            deadline += period
+            rest = deadline - time.perf_counter()
+            if rest > 0:
+                wake.wait(rest)
+    finally:
+        os.sched_setscheduler(0, *policy)
+        if request is not None:
+            request.close()
+    return (
+        f"machine floor: a bare {period * 1e3:g} ms sleep-until-deadline loop, {seconds:g} s, "
+        f"same scheduling and CPU latency limit: {late} of {cycles} cycles late "
+        f"({100 * late / max(cycles, 1):.3f}%), max lateness {worst * 1e3:.2f} ms"
+    )
+
+
 def load_average() -> str:
     one, five, _ = os.getloadavg()
     return f"load average {one:.2f} (1 min), {five:.2f} (5 min) on {os.cpu_count()} CPUs"
@@ -224,6 +267,12 @@ def main() -> int:
         help="the drivers hold this CPU wake-up latency limit (µs, /dev/cpu_dma_latency, "
         "system-wide, so it covers this client too); -1 = leave the host's idle policy",
     )
+    ap.add_argument(
+        "--floor-seconds",
+        type=float,
+        default=20.0,
+        help="first run a bare loop this long to show the machine's own late cycles (0: skip)",
+    )
     args = ap.parse_args()
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
     if args.cpu_latency >= 0:
@@ -238,6 +287,15 @@ def main() -> int:
         )
     )
     os.environ.setdefault("MUJOCO_GL", "egl")
+    if args.floor_seconds > 0:
+        print(
+            machine_floor(
+                args.floor_seconds,
+                args.period,
+                rt_priority=args.rt_priority,
+                cpu_latency=args.cpu_latency,
+            )
+        )
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         if args.transport in ("zenoh", "both"):
