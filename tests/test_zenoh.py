@@ -105,46 +105,56 @@ def test_cpu_latency_request_holds_until_closed(tmp_path):
     assert len(run.stderr.strip().splitlines()) == 1
 
 
-def test_collect_through_the_driver(shared_driver, tmp_path):
-    """``kinlearn collect`` against the driver in another process: a consistent dataset."""
-    cfg = client_config(
-        tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{shared_driver}"}
-    )
-    out = tmp_path / "ds"
+def _collect(robot: str, out, samples: int) -> None:
     run = subprocess.run(
-        [
-            *KINLEARN,
-            "collect",
-            "--robot",
-            str(cfg),
-            "--motions",
-            "1",
-            "--samples",
-            "20",
-            "-o",
-            str(out),
-            "--no-progress",
-        ],
+        [*KINLEARN, "collect", "--robot", str(robot), "--motions", "1", "--samples", str(samples)]
+        + ["-o", str(out), "--no-progress"],
         capture_output=True,
         text=True,
         timeout=120,
     )
     assert run.returncode == 0, run.stdout + run.stderr
+
+
+def test_collect_through_the_driver(shared_driver, tmp_path):
+    """``kinlearn collect`` against the driver in another process: the in-process dataset,
+    one control period later."""
     from kinlearn.dataset import Dataset
 
-    ds = Dataset.open(out)
+    cfg = client_config(
+        tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{shared_driver}"}
+    )
+    N = 50  # 5 s: the excitation moves the joints over 1.4 rad
+    _collect(cfg, tmp_path / "ds", N)
+    _collect("iiwa14", tmp_path / "local", N)  # the same settings, in process
+    ds, local = Dataset.open(tmp_path / "ds"), Dataset.open(tmp_path / "local")
     rec = ds.motion(ds.motion_indices[0])
     # Every sample is the reading of the driver cycle at its instant, never an off-grid
     # one, and none is lost: collect drains the backends' histories (read_since), so a
     # descheduled collector or a pose arriving after its state still fills its slot.
     # A reading that arrived has its time offset in align_* (NaN: none arrived), valid
     # or not: the simulated sensors drop 0.5 % of readings on purpose.
-    assert rec.theta_raw.shape == (20, 7)
+    assert rec.theta_raw.shape == (N, 7)
     lost = [np.flatnonzero(np.isnan(a)).tolist() for a in (rec.align_theta, rec.align_pose)]
     assert lost == [[], []], f"samples without a joint / pose reading: {lost}"
-    assert rec.theta_valid.sum() >= 18 and rec.pose_valid.sum() >= 18
+    assert rec.theta_valid.sum() >= N - 2 and rec.pose_valid.sum() >= N - 2
     assert np.all(np.abs(rec.align_theta[rec.theta_valid]) <= 0.5 * 0.005 + 1e-9)
     assert ds.robot_identity == load_robot_config("iiwa14").robot_description().identity()
+    # Equivalent to the in-process backend: same robot, same commands, and the same
+    # measured trajectory delayed by exactly one control period (a command answers a
+    # state and applies at the next cycle, as on hardware): shifted by 5 ms the joints
+    # agree to the encoder noise (1e-4 rad), unshifted or shifted by 10 ms they do not.
+    ref = local.motion(local.motion_indices[0])
+    assert local.robot_identity == ds.robot_identity
+    np.testing.assert_array_equal(ref.theta_cmd, rec.theta_cmd)
+    assert np.ptp(ref.theta_cmd, axis=0).max() > 0.5
+    h, period = 0.1, 0.005
+
+    def rms(lag):
+        shifted = ref.theta - ref.dtheta * (lag / h)
+        return float(np.sqrt(np.mean((shifted - rec.theta) ** 2)))
+
+    assert rms(period) < 3e-4 and rms(0) > 3 * rms(period) and rms(2 * period) > 3 * rms(period)
     # Joints and tip were measured at the same driver cycle: FK(θ) matches the tip
     # to the noise level (0.5 mm tracker, 1e-4 rad encoders), not one cycle apart.
     handle = open_robot("iiwa14")
