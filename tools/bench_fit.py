@@ -9,7 +9,8 @@
 
 ``epoch``: cost of one training epoch for AugNet (hand-written forward-mode tangent
 and ``torch.func.jvp``), FFNet, and the explicit way (each sample's Jacobian by reverse
-mode, then J·Δθ; timed on a few batches and scaled): for the default preset's chain
+mode in a loop, then J·Δθ; timed on a few batches and scaled; for the chain also the
+vectorised ``vmap`` of per-sample ``jacrev`` over whole epochs): for the default preset's chain
 (``ChainNet``, :mod:`kinlearn.chain_train`) and for the four cells (``AugNet``) of
 ``default --set architecture=cells`` and of ``paper``.
 ``fit``: a preset end to end (``--preset``, default ``default``), wall time and the
@@ -113,17 +114,24 @@ def _timer(N, bs, repeats):
     return epoch_time
 
 
-def _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp):
+def _print_epoch(label, head, t_ff, t_tan, t_jvp, t_exp, t_batched=None):
     print(f"{label} {head}: seconds per epoch")
     print(f"  FFNet                      {t_ff:8.3f}")
     print(f"  AugNet (tangent, default)  {t_tan:8.3f}   = {t_tan / t_ff:.2f} x FFNet")
     print(f"  AugNet (torch.func.jvp)    {t_jvp:8.3f}   = {t_jvp / t_ff:.2f} x FFNet")
     print(f"  explicit per-sample J      {t_exp:8.1f}   = {t_exp / t_tan:.0f} x AugNet (tangent)")
+    if t_batched is not None:
+        print(
+            f"  explicit, vmap of jacrev   {t_batched:8.1f}   = {t_batched / t_tan:.0f} x AugNet "
+            "(tangent), same batch, whole epoch"
+        )
 
 
-def _epoch_times(loss_of, opt, s, N, args):
+def _epoch_times(loss_of, opt, s, N, args, *, batched=False):
     """Seconds per epoch of FFNet, AugNet (tangent, jvp) and the explicit way (timed on
-    4 batches of 64 rows after a warm-up batch, ``loss_of(..., True)``, scaled to ``N``)."""
+    4 batches of 64 rows after a warm-up batch, ``loss_of(..., True)``, scaled to ``N``);
+    with ``batched``, also ``loss_of`` mode ``"explicit-batched"`` over a whole epoch at
+    the training batch size."""
     aug, ff = s.loss_weights("augnet"), s.loss_weights("ffnet")
 
     def stepper(w, mode, small=False):
@@ -140,16 +148,43 @@ def _epoch_times(loss_of, opt, s, N, args):
     t_tan = epoch_time(stepper(aug, "tangent"))
     t_jvp = epoch_time(stepper(aug, "jvp"))
     # The explicit way on 4 batches of 64 rows, scaled to N: one batch first as a warm-up
-    # (vmap/jacrev's first call traces), then the best of ``repeats`` (at least 3), as the
+    # (the first call traces), then the best of ``repeats`` (at least 3), as the
     # others are timed; a single cold shot varied 1.5-2.6 s per epoch between runs.
     explicit = stepper(aug, "explicit", True)
     explicit(slice(0, 64))
     t_exp = _timer(256, 64, max(args.repeats, 3))(explicit) / 256 * N
-    return t_ff, t_tan, t_jvp, t_exp
+    if not batched:
+        return t_ff, t_tan, t_jvp, t_exp
+    vectorised = stepper(aug, "explicit-batched")
+    vectorised(slice(0, s.batch_size))
+    return t_ff, t_tan, t_jvp, t_exp, epoch_time(vectorised)
+
+
+def _per_sample_rate(net):
+    """``J(θ_k)·Δθ_k`` with each sample's 12 × n Jacobian formed on its own (reverse mode,
+    graph kept), as :meth:`AugNet.explicit_rate` does for the cells and as the authors'
+    code did: the issue's "per-sample explicit Jacobians"."""
+
+    def rate(theta, dtheta):
+        rows = []
+        for k in range(theta.shape[0]):
+            J = torch.autograd.functional.jacobian(
+                lambda t: net.forward(t[None])[0], theta[k], create_graph=True, vectorize=True
+            )
+            rows.append(J @ dtheta[k])
+        return torch.stack(rows)
+
+    return rate
 
 
 def _bench_epoch_chain(ts, label, settings, args):
-    """One epoch of the chain (``chain_loss``) by rate mode, as ``fit_chain`` steps."""
+    """One epoch of the chain (``chain_loss``) by rate mode, as ``fit_chain`` steps.
+
+    Two explicit references: the per-sample Jacobian loop (the issue's, timed on a few
+    small batches like the cells') and ``ChainNet.explicit_rate`` (``vmap`` of per-sample
+    ``jacrev``, vectorised over the batch: the stronger one), timed at the training
+    batch size over a whole epoch.
+    """
     s = with_overrides(settings, {"threads": args.threads})
     split = split_indices(ts, s, seed=0)
     train = ts.subset(split["train"])
@@ -161,12 +196,18 @@ def _bench_epoch_chain(ts, label, settings, args):
     cols = (data.theta, data.dtheta, data.y, data.dy, data.rate_mask)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
     N, bs = len(train), s.batch_size
+    vmap_rate, loop_rate = net.explicit_rate, _per_sample_rate(net)
 
     def loss_of(rows, w, mode, _small=False):
+        if mode.startswith("explicit"):  # chain_loss calls net.explicit_rate
+            net.explicit_rate = vmap_rate if mode == "explicit-batched" else loop_rate
+            mode = "explicit"
         return chain_loss(net, *(c[rows] for c in cols), weights=w, rate=mode)
 
-    # The explicit way: vmap of per-sample reverse-mode Jacobians (see _epoch_times).
-    times = _epoch_times(loss_of, opt, s, N, args)
+    try:
+        times = _epoch_times(loss_of, opt, s, N, args, batched=True)
+    finally:
+        del net.explicit_rate  # back to the method
     head = (
         f"{N} training samples, batch {bs}, rank {spec.rank}, columns {spec.columns}, "
         f"harmonics {spec.harmonics}, {args.threads} thread(s)"
@@ -183,7 +224,7 @@ def _bench_epoch_cells(ts, label, settings, args):
     data = make_targets(train, spec, rate_gain=s.rate_gain)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
     N, bs = len(train), s.batch_size
-    small = data.rows(slice(0, 128))
+    small = data.rows(slice(0, 256))  # the rows the explicit way is timed on
 
     def loss_of(rows, w, mode, small_set=False):
         batch = (small if small_set else data).rows(rows)
