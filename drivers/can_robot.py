@@ -44,6 +44,7 @@ from kinlearn.drivers.can_protocol import (
     send_all,
 )
 from kinlearn.drivers.codec import CodecError
+from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from pydantic import BaseModel, ConfigDict, Field
 
 from kinlearn.config import RobotConfig, validate_model
@@ -84,6 +85,9 @@ class CanRobot(Robot):
         keepalive_period: float = Field(0.05, gt=0, description="s idle before holding")
         tracker_endpoint: str = Field("tcp/127.0.0.1:7448", description="Zenoh tip tracker")
         history: int = Field(64, ge=1, description="cycles kept for read_since()")
+        cpu_latency: int | None = Field(
+            None, ge=0, description="µs: hold this CPU wake-up latency limit while configured"
+        )
 
     def __init__(self, config: RobotConfig, options: Options | None = None, *, bus=None) -> None:
         super().__init__()
@@ -126,6 +130,7 @@ class CanRobot(Robot):
         self._active = threading.Event()
         self._keepalive: threading.Thread | None = None
         self._rx: threading.Thread | None = None
+        self._latency: CpuLatencyRequest | None = None
 
     @classmethod
     def from_config(cls, config: RobotConfig) -> CanRobot:
@@ -295,6 +300,7 @@ class CanRobot(Robot):
         # A pty keeps what the driver sent before we opened it: let that backlog drain.
         time.sleep(0.1)
         self._wait_newer(self._latest.seq, o.timeout)
+        self._latency = CpuLatencyRequest.for_backend(o.cpu_latency, file=self.config.source)
         return self.config.robot_description()
 
     def _read(self) -> JointSample:
@@ -422,6 +428,8 @@ class CanRobot(Robot):
     def _close(self) -> None:
         self._active.clear()
         self._stop.set()
+        if self._latency is not None:
+            self._latency.close()
         if self._rx is not None:
             self._rx.join(timeout=1.0)
         if self._bus is not None and self._own_bus:

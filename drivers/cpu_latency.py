@@ -10,8 +10,10 @@ Linux takes the limit from ``/dev/cpu_dma_latency``: write a 32-bit integer in �
 and keep the file open; the kernel drops the request when the file is closed (also
 when the process dies). This is the standard real-time host setting (``cyclictest``
 holds it by default). It is system-wide: on one host, the driver's request also
-covers a client on the same machine. It costs power: idle CPUs spin instead of
-sleeping, so the drivers only hold it when asked (``--cpu-latency``).
+covers a client on the same machine; a client on another host holds its own
+(``backend_options.cpu_latency`` of the ``zenoh`` and ``can`` backends, from
+``configure()`` to ``close()``). It costs power: idle CPUs spin instead of sleeping,
+so it is only held when asked.
 """
 
 from __future__ import annotations
@@ -30,13 +32,21 @@ DEVICE = "/dev/cpu_dma_latency"
 class CpuLatencyRequest:
     """Keep the CPUs' wake-up latency at most ``microseconds`` until :meth:`close`.
 
-    Raises ``ConfigError`` (naming ``--cpu-latency``) if the device cannot be opened,
-    typically for lack of permission: it is root-only unless a udev rule opens it up.
+    Raises ``ConfigError`` (naming ``field``, and ``file`` if given) if the device cannot
+    be opened, typically for lack of permission: it is root-only unless a udev rule
+    opens it up.
     """
 
-    def __init__(self, microseconds: int, *, device: str = DEVICE):
+    def __init__(
+        self,
+        microseconds: int,
+        *,
+        device: str = DEVICE,
+        field: str = "--cpu-latency",
+        file: str | None = None,
+    ):
         if microseconds < 0:
-            raise ConfigError(f"{microseconds} µs: must be >= 0", field="--cpu-latency")
+            raise ConfigError(f"{microseconds} µs: must be >= 0", field=field, file=file)
         self.microseconds = microseconds
         self.device = device
         try:
@@ -44,7 +54,8 @@ class CpuLatencyRequest:
         except OSError as err:
             raise ConfigError(
                 f"cannot hold a CPU latency limit: {device}: {err.strerror}",
-                field="--cpu-latency",
+                field=field,
+                file=file,
             ) from None
         try:
             os.write(self._fd, struct.pack("=i", microseconds))
@@ -52,7 +63,8 @@ class CpuLatencyRequest:
             self.close()
             raise ConfigError(
                 f"cannot hold a CPU latency limit: {device}: {err.strerror}",
-                field="--cpu-latency",
+                field=field,
+                file=file,
             ) from None
         log.info("holding a CPU wake-up latency limit of %d µs (%s)", microseconds, device)
 
@@ -65,6 +77,13 @@ class CpuLatencyRequest:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+    @classmethod
+    def for_backend(cls, microseconds: int | None, *, file) -> CpuLatencyRequest | None:
+        """A client backend's ``backend_options.cpu_latency`` (None: not asked)."""
+        if microseconds is None:
+            return None
+        return cls(microseconds, field="backend_options.cpu_latency", file=file)
 
     def __enter__(self) -> CpuLatencyRequest:
         return self

@@ -37,6 +37,7 @@ import numpy as np
 import zenoh
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
+from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 from kinlearn.drivers.zenoh_link import LatestMessage
 from pydantic import Field
@@ -82,6 +83,9 @@ class ZenohRobot(Robot):
         connect_timeout: float = Field(5.0, gt=0, description="s to wait for the driver")
         keepalive_period: float = Field(0.05, gt=0, description="s idle before holding")
         history: int = Field(64, ge=1, description="states kept for read_since()")
+        cpu_latency: int | None = Field(
+            None, ge=0, description="µs: hold this CPU wake-up latency limit while configured"
+        )
         pose_sensor: bool = Field(True, description="pose_sensor() uses the driver's tracker")
 
     def __init__(self, config: RobotConfig, options: Options | None = None) -> None:
@@ -107,6 +111,7 @@ class ZenohRobot(Robot):
         self._active = threading.Event()
         self._theta_hold: np.ndarray | None = None
         self.driver_info: dict = {}
+        self._latency: CpuLatencyRequest | None = None
 
     @classmethod
     def from_config(cls, config: RobotConfig) -> ZenohRobot:
@@ -157,6 +162,7 @@ class ZenohRobot(Robot):
         check_description(self.config, description)
         # A state must flow before we call the driver alive.
         self._rx.wait_newer(0, timeout=o.connect_timeout)
+        self._latency = CpuLatencyRequest.for_backend(o.cpu_latency, file=self.config.source)
         return self.config.robot_description()
 
     def _query_description(self) -> RobotDescription:
@@ -329,6 +335,8 @@ class ZenohRobot(Robot):
 
     def _close(self) -> None:
         self._active.clear()
+        if self._latency is not None:
+            self._latency.close()
         if self._session is not None:
             for handle in self._handles:
                 try:

@@ -51,11 +51,17 @@ def _robot(channel: str, **options) -> CanRobot:
 
 
 def test_virtual_stream_and_second_master(virtual_driver):
+    import os
+
+    from kinlearn.drivers.cpu_latency import DEVICE
+
     channel, server = virtual_driver
-    a, b = _robot(channel, master_id=1), _robot(channel, master_id=2)
+    hold = {"cpu_latency": 0} if os.access(DEVICE, os.W_OK) else {}  # root here
+    a, b = _robot(channel, master_id=1, **hold), _robot(channel, master_id=2)
     try:
         a.configure()
         b.configure()
+        assert (a._latency is not None and a._latency.held) == bool(hold)
         q = np.array(a.activate().theta)
         with pytest.raises(LifecycleError, match="another master"):
             b.activate()
@@ -82,6 +88,7 @@ def test_virtual_stream_and_second_master(virtual_driver):
     finally:
         a.close()
         b.close()
+    assert a._latency is None or not a._latency.held  # released by close()
 
 
 def test_virtual_watchdog_and_malformed(virtual_driver):

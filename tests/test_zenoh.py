@@ -103,6 +103,9 @@ def test_cpu_latency_request_holds_until_closed(tmp_path):
     )
     assert run.returncode == 2 and "--cpu-latency" in run.stderr, run.stderr
     assert len(run.stderr.strip().splitlines()) == 1
+    # a client backend's own request: a bad value is refused in its config (file, field)
+    with pytest.raises(ConfigError, match=r"client\.yaml: backend_options\.cpu_latency"):
+        open_robot(_config(tmp_path, 7447, cpu_latency=-1))
 
 
 def _collect(robot: str, out, samples: int) -> None:
@@ -176,11 +179,19 @@ def test_collect_through_the_driver(shared_driver, tmp_path):
 
 
 def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
-    handle = open_robot(_config(tmp_path, shared_driver))
+    import os
+
+    from kinlearn.drivers.cpu_latency import DEVICE
+
+    # The client holds its own CPU latency request from configure() to close() (where the
+    # device is writable, as it is for root here).
+    hold = {"cpu_latency": 0} if os.access(DEVICE, os.W_OK) else {}
+    handle = open_robot(_config(tmp_path, shared_driver, **hold))
     robot, sensor = handle.robot, handle.sensor
     with handle:
         robot.configure()
         sensor.configure()
+        assert (robot._latency is not None and robot._latency.held) == bool(hold)
         q = np.array(robot.activate().theta)
         q = np.clip(q, robot.description.lower, robot.description.upper)
         start_t = time.monotonic()
@@ -201,6 +212,7 @@ def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
         time.sleep(0.1)
         assert np.max(np.abs(robot.read().theta - q)) < 2e-3
         robot.deactivate()
+    assert robot._latency is None or not robot._latency.held  # closed with the robot
 
 
 def test_receive_thread_answers_only_the_newest_owned_state(tmp_path):
