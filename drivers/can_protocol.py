@@ -179,6 +179,9 @@ class CanProtocol:
             m.name: FrameLayout.of(m)
             for m in (self.enable, self.sync, self.status, self.command, self.heartbeat)
         }
+        # Byte offsets of the fields a PreparedCommands patches.
+        sig = self.command.get_signal_by_name
+        self.command_offsets = tuple(sig(n).start // 8 for n in ("Counter", "Ref", "Crc"))
 
     # -- encode -------------------------------------------------------------------
     def _frame(self, message, frame_id: int, fields: dict, *, crc: bool) -> can.Message:
@@ -307,8 +310,7 @@ class PreparedCommands:
 
     def __init__(self, proto: CanProtocol, node_ids, theta, *, master: int):
         self.theta = np.array(theta, dtype=np.float64)
-        sig = proto.command.get_signal_by_name
-        self._counter, self._ref, self._crc = (sig(n).start // 8 for n in ("Counter", "Ref", "Crc"))
+        self._counter, self._ref, self._crc = proto.command_offsets
         self._frames = [
             (COMMAND_BASE + node, bytearray(m.data))
             for node, value in zip(node_ids, self.theta, strict=True)

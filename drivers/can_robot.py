@@ -131,6 +131,7 @@ class CanRobot(Robot):
         self._keepalive: threading.Thread | None = None
         self._rx: threading.Thread | None = None
         self._latency: CpuLatencyRequest | None = None
+        self._heartbeat_limit = max(o.timeout, 3 * HEARTBEAT_PERIOD)
 
     @classmethod
     def from_config(cls, config: RobotConfig) -> CanRobot:
@@ -232,10 +233,7 @@ class CanRobot(Robot):
         another owner, late heartbeats, a send error) is left armed for write() to
         raise on.
         """
-        if not (c.state & StateBit.ENABLED).all() or (self._beat_owner != self.master_id).any():
-            return
-        limit = max(self.options.timeout, 3 * HEARTBEAT_PERIOD)
-        if (c.received - self._beat_time > limit).any():
+        if self._refusal(c) is not None or self._late_heartbeats(c.received).any():
             return
         with self._arm_lock:
             armed = self._armed
@@ -250,12 +248,26 @@ class CanRobot(Robot):
             self._hold = armed.theta
             self.commands_on_receive += 1
 
+    def _late_heartbeats(self, now: float) -> np.ndarray:
+        """Per node: no heartbeat within the limit."""
+        return now - self._beat_time > self._heartbeat_limit
+
     def _check_heartbeats(self) -> None:
-        age = time.monotonic() - self._beat_time
-        limit = max(self.options.timeout, 3 * HEARTBEAT_PERIOD)
-        late = [self.node_ids[j] for j in np.flatnonzero(age > limit)]
+        late = [self.node_ids[j] for j in np.flatnonzero(self._late_heartbeats(time.monotonic()))]
         if late:
-            raise LinkLostError(f"CAN nodes {late}: no heartbeat for {limit:g} s (link lost)")
+            raise LinkLostError(
+                f"CAN nodes {late}: no heartbeat for {self._heartbeat_limit:g} s (link lost)"
+            )
+
+    def _refusal(self, c: _CycleState) -> str | None:
+        """Why the nodes would not follow a command answering cycle ``c`` (None: they would)."""
+        if not (c.state & StateBit.ENABLED).all():
+            if (c.state & StateBit.WATCHDOG).any():
+                return "their watchdog stopped the robot"
+            return "they were disabled"
+        if (self._beat_owner != self.master_id).any():
+            return "they report another owner"
+        return None
 
     def _latest_cycle(self) -> _CycleState:
         with self._cond:
@@ -385,14 +397,10 @@ class CanRobot(Robot):
         if sent:
             return
         self._check_heartbeats()
-        if not np.all(c.state & StateBit.ENABLED):
+        why = self._refusal(c)
+        if why is not None:
             self._active.clear()
-            tripped = bool(np.any(c.state & StateBit.WATCHDOG))
-            why = "their watchdog stopped the robot" if tripped else "they were disabled"
             raise LinkLostError(f"CAN nodes no longer take our commands: {why}")
-        if np.any(self._beat_owner != self.master_id):
-            self._active.clear()
-            raise LinkLostError("CAN nodes report another owner")
         with self._arm_lock:
             self._answered = c.seq
             self._hold = prepared.theta

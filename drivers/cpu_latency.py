@@ -49,15 +49,9 @@ class CpuLatencyRequest:
             raise ConfigError(f"{microseconds} µs: must be >= 0", field=field, file=file)
         self.microseconds = microseconds
         self.device = device
+        self._fd: int | None = None
         try:
-            self._fd: int | None = os.open(device, os.O_WRONLY)
-        except OSError as err:
-            raise ConfigError(
-                f"cannot hold a CPU latency limit: {device}: {err.strerror}",
-                field=field,
-                file=file,
-            ) from None
-        try:
+            self._fd = os.open(device, os.O_WRONLY)
             os.write(self._fd, struct.pack("=i", microseconds))
         except OSError as err:
             self.close()

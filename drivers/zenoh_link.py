@@ -60,11 +60,17 @@ class LatestMessage:
             self._history.append(msg)
             self._cond.notify_all()
 
+    def _alive(self, timeout: float) -> bool:
+        return self._latest is not None and time.monotonic() - self._received <= timeout
+
+    def _check_alive(self, timeout: float) -> None:
+        if not self._alive(timeout):
+            raise LinkLostError(f"{self.what}: no message for {timeout:g} s (link lost)")
+
     def latest(self, *, timeout: float) -> codec.Message:
         """The newest message; ``LinkLostError`` if none arrived within ``timeout`` s."""
         with self._cond:
-            if self._latest is None or time.monotonic() - self._received > timeout:
-                raise LinkLostError(f"{self.what}: no message for {timeout:g} s (link lost)")
+            self._check_alive(timeout)
             return self._latest
 
     def newest_seq(self, *, timeout: float) -> int | None:
@@ -74,9 +80,7 @@ class LatestMessage:
         so it reads a consistent pair.
         """
         latest = self._latest
-        if latest is None or time.monotonic() - self._received > timeout:
-            return None
-        return latest.seq
+        return latest.seq if self._alive(timeout) else None
 
     def wait_newer(self, seq: int, *, timeout: float) -> codec.Message:
         """Block until a message with ``seq`` above the given one; ``LinkLostError`` on timeout."""
@@ -96,8 +100,7 @@ class LatestMessage:
         """Kept messages with ``seq`` above the given one, oldest first; ``LinkLostError``
         if none arrived within ``timeout`` s."""
         with self._cond:
-            if self._latest is None or time.monotonic() - self._received > timeout:
-                raise LinkLostError(f"{self.what}: no message for {timeout:g} s (link lost)")
+            self._check_alive(timeout)
             return [m for m in self._history if m.seq > seq]
 
     def find(self, seq: int, *, timeout: float = 0.0) -> codec.Message | None:

@@ -230,15 +230,14 @@ class ZenohRobot(Robot):
         self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
         self._keepalive.start()
 
-    def _send_command(self, theta: np.ndarray, ref: int) -> None:
+    def _send_prepared(self, prepared: codec.PreparedCommand, ref: int) -> None:
         with self._send_lock:
             self._cmd_seq += 1
-            self._command_pub.put(
-                codec.command(
-                    self._cmd_seq, time.monotonic(), theta, client=self.client_id, ref=ref
-                )
-            )
+            self._command_pub.put(prepared.finish(self._cmd_seq, time.monotonic(), ref))
             self._last_sent = time.monotonic()
+
+    def _send_command(self, theta: np.ndarray, ref: int) -> None:
+        self._send_prepared(codec.PreparedCommand(theta, client=self.client_id), ref)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         """zenoh's receive thread: answer the armed command first, then store the state."""
@@ -274,10 +273,7 @@ class ZenohRobot(Robot):
             armed = self._armed
             if armed is None or head.seq <= self._answered or not self._active.is_set():
                 return
-            with self._send_lock:  # raises: left armed for write()
-                self._cmd_seq += 1
-                self._command_pub.put(armed.finish(self._cmd_seq, time.monotonic(), head.seq))
-                self._last_sent = time.monotonic()
+            self._send_prepared(armed, head.seq)  # raises: left armed for write()
             self._armed = None
             self._answered = head.seq
             self._theta_hold = armed.theta
@@ -309,7 +305,7 @@ class ZenohRobot(Robot):
             # Not armed any more, so the receive thread left _answered alone: msg is newer.
             self._answered = msg.seq
             self._theta_hold = theta
-            self._send_command(theta, msg.seq)
+            self._send_prepared(prepared, msg.seq)
 
     def _keep_alive(self) -> None:
         period = self.options.keepalive_period
