@@ -1,6 +1,6 @@
 """A calibration file: measurement noise σ per channel, the smoother's R.
 
-YAML, written by ``kinlearn calibrate`` (see :mod:`kinlearn.calibration.noise_estimate`)
+YAML, written by ``kinlearn calibrate`` (see :mod:`kinlearn.collect.noise_hold`)
 or shipped per robot in ``calibration/defaults/<robot>.yaml``::
 
     robot: iiwa14
@@ -27,8 +27,8 @@ import numpy as np
 import yaml
 from pydantic import Field
 
-from kinlearn.config import RobotConfig, StrictModel, load_yaml_model
 from kinlearn.errors import ConfigError
+from kinlearn.hal.config import RobotConfig, StrictModel, load_yaml_model
 
 log = logging.getLogger(__name__)
 

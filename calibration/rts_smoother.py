@@ -30,7 +30,7 @@ Readings before a channel's first valid one have no estimate (NaN).
 
 The implementation is vectorised over channels (numpy, one loop over time), since
 filterpy's ``KalmanFilter`` runs one Python-level filter at a time and was the
-bottleneck of a paper-size collection; ``tests/test_smoother.py`` checks that both
+bottleneck of a paper-size collection; ``tests/calibration/test_rts_smoother.py`` checks that both
 give the same result to 1e-9 on the same data (:func:`filterpy_reference`).
 """
 
@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinlearn.rotations import wrap_angle
+from kinlearn.geometry.rotations import wrap_angle
 
 
 def _default_grid() -> tuple[float, ...]:

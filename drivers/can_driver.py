@@ -21,6 +21,7 @@ import threading
 import time
 
 import can
+
 from kinlearn.drivers import codec
 from kinlearn.drivers.can_protocol import (
     HEARTBEAT_PERIOD,

@@ -35,6 +35,7 @@ from importlib import resources
 import can
 import cantools
 import numpy as np
+
 from kinlearn.drivers.codec import CodecError
 
 ENABLE_ID = 0x010

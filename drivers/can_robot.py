@@ -35,6 +35,8 @@ from collections import deque
 
 import can
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
 from kinlearn.drivers.can_protocol import (
     HEARTBEAT_PERIOD,
     CanProtocol,
@@ -45,10 +47,8 @@ from kinlearn.drivers.can_protocol import (
 )
 from kinlearn.drivers.codec import CodecError
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
-from pydantic import BaseModel, ConfigDict, Field
-
-from kinlearn.config import RobotConfig, validate_model
 from kinlearn.errors import LifecycleError, LinkLostError
+from kinlearn.hal.config import RobotConfig, validate_model
 from kinlearn.hal.description import RobotDescription
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import Robot

@@ -21,6 +21,7 @@ import time
 from collections import OrderedDict
 
 import zenoh
+
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.joint_server import Cycle, JointServer

@@ -13,9 +13,9 @@ import time
 from collections import deque
 
 import zenoh
+
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Kind
-
 from kinlearn.errors import LinkLostError
 
 log = logging.getLogger(__name__)

@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import logging
 
+from pydantic import Field
+
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import Flag, Kind
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 from kinlearn.drivers.zenoh_link import LatestMessage
-from pydantic import Field
-
-from kinlearn.config import RobotConfig
 from kinlearn.errors import LinkLostError
+from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.samples import PoseSample
 

@@ -35,15 +35,15 @@ import time
 
 import numpy as np
 import zenoh
+from pydantic import Field
+
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 from kinlearn.drivers.zenoh_link import LatestMessage
-from pydantic import Field
-
-from kinlearn.config import RobotConfig, validate_model
 from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
+from kinlearn.hal.config import RobotConfig, validate_model
 from kinlearn.hal.description import RobotDescription, check_identity
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import Robot

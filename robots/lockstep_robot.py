@@ -17,15 +17,15 @@ from __future__ import annotations
 from abc import abstractmethod
 
 import numpy as np
-from kinlearn.robots.measurement_noise import JOINT_STREAM, POSE_STREAM, MeasurementNoise
-from kinlearn.robots.simulated_pose_sensor import SimulatedPoseSensor
 
-from kinlearn.config import RobotConfig
 from kinlearn.errors import LifecycleError
+from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.description import RobotDescription
 from kinlearn.hal.ground_truth import SimulatedRobot
 from kinlearn.hal.robot import LifecycleState, Robot
 from kinlearn.hal.samples import JointSample
+from kinlearn.robots.measurement_noise import JOINT_STREAM, POSE_STREAM, MeasurementNoise
+from kinlearn.robots.simulated_pose_sensor import SimulatedPoseSensor
 
 
 class LockstepRobot(Robot, SimulatedRobot):

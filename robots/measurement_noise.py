@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from kinlearn.config import NoiseConfig
+from kinlearn.hal.config import NoiseConfig
 
 #: Stream numbers of the simulated devices of one robot.
 JOINT_STREAM = 0

@@ -23,13 +23,13 @@ from typing import Literal
 
 import mujoco
 import numpy as np
+from pydantic import Field
+
+from kinlearn.errors import ConfigError
+from kinlearn.hal.config import RobotConfig, StrictModel, validate_model
 from kinlearn.robots.lockstep_robot import LockstepRobot
 from kinlearn.robots.mujoco_kinematics import MujocoKinematics, apply_tool_offset, load_mjcf
 from kinlearn.robots.scene_renderer import render_scene
-from pydantic import Field
-
-from kinlearn.config import RobotConfig, StrictModel, validate_model
-from kinlearn.errors import ConfigError
 
 
 class MujocoArmOptions(StrictModel):

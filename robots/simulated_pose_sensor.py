@@ -10,10 +10,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from kinlearn.robots.measurement_noise import MeasurementNoise
 
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.samples import PoseSample
+from kinlearn.robots.measurement_noise import MeasurementNoise
 
 TruthSource = Callable[[], tuple[float, np.ndarray, np.ndarray]]
 

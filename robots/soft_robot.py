@@ -16,13 +16,13 @@ is built only to render it.
 from __future__ import annotations
 
 import numpy as np
+from pydantic import Field, field_validator
+
+from kinlearn.errors import ConfigError
+from kinlearn.hal.config import RobotConfig, StrictModel, validate_model
 from kinlearn.robots.constant_curvature import ConstantCurvature
 from kinlearn.robots.lockstep_robot import LockstepRobot
 from kinlearn.robots.scene_renderer import render_scene
-from pydantic import Field, field_validator
-
-from kinlearn.config import RobotConfig, StrictModel, validate_model
-from kinlearn.errors import ConfigError
 
 
 class SoftRobotOptions(StrictModel):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+
 from kinlearn.robots.constant_curvature import _g
 
 _COLORS = ("0.20 0.55 0.85 1", "0.25 0.70 0.45 1", "0.90 0.55 0.20 1")

@@ -14,9 +14,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def wheel(tmp_path_factory) -> Path:
+def built(tmp_path_factory) -> tuple[Path, str]:
+    """The wheel and the build's output (warnings included)."""
     out = tmp_path_factory.mktemp("dist")
-    subprocess.run(
+    run = subprocess.run(
         [
             sys.executable,
             "-m",
@@ -31,9 +32,28 @@ def wheel(tmp_path_factory) -> Path:
         ],
         check=True,
         cwd=out,
+        capture_output=True,
+        text=True,
     )
     (whl,) = out.glob("kinlearn-*.whl")
-    return whl
+    return whl, run.stdout + run.stderr
+
+
+@pytest.fixture(scope="module")
+def wheel(built) -> Path:
+    return built[0]
+
+
+def test_build_declares_its_data_no_setuptools_warning(built):
+    # data folders (robots/iiwa14, …) taken for packages warned on every install
+    assert "absent from the `packages` configuration" not in built[1], built[1]
+
+
+def test_every_subpackage_is_in_the_wheel(wheel: Path):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for init in sorted((REPO / "kinlearn").rglob("__init__.py")):
+        rel = init.relative_to(REPO).as_posix()
+        assert rel in names, f"{rel} missing: add its package to pyproject's packages"
 
 
 def test_wheel_maps_everything_under_kinlearn(wheel: Path):
@@ -44,6 +64,9 @@ def test_wheel_maps_everything_under_kinlearn(wheel: Path):
     assert any(n.startswith("kinlearn/robots/iiwa14/") and n.endswith(".xml") for n in names)
     assert any(n.startswith("kinlearn/robots/") and n.endswith("robot.yaml") for n in names)
     assert any(n.startswith("kinlearn/calibration/defaults/") for n in names)
+    # and so do the path files, with their robot
+    for robot in ("iiwa14", "paper7dof", "soft3cc"):
+        assert f"kinlearn/robots/{robot}/paths/infinity.yaml" in names
 
 
 @pytest.mark.slow
@@ -70,7 +93,8 @@ def test_wheel_installs_and_runs_outside_the_repo(wheel: Path, tmp_path: Path):
             str(venv / "bin" / "python"),
             "-c",
             "import kinlearn.robots as r, kinlearn.calibration as c;"
-            "print(r.__file__); print(c.__file__)",
+            "from kinlearn.hal.registry import shipped_paths;"
+            "print(r.__file__); print(c.__file__); print(shipped_paths()['iiwa14/infinity'])",
         ],
         cwd=work,
         env=env,
@@ -78,7 +102,9 @@ def test_wheel_installs_and_runs_outside_the_repo(wheel: Path, tmp_path: Path):
         text=True,
         check=True,
     )
-    for line in where.stdout.split():
+    lines = where.stdout.split()
+    assert len(lines) == 3, where.stdout
+    for line in lines:
         assert str(venv) in line and str(REPO) not in line
     site = Path(
         subprocess.run(

@@ -109,7 +109,7 @@ def test_every_condition_has_results_and_paper_references_are_labelled(quick_run
 
 def test_numbers_trace_back_to_the_executions(quick_run):
     """report.json medians = the stored runs' means = the metric recomputed from their poses."""
-    from kinlearn import metrics
+    from kinlearn.geometry import metrics
 
     agg = json.loads((quick_run / "report.json").read_text())
     execs = [json.loads(p.read_text()) for p in (quick_run / "exec").glob("**/*.json")]

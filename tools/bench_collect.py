@@ -2,7 +2,7 @@
 
     .venv/bin/python tools/bench_collect.py [--robot iiwa14] [--motions 30] [--samples 443]
 
-1. Collection speed: wall time of ``kinlearn.collect.collect`` for the paper-size
+1. Collection speed: wall time of ``kinlearn.collect.collector.collect`` for the paper-size
    dataset on the simulated robot at its default control period (target: 13,290
    samples in ≤ 30 s).
 2. Rate accuracy at the config's default noise: RMS error against ground truth of the
@@ -24,9 +24,9 @@ import time
 
 import numpy as np
 
-from kinlearn.collect import collect
-from kinlearn.registry import load_robot_config, open_robot
-from kinlearn.rotations import wrap_angle
+from kinlearn.collect.collector import collect
+from kinlearn.geometry.rotations import wrap_angle
+from kinlearn.hal.registry import load_robot_config, open_robot
 
 
 def rms(a: np.ndarray) -> float:

@@ -11,7 +11,7 @@
 and ``torch.func.jvp``), FFNet, and the explicit way (each sample's Jacobian by reverse
 mode in a loop, then J·Δθ; timed on a few batches and scaled; for the chain also the
 vectorised ``vmap`` of per-sample ``jacrev`` over whole epochs): for the default preset's chain
-(``ChainNet``, :mod:`kinlearn.chain_train`) and for the four cells (``AugNet``) of
+(``ChainNet``, :mod:`kinlearn.train.chain_fit`) and for the four cells (``AugNet``) of
 ``default --set architecture=cells`` and of ``paper``.
 ``fit``: a preset end to end (``--preset``, default ``default``), wall time and the
 held-out errors against the simulator's ground truth; with several methods/seeds also
@@ -41,15 +41,14 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "tests" / "model")]  # test helpers
 
-from kinlearn.augnet import AugNet  # noqa: E402
-from kinlearn.chain_net import ChainNet, ChainSpec  # noqa: E402
-from kinlearn.chain_pose_model import ChainPoseModel  # noqa: E402
-from kinlearn.chain_train import ChainTargets, chain_loss, make_chain_spec  # noqa: E402
-from kinlearn.evaluate import evaluate  # noqa: E402
-from kinlearn.presets import preset, with_overrides  # noqa: E402
-from kinlearn.train import (  # noqa: E402
+from kinlearn.model.cells.net import AugNet  # noqa: E402
+from kinlearn.model.chain.evaluator import ChainPoseModel  # noqa: E402
+from kinlearn.model.chain.net import ChainNet, ChainSpec  # noqa: E402
+from kinlearn.train.chain_fit import ChainTargets, chain_loss, make_chain_spec  # noqa: E402
+from kinlearn.train.evaluate import evaluate  # noqa: E402
+from kinlearn.train.fitting import (  # noqa: E402
     cell_losses,
     fit,
     fit_seeds,
@@ -57,16 +56,17 @@ from kinlearn.train import (  # noqa: E402
     make_targets,
     split_indices,
 )
+from kinlearn.train.settings import preset, with_overrides  # noqa: E402
 
 
 def load_data(path: str | None):
     """(training set, ground truth or None, label)."""
     if path is None:
-        from test_model import DHArm, dh_training_set
+        from dh_arm import DHArm, dh_training_set
 
         return dh_training_set(motions=30, samples=443, seed=0), DHArm(), "synthetic DH iiwa14"
     from kinlearn.cli.fit import ground_truth_for
-    from kinlearn.dataset import Dataset
+    from kinlearn.data.dataset import Dataset
 
     ds = Dataset.open(path)
     gt, _handle = ground_truth_for(ds)
@@ -307,7 +307,7 @@ def bench_fit(ts, gt, args):
 
 def chain_model(settings, *, n_inputs: int = 7, seed: int = 0) -> ChainPoseModel:
     """A random chain of ``settings``' rank/columns/harmonics for ``n_inputs`` revolute inputs."""
-    from test_model import IIWA_IDENTITY
+    from dh_arm import IIWA_IDENTITY
 
     spec = ChainSpec(
         n_inputs=n_inputs,
@@ -323,7 +323,7 @@ def chain_model(settings, *, n_inputs: int = 7, seed: int = 0) -> ChainPoseModel
 
 
 def bench_call(args):
-    from test_model import random_model
+    from test_model_folder import random_model
 
     d = preset("default")
     cells = settings_for("cells")

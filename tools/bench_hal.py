@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from kinlearn.registry import open_robot
+from kinlearn.hal.registry import open_robot
 
 
 def bench_robot(name: str, cycles: int) -> None:

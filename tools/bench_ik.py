@@ -10,7 +10,7 @@
    small dataset: the timing depends on the architecture only, not on the weights.
    Wall time (perf_counter) and this thread's CPU time are both printed, with the load
    average: on a shared machine the wall figure includes time lost to other processes.
-2. The 100-pose regulation batch (examples/iiwa14_regulation.yaml) solved as one
+2. The 100-pose regulation batch (robots/iiwa14/paths/regulation.yaml) solved as one
    batch from home: wall time (target ≤ 1 s), on the learned model and on the
    exact model.
 3. The paper's scheme (K = 0) against feedback on the model's own pose (default K)
@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from kinlearn.errors import ConfigError
-from kinlearn.executor import ExecuteSettings, Executor
-from kinlearn.ik import IKSettings, PathTracker, Regulator, damped_pinv_solve, length_scale
-from kinlearn.paths import load_path, parse_path
-from kinlearn.registry import load_robot_config, open_robot
+from kinlearn.execute.executor import ExecuteSettings, Executor
+from kinlearn.execute.ik import IKSettings, PathTracker, Regulator, damped_pinv_solve, length_scale
+from kinlearn.execute.tasks import load_path, parse_path
+from kinlearn.hal.registry import load_robot_config, open_robot, shipped_paths
 
 ROOT = Path(__file__).resolve().parent.parent
-EXAMPLES = ROOT / "examples"
+PATHS = shipped_paths()
 
 
 def _timeit(fn, *, repeat: int) -> tuple[np.ndarray, np.ndarray]:
@@ -67,9 +67,9 @@ def _us(label: str, times: tuple[np.ndarray, np.ndarray], target: str = "") -> s
 def _quick_model(robot: str):
     import torch
 
-    from kinlearn.collect import collect
-    from kinlearn.presets import PRESETS
-    from kinlearn.train import fit
+    from kinlearn.collect.collector import collect
+    from kinlearn.train.fitting import fit
+    from kinlearn.train.settings import PRESETS
 
     torch.set_num_threads(2)
     tmp = Path(tempfile.mkdtemp(prefix="bench_ik_"))
@@ -81,7 +81,7 @@ def _quick_model(robot: str):
 def bench_step(model, label: str, repeat: int) -> None:
     with open_robot("iiwa14") as h:
         d = h.robot.configure()
-    path = load_path(EXAMPLES / "iiwa14_infinity.yaml").task
+    path = load_path(PATHS["iiwa14/infinity"]).task
     tracker = PathTracker(model, lower=d.lower, upper=d.upper)
     theta = (
         Regulator(model, lower=d.lower, upper=d.upper)
@@ -117,7 +117,7 @@ def bench_step(model, label: str, repeat: int) -> None:
 def bench_regulation(model, label: str, repeat: int = 5) -> None:
     with open_robot("iiwa14") as h:
         d = h.robot.configure()
-    task = load_path(EXAMPLES / "iiwa14_regulation.yaml").task
+    task = load_path(PATHS["iiwa14/regulation"]).task
     reg = Regulator(model, lower=d.lower, upper=d.upper)
     times, sol = [], None
     for _ in range(repeat):
@@ -166,7 +166,7 @@ def bench_schemes(models: dict, tasks: list[tuple[str, str]]) -> None:
         "executed on the simulator (means):"
     )
     for robot, name in tasks:
-        file = EXAMPLES / name
+        file = PATHS[name]
         task = load_path(file).task
         variants = [(0.0, None, "K =   0"), (IKSettings.gain, None, f"K = {IKSettings.gain:g}")]
         if hasattr(task, "times"):  # the paper's step: one IK step per path sample
@@ -198,7 +198,7 @@ def main() -> None:
     ap.add_argument("--parts", default="step,regulation,schemes", help="comma-separated")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
-    from kinlearn.model_io import load_model
+    from kinlearn.model.folder import load_model
 
     with open_robot("iiwa14") as h:
         gt = h.robot.ground_truth()
@@ -222,18 +222,18 @@ def main() -> None:
     if args.paper7dof_model:
         models["paper7dof"]["learned"] = load_model(args.paper7dof_model)
     tasks = [
-        ("iiwa14", "iiwa14_infinity.yaml"),
-        ("iiwa14", "iiwa14_square.yaml"),
-        ("iiwa14", "iiwa14_regulation.yaml"),
-        ("paper7dof", "paper7dof_infinity.yaml"),
-        ("paper7dof", "paper7dof_regulation.yaml"),
+        ("iiwa14", "iiwa14/infinity"),
+        ("iiwa14", "iiwa14/square"),
+        ("iiwa14", "iiwa14/regulation"),
+        ("paper7dof", "paper7dof/infinity"),
+        ("paper7dof", "paper7dof/regulation"),
     ]
     try:
         with open_robot("soft3cc") as h:
             models["soft3cc"] = {"exact": h.robot.ground_truth()}
         if args.soft_model:
             models["soft3cc"]["learned"] = load_model(args.soft_model)
-        tasks += [("soft3cc", "soft3cc_infinity.yaml"), ("soft3cc", "soft3cc_regulation.yaml")]
+        tasks += [("soft3cc", "soft3cc/infinity"), ("soft3cc", "soft3cc/regulation")]
     except Exception as err:
         print(f"    (soft3cc skipped: {err})")
     bench_schemes(models, tasks)

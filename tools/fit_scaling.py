@@ -34,10 +34,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from kinlearn.cli.fit import ground_truth_for
-from kinlearn.dataset import Dataset
-from kinlearn.evaluate import evaluate
-from kinlearn.presets import preset, with_overrides
-from kinlearn.train import fit
+from kinlearn.data.dataset import Dataset
+from kinlearn.train.evaluate import evaluate
+from kinlearn.train.fitting import fit
+from kinlearn.train.settings import preset, with_overrides
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,5 @@
-"""Write the example path files in ``examples/`` (run: ``python tools/make_example_paths.py``).
+"""Write the shipped regulation path files ``robots/<robot>/paths/regulation.yaml``
+(run: ``python tools/make_example_paths.py``).
 
 Path files are plain text; this script only exists so the regulation targets
 (100 random reachable poses, as in the paper) are reproducible. Each target is
@@ -16,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from kinlearn.ik import Regulator
-from kinlearn.paths import COMPONENTS
-from kinlearn.registry import load_robot_config, open_robot
+from kinlearn.execute.ik import Regulator
+from kinlearn.execute.tasks import COMPONENTS
+from kinlearn.hal.registry import load_robot_config, open_robot
 
-HERE = Path(__file__).resolve().parent.parent / "examples"
+ROBOTS = Path(__file__).resolve().parent.parent / "robots"
 
 
 def regulation_targets(robot: str, *, count: int, controlled, seed: int, fraction: float):
@@ -42,13 +43,15 @@ def regulation_targets(robot: str, *, count: int, controlled, seed: int, fractio
         return np.array(kept[:count])
 
 
-def write(name: str, content: dict, header: str) -> None:
+def write(robot: str, task: str, content: dict, header: str) -> None:
     text = yaml.safe_dump(content, sort_keys=False, default_flow_style=None, width=100)
-    (HERE / name).write_text(header.strip() + "\n" + text)
-    print("wrote", HERE / name)
+    file = ROBOTS / robot / "paths" / f"{task}.yaml"
+    file.parent.mkdir(exist_ok=True)
+    file.write_text(header.strip() + "\n" + text)
+    print("wrote", file)
 
 
-def regulation_file(robot: str, controlled, *, seed: int, fraction: float, tol, name: str):
+def regulation_file(robot: str, controlled, *, seed: int, fraction: float, tol):
     targets = regulation_targets(
         robot, count=100, controlled=controlled, seed=seed, fraction=fraction
     )
@@ -74,14 +77,13 @@ def regulation_file(robot: str, controlled, *, seed: int, fraction: float, tol, 
         "tolerance": tol,
         "regulation": {"settle": 0.2, "on_unreachable": "run", "targets": entries},
     }
-    write(name, content, header)
+    write(robot, "regulation", content, header)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--robots", nargs="*", default=["iiwa14", "paper7dof", "soft3cc"])
     args = parser.parse_args()
-    HERE.mkdir(exist_ok=True)
     full = list(COMPONENTS)
     if "iiwa14" in args.robots:
         regulation_file(
@@ -90,7 +92,6 @@ def main() -> None:
             seed=0,
             fraction=0.7,
             tol={"position": 0.01, "angle_deg": 5.0},
-            name="iiwa14_regulation.yaml",
         )
     if "paper7dof" in args.robots:
         regulation_file(
@@ -99,7 +100,6 @@ def main() -> None:
             seed=0,
             fraction=0.7,
             tol={"position": 0.01, "angle_deg": 5.0},
-            name="paper7dof_regulation.yaml",
         )
     if "soft3cc" in args.robots:
         regulation_file(
@@ -108,7 +108,6 @@ def main() -> None:
             seed=0,
             fraction=0.8,
             tol={"position": 0.001, "angle_deg": 5.0},
-            name="soft3cc_regulation.yaml",
         )
 
 

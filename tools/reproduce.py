@@ -23,7 +23,7 @@ medians and the execute issue's targets are typed in, in ``reproduce_report``):
   reachable; the rejected count is reported); the infinity path (100 samples, position
   + RPY on the arms; 300 samples, x and y only, on the soft robot).
 - Every model (and the robot's exact model, the IK's own floor) is executed open loop
-  through the HAL on the simulated robot by :class:`kinlearn.executor.Executor` and
+  through the HAL on the simulated robot by :class:`kinlearn.execute.executor.Executor` and
   measured with the simulator's ground truth.
 
 Nothing is refused for being inaccurate: the path files' tolerances are wide (the
@@ -41,7 +41,7 @@ Stages write into the run folder and are skipped when re-run with ``--resume``:
 then ``report.md`` and ``figures/`` are rebuilt (:mod:`reproduce_report`).
 Trainings and executions run in ``--jobs`` processes, one torch thread each; the
 seeds of one (condition, method) still to train are one job, trained as one stacked
-network (:func:`kinlearn.train.fit_seeds`: per seed the same model as a separate fit),
+network (:func:`kinlearn.train.fitting.fit_seeds`: per seed the same model as a separate fit),
 so training resumes per (condition, method) job.
 """
 
@@ -71,7 +71,7 @@ if str(TOOLS) not in sys.path:
 
 from kinlearn import __version__  # noqa: E402
 from kinlearn.errors import ConfigError, KinlearnError  # noqa: E402
-from kinlearn.jsonable import to_jsonable  # noqa: E402
+from kinlearn.fileio import to_jsonable  # noqa: E402
 
 log = logging.getLogger("reproduce")
 
@@ -139,7 +139,7 @@ class Condition:
 
 
 def conditions(s: RunSettings) -> list[Condition]:
-    from kinlearn.ik import IKSettings
+    from kinlearn.execute.ik import IKSettings
 
     paper_smoothed = s.paper_rates == "smoothed"
     k = IKSettings().gain
@@ -210,8 +210,8 @@ def conditions(s: RunSettings) -> list[Condition]:
 
 def robot_config(robot: str, *, noisy: bool):
     """The shipped config, or its noise-free copy (noise is read by the simulated backends)."""
-    from kinlearn.config import NoiseConfig
-    from kinlearn.registry import load_robot_config
+    from kinlearn.hal.config import NoiseConfig
+    from kinlearn.hal.registry import load_robot_config
 
     config = load_robot_config(robot)
     if not noisy:
@@ -220,8 +220,8 @@ def robot_config(robot: str, *, noisy: bool):
 
 
 def train_settings(cond: Condition, s: RunSettings, *, threads: int):
-    from kinlearn.presets import preset, with_overrides
-    from kinlearn.registry import load_robot_config
+    from kinlearn.hal.registry import load_robot_config
+    from kinlearn.train.settings import preset, with_overrides
 
     epochs = s.epochs_paper if cond.preset == "paper" else s.epochs_default
     # the robot's model_hints, as `kinlearn fit` applies them (chain shape only)
@@ -276,9 +276,9 @@ def infinity_task(robot: str) -> dict:
 
 def regulation_task(robot: str, s: RunSettings) -> tuple[dict, dict]:
     """Reachable random poses: FK of seeded random controls, kept if exact IK reaches them."""
-    from kinlearn.ik import Regulator
-    from kinlearn.paths import COMPONENTS
-    from kinlearn.registry import open_robot
+    from kinlearn.execute.ik import Regulator
+    from kinlearn.execute.tasks import COMPONENTS
+    from kinlearn.hal.registry import open_robot
 
     controlled = ["x", "y", "z"] if robot == "soft3cc" else ALL_POSE
     config = robot_config(robot, noisy=False)
@@ -361,12 +361,12 @@ def _limit_threads() -> None:
 def train_worker(job: dict) -> dict:
     """Fit the job's seeds of one (condition, method) as one stack, then per seed: save the
     model, evaluate it on its held-out rows against ground truth, write its ``fit.json``."""
-    from kinlearn.dataset import Dataset
-    from kinlearn.evaluate import evaluate
-    from kinlearn.model_io import save_model
-    from kinlearn.presets import TrainSettings
-    from kinlearn.registry import open_robot
-    from kinlearn.train import fit_seeds
+    from kinlearn.data.dataset import Dataset
+    from kinlearn.hal.registry import open_robot
+    from kinlearn.model.folder import save_model
+    from kinlearn.train.evaluate import evaluate
+    from kinlearn.train.fitting import fit_seeds
+    from kinlearn.train.settings import TrainSettings
 
     _limit_threads()
     t0 = time.perf_counter()
@@ -422,11 +422,11 @@ def train_worker(job: dict) -> dict:
 
 def execute_worker(job: dict) -> dict:
     """Plan on a model (or the exact model), stream to the simulated robot, evaluate."""
-    from kinlearn.executor import ExecuteSettings, Executor
-    from kinlearn.ik import IKSettings, PathTracker
-    from kinlearn.model_io import load_model, read_model_json
-    from kinlearn.paths import DesiredPath, load_path
-    from kinlearn.registry import open_robot
+    from kinlearn.execute.executor import ExecuteSettings, Executor
+    from kinlearn.execute.ik import IKSettings, PathTracker
+    from kinlearn.execute.tasks import DesiredPath, load_path
+    from kinlearn.hal.registry import open_robot
+    from kinlearn.model.folder import load_model, read_model_json
 
     _limit_threads()
     config = robot_config(job["robot"], noisy=job["noisy"])
@@ -553,8 +553,8 @@ def training_data_errors(ds, cond: Condition, *, smoothed: bool) -> dict:
     Position and rotation: median ‖P − P_true(θ)‖ (mm) and geodesic angle (deg); rates:
     ``Σ‖ΔP − J_true(θ)Δθ‖ / Σ‖ΔP‖`` over the rows (the pairing the derivative loss needs).
     """
-    from kinlearn import metrics
-    from kinlearn.registry import open_robot
+    from kinlearn.geometry import metrics
+    from kinlearn.hal.registry import open_robot
 
     ts = ds.training_set(smoothed=smoothed)
     with open_robot(robot_config(cond.robot, noisy=cond.noisy)) as handle:
@@ -570,8 +570,8 @@ def training_data_errors(ds, cond: Condition, *, smoothed: bool) -> dict:
 
 
 def stage_datasets(run: Path, conds: list[Condition], s: RunSettings) -> dict:
-    from kinlearn.collect import collect
-    from kinlearn.dataset import Dataset
+    from kinlearn.collect.collector import collect
+    from kinlearn.data.dataset import Dataset
 
     info = {}
     seen: dict[str, Condition] = {}
@@ -624,7 +624,7 @@ def training_jobs(
     run: Path, conds: list[Condition], s: RunSettings, *, resume: bool
 ) -> tuple[list, list]:
     """(jobs to run, fit records kept from an earlier invocation)."""
-    from kinlearn.model_io import load_model
+    from kinlearn.model.folder import load_model
 
     todo, kept = [], []
     for c in conds:
@@ -668,7 +668,7 @@ def training_jobs(
 
 
 def execution_jobs(run: Path, conds: list[Condition], s: RunSettings, tasks, *, resume: bool):
-    from kinlearn.model_io import read_model_json
+    from kinlearn.model.folder import read_model_json
 
     todo, kept = [], []
     for c in conds:

@@ -331,7 +331,7 @@ def tracking_plots(run: Path, data: dict, agg: dict) -> list[Path]:
             ep = np.linalg.norm((desired[:, :3] - act[:, :3])[:, pm], axis=1) * 1e3
             axes[1].plot(t, ep, "-", color=colours[m], lw=1, label=METHOD_LABEL[m])
             if angles:
-                from kinlearn.metrics import geodesic_deg
+                from kinlearn.geometry.metrics import geodesic_deg
 
                 ok = np.all(np.isfinite(act[:, 3:]), axis=1)
                 axes[2].plot(
@@ -368,8 +368,8 @@ def tracking_plots(run: Path, data: dict, agg: dict) -> list[Path]:
 
 def _model_kind(preset_name: str, robot: str) -> str:
     """The model a preset trains for ``robot`` (its model_hints applied, as reproduce does)."""
-    from kinlearn.presets import preset, with_overrides
-    from kinlearn.registry import load_robot_config
+    from kinlearn.hal.registry import load_robot_config
+    from kinlearn.train.settings import preset, with_overrides
 
     s = with_overrides(preset(preset_name), load_robot_config(robot).model_hints.settings())
     if s.architecture == "chain":

@@ -47,7 +47,7 @@ def register(sub) -> None:
         choices=("cosines", "waypoints"),
         default=None,
         help="excitation motions: time-scaled sums of cosines or Ruckig segments between "
-        "random waypoints (default: kinlearn.excitation's default)",
+        "random waypoints (default: kinlearn.collect.excitation's default)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_collect)
@@ -69,8 +69,8 @@ def run_collect(args) -> int:
     from tqdm import tqdm
 
     from kinlearn.calibration.rts_smoother import SmootherSettings
-    from kinlearn.collect import CollectProgress, collect
-    from kinlearn.registry import load_robot_config
+    from kinlearn.collect.collector import CollectProgress, collect
+    from kinlearn.hal.registry import load_robot_config
 
     config = load_robot_config(args.robot)
     motions = args.motions or config.excitation.motions
@@ -205,9 +205,9 @@ def plot_motions(dataset, png: Path, *, count: int = 3) -> None:
 
 # -- calibrate ------------------------------------------------------------------------------
 def run_calibrate(args) -> int:
-    from kinlearn.calibration.noise_estimate import estimate_noise
-    from kinlearn.dataset_writer import write_atomic
-    from kinlearn.registry import load_robot_config, open_robot
+    from kinlearn.collect.noise_hold import estimate_noise
+    from kinlearn.data.writer import write_atomic
+    from kinlearn.hal.registry import load_robot_config, open_robot
 
     if args.samples < 10:
         raise ConfigError("must be at least 10", field="--samples")
@@ -235,7 +235,7 @@ def run_calibrate(args) -> int:
 
 # -- info -------------------------------------------------------------------------------------
 def run_info(args) -> int:
-    from kinlearn.dataset import Dataset
+    from kinlearn.data.dataset import Dataset
 
     dataset = Dataset.open(args.dataset)
     print(summary_text(dataset))

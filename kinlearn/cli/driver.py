@@ -131,7 +131,7 @@ def _drop_realtime(signum, frame) -> None:
 
 
 def _open_sim(name: str):
-    from kinlearn.registry import load_robot_config, open_robot
+    from kinlearn.hal.registry import load_robot_config, open_robot
 
     config = load_robot_config(name)
     if config.backend in _REMOTE_BACKENDS:

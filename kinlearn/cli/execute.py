@@ -20,15 +20,15 @@ from pathlib import Path
 
 from kinlearn import __version__
 from kinlearn.errors import ConfigError
-from kinlearn.executor import (
+from kinlearn.execute.executor import (
     ExecuteSettings,
     Executor,
     plot_run,
     render_frames,
     write_run_folder,
 )
-from kinlearn.ik import IKSettings
-from kinlearn.paths import check_robot, load_path
+from kinlearn.execute.ik import IKSettings
+from kinlearn.execute.tasks import check_robot, load_path
 
 
 def register(sub) -> None:
@@ -37,7 +37,7 @@ def register(sub) -> None:
         help="track a path.yaml with IK on a learned model, open loop, and report the error",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("path", help="path.yaml (see examples/)")
+    p.add_argument("path", help="path.yaml (shipped ones: robots/<name>/paths/)")
     p.add_argument("--model", required=True, help="model folder from `kinlearn fit`")
     p.add_argument("--robot", help="robot name or config file (default: the model's robot)")
     p.add_argument(
@@ -67,13 +67,13 @@ def register(sub) -> None:
 
 
 def _load_model(folder: str):
-    from kinlearn.model_io import load_model
+    from kinlearn.model.folder import load_model
 
     return load_model(folder)
 
 
 def _resolve_robot(args, model):
-    from kinlearn.registry import load_robot_config
+    from kinlearn.hal.registry import load_robot_config
 
     name = args.robot or model.robot_identity.get("name")
     if not name:
@@ -82,7 +82,7 @@ def _resolve_robot(args, model):
 
 
 def run(args) -> int:
-    from kinlearn.registry import open_robot
+    from kinlearn.hal.registry import open_robot
 
     if args.gain < 0 or args.gain != args.gain:
         raise ConfigError("must be >= 0", field="--gain")

@@ -58,7 +58,7 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
 
 def ground_truth_for(dataset):
     """``(ground truth, handle)`` when the dataset's robot is a shipped simulated one."""
-    from kinlearn.registry import open_robot, shipped_robots
+    from kinlearn.hal.registry import open_robot, shipped_robots
 
     identity = dataset.robot_identity
     name = identity.get("name")
@@ -110,10 +110,10 @@ def format_report(report: dict, *, title: str) -> str:
 def run_fit(args) -> int:
     from tqdm import tqdm
 
-    from kinlearn.dataset import Dataset
-    from kinlearn.evaluate import evaluate
-    from kinlearn.model_io import METADATA, save_model
-    from kinlearn.train import fit_dataset, write_summary
+    from kinlearn.data.dataset import Dataset
+    from kinlearn.model.folder import METADATA, save_model
+    from kinlearn.train.evaluate import evaluate
+    from kinlearn.train.fitting import fit_dataset, write_summary
 
     overrides = parse_overrides(args.set)
     if args.epochs is not None:
@@ -185,9 +185,9 @@ def run_fit(args) -> int:
 
 
 def run_eval(args) -> int:
-    from kinlearn.dataset import Dataset
-    from kinlearn.evaluate import evaluate
-    from kinlearn.model_io import load_model
+    from kinlearn.data.dataset import Dataset
+    from kinlearn.model.folder import load_model
+    from kinlearn.train.evaluate import evaluate
 
     model = load_model(args.model)
     dataset = Dataset.open(args.dataset)

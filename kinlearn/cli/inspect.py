@@ -50,7 +50,7 @@ def register(sub) -> None:
 
 # -- robots ---------------------------------------------------------------------------
 def cmd_robots(args) -> int:
-    from kinlearn.registry import BACKEND_SUMMARY, BACKENDS, load_robot_config, shipped_robots
+    from kinlearn.hal.registry import BACKEND_SUMMARY, BACKENDS, load_robot_config, shipped_robots
 
     robots = []
     for name, path in shipped_robots().items():
@@ -82,7 +82,7 @@ def cmd_robots(args) -> int:
 # -- pose / render ----------------------------------------------------------------------
 def _open_simulated(name: str):
     from kinlearn.hal.ground_truth import SimulatedRobot
-    from kinlearn.registry import backend_class, load_robot_config
+    from kinlearn.hal.registry import backend_class, load_robot_config
 
     config = load_robot_config(name)
     cls = backend_class(config.backend, file=config.source)
@@ -127,7 +127,7 @@ def parse_controls(text: str, description, *, option: str) -> np.ndarray:
 
 
 def cmd_pose(args) -> int:
-    from kinlearn.rotations import RPY_CONVENTION, rpy_from_matrix
+    from kinlearn.geometry.rotations import RPY_CONVENTION, rpy_from_matrix
 
     config, robot = _open_simulated(args.robot)
     description = config.robot_description()

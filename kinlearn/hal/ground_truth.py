@@ -1,7 +1,7 @@
 """Ground-truth kinematics of a simulated robot: for evaluation and tests only.
 
 Reached through ``SimulatedRobot.ground_truth()`` and nothing else; learning code
-(model, train, ik) never imports it. It satisfies :class:`~kinlearn.pose_model.PoseModel`,
+(model, train, ik) never imports it. It satisfies :class:`~kinlearn.model.pose_model.PoseModel`,
 so the IK can be run on the exact model to show it adds no error of its own.
 """
 
@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from kinlearn.rotations import rpy_from_matrix, rpy_jacobian_from_angular
+from kinlearn.geometry.rotations import rpy_from_matrix, rpy_jacobian_from_angular
 
 
 class GroundTruth(ABC):

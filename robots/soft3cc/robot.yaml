@@ -34,9 +34,9 @@ noise:
   orientation_sigma: 0.005   # rad, per axis of a random small rotation
   drop_rate: 0.005           # 0.5 % of samples dropped
   seed: 0
-# The chain model (kinlearn.chain_net) needs two hints here. A segment is
+# The chain model (kinlearn.model.chain.net) needs two hints here. A segment is
 # Rz(psi) A(rho) Rz(-psi): psi acts on both sides of rho, so psi drives two cores
-# (chain_order psi, rho, psi; the rotation is then exact at rank 3, tests/test_chain_net.py),
+# (chain_order psi, rho, psi; the rotation is then exact at rank 3, tests/model/test_chain_net.py),
 # and the position's (1 - cos rho)/rho needs second harmonics of rho (max. error 0.3 mm
 # per segment at 2, 1.9 mm at 1). Whole motions of another seed held out, 20 training
 # motions, AugNet, 12,000 steps (tools/fit_scaling.py): rho, psi once each, 2 harmonics

@@ -1,0 +1,1 @@
+"""Collection: excitation, contact checks, sample merging, the collector, the noise hold."""

@@ -1,0 +1,440 @@
+"""The Collector: drives a robot through excitation motions and writes a dataset.
+
+Per motion ``i`` (of ``motions``, each ``samples_per_motion`` samples):
+
+1. the excitation motion ``i`` is generated (:class:`kinlearn.collect.excitation.Excitation`,
+   deterministic in ``(seed, i)``; contact-checked when the config has a collision model);
+2. a **fresh robot handle** is opened through :func:`kinlearn.hal.registry.open_robot` with
+   ``noise.seed`` replaced by ``SeedSequence([noise.seed, seed, i]).generate_state(1)[0]``
+   (via ``config.model_copy``): the simulated noise of motion ``i`` then depends on
+   ``(seed, i)`` only, so a resumed collection equals an uninterrupted one. Real
+   backends ignore the noise seed; reopening per motion costs them a reconnect;
+3. the robot is activated (it holds the measured state), brought home along a
+   jerk-limited line (not recorded), and the motion's commands are streamed with
+   ``write()`` at the control period: as fast as possible on lockstep simulators
+   (``realtime = False``), paced by ``time.monotonic`` on real ones;
+4. joint and pose readings are taken ``readings_per_sample`` times per sample period
+   (the largest divisor of the ticks per sample up to 10: every 10 ms on the iiwa14;
+   lockstep: right after the command of that instant; real time: after every command)
+   and merged by timestamp onto that reading grid
+   (:class:`kinlearn.collect.sample_merger.SampleMerger`: nearest reading within half a
+   control period, no interpolation; the alignment error is stored per sample; it is
+   0 up to float rounding on the lockstep simulators);
+5. all readings are smoothed (KF + RTS, :mod:`kinlearn.calibration.rts_smoother`, R from
+   the calibration file; the orientation as a unit quaternion, RPY and its rates
+   derived from it, :mod:`kinlearn.geometry.quaternions`), and the dataset keeps the sample
+   instants: raw readings at the instant, smoothed values and rate × sample period at
+   the instant. Using every reading, not only the one at the instant, is what makes
+   the smoothed rates several times better than differences of the samples;
+6. the motion is written atomically with its checksum, then the meta
+   (:class:`kinlearn.data.writer.DatasetWriter`).
+
+A failure (NaN from the robot, a lost link, Ctrl-C) closes the robot and leaves every
+finished motion in place; ``resume=True`` continues from there.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kinlearn.calibration.noise_calibration import NoiseCalibration, default_calibration_path
+from kinlearn.calibration.rts_smoother import RtsSmoother, SmootherSettings
+from kinlearn.collect.contact_checker import ContactChecker
+from kinlearn.collect.excitation import Excitation, ExcitationMotion, ExcitationSettings
+from kinlearn.collect.sample_merger import SampleMerger
+from kinlearn.data.dataset import DATASET_FORMAT, SCHEMA_VERSION, Dataset
+from kinlearn.data.motion_record import MotionRecord
+from kinlearn.data.writer import DatasetWriter
+from kinlearn.errors import ConfigError
+from kinlearn.geometry.quaternions import make_continuous, quat_from_matrix, rpy_and_rates
+from kinlearn.geometry.rotations import RPY_CONVENTION
+from kinlearn.hal.config import RobotConfig
+from kinlearn.hal.description import check_identity
+from kinlearn.hal.registry import load_robot_config, open_robot
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CollectProgress:
+    """What the progress callback gets: ``event`` is start, sample, done or skipped."""
+
+    event: str
+    motion: int
+    motions_total: int
+    samples_done: int
+    samples_per_motion: int
+
+
+ProgressCallback = Callable[[CollectProgress], None]
+
+
+def noise_seed(config: RobotConfig, seed: int, motion: int) -> int:
+    """The simulated-noise seed of one motion: a function of (config seed, seed, motion)."""
+    seq = np.random.SeedSequence([int(config.noise.seed), int(seed), int(motion)])
+    return int(seq.generate_state(1, np.uint32)[0])
+
+
+def resolve_calibration(
+    config: RobotConfig, calibration: NoiseCalibration | str | Path | None
+) -> tuple[NoiseCalibration, str]:
+    """The calibration to use and where it came from (a path, or ``"given"``)."""
+    if isinstance(calibration, NoiseCalibration):
+        calibration.check_robot(config, file=None)
+        return calibration, "given"
+    if calibration is None:
+        path = default_calibration_path(config.name)
+        if path is None:
+            raise ConfigError(
+                f"no shipped calibration for robot {config.name!r}: run "
+                f"`kinlearn calibrate --robot ... -o FILE` and pass --calibration FILE",
+                field="calibration",
+            )
+        source = f"kinlearn.calibration/defaults/{path.name}"
+    else:
+        path = Path(calibration)
+        source = str(path)
+    calib = NoiseCalibration.load(path)
+    calib.check_robot(config, file=path)
+    return calib, source
+
+
+class Collector:
+    """Records the motions of one dataset; :func:`collect` is the one-call front end."""
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        *,
+        motions: int,
+        samples_per_motion: int,
+        seed: int,
+        calibration: NoiseCalibration,
+        calibration_source: str,
+        smoother: SmootherSettings | None = None,
+        max_readings_per_sample: int = 10,
+        excitation: str | None = None,
+    ) -> None:
+        if motions < 1:
+            raise ConfigError("must be at least 1", field="motions")
+        if samples_per_motion < 8:
+            raise ConfigError("must be at least 8", field="samples_per_motion")
+        self.config = config
+        self.description = config.robot_description()
+        self.motions = int(motions)
+        self.samples_per_motion = int(samples_per_motion)
+        self.seed = int(seed)
+        self.calibration = calibration
+        self.calibration_source = calibration_source
+        self.smoother_settings = smoother or SmootherSettings()
+        method = {} if excitation is None else {"method": excitation}
+        self.excitation_settings = ExcitationSettings(
+            samples_per_motion=self.samples_per_motion,
+            sample_period=config.sample_period,
+            control_period=config.control_period,
+            **method,
+        )
+        self.checker = ContactChecker.from_config(config)
+        self.excitation = Excitation(
+            self.description, self.excitation_settings, seed=self.seed, free=self.checker
+        )
+        self.ticks_per_sample = r = self.excitation.ticks_per_sample
+        # Readings per sample period the smoother sees: the largest divisor of the ticks
+        # per sample up to max_readings_per_sample (iiwa14: 20 ticks -> 10, every 10 ms).
+        self.readings_per_sample = max(
+            d for d in range(1, min(r, max(1, max_readings_per_sample)) + 1) if r % d == 0
+        )
+        self.smoother = RtsSmoother(
+            config.sample_period / self.readings_per_sample, self.smoother_settings
+        )
+
+    # -- meta -------------------------------------------------------------------------
+    def settings(self) -> dict:
+        """The dataset meta without progress: what a resume must match."""
+        d = self.description
+        cal = self.calibration
+        return {
+            "format": DATASET_FORMAT,
+            "schema_version": SCHEMA_VERSION,
+            "robot_identity": d.identity(),
+            "robot_config": self.config.to_dict(),
+            "controls": {
+                "names": list(d.control_names),
+                "units": list(d.units),
+                "revolute": list(d.revolute),
+            },
+            "sample_period": self.config.sample_period,
+            "control_period": self.config.control_period,
+            "rpy_convention": RPY_CONVENTION,
+            "seed": self.seed,
+            "calibration_file": self.calibration_source,
+            "motions_planned": self.motions,
+            "samples_per_motion": self.samples_per_motion,
+            "noise": {
+                **self.config.noise.model_dump(mode="json"),
+                "per_motion_seed": "SeedSequence([noise.seed, seed, motion]).generate_state(1)[0]",
+            },
+            "excitation": {
+                **self.excitation_settings.to_dict(),
+                "contact_check": self.checker is not None,
+                "workspace_box": self.config.workspace_box,
+                "home": d.home.tolist(),
+            },
+            "merge": {
+                "method": "nearest reading to each sample instant, within the tolerance",
+                "tolerance": 0.5 * self.config.control_period,
+                "reads": "at the sample instants (lockstep), after every command (real time)",
+            },
+            "smoother": {
+                **self.smoother_settings.to_dict(),
+                "rate": "smoothed velocity x sample_period, same sample for every channel",
+                "r_from": "calibration_file",
+                "orientation": "smoothed as a sign-continuous unit quaternion; RPY and its "
+                "rates from it: omega = 2 vec(dq/dt * conj(q)), d(rpy)/dt = E(rpy)^-1 omega",
+                "calibration": {
+                    "theta_sigma": cal.theta_sigma,
+                    "position_sigma": cal.position_sigma,
+                    "rpy_sigma": cal.rpy_sigma,
+                    "quaternion_sigma": cal.quaternion_sigma,
+                },
+            },
+        }
+
+    # -- one motion --------------------------------------------------------------------
+    def _stream(self, robot, commands: np.ndarray, on_tick=None) -> None:
+        period = self.config.control_period
+        next_time = time.monotonic()
+        for k, cmd in enumerate(commands):
+            if robot.realtime:
+                next_time += period
+                delay = next_time - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            robot.write(cmd)
+            if on_tick is not None:
+                on_tick(k)
+
+    def record_motion(
+        self, index: int, *, progress: ProgressCallback | None = None
+    ) -> tuple[MotionRecord, dict]:
+        """Drive motion ``index`` and return its record and its meta summary."""
+        motion = self.excitation.motion(index)
+        cfg = self.config.model_copy(
+            update={
+                "noise": self.config.noise.model_copy(
+                    update={"seed": noise_seed(self.config, self.seed, index)}
+                )
+            }
+        )
+        N, r, m = self.samples_per_motion, self.ticks_per_sample, self.readings_per_sample
+        stride = r // m
+        with open_robot(cfg) as handle:
+            robot, sensor = handle.robot, handle.sensor
+            reported = robot.configure()
+            check_identity(
+                self.description.identity(),
+                reported.identity(),
+                what="the robot config",
+                against="the robot",
+            )
+            sensor.configure()
+            robot.activate()
+            self._stream(robot, self.excitation.move(robot.last_command, motion.theta[0]))
+            merger: SampleMerger | None = None
+            realtime = robot.realtime
+            seen = [0, 0]  # seq of the newest joint and pose reading merged
+
+            def merge_new() -> None:
+                # Everything since the last tick: a collector descheduled for a few
+                # cycles loses none, and a pose that arrived after its cycle's state
+                # (another connection) still lands in its slot.
+                joints, poses = robot.read_since(seen[0]), sensor.read_since(seen[1])
+                for js in joints:
+                    merger.add_joint(js)
+                for ps in poses:
+                    merger.add_pose(ps)
+                seen[0] = joints[-1].seq if joints else seen[0]
+                seen[1] = poses[-1].seq if poses else seen[1]
+
+            def on_tick(k: int) -> None:
+                nonlocal merger
+                if not realtime and k % stride:
+                    return
+                if merger is None:
+                    js, ps = robot.read(), sensor.read()
+                    merger = SampleMerger(
+                        self.description.dof,
+                        t0=js.t,
+                        sample_period=self.config.sample_period / m,
+                        num_samples=(N - 1) * m + 1,
+                        tolerance=0.5 * self.config.control_period,
+                    )
+                    merger.context = f"motion {index}: "
+                    merger.add_joint(js)
+                    merger.add_pose(ps)
+                    # seen stays 0: the next tick merges the whole history, so the first
+                    # instant's pose still lands if it arrived after this read.
+                else:
+                    merge_new()
+                if progress is not None and k % r == 0:
+                    progress(CollectProgress("sample", index, self.motions, k // r + 1, N))
+
+            self._stream(robot, motion.theta, on_tick)
+            if realtime and merger is not None:
+                time.sleep(3 * self.config.control_period)  # the last cycles' late poses
+                merge_new()
+            robot.deactivate()
+        assert merger is not None
+        record = self._record(index, motion, merger)
+        summary = self._summary(motion, record)
+        return record, summary
+
+    def _record(self, index: int, motion: ExcitationMotion, merger: SampleMerger) -> MotionRecord:
+        """Smooth the readings (all of them, at the reading grid) and keep the sample instants."""
+        fine = merger.result()
+        m = self.readings_per_sample
+        h = self.config.sample_period
+        cal = self.calibration
+        n = self.description.dof
+        # The orientation is smoothed as a sign-continuous unit quaternion (no wrap, no
+        # RPY singularity); RPY and its rates come from the smoothed q and q̇.
+        quat = make_continuous(quat_from_matrix(fine.rotation), fine.pose_valid)
+        # One call for all channels (joint and pose readings have their own validity).
+        valid = np.concatenate(
+            [np.repeat(fine.theta_valid[:, None], n, 1), np.repeat(fine.pose_valid[:, None], 7, 1)],
+            axis=1,
+        )
+        sigma = np.concatenate(
+            [
+                np.asarray(cal.theta_sigma, dtype=np.float64),
+                np.asarray(cal.position_sigma, dtype=np.float64),
+                np.full(4, cal.quaternion_sigma),
+            ]
+        )
+        out = self.smoother.smooth(
+            np.concatenate([fine.theta, fine.position, quat], axis=1), valid, sigma, q_stride=m
+        )
+        rpy, rpy_rate = rpy_and_rates(out.value[:, n + 3 :], out.rate[:, n + 3 :])
+        value = np.concatenate([out.value[:, : n + 3], rpy], axis=1)
+        rate = np.concatenate([out.rate[:, : n + 3], rpy_rate], axis=1)
+        N = self.samples_per_motion
+        at = slice(None, None, m)  # the sample instants on the reading grid
+        return MotionRecord(
+            index=int(index),
+            t=np.arange(N) * h,
+            theta_raw=fine.theta[at].copy(),
+            theta_valid=fine.theta_valid[at].copy(),
+            position_raw=fine.position[at].copy(),
+            rpy_raw=fine.rpy[at].copy(),
+            pose_valid=fine.pose_valid[at].copy(),
+            align_theta=fine.align_theta[at].copy(),
+            align_pose=fine.align_pose[at].copy(),
+            theta_cmd=np.ascontiguousarray(motion.sample_theta),
+            dtheta_cmd=np.ascontiguousarray(motion.sample_velocity * h),
+            theta=value[at, :n].copy(),
+            position=value[at, n : n + 3].copy(),
+            rpy=value[at, n + 3 :].copy(),
+            dtheta=rate[at, :n] * h,
+            dposition=rate[at, n : n + 3] * h,
+            drpy=rate[at, n + 3 :] * h,
+            q_theta=out.q[:n].copy(),
+            q_pose=out.q[n:].copy(),
+        )
+
+    def _summary(self, motion: ExcitationMotion, record: MotionRecord) -> dict:
+        def max_abs(a):
+            a = a[np.isfinite(a)]
+            return float(np.max(np.abs(a))) if a.size else None
+
+        return {
+            "samples": record.num_samples,
+            "valid": int(record.valid.sum()),
+            "theta_valid": int(record.theta_valid.sum()),
+            "pose_valid": int(record.pose_valid.sum()),
+            "waypoints": int(motion.waypoints.shape[0]),
+            "coverage": [round(float(c), 4) for c in motion.coverage(self.description)],
+            "max_align_error": {
+                "theta": max_abs(record.align_theta),
+                "pose": max_abs(record.align_pose),
+            },
+        }
+
+    # -- the dataset ---------------------------------------------------------------------
+    def run(
+        self,
+        out_dir: str | Path,
+        *,
+        resume: bool = False,
+        force: bool = False,
+        progress: ProgressCallback | None = None,
+    ) -> Dataset:
+        writer = DatasetWriter.start(out_dir, self.settings(), resume=resume, force=force)
+        done = writer.finished
+        for i in range(self.motions):
+            if i in done:
+                if progress is not None:
+                    progress(
+                        CollectProgress("skipped", i, self.motions, 0, self.samples_per_motion)
+                    )
+                continue
+            if progress is not None:
+                progress(CollectProgress("start", i, self.motions, 0, self.samples_per_motion))
+            record, summary = self.record_motion(i, progress=progress)
+            writer.write_motion(record, summary)
+            log.info("motion %d: %d/%d samples valid", i, summary["valid"], summary["samples"])
+            if progress is not None:
+                progress(
+                    CollectProgress(
+                        "done", i, self.motions, self.samples_per_motion, self.samples_per_motion
+                    )
+                )
+        return Dataset.open(out_dir)
+
+
+def collect(
+    robot_config: RobotConfig | str | Path,
+    out_dir: str | Path,
+    *,
+    motions: int | None = None,
+    samples_per_motion: int | None = None,
+    seed: int = 0,
+    calibration: NoiseCalibration | str | Path | None = None,
+    resume: bool = False,
+    force: bool = False,
+    progress: ProgressCallback | None = None,
+    smoother: SmootherSettings | None = None,
+    excitation: str | None = None,
+) -> Dataset:
+    """Record a dataset (see the module docstring); returns it opened and validated.
+
+    ``excitation``: the motion method, ``"cosines"`` or ``"waypoints"``
+    (:class:`kinlearn.collect.excitation.ExcitationSettings`; None: its default), in the meta.
+    ``motions``/``samples_per_motion`` default to the config's ``excitation`` section;
+    ``calibration`` (R of the smoother) defaults to the robot's shipped calibration.
+    An existing dataset in ``out_dir`` is a ``DatasetError`` unless ``resume`` or ``force``.
+    """
+    config = robot_config
+    if not isinstance(config, RobotConfig):
+        config = load_robot_config(config)
+    calib, source = resolve_calibration(config, calibration)
+    collector = Collector(
+        config,
+        motions=motions if motions is not None else config.excitation.motions,
+        samples_per_motion=(
+            samples_per_motion
+            if samples_per_motion is not None
+            else config.excitation.samples_per_motion
+        ),
+        seed=seed,
+        calibration=calib,
+        calibration_source=source,
+        smoother=smoother,
+        excitation=excitation,
+    )
+    return collector.run(out_dir, resume=resume, force=force, progress=progress)

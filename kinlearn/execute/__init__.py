@@ -1,0 +1,1 @@
+"""Execution: path tasks, IK, trajectory smoothing, the executor."""

@@ -1,0 +1,825 @@
+"""The executor: plan on the learned model, check, stream to the robot open loop, record.
+
+Order of work (nothing moves before step 4):
+
+1. **Identity** (:meth:`Executor.connect`): the model's robot identity (name,
+   control names, limits hash) must equal the robot config's, and the
+   description the robot reports on ``configure()`` must equal its config
+   (identity, home, control period). Else :class:`~kinlearn.errors.ConfigError`.
+2. **Plan** (:meth:`Executor.plan`): IK on the model only
+   (:mod:`kinlearn.execute.ik`): the path's first pose (or every regulation target, one
+   batch) from home, then path tracking; targets the model cannot reach within the
+   path file's tolerance are input errors. Ruckig smoothing
+   (:mod:`kinlearn.execute.trajectory_smoother`) with time scaling; the whole command
+   stream is checked against every limit as the HAL checks it.
+   The IK searches only the model's training range (intersected with the joint
+   limits) unless ``ik_range="limits"``: a redundant robot has many solutions, and
+   the one the IK drifts to need not lie where the model was trained (on the soft
+   robot, regulation targets solved at the limits were off by up to 12 mm).
+3. **Warnings before motion**: gimbal lock on the desired or planned path, and
+   joint values outside the model's training range (refused unless
+   ``allow_extrapolation``: the model has never seen them, so its commands there
+   are guesses).
+4. **Run** (:meth:`Executor.run`): activate, a single-target move from the
+   measured state to the plan's start, the planned stream with ``write()``,
+   ``read()`` after each command, deactivate. Ctrl-C (SIGINT) or a lost link
+   (``LinkLostError``, or ``lost_link_reads`` invalid reads in a row) stops the
+   motion: a Ruckig brake to zero velocity within the limits if the link still
+   takes commands, then deactivate; the partial record is kept.
+5. **Evaluate** (:meth:`Executor.evaluate`, simulated robots): the paper's mean
+   ε_P and ε_RPY and the mean geodesic angle, from the ground-truth tip pose at
+   the desired samples' times (after time scaling), over the controlled
+   components only (ε_P over the controlled axes; geodesic only when all three
+   angles are controlled). A robot without ground truth is evaluated with its
+   pose sensor, read at the same instants, and the run says which.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure
+from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
+from kinlearn.execute.tasks import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
+from kinlearn.execute.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
+from kinlearn.fileio import to_jsonable
+from kinlearn.geometry import metrics
+from kinlearn.geometry.rotations import rpy_from_matrix, wrap_angle
+from kinlearn.hal.description import RobotDescription, check_identity
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ExecuteSettings:
+    ik: IKSettings = IKSettings()
+    smoother_margin: float = 0.95  # fraction of each limit the smoother plans to
+    # s: the time warp differences accelerations and jerks on this grid (real time): fine
+    # enough to see a burst of a few IK steps (the path's 0.1 s samples hid a 0.2 rad step
+    # that Ruckig then rounded off by 0.37 rad), coarse enough to be a smooth estimate
+    warp_grid: float = 0.02
+    max_ik_steps: int = 20000  # the IK step is a multiple of the control period under this
+    ik_period: float | None = None  # force the IK step (s, rounded to control periods)
+    allow_extrapolation: bool = False
+    # "trained": the IK's box is the model's training range ∩ the limits; "limits": the limits
+    ik_range: str = "trained"
+    lost_link_reads: int = 20  # this many invalid reads in a row = link lost
+
+    def __post_init__(self) -> None:
+        if self.ik_range not in ("trained", "limits"):
+            raise ValueError(f"ik_range: 'trained' or 'limits', not {self.ik_range!r}")
+
+    def ik_period_for(self, control_period: float, duration: float) -> float:
+        """The IK step: ``ik_period`` rounded to control periods, or the control period
+        coarsened so a path of ``duration`` takes at most ``max_ik_steps`` steps."""
+        if self.ik_period is not None:
+            return control_period * max(1, round(self.ik_period / control_period))
+        return control_period * max(
+            1, int(np.ceil(duration / (control_period * self.max_ik_steps)))
+        )
+
+
+@dataclass
+class Plan:
+    """Everything decided before motion."""
+
+    kind: str  # "path" | "regulation"
+    description: RobotDescription
+    start: np.ndarray  # (n,) first planned configuration (path start / first target)
+    stream: JointTrajectory  # commands from ``start`` (row 0) on
+    phases: list[tuple[str, int, int]]  # (name, first row, last row) of ``stream``
+    desired: np.ndarray  # (N, 6)
+    desired_times: np.ndarray  # (N,) s, path time (regulation: target index)
+    sample_rows: np.ndarray  # (N,) float: row of ``stream`` at which sample k is due
+    mask: np.ndarray  # (6,)
+    predicted: np.ndarray  # (N, 6) model pose of the planned commands at the samples
+    time_scale: float = 1.0  # stream duration of the path / the path's duration
+    max_local_time_scale: float = 1.0  # largest local slow-down (time warp, see smoother)
+    max_deviation: float = 0.0
+    ik_period: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+    extrapolation: dict = field(default_factory=dict)
+    gain: float = 0.0
+
+    def model_errors(self) -> dict:
+        """The plan's own error on the model (what the IK + smoother add, model space)."""
+        return task_metrics(self.desired, self.predicted, self.mask)
+
+    def summary(self) -> dict:
+        return {
+            "kind": self.kind,
+            "samples": int(self.desired.shape[0]),
+            "controlled": [c for c, m in zip(COMPONENTS, self.mask, strict=True) if m],
+            "gain": self.gain,
+            "ik_period_s": self.ik_period,
+            "time_scale": self.time_scale,
+            "max_local_time_scale": self.max_local_time_scale,
+            "max_smoothing_deviation": self.max_deviation,
+            "stream_duration_s": float(self.stream.duration),
+            "phases": [{"name": n, "first": a, "last": b} for n, a, b in self.phases],
+            "model_space_errors": self.model_errors(),
+            "warnings": list(self.warnings),
+            "extrapolation": self.extrapolation,
+        }
+
+
+@dataclass
+class RunRecord:
+    """What was commanded and measured, one row per control cycle (row 0 = activation)."""
+
+    status: str  # "completed" | "interrupted" | "link_lost" | "failed"
+    message: str
+    t: np.ndarray  # (M,) robot clock of each read
+    commanded: np.ndarray  # (M, n)
+    measured: np.ndarray  # (M, n), NaN where invalid
+    valid: np.ndarray  # (M,)
+    phase: list[str]
+    true_theta: np.ndarray | None  # (M, n) simulated robots only (evaluation)
+    approach_rows: int  # rows before the plan's stream starts
+    sensor: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        return {"completed": 0, "interrupted": 130}.get(self.status, 1)
+
+
+def task_metrics(desired: np.ndarray, actual: np.ndarray, mask: np.ndarray) -> dict:
+    """Mean ε_P (mm), ε_RPY and geodesic angle (deg) over the controlled components."""
+    mask = np.asarray(mask, dtype=bool)
+    out: dict = {"samples": int(desired.shape[0])}
+    if desired.shape[0] == 0:
+        return out
+    pm, am = mask[:3], mask[3:]
+    if pm.any():
+        e = metrics.eps_p(desired[:, :3][:, pm], actual[:, :3][:, pm])
+        out["eps_p_mm"] = metrics.summary(e, scale=1e3)
+    if am.any():
+        e = metrics.eps_rpy(desired[:, 3:][:, am], actual[:, 3:][:, am])
+        out["eps_rpy"] = metrics.summary(e)
+    if am.all():
+        out["geodesic_deg"] = metrics.summary(metrics.geodesic_deg(desired[:, 3:], actual[:, 3:]))
+    return out
+
+
+class Executor:
+    """Plans on ``model`` and drives ``handle`` (a :class:`~kinlearn.hal.registry.RobotHandle`)."""
+
+    def __init__(self, handle, model, *, settings: ExecuteSettings | None = None) -> None:
+        self.handle = handle
+        self.model = model
+        self.settings = settings or ExecuteSettings()
+        self.description: RobotDescription | None = None
+        self._stop = threading.Event()
+
+    # -- 1. identity --------------------------------------------------------------------
+    def connect(self) -> RobotDescription:
+        cfg = self.handle.config
+        expected = cfg.robot_description()
+        check_identity(
+            self.model.robot_identity,
+            expected.identity(),
+            what="the model",
+            against=f"robot config {cfg.source or cfg.name}",
+        )
+        robot = self.handle.robot
+        reported = robot.configure() if robot.state.value == "unconfigured" else robot.description
+        self.handle.sensor.configure()
+        _check_reported(expected, reported, file=cfg.source)
+        self.description = reported
+        return reported
+
+    # -- 2. plan -------------------------------------------------------------------------
+    def plan(self, spec: PathSpec) -> Plan:
+        d = self.description or self.connect()
+        check_robot(spec, d.name)
+        s = self.settings
+        if isinstance(spec.task, DesiredPath):
+            plan = self._plan_path(spec, d)
+        else:
+            plan = self._plan_regulation(spec, d)
+        self._check_before_motion(spec, plan)
+        problem = check_commands(d, plan.stream.position)
+        if problem:
+            raise IKError(f"planned commands break a limit: {problem}")
+        if plan.extrapolation and not s.allow_extrapolation:
+            worst = ", ".join(
+                f"{k} [{v['min']:.3f}, {v['max']:.3f}] vs trained [{v['trained'][0]:.3f}, "
+                f"{v['trained'][1]:.3f}]"
+                for k, v in plan.extrapolation.items()
+            )
+            raise ConfigError(
+                f"the joint solution leaves the model's training range ({worst}); "
+                "use --allow-extrapolation to run anyway",
+                file=spec.source,
+                field="path" if plan.kind == "path" else "regulation",
+            )
+        return plan
+
+    def _kept_range(self):
+        """The model's training range when the IK keeps to it, else ``None``."""
+        if self.settings.ik_range == "limits":
+            return None
+        return getattr(self.model, "training_range", None)
+
+    def ik_box(self, d: RobotDescription) -> tuple[np.ndarray, np.ndarray]:
+        """The joint range the IK may search: the limits, narrowed to the model's training
+        range unless ``ik_range == "limits"`` (or the model records none)."""
+        lower, upper = np.asarray(d.lower, dtype=float), np.asarray(d.upper, dtype=float)
+        rng = self._kept_range()
+        if rng is None:
+            return lower, upper
+        lo, hi = (np.asarray(a, dtype=float) for a in rng)
+        return np.maximum(lower, lo), np.minimum(upper, hi)
+
+    def regulate(self, targets: np.ndarray, mask: np.ndarray, d: RobotDescription):
+        """Targets from home inside :meth:`ik_box` (:func:`kinlearn.execute.ik.solve_within`)."""
+        box = self.ik_box(d)
+        limits = (np.asarray(d.lower, dtype=float), np.asarray(d.upper, dtype=float))
+        return solve_within(
+            self.model, targets, mask, d.home, box=box, limits=limits, settings=self.settings.ik
+        )
+
+    def _unreachable_hint(self) -> str:
+        if self._kept_range() is None:
+            return ""
+        return " within the model's training range (--ik-range limits searches all limits)"
+
+    def _ik_period(self, d: RobotDescription, duration: float) -> float:
+        return self.settings.ik_period_for(d.control_period, duration)
+
+    def _plan_path(self, spec: PathSpec, d: RobotDescription) -> Plan:
+        path: DesiredPath = spec.task
+        s = self.settings
+        tol = path.tolerance
+        lower, upper = self.ik_box(d)
+        hint = self._unreachable_hint()
+        start = self.regulate(path.poses[:1], path.mask, d)
+        _check_reached(
+            start, tol, file=spec.source, field="path", what="the path's first pose", hint=hint
+        )
+        tracker = PathTracker(self.model, lower=lower, upper=upper, settings=s.ik)
+        dt_ik = self._ik_period(d, path.duration)
+        track = tracker.track(path, start.theta[0], dt=dt_ik)
+        if not np.all(np.isfinite(track.theta)):
+            raise IKError("path tracking diverged (non-finite joint values)")
+        # Model-space tracking error at the desired samples: far off = unreachable.
+        th_k = _interp_rows(path.times, track.times, track.theta)
+        predicted = self.model.pose(th_k)
+        e = pose_error(path.poses, predicted)
+        _check_errors(
+            e, path.mask, tol, spec.source, "path", path.times, unit="t = {:.3f} s", hint=hint
+        )
+        smoother = TrajectorySmoother(d, margin=s.smoother_margin)
+        warped = smoother.time_warp(track.times, track.theta, coarse_period=s.warp_grid)
+        lam = float(warped[-1] / track.times[-1]) if track.times[-1] > 0 else 1.0
+        local = float(np.max(np.diff(warped) / np.diff(track.times), initial=1.0))
+        stream, report = smoother.follow(warped, track.theta)
+        rows = np.interp(path.times, track.times, warped) / d.control_period
+        commanded_k = _interp_rows(rows, np.arange(len(stream)), stream.position)
+        plan = Plan(
+            kind="path",
+            description=d,
+            start=start.theta[0],
+            stream=stream,
+            phases=[("path", 0, len(stream) - 1)],
+            desired=path.poses,
+            desired_times=path.times,
+            sample_rows=rows,
+            mask=path.mask,
+            predicted=self.model.pose(commanded_k),
+            time_scale=lam,
+            max_local_time_scale=local,
+            max_deviation=report.max_deviation,
+            ik_period=dt_ik,
+            gain=min(s.ik.gain, 1.0 / dt_ik),
+        )
+        if lam > 1.0 + 1e-9:
+            plan.warnings.append(
+                f"time scaling: the path is slowed by {lam:.3f}x overall (up to {local:.3f}x "
+                f"locally) to stay within the joint limits ({path.duration:.3f} s -> "
+                f"{path.duration * lam:.3f} s)"
+            )
+        if report.max_deviation > 1e-6:
+            plan.warnings.append(
+                f"smoothing: commands deviate up to {report.max_deviation:.3g} rad from the IK "
+                "solution where it exceeds the acceleration/jerk limits (e.g. corners)"
+            )
+        if track.limit_steps:
+            plan.warnings.append(
+                f"joint limits: {track.limit_steps} IK steps held a joint on its limit margin"
+            )
+        if track.gimbal_desired.size or track.gimbal_predicted.size:
+            plan.warnings.append(
+                f"gimbal lock: pitch within {s.ik.gimbal_deg:g} deg of +-90 deg on "
+                f"{track.gimbal_desired.size} desired samples and {track.gimbal_predicted.size} "
+                "planned IK steps; roll and yaw are ill-defined there (the damping keeps the "
+                "step bounded)"
+            )
+        return plan
+
+    def _plan_regulation(self, spec: PathSpec, d: RobotDescription) -> Plan:
+        task: RegulationTask = spec.task
+        s = self.settings
+        sol = self.regulate(task.targets, task.mask, d)
+        if not np.all(np.isfinite(sol.theta)):
+            raise IKError("regulation diverged (non-finite joint values)")
+        unreached: list[str] = []
+        try:
+            _check_reached(
+                sol,
+                task.tolerance,
+                file=spec.source,
+                field="regulation.targets",
+                what=None,
+                hint=self._unreachable_hint(),
+            )
+        except ConfigError as err:
+            if task.on_unreachable != "run":
+                raise
+            unreached.append(
+                f"unreachable on the model, run anyway (on_unreachable: run): {err.message}"
+            )
+        smoother = TrajectorySmoother(d, margin=s.smoother_margin)
+        parts: list[JointTrajectory] = []
+        phases: list[tuple[str, int, int]] = []
+        rows = []
+        row = 0
+        current = sol.theta[0]
+        parts.append(smoother.hold(current, 0.0))
+        for i, target in enumerate(sol.theta):
+            move = smoother.move_to(current, target) if i else smoother.hold(current, 0.0)
+            settle = smoother.hold(target, task.settle)
+            for name, seg in ((f"move {i}", move), (f"settle {i}", settle)):
+                if len(seg) > 1:
+                    parts.append(_drop_first(seg))
+                    phases.append((name, row + 1, row + len(seg) - 1))
+                    row += len(seg) - 1
+            rows.append(row)
+            current = target
+        stream = _concat(parts, d.control_period)
+        mask = task.mask
+        plan = Plan(
+            kind="regulation",
+            description=d,
+            start=sol.theta[0],
+            stream=stream,
+            phases=phases,
+            desired=task.targets,
+            desired_times=np.arange(task.targets.shape[0], dtype=float),
+            sample_rows=np.array(rows, dtype=float),
+            mask=mask,
+            predicted=sol.predicted,
+            ik_period=0.0,
+        )
+        plan.warnings.extend(unreached)
+        if mask[3:].any():
+            gl = gimbal_lock(task.targets[:, 3:], within_deg=s.ik.gimbal_deg)
+            if gl.any():
+                plan.warnings.append(
+                    f"gimbal lock: {int(gl.sum())} targets have pitch within "
+                    f"{s.ik.gimbal_deg:g} deg of +-90 deg (roll and yaw ill-defined)"
+                )
+        return plan
+
+    def _check_before_motion(self, spec: PathSpec, plan: Plan) -> None:
+        rng = getattr(self.model, "training_range", None)
+        if rng is None:
+            return
+        lo, hi = (np.asarray(a, dtype=float) for a in rng)
+        p = plan.stream.position
+        pmin, pmax = p.min(axis=0), p.max(axis=0)
+        names = plan.description.control_names
+        for i in np.flatnonzero((pmin < lo - 1e-9) | (pmax > hi + 1e-9)):
+            plan.extrapolation[names[i]] = {
+                "min": float(pmin[i]),
+                "max": float(pmax[i]),
+                "trained": [float(lo[i]), float(hi[i])],
+            }
+        if plan.extrapolation:
+            plan.warnings.append(
+                "outside the training range: " + ", ".join(plan.extrapolation) + " (extrapolation)"
+            )
+
+    # -- 4. run ---------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Ask a running :meth:`run` for a controlled stop (thread- and signal-safe)."""
+        self._stop.set()
+
+    def run(self, plan: Plan) -> RunRecord:
+        robot = self.handle.robot
+        d = plan.description
+        s = self.settings
+        smoother = TrajectorySmoother(d, margin=s.smoother_margin)
+        self._stop.clear()
+        rec_t, rec_cmd, rec_meas, rec_valid, rec_phase, rec_true = [], [], [], [], [], []
+        sensor: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        true_fn = getattr(robot, "true_theta", None)
+        status, message = "completed", ""
+        approach_rows = 0
+
+        def record(sample, command, phase):
+            rec_t.append(sample.t)
+            rec_cmd.append(np.array(command, dtype=float))
+            rec_meas.append(
+                np.array(sample.theta, dtype=float) if sample.valid else np.full(d.dof, np.nan)
+            )
+            rec_valid.append(bool(sample.valid))
+            rec_phase.append(phase)
+            if true_fn is not None:
+                rec_true.append(np.array(true_fn(), dtype=float))
+
+        previous_handler = _install_sigint(self._stop)
+        try:
+            first = robot.activate()
+            hold = np.clip(first.theta, d.lower, d.upper)
+            record(first, hold, "activate")
+            approach = smoother.move_to(hold, plan.start)
+            stream = _concat([approach, _drop_first(plan.stream)], d.control_period)
+            phases = ["approach"] * (len(approach) - 1) + _phase_names(plan)
+            approach_rows = len(approach) - 1
+            problem = check_commands(d, stream.position[1:], previous=robot.last_command)
+            if problem:
+                raise IKError(f"commands break a limit: {problem}")
+            sample_at = {int(round(r)) + approach_rows for r in plan.sample_rows}
+            bad_reads = 0
+            t0 = time.monotonic()
+            for j in range(1, len(stream)):
+                if self._stop.is_set():
+                    status, message = "interrupted", "interrupted: controlled stop"
+                    self._controlled_stop(smoother, stream, j - 1, record)
+                    break
+                if robot.realtime:
+                    _sleep_until(t0 + j * d.control_period)
+                command = stream.position[j]
+                try:
+                    robot.write(command)
+                    sample = robot.read()
+                except LinkLostError as err:
+                    status, message = "link_lost", f"robot link lost: {err}"
+                    break
+                record(sample, command, phases[j - 1])
+                bad_reads = 0 if sample.valid else bad_reads + 1
+                if bad_reads >= s.lost_link_reads:
+                    status = "link_lost"
+                    message = f"robot link lost: {bad_reads} invalid reads in a row"
+                    self._controlled_stop(smoother, stream, j, record)
+                    break
+                if j in sample_at:
+                    try:
+                        ps = self.handle.sensor.read()
+                        if ps.valid:
+                            sensor[j] = (ps.position.copy(), ps.rotation.copy())
+                    except LinkLostError:
+                        pass  # the tracker is only for evaluation
+        except RuntimeFailure as err:
+            status, message = (
+                ("link_lost" if isinstance(err, LinkLostError) else "failed"),
+                str(err),
+            )
+        finally:
+            _restore_sigint(previous_handler)
+            try:
+                if robot.state.value == "active":
+                    robot.deactivate()
+            except Exception as err:  # the link may be gone; the run is saved regardless
+                log.warning("deactivate failed: %s", err)
+        n = d.dof
+        return RunRecord(
+            status=status,
+            message=message,
+            t=np.array(rec_t, dtype=float),
+            commanded=np.array(rec_cmd).reshape(-1, n),
+            measured=np.array(rec_meas).reshape(-1, n),
+            valid=np.array(rec_valid, dtype=bool),
+            phase=rec_phase,
+            true_theta=np.array(rec_true).reshape(-1, n) if rec_true else None,
+            approach_rows=approach_rows,
+            sensor=sensor,
+        )
+
+    def _controlled_stop(self, smoother, stream: JointTrajectory, j: int, record) -> None:
+        """Brake from the state of command ``j`` to rest, within the limits."""
+        robot = self.handle.robot
+        p, v, a = stream.position[j], stream.velocity[j], stream.acceleration[j]
+        if np.all(np.abs(v) < 1e-12):
+            return
+        brake = smoother.stop(p, v, a)
+        try:
+            for k in range(1, len(brake)):
+                if robot.realtime:
+                    time.sleep(smoother.dt)
+                robot.write(brake.position[k])
+                record(robot.read(), brake.position[k], "stop")
+        except LinkLostError as err:
+            log.warning("link lost during the controlled stop: %s", err)
+
+    # -- 5. evaluate --------------------------------------------------------------------------
+    def evaluate(self, plan: Plan, record: RunRecord) -> dict:
+        """Metrics of the executed task at the desired samples that were reached."""
+        robot = self.handle.robot
+        rows = plan.sample_rows + record.approach_rows
+        reached = rows <= (len(record.t) - 1) + 1e-9
+        if record.status != "completed":
+            # samples after the stop began were not tracked
+            stopped = next(
+                (i for i, ph in enumerate(record.phase) if ph == "stop"), len(record.phase)
+            )
+            reached &= rows <= stopped - 1 + 1e-9
+        out: dict = {"status": record.status, "samples_reached": int(reached.sum())}
+        gt = robot.ground_truth() if hasattr(robot, "ground_truth") else None
+        idx = np.flatnonzero(reached)
+        actual = np.full((plan.desired.shape[0], 6), np.nan)
+        if gt is not None and record.true_theta is not None and idx.size:
+            theta = _interp_rows(rows[idx], np.arange(len(record.t)), record.true_theta)
+            actual[idx] = gt.pose(theta)
+            out["source"] = "ground truth (simulator's true state)"
+        elif idx.size and record.sensor:
+            for i in idx:
+                j = int(round(rows[i]))
+                if j in record.sensor:
+                    pos, R = record.sensor[j]
+                    actual[i] = np.concatenate([pos, rpy_from_matrix(R)])
+            out["source"] = "pose sensor"
+        ok = np.all(np.isfinite(actual), axis=1)
+        out.update(task_metrics(plan.desired[ok], actual[ok], plan.mask))
+        out["time_scale"] = plan.time_scale
+        out["max_local_time_scale"] = plan.max_local_time_scale
+        out["actual"] = actual
+        return out
+
+    def ground_truth_poses(self, theta: np.ndarray) -> np.ndarray | None:
+        robot = self.handle.robot
+        if not hasattr(robot, "ground_truth"):
+            return None
+        return robot.ground_truth().pose(theta)
+
+
+# -- helpers ----------------------------------------------------------------------------------
+
+
+def _check_reported(expected: RobotDescription, reported: RobotDescription, *, file) -> None:
+    check_identity(
+        expected.identity(), reported.identity(), what="the robot config", against="the robot"
+    )
+    if abs(expected.control_period - reported.control_period) > 1e-12:
+        raise ConfigError(
+            f"the robot reports a control period of {reported.control_period} s, "
+            f"its config {expected.control_period} s",
+            file=file,
+            field="control_period",
+        )
+    if not np.allclose(expected.home, reported.home, atol=1e-9):
+        raise ConfigError("the robot reports another home than its config", file=file, field="home")
+
+
+def _check_reached(result, tol, *, file, field: str, what: str | None, hint: str = "") -> None:
+    bad = np.flatnonzero(
+        (result.position_error > tol.position) | (result.angle_error > np.radians(tol.angle_deg))
+    )
+    if bad.size == 0:
+        return
+    i = int(bad[0])
+    where = what or f"target {i}"
+    fld = field if what else f"{field}.{i}"
+    more = f" ({bad.size} targets in all)" if what is None and bad.size > 1 else ""
+    raise ConfigError(
+        f"{where} is unreachable on the model{hint}: IK residual "
+        f"{result.position_error[i] * 1e3:.1f} mm, "
+        f"{np.degrees(result.angle_error[i]):.2f} deg (tolerance {tol.position * 1e3:g} mm, "
+        f"{tol.angle_deg:g} deg){more}",
+        file=file,
+        field=fld,
+    )
+
+
+def _check_errors(e, mask, tol, file, field, times, *, unit: str, hint: str = "") -> None:
+    mask = np.asarray(mask, dtype=bool)
+    pe = np.linalg.norm(e[:, :3][:, mask[:3]], axis=1) if mask[:3].any() else np.zeros(len(e))
+    ae = np.max(np.abs(e[:, 3:][:, mask[3:]]), axis=1) if mask[3:].any() else np.zeros(len(e))
+    bad = np.flatnonzero((pe > tol.position) | (ae > np.radians(tol.angle_deg)))
+    if bad.size:
+        i = int(bad[0])
+        raise ConfigError(
+            f"the path is unreachable on the model{hint} from {unit.format(times[i])} on: "
+            f"IK error {pe[i] * 1e3:.1f} mm, {np.degrees(ae[i]):.2f} deg "
+            f"(tolerance {tol.position * 1e3:g} mm, {tol.angle_deg:g} deg)",
+            file=file,
+            field=field,
+        )
+
+
+def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    x = np.clip(np.asarray(x, dtype=float), xp[0], xp[-1])
+    return np.stack([np.interp(x, xp, fp[:, i]) for i in range(fp.shape[1])], axis=1)
+
+
+def _drop_first(t: JointTrajectory) -> JointTrajectory:
+    return JointTrajectory(t.times[1:], t.position[1:], t.velocity[1:], t.acceleration[1:])
+
+
+def _concat(parts: list[JointTrajectory], dt: float) -> JointTrajectory:
+    P = np.concatenate([p.position for p in parts])
+    V = np.concatenate([p.velocity for p in parts])
+    A = np.concatenate([p.acceleration for p in parts])
+    return JointTrajectory(np.arange(len(P)) * dt, P, V, A)
+
+
+def _phase_names(plan: Plan) -> list[str]:
+    names = ["hold"] * (len(plan.stream) - 1)
+    for name, a, b in plan.phases:
+        for r in range(max(a, 1), b + 1):
+            names[r - 1] = name
+    return names
+
+
+def _sleep_until(deadline: float) -> None:
+    delay = deadline - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+
+
+def _install_sigint(stop: threading.Event):
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        if stop.is_set():  # a second Ctrl-C: stop at once
+            raise KeyboardInterrupt
+        stop.set()
+
+    return signal.signal(signal.SIGINT, handler)
+
+
+def _restore_sigint(previous) -> None:
+    if previous is not None:
+        signal.signal(signal.SIGINT, previous)
+
+
+# -- the run folder ------------------------------------------------------------------------------
+
+
+def _csv(path: Path, header: list[str], rows: np.ndarray, *, extra: list | None = None) -> None:
+    with path.open("w") as f:
+        f.write(",".join(header) + "\n")
+        for i, row in enumerate(rows):
+            cells = [] if extra is None else [str(extra[i])]
+            cells += [f"{v:.10g}" for v in row]
+            f.write(",".join(cells) + "\n")
+
+
+def write_run_folder(
+    folder: str | Path,
+    *,
+    resolved_config: dict,
+    plan: Plan,
+    record: RunRecord | None,
+    evaluation: dict | None,
+) -> Path:
+    """Write the run folder (see DESIGN.md): config, desired path, trajectories, metrics."""
+    import yaml
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "config.yaml").write_text(yaml.safe_dump(resolved_config, sort_keys=False))
+    d = plan.description
+    names = list(d.control_names)
+    dt = d.control_period
+    offset = record.approach_rows if record is not None else 0
+    desired = np.column_stack(
+        [plan.desired_times, (plan.sample_rows + offset) * dt, plan.desired, plan.predicted]
+    )
+    header = ["t_path", "t_exec", *[f"desired_{c}" for c in COMPONENTS]]
+    header += [f"model_{c}" for c in COMPONENTS]
+    if evaluation is not None and "actual" in evaluation:
+        desired = np.column_stack([desired, evaluation["actual"]])
+        header += [f"actual_{c}" for c in COMPONENTS]
+    _csv(folder / "desired_path.csv", header, desired)
+    _csv(
+        folder / "planned.csv",
+        ["t", *[f"cmd_{c}" for c in names], *[f"vel_{c}" for c in names]],
+        np.column_stack([plan.stream.times, plan.stream.position, plan.stream.velocity]),
+    )
+    result: dict = {"plan": plan.summary()}
+    if record is not None:
+        _csv(
+            folder / "commanded.csv",
+            ["phase", "t", *[f"cmd_{c}" for c in names]],
+            np.column_stack([record.t, record.commanded]),
+            extra=record.phase,
+        )
+        cols = [record.t, record.valid.astype(float), record.measured]
+        header = ["t", "valid", *[f"meas_{c}" for c in names]]
+        if record.true_theta is not None:
+            cols.append(record.true_theta)
+            header += [f"true_{c}" for c in names]
+        _csv(folder / "measured.csv", header, np.column_stack(cols))
+        result["run"] = {
+            "status": record.status,
+            "message": record.message,
+            "cycles": len(record.t),
+        }
+    if evaluation is not None:
+        result["evaluation"] = {k: v for k, v in evaluation.items() if k != "actual"}
+    (folder / "metrics.json").write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
+    return folder
+
+
+def plot_run(folder: str | Path, plan: Plan, evaluation: dict | None) -> list[Path]:
+    """``path.png`` (desired vs actual, like the paper's Fig. 6) and ``error.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    actual = None if evaluation is None else evaluation.get("actual")
+    mask = np.asarray(plan.mask, dtype=bool)
+    comps = [i for i in range(6) if mask[i]]
+    x = plan.desired_times
+    xlabel = "path time (s)" if plan.kind == "path" else "target"
+    files = []
+    fig, axes = plt.subplots(len(comps), 1, figsize=(8, 1.8 * len(comps) + 0.8), sharex=True)
+    axes = np.atleast_1d(axes)
+
+    def near_desired(values, i):
+        # angles drawn next to the desired one (no jumps at ±π)
+        if i < 3:
+            return values[:, i]
+        return plan.desired[:, i] + wrap_angle(values[:, i] - plan.desired[:, i])
+
+    for ax, i in zip(axes, comps, strict=True):
+        scale, unit = (1e3, "mm") if i < 3 else (np.degrees(1.0), "deg")
+        ax.plot(x, plan.desired[:, i] * scale, "k-", lw=1.5, label="desired")
+        ax.plot(x, near_desired(plan.predicted, i) * scale, "b--", lw=1, label="model (planned)")
+        if actual is not None:
+            ax.plot(x, near_desired(actual, i) * scale, "r-", lw=1, label="actual")
+        ax.set_ylabel(f"{COMPONENTS[i]} ({unit})")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel(xlabel)
+    fig.tight_layout()
+    fig.savefig(folder / "path.png", dpi=110)
+    plt.close(fig)
+    files.append(folder / "path.png")
+    if actual is not None:
+        fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+        ok = np.all(np.isfinite(actual), axis=1)
+        if mask[:3].any():
+            ep = metrics.eps_p(plan.desired[ok][:, :3][:, mask[:3]], actual[ok][:, :3][:, mask[:3]])
+            axes[0].plot(x[ok], ep * 1e3, "r.-")
+        axes[0].set_ylabel("eps_P (mm)")
+        if mask[3:].any():
+            er = metrics.eps_rpy(
+                plan.desired[ok][:, 3:][:, mask[3:]], actual[ok][:, 3:][:, mask[3:]]
+            )
+            axes[1].plot(x[ok], er, "r.-")
+        axes[1].set_ylabel("eps_RPY")
+        axes[1].set_xlabel(xlabel)
+        fig.tight_layout()
+        fig.savefig(folder / "error.png", dpi=110)
+        plt.close(fig)
+        files.append(folder / "error.png")
+    # a 3-D view of the tip path
+    if mask[:3].sum() >= 2:
+        fig = plt.figure(figsize=(5, 5))
+        ax = fig.add_subplot(projection="3d")
+        ax.plot(*plan.desired[:, :3].T, "k-", label="desired")
+        if actual is not None:
+            ok = np.all(np.isfinite(actual), axis=1)
+            ax.plot(*actual[ok][:, :3].T, "r-", label="actual")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(folder / "path3d.png", dpi=110)
+        plt.close(fig)
+        files.append(folder / "path3d.png")
+    return files
+
+
+def render_frames(folder: str | Path, robot, theta: np.ndarray, *, frames: int = 4) -> list[Path]:
+    """A few MuJoCo frames of the executed motion (needs the backend's ``render_frame``)."""
+    render = getattr(robot, "render_frame", None)
+    if render is None or len(theta) == 0:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+
+    folder = Path(folder)
+    files = []
+    for k, i in enumerate(np.linspace(0, len(theta) - 1, frames).round().astype(int)):
+        image = render(theta[i], width=480, height=360)
+        path = folder / f"frame_{k:02d}.png"
+        mpimg.imsave(path, image)
+        files.append(path)
+    return files

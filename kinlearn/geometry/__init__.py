@@ -1,0 +1,1 @@
+"""Geometry: rotations (ZYX), quaternions, the paper's metrics."""

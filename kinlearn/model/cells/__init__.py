@@ -1,0 +1,1 @@
+"""The paper's four MLP cells (AugNet)."""

@@ -1,0 +1,1 @@
+"""The chain model: a learned product of per-control matrices."""

@@ -1,0 +1,266 @@
+"""``TrainSettings`` and the two presets, ``default`` and ``paper``.
+
+``paper`` is the paper's recipe (FACTS.md): layer sizes by robot (7-DOF arm:
+position [100, 50, 50], angles [100, 50]; smaller robots such as the soft one:
+[100, 50] and [100]), sigmoid, raw θ inputs, Adam lr 1e-3, 2,000 epochs (the
+authors' code; the paper states none), a seeded 70/30 random split of samples
+and no validation set (the last epoch is kept).
+
+``default`` is the same AugNet method (the same loss, eq. 4, with the same weights) on a
+model of the whole pose built like a kinematic chain (``architecture="chain"``,
+:mod:`kinlearn.model.chain.net`): a learned product of one trigonometric matrix per control,
+rank 4, first harmonics (robots whose description says otherwise, such as the
+constant-curvature one, set ``chain_*`` in their ``model_hints``). Rank 4 is a homogeneous
+transform's, which a revolute chain is exactly: on the iiwa14 (seed 0, whole motions held
+out, 1,000 epochs) rank 4 reached 0.029 mm / 0.009° (max 0.08 mm), rank 8 0.16 mm / 0.016°,
+rank 16 0.30 mm / 0.056°, and the single-sample call is cheapest at 4. The soft robot's
+position is not a finite trigonometric product, and it keeps rank 16 (0.21 mm against
+0.31 mm at 8). Adam 3e-3,
+5 % linear warm-up then cosine, batch 512, 1,000 epochs (iiwa14: 19,000 steps, 200 s on 2
+threads; the soft robot's smaller set, at 600 epochs, was under-trained: 1.04 mm held out
+against 0.28 mm at 1,800). Why not the paper's four MLP
+cells: on whole motions held out they do not generalise from 13,290 samples (iiwa14,
+tools/fit_scaling.py: 40 mm / 50° with the best MLP recipe we found, against 0.6 mm /
+0.12° for the chain in less time; the MLP's error falls only as N^-1.6 with more data).
+``--set architecture=cells --set epochs=2000`` gives the MLP recipe of earlier versions:
+[sin θ, cos θ] inputs for revolute controls, SiLU, four [64, 64, 64] cells.
+Whole motions are held out for the test set; a separate
+validation set of rows from the training motions (``val_split="samples"``) picks the
+checkpoint (each cell's, or the chain's, lowest validation loss). Whole validation motions
+(``val_split="motion"``) made the angle cells keep near-untrained checkpoints: on an
+unseen motion an untrained [sin, cos] output (≈ 0) has a smaller squared error than a
+confident wrong one, although its angle is worse (iiwa14, 600 epochs: 104° vs 57°).
+The loss terms are not rebalanced (``rate_gain`` = 1, recorded in the model).
+Rows with |pitch| > 75° (ZYX) drop the angle cells' rate term (``rate_pitch_limit_deg``):
+near gimbal lock the roll/yaw increments reach radians per sample (median 0.036 rad on
+the iiwa14 data) and would dominate the squared rate loss; ``paper`` keeps every row.
+
+Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
+unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+
+from kinlearn.errors import ConfigError
+from kinlearn.model.cells.cell import ACTIVATIONS
+
+METHODS = ("augnet", "ffnet")
+ARCHITECTURES = ("cells", "chain")
+METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Every training setting. ``None`` layer sizes are chosen by the robot (see module)."""
+
+    # "cells": the paper's four independent MLP cells (kinlearn.model.cells); "chain": one
+    # learned product of per-control matrices for the whole pose (kinlearn.model.chain).
+    architecture: str = "cells"
+    chain_rank: int = 16
+    chain_columns: int = 4
+    chain_harmonics: int = 1
+    # the control of each chain core, in product order (None: each control once, in order)
+    chain_order: tuple[str, ...] | None = None
+    position_layers: tuple[int, ...] | None = None
+    angle_layers: tuple[int, ...] | None = None
+    activation: str = "silu"
+    sincos_inputs: bool = True
+    w1: float | None = None  # None: by method (METHOD_WEIGHTS)
+    w2: float | None = None
+    w3: float = 1e-2
+    rate_gain: float = 1.0  # Δθ and Δy both × this (keeps Δy = JΔθ); balances the two terms
+    rate_mode: str = "tangent"  # forward mode: "tangent" (per layer) or "jvp" (torch.func)
+    # Rows with |pitch| above this (degrees, ZYX) drop the angle cells' rate term (their
+    # value term stays): near gimbal lock roll/yaw increments blow up (FACTS.md: a few huge
+    # residuals ruin a squared derivative loss). None: every row, the paper exactly.
+    rate_pitch_limit_deg: float | None = None
+    epochs: int = 2000
+    batch_size: int = 512
+    lr: float = 3e-3
+    lr_final: float = 0.0  # cosine schedule ends here
+    schedule: str = "cosine"  # "cosine" | "constant"
+    warmup: float = 0.0  # fraction of the steps with a linear ramp up to lr
+    split: str = "motion"  # "motion": whole motions held out; "random": samples
+    test_fraction: float = 0.2
+    val_fraction: float = 0.1
+    eval_every: int = 10  # epochs between validation checks (checkpointing)
+    checkpoint_on: str = "loss"  # per-cell checkpoint by validation "loss" or "value" error
+    val_split: str = "samples"  # with split="motion": validation "samples" or whole "motion"s
+    # torch intra-op threads (0 leaves torch's setting alone). Two: on an idle 2-core
+    # machine the default fit takes 217 s with 2 threads, 320 s with 1. On a busy machine use
+    # `--set threads=1`: with 2 threads and the other core taken, an epoch took 7-20x longer
+    # (OpenMP workers spin-waiting); tools/reproduce.py runs its processes on 1 thread each.
+    threads: int = 2
+
+    def __post_init__(self):
+        problems = []
+        if self.activation not in ACTIVATIONS:
+            problems.append(f"activation: {self.activation!r} not in {ACTIVATIONS}")
+        if self.architecture not in ARCHITECTURES:
+            problems.append(f"architecture: {self.architecture!r} not in {ARCHITECTURES}")
+        for key in ("chain_rank", "chain_columns", "chain_harmonics"):
+            if getattr(self, key) < 1:
+                problems.append(f"{key}: must be >= 1")
+        if not 0 <= self.warmup < 1:
+            problems.append("warmup: must be in [0, 1)")
+        if self.schedule not in ("cosine", "constant"):
+            problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
+        if self.rate_mode not in ("tangent", "jvp"):
+            problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
+        if self.checkpoint_on not in ("value", "loss"):
+            problems.append(f"checkpoint_on: {self.checkpoint_on!r} not in ('value', 'loss')")
+        if self.val_split not in ("samples", "motion"):
+            problems.append(f"val_split: {self.val_split!r} not in ('samples', 'motion')")
+        if self.split not in ("motion", "random"):
+            problems.append(f"split: {self.split!r} not in ('motion', 'random')")
+        for key in ("epochs", "batch_size", "eval_every"):
+            if getattr(self, key) < 1:
+                problems.append(f"{key}: must be >= 1")
+        if self.lr <= 0 or self.lr_final < 0:
+            problems.append("lr: must be > 0 (lr_final >= 0)")
+        if not 0 < self.test_fraction < 1 or not 0 <= self.val_fraction < 1:
+            problems.append("test_fraction must be in (0, 1) and val_fraction in [0, 1)")
+        if self.test_fraction + self.val_fraction >= 0.9:
+            problems.append("test_fraction + val_fraction must leave training data")
+        if self.rate_gain <= 0:
+            problems.append("rate_gain: must be > 0")
+        if self.rate_pitch_limit_deg is not None and not 0 < self.rate_pitch_limit_deg <= 90:
+            problems.append("rate_pitch_limit_deg: must be in (0, 90] or None")
+        for key in ("position_layers", "angle_layers"):
+            v = getattr(self, key)
+            if v is not None and (len(v) == 0 or min(v) < 1):
+                problems.append(f"{key}: needs at least one positive layer size")
+        if problems:
+            raise ConfigError("; ".join(problems), field="settings")
+
+    def loss_weights(self, method: str) -> tuple[float, float, float]:
+        if method not in METHODS:
+            raise ConfigError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+        w1, w2 = METHOD_WEIGHTS[method]
+        return (
+            w1 if self.w1 is None else self.w1,
+            w2 if self.w2 is None else self.w2,
+            self.w3,
+        )
+
+    def lr_schedule(self, total: int) -> Callable[[int], float]:
+        """``lr(step)`` over ``total`` steps: a linear warm-up, then constant or cosine.
+
+        The cosine runs over all ``total`` steps (the warm-up overlays its start), so with
+        no warm-up it is the plain cosine of earlier versions, step for step.
+        """
+        lr0, lr1, ramp = self.lr, self.lr_final, int(self.warmup * total)
+
+        def lr_at(step: int) -> float:
+            if step < ramp:
+                return lr0 * (step + 1) / ramp
+            if self.schedule == "constant":
+                return lr0
+            return lr1 + 0.5 * (lr0 - lr1) * (1.0 + math.cos(math.pi * step / total))
+
+        return lr_at
+
+    def layers_for(self, dof: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Layer sizes, the paper's by number of controls when not set."""
+        arm = dof >= 7
+        pos = self.position_layers or ((100, 50, 50) if arm else (100, 50))
+        ang = self.angle_layers or ((100, 50) if arm else (100,))
+        return tuple(pos), tuple(ang)
+
+    def to_dict(self) -> dict:
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainSettings:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ConfigError(f"unknown settings {sorted(unknown)}", field="settings")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+PRESETS: dict[str, TrainSettings] = {
+    "default": TrainSettings(
+        architecture="chain",
+        chain_rank=4,
+        chain_columns=4,
+        chain_harmonics=1,
+        warmup=0.05,
+        position_layers=(64, 64, 64),
+        angle_layers=(64, 64, 64),
+        activation="silu",
+        sincos_inputs=True,
+        epochs=1000,
+        batch_size=512,
+        lr=3e-3,
+        schedule="cosine",
+        split="motion",
+        test_fraction=0.2,
+        val_fraction=0.1,
+        rate_pitch_limit_deg=75.0,
+    ),
+    "paper": TrainSettings(
+        position_layers=None,
+        angle_layers=None,
+        activation="sigmoid",
+        sincos_inputs=False,
+        epochs=2000,
+        batch_size=512,
+        lr=1e-3,
+        schedule="constant",
+        split="random",
+        test_fraction=0.3,
+        val_fraction=0.0,
+    ),
+}
+
+
+def preset(name: str) -> TrainSettings:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})", field="preset")
+    return PRESETS[name]
+
+
+def _parse_value(name: str, text: str, current):
+    kind = type(current)
+    try:
+        if name == "chain_order":
+            names = tuple(v for v in text.replace(" ", "").strip("[]()").split(",") if v)
+            return None if text.lower() == "none" else names
+        if name in ("position_layers", "angle_layers"):
+            return tuple(int(v) for v in text.replace(" ", "").strip("[]()").split(",") if v)
+        if isinstance(current, bool) or name == "sincos_inputs":
+            low = text.lower()
+            if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                raise ValueError(text)
+            return low in ("true", "1", "yes", "on")
+        if name in ("w1", "w2", "rate_pitch_limit_deg") or kind is float:
+            return None if text.lower() == "none" else float(text)
+        if kind is int:
+            return int(text)
+        return text
+    except ValueError:
+        raise ConfigError(f"bad value {text!r}", field=f"settings.{name}") from None
+
+
+def with_overrides(settings: TrainSettings, overrides: dict[str, object] | None) -> TrainSettings:
+    """``settings`` with ``overrides`` applied; strings (``--set key=value``) are parsed."""
+    if not overrides:
+        return settings
+    known = {f.name for f in fields(TrainSettings)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in known:
+            raise ConfigError(
+                f"unknown setting {key!r} (known: {', '.join(sorted(known))})", field="--set"
+            )
+        current = getattr(settings, key)
+        changes[key] = _parse_value(key, value, current) if isinstance(value, str) else value
+    return dataclasses.replace(settings, **changes)

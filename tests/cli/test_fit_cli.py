@@ -1,0 +1,109 @@
+"""``kinlearn fit`` / ``kinlearn eval`` end to end on a tiny simulated iiwa14 dataset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from kinlearn.cli.main import main
+from kinlearn.model.folder import load_model, save_model
+
+torch.set_num_threads(1)
+FAST = ["--set", "position_layers=16", "--set", "angle_layers=16", "--set", "threads=1"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("data") / "iiwa14"
+    args = ["collect", "--robot", "iiwa14", "-o", str(folder), "--motions", "4", "--samples", "60"]
+    assert main([*args, "--no-progress"]) == 0
+    return folder
+
+
+@pytest.fixture(scope="module")
+def model(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models") / "m"
+    assert main(["fit", str(dataset), "-o", str(out), "--epochs", "3", "--no-progress", *FAST]) == 0
+    return out
+
+
+def test_fit_writes_a_model_and_reports_against_ground_truth(model, dataset, capsys):
+    assert (model / "model.json").is_file() and (model / "model.safetensors").is_file()
+    doc = json.loads((model / "model.json").read_text())
+    assert doc["robot_identity"]["name"] == "iiwa14"
+    assert doc["meta"]["method"] == "augnet" and doc["settings"]["epochs"] == 3
+    gt = doc["metrics"]["test_ground_truth"]
+    assert gt["reference"] == "ground_truth" and "jacobian_rel_error" in gt
+    assert doc["metrics"]["test_measured"]["reference"] == "measured"
+    m = load_model(model)
+    assert m.pose(np.zeros(7)).shape == (6,)
+    assert main(["eval", str(model), str(dataset), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["reference"] == "ground_truth"
+    for key in (
+        "tip_error_mm",
+        "orientation_deg",
+        "eps_rpy",
+        "rate_error_mm",
+        "jacobian_rel_error",
+    ):
+        assert {"mean", "median", "p95"} <= set(rep[key])
+    assert main(["eval", str(model), str(dataset)]) == 0
+    text = capsys.readouterr().out
+    assert "tip position error" in text and "Jacobian" in text
+
+
+def test_fit_seeds_and_ffnet(dataset, tmp_path, capsys):
+    out = tmp_path / "many"
+    args = ["fit", str(dataset), "-o", str(out), "--seeds", "2", "--method", "ffnet"]
+    assert main([*args, "--epochs", "2", "--no-progress", *FAST]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["seed"] for r in summary["seeds"]] == [0, 1]
+    a, b = load_model(out / "seed_0"), load_model(out / "seed_1")
+    assert a.meta["method"] == "ffnet" and a.meta["seed"] == 0 and b.meta["seed"] == 1
+    assert not np.array_equal(a.pose(np.zeros(7)), b.pose(np.zeros(7)))
+    assert "seed 1" in capsys.readouterr().out
+
+
+def test_bad_input_exits_2_with_one_line(dataset, model, tmp_path, capsys):
+    cases = [
+        ["fit", str(dataset), "-o", str(tmp_path / "x"), "--set", "bogus=1"],
+        ["fit", str(dataset), "-o", str(tmp_path / "x"), "--set", "epochs"],
+        ["fit", str(dataset), "-o", str(tmp_path / "x"), "--method", "svm"],
+        ["fit", str(dataset), "-o", str(tmp_path / "x"), "--preset", "quick"],
+        ["fit", str(tmp_path / "no-such-dataset"), "-o", str(tmp_path / "x")],
+        ["fit", str(dataset), "-o", str(model)],  # exists
+        ["eval", str(tmp_path / "no-model"), str(dataset)],
+    ]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cases.append(["fit", str(empty), "-o", str(tmp_path / "y")])
+    for argv in cases:
+        capsys.readouterr()
+        try:
+            code = main(argv)
+        except SystemExit as exc:  # argparse's own errors (unknown choice)
+            code = exc.code
+        assert code == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err and "Traceback" not in err and len(err.splitlines()) == 1, (argv, err)
+
+
+def test_eval_refuses_other_robot_and_tampered_model(dataset, model, tmp_path, capsys):
+    m = load_model(model)
+    other = tmp_path / "other"
+    m._identity = {**m.robot_identity, "limits_hash": "0000000000000000"}
+    save_model(other, m, meta=m.meta)
+    assert main(["eval", str(other), str(dataset)]) == 2
+    assert "identity" in capsys.readouterr().err
+    doc = json.loads((model / "model.json").read_text())
+    doc["training_range"]["upper"][0] += 1.0
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "model.json").write_text(json.dumps(doc))
+    (bad / "model.safetensors").write_bytes((model / "model.safetensors").read_bytes())
+    assert main(["eval", str(bad), str(dataset)]) == 2
+    assert "edited" in capsys.readouterr().err

@@ -1,0 +1,114 @@
+"""The small analytic iiwa14 (standard DH, FACTS.md) the learning tests use as their
+simulated robot and ground truth, and its random smooth motions with exact rates.
+
+On the test path (``pythonpath = ["tests"]`` in pyproject): ``from dh_arm import DHArm``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kinlearn.data.training_set import TrainingSet
+from kinlearn.hal.ground_truth import GroundTruth
+
+IIWA_D = np.array([0.36, 0.0, 0.42, 0.0, 0.40, 0.0, 0.126])
+IIWA_ALPHA = np.array([-np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, 0.0])
+IIWA_LIMIT = np.radians([170, 120, 170, 120, 170, 120, 175])
+IIWA_VEL = np.radians([85, 85, 100, 75, 130, 135, 135])
+IIWA_IDENTITY = {
+    "name": "iiwa14-dh-test",
+    "controls": [f"a{i + 1}" for i in range(7)],
+    "limits_hash": "test0000",
+}
+
+
+class DHArm(GroundTruth):
+    """Standard DH (a = 0): T_i = Rz(θ_i) Tz(d_i) Rx(α_i)."""
+
+    def __init__(self):
+        super().__init__(IIWA_IDENTITY)
+
+    def _frames(self, theta):
+        N = theta.shape[0]
+        T = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+        origins, axes = [T[:, :3, 3].copy()], [T[:, :3, 2].copy()]
+        for i in range(7):
+            ct, st = np.cos(theta[:, i]), np.sin(theta[:, i])
+            ca, sa = np.cos(IIWA_ALPHA[i]), np.sin(IIWA_ALPHA[i])
+            A = np.zeros((N, 4, 4))
+            A[:, 0, 0], A[:, 0, 1], A[:, 0, 2] = ct, -st * ca, st * sa
+            A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = st, ct * ca, -ct * sa
+            A[:, 2, 1], A[:, 2, 2], A[:, 2, 3] = sa, ca, IIWA_D[i]
+            A[:, 3, 3] = 1.0
+            T = T @ A
+            origins.append(T[:, :3, 3].copy())
+            axes.append(T[:, :3, 2].copy())
+        return T, origins, axes
+
+    def fk(self, theta):
+        T, _, _ = self._frames(np.atleast_2d(theta))
+        return T[:, :3, 3], T[:, :3, :3]
+
+    def geometric_jacobian(self, theta):
+        T, origins, axes = self._frames(np.atleast_2d(theta))
+        p = T[:, :3, 3]
+        Jp = np.stack([np.cross(axes[i], p - origins[i]) for i in range(7)], axis=-1)
+        Jw = np.stack([axes[i] for i in range(7)], axis=-1)
+        return Jp, Jw
+
+
+def dh_training_set(
+    *, motions: int = 6, samples: int = 200, period: float = 0.1, seed: int = 0, span=0.8
+) -> TrainingSet:
+    """Random smooth motions (sums of cosines) with exact same-instant rates Δy = J·Δθ."""
+    rng = np.random.default_rng(seed)
+    arm = DHArm()
+    t = np.arange(samples) * period
+    thetas, rates, mids = [], [], []
+    duration = samples * period
+    for m in range(motions):
+        th = np.zeros((samples, 7))
+        dth = np.zeros((samples, 7))
+        for j in range(7):
+            freqs = 2 * np.pi * np.arange(1, 6) / duration
+            amp = rng.uniform(-1, 1, 5) / np.arange(1, 6)
+            ph = rng.uniform(0, 2 * np.pi, 5)
+            raw = np.cos(np.outer(t, freqs) + ph) @ amp
+            draw = -(np.sin(np.outer(t, freqs) + ph) * freqs) @ amp
+            k = span * IIWA_LIMIT[j] / max(np.max(np.abs(raw)), 1e-9)
+            k = min(k, 0.9 * IIWA_VEL[j] / max(np.max(np.abs(draw)), 1e-9))
+            th[:, j] = k * raw
+            dth[:, j] = k * draw
+        thetas.append(th)
+        rates.append(dth)
+        mids.append(np.full(samples, m))
+    theta = np.concatenate(thetas)
+    dtheta = np.concatenate(rates) * period
+    pose, J = arm.pose_and_jacobian(theta)
+    dpose = np.einsum("nij,nj->ni", J, dtheta)
+    return TrainingSet(
+        theta=theta,
+        dtheta=dtheta,
+        position=pose[:, :3],
+        dposition=dpose[:, :3],
+        rpy=pose[:, 3:],
+        drpy=dpose[:, 3:],
+        motion=np.concatenate(mids),
+        sample_period=period,
+        robot_identity=IIWA_IDENTITY,
+        control_names=tuple(IIWA_IDENTITY["controls"]),
+        revolute=(True,) * 7,
+        checksum="sha256:test",
+    )
+
+
+def fd_pose_jacobian(model, theta, h=1e-6):
+    """Central differences of ``model.pose`` at ``theta`` (angle rows wrapped across ±π)."""
+    J = np.zeros((6, theta.size))
+    for j in range(theta.size):
+        e = np.zeros_like(theta)
+        e[j] = h
+        d = model.pose(theta + e) - model.pose(theta - e)
+        d[3:] = np.arctan2(np.sin(d[3:]), np.cos(d[3:]))  # wrap across ±π
+        J[:, j] = d / (2 * h)
+    return J

@@ -1,0 +1,130 @@
+"""Bad robot configs: one line naming the file and the field, exit code 2, no traceback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from kinlearn.cli.main import main
+from kinlearn.hal.registry import load_robot_config, robots_dir
+
+Q7 = "0,0.785,0,-1.571,0,0,0"
+
+
+def _write(tmp_path: Path, robot: str, edit) -> Path:
+    data = yaml.safe_load((robots_dir() / robot / "robot.yaml").read_text())
+    if "backend_options" in data and "model" in data["backend_options"]:
+        data["backend_options"]["model"] = str(
+            robots_dir() / robot / data["backend_options"]["model"]
+        )
+    edit(data)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _set(key_path: str, value):
+    def edit(data):
+        *parents, last = key_path.split(".")
+        node = data
+        for key in parents:
+            node = node[key]
+        node[last] = value
+
+    return edit
+
+
+def _run(capsys, argv) -> tuple[int, str]:
+    code = main(argv)
+    err = capsys.readouterr().err
+    return code, err
+
+
+CASES = [
+    ("iiwa14", _set("backend", "warp"), "backend", "unknown backend 'warp'"),
+    ("iiwa14", _set("colour", "red"), "colour", "unknown field"),
+    ("iiwa14", _set("control_period", "fast"), "control_period", "number"),
+    ("iiwa14", _set("limits.lower", [3.0, -2, -2, -2, -2, -2, -3]), "limits", "not below upper"),
+    ("iiwa14", _set("home", [0.0] * 6), "home", "home has 6 values"),
+    ("iiwa14", _set("backend_options.model", "nope.xml"), "backend_options.model", "not found"),
+    ("iiwa14", _set("backend_options.colour", 1), "backend_options.colour", "unknown field"),
+    ("iiwa14", _set("backend_options.tool_offset", [0.1, 0.2]), "backend_options.tool_offset", ""),
+    ("iiwa14", _set("backend_options.mode", "torque"), "backend_options.mode", "kinematic"),
+    ("iiwa14", _set("noise.drop_rate", 2.0), "noise.drop_rate", ""),
+    (
+        "soft3cc",
+        _set("backend_options.segment_lengths", [0.03, -0.02, 0.03]),
+        "segment_lengths",
+        "",
+    ),
+    ("soft3cc", _set("controls", ["a", "b", "c", "d"]), "", "controls"),
+]
+
+
+@pytest.mark.parametrize(("robot", "edit", "field", "text"), CASES)
+def test_bad_config_is_one_line_with_file_and_field(tmp_path, capsys, robot, edit, field, text):
+    path = _write(tmp_path, robot, edit)
+    q = Q7 if robot == "iiwa14" else "0,0,0,0,0,0"
+    code, err = _run(capsys, ["pose", "--robot", str(path), "--q", q])
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert str(path) in err and field in err and text in err, err
+
+
+def test_missing_file(tmp_path, capsys):
+    missing = tmp_path / "nowhere.yaml"
+    code, err = _run(capsys, ["pose", "--robot", str(missing), "--q", Q7])
+    assert code == 2 and str(missing) in err and "not found" in err and err.count("\n") == 1
+
+
+def test_invalid_yaml(tmp_path, capsys):
+    path = tmp_path / "broken.yaml"
+    path.write_text("name: x\nbackend: [mujoco\n")
+    code, err = _run(capsys, ["pose", "--robot", str(path)])
+    assert code == 2 and str(path) in err and "invalid YAML" in err and err.count("\n") == 1
+
+
+def test_unknown_robot_name(capsys):
+    code, err = _run(capsys, ["pose", "--robot", "r2d2"])
+    assert code == 2 and "unknown robot 'r2d2'" in err and "iiwa14" in err
+
+
+@pytest.mark.parametrize(
+    ("q", "text"), [("1,2,3", "expected 7 values"), ("0,9,0,0,0,0,0", "joint2"), ("a,b", "numbers")]
+)
+def test_bad_controls(capsys, q, text):
+    code, err = _run(capsys, ["pose", "--robot", "iiwa14", "--q", q])
+    assert code == 2 and "--q" in err and text in err and err.count("\n") == 1
+
+
+def test_bad_config_in_a_real_process(tmp_path):
+    path = _write(tmp_path, "iiwa14", _set("backend", "warp"))
+    env = dict(os.environ, MUJOCO_GL="egl")
+    proc = subprocess.run(
+        [sys.executable, "-m", "kinlearn.cli.main", "pose", "--robot", str(path), "--q", Q7],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+    assert f"{path}: backend: unknown backend 'warp' (known:" in proc.stderr
+
+
+@pytest.mark.parametrize("name", ["iiwa14", "paper7dof", "soft3cc"])
+def test_shipped_configs_are_valid(name):
+    config = load_robot_config(name)
+    assert config.name == name
+    d = config.robot_description()
+    assert d.within_limits(d.home)
+    assert round(config.sample_period / config.control_period) * config.control_period == (
+        pytest.approx(config.sample_period)
+    )
+    if config.collision_model:
+        assert config.resolve(config.collision_model).is_file()
