@@ -48,7 +48,7 @@ from kinlearn.drivers.can_protocol import (
 from kinlearn.drivers.codec import CodecError
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from kinlearn.errors import LifecycleError, LinkLostError
-from kinlearn.hal.config import RobotConfig, validate_model
+from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.description import RobotDescription
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import Robot
@@ -134,10 +134,8 @@ class CanRobot(Robot):
         self._heartbeat_limit = max(o.timeout, 3 * HEARTBEAT_PERIOD)
 
     @classmethod
-    def from_config(cls, config: RobotConfig) -> CanRobot:
-        options = validate_model(
-            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
-        )
+    def from_config(cls, config: RobotConfig, options: Options) -> CanRobot:
+        """``options``: ``backend_options`` as the registry validated them."""
         return cls(config, options)
 
     def pose_sensor(self) -> PoseSensor:

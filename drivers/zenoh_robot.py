@@ -43,7 +43,7 @@ from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 from kinlearn.drivers.zenoh_link import LatestMessage
 from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
-from kinlearn.hal.config import RobotConfig, validate_model
+from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.description import RobotDescription, check_identity
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import Robot
@@ -114,10 +114,8 @@ class ZenohRobot(Robot):
         self._latency: CpuLatencyRequest | None = None
 
     @classmethod
-    def from_config(cls, config: RobotConfig) -> ZenohRobot:
-        options = validate_model(
-            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
-        )
+    def from_config(cls, config: RobotConfig, options: Options) -> ZenohRobot:
+        """``options``: ``backend_options`` as the registry validated them."""
         return cls(config, options)
 
     def pose_sensor(self) -> PoseSensor:

@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import Field
 
 from kinlearn.errors import ConfigError
-from kinlearn.hal.config import RobotConfig, StrictModel, validate_model
+from kinlearn.hal.config import RobotConfig, StrictModel
 from kinlearn.robots.lockstep_robot import LockstepRobot
 from kinlearn.robots.mujoco_kinematics import MujocoKinematics, apply_tool_offset, load_mjcf
 from kinlearn.robots.scene_renderer import render_scene
@@ -70,10 +70,8 @@ class MujocoArm(LockstepRobot):
         self._kinematics: MujocoKinematics | None = None
 
     @classmethod
-    def from_config(cls, config: RobotConfig) -> MujocoArm:
-        options = validate_model(
-            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
-        )
+    def from_config(cls, config: RobotConfig, options: MujocoArmOptions) -> MujocoArm:
+        """``options``: ``backend_options`` as the registry validated them."""
         path = config.resolve(options.model)
         model = load_mjcf(path, file=config.source, field="backend_options.model")
         return cls(config, options, model)

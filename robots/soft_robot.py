@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from kinlearn.errors import ConfigError
-from kinlearn.hal.config import RobotConfig, StrictModel, validate_model
+from kinlearn.hal.config import RobotConfig, StrictModel
 from kinlearn.robots.constant_curvature import ConstantCurvature
 from kinlearn.robots.lockstep_robot import LockstepRobot
 from kinlearn.robots.scene_renderer import render_scene
@@ -61,10 +61,8 @@ class SoftRobot(LockstepRobot):
         self._scene = None
 
     @classmethod
-    def from_config(cls, config: RobotConfig) -> SoftRobot:
-        options = validate_model(
-            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
-        )
+    def from_config(cls, config: RobotConfig, options: SoftRobotOptions) -> SoftRobot:
+        """``options``: ``backend_options`` as the registry validated them."""
         return cls(config, options)
 
     def _tip_pose(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,15 +1,20 @@
 """The small analytic iiwa14 (standard DH, FACTS.md) the learning tests use as their
-simulated robot and ground truth, and its random smooth motions with exact rates.
+simulated robot and ground truth, its random smooth motions with exact rates, and the
+same arm written exactly as a chain model.
 
 On the test path (``pythonpath = ["tests"]`` in pyproject): ``from dh_arm import DHArm``.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from kinlearn.data.training_set import TrainingSet
 from kinlearn.hal.ground_truth import GroundTruth
+from kinlearn.model.chain.evaluator import ChainPoseModel
+from kinlearn.model.chain.spec import ChainSpec
 
 IIWA_D = np.array([0.36, 0.0, 0.42, 0.0, 0.40, 0.0, 0.126])
 IIWA_ALPHA = np.array([-np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, 0.0])
@@ -112,3 +117,44 @@ def fd_pose_jacobian(model, theta, h=1e-6):
         d[3:] = np.arctan2(np.sin(d[3:]), np.cos(d[3:]))  # wrap across ±π
         J[:, j] = d / (2 * h)
     return J
+
+
+def dh_chain_model(*, robot_identity: dict = IIWA_IDENTITY) -> ChainPoseModel:
+    """The analytic iiwa14 written exactly as a chain (rank 4, 4 columns, first harmonics).
+
+    Each joint's DH transform is ``Rz(θ) Tz(d) Rx(α) = A0 + cos θ A1 + sin θ A2``;
+    ``V = I`` makes ``H = T(θ)`` and ``W`` reads ``P = T[:3, 3]``, ``R = T[:3, :3]``
+    (with a non-trivial position normalisation folded in). ``robot_identity``: e.g. the
+    shipped iiwa14's, whose kinematics these are (tests/cli/test_no_torch.py).
+    """
+    G = np.zeros((7, 3, 4, 4))
+    for i in range(7):
+        ca, sa, d = math.cos(IIWA_ALPHA[i]), math.sin(IIWA_ALPHA[i]), IIWA_D[i]
+        G[i, 0, 2, 1], G[i, 0, 2, 2], G[i, 0, 2, 3], G[i, 0, 3, 3] = sa, ca, d, 1.0
+        G[i, 1, 0, 0], G[i, 1, 1, 1], G[i, 1, 1, 2] = 1.0, ca, -sa  # cos θ
+        G[i, 2, 0, 1], G[i, 2, 0, 2], G[i, 2, 1, 0] = -ca, sa, 1.0  # sin θ
+    mu, s = np.array([0.05, -0.1, 0.8]), np.array([0.3, 0.4, 0.25])
+    W = np.zeros((12, 16))
+    b = np.zeros(12)
+    for k in range(3):  # P̃ = (T[k, 3] - μ_k) / s_k
+        W[k, 4 * k + 3] = 1.0 / s[k]
+        b[k] = -mu[k] / s[k]
+    for a in range(3):
+        for c in range(3):
+            W[3 + 3 * a + c, 4 * a + c] = 1.0
+    spec = ChainSpec(
+        n_inputs=7,
+        revolute=(True,) * 7,
+        rank=4,
+        columns=4,
+        harmonics=1,
+        position_offset=tuple(mu),
+        position_scale=tuple(s),
+    )
+    tensors = {"chain.G": G, "chain.V": np.eye(4), "chain.W": W, "chain.b": b}
+    return ChainPoseModel(
+        spec,
+        tensors,
+        robot_identity=robot_identity,
+        training_range=(np.full(7, -3.0), np.full(7, 3.0)),
+    )

@@ -118,7 +118,7 @@ def stop_driver(proc: subprocess.Popen, stats_file: Path) -> dict:
 
 
 def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority: int) -> dict:
-    from kinlearn.cli.driver import set_realtime_priority
+    from kinlearn.drivers.realtime import set_realtime_priority
     from kinlearn.hal.registry import load_robot_config, open_robot
 
     policy = os.sched_getscheduler(0), os.sched_getparam(0)

@@ -11,7 +11,7 @@
 and ``torch.func.jvp``), FFNet, and the explicit way (each sample's Jacobian by reverse
 mode in a loop, then J·Δθ; timed on a few batches and scaled; for the chain also the
 vectorised ``vmap`` of per-sample ``jacrev`` over whole epochs): for the default preset's chain
-(``ChainNet``, :mod:`kinlearn.train.chain_fit`) and for the four cells (``AugNet``) of
+(``ChainNet``, :mod:`kinlearn.model.chain.objective`) and for the four cells (``AugNet``) of
 ``default --set architecture=cells`` and of ``paper``.
 ``fit``: a preset end to end (``--preset``, default ``default``), wall time and the
 held-out errors against the simulator's ground truth; with several methods/seeds also
@@ -30,6 +30,7 @@ samples, exact same-instant rates) from the test helpers.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -44,19 +45,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "tests" / "model")]  # test helpers
 
 from kinlearn.model.cells.net import AugNet  # noqa: E402
+from kinlearn.model.cells.objective import cell_losses, make_spec, make_targets  # noqa: E402
 from kinlearn.model.chain.evaluator import ChainPoseModel  # noqa: E402
-from kinlearn.model.chain.net import ChainNet, ChainSpec  # noqa: E402
-from kinlearn.train.chain_fit import ChainTargets, chain_loss, make_chain_spec  # noqa: E402
+from kinlearn.model.chain.net import ChainNet  # noqa: E402
+from kinlearn.model.chain.objective import ChainTargets, chain_loss, make_chain_spec  # noqa: E402
+from kinlearn.model.chain.spec import ChainSpec  # noqa: E402
 from kinlearn.train.evaluate import evaluate  # noqa: E402
-from kinlearn.train.fitting import (  # noqa: E402
-    cell_losses,
-    fit,
-    fit_seeds,
-    make_spec,
-    make_targets,
-    split_indices,
-)
+from kinlearn.train.fitting import fit, fit_seeds  # noqa: E402
 from kinlearn.train.settings import preset, with_overrides  # noqa: E402
+from kinlearn.train.split import split_indices  # noqa: E402
 
 
 def load_data(path: str | None):
@@ -65,12 +62,16 @@ def load_data(path: str | None):
         from dh_arm import DHArm, dh_training_set
 
         return dh_training_set(motions=30, samples=443, seed=0), DHArm(), "synthetic DH iiwa14"
-    from kinlearn.cli.fit import ground_truth_for
     from kinlearn.data.dataset import Dataset
+    from kinlearn.hal.registry import shipped_ground_truth
 
     ds = Dataset.open(path)
-    gt, _handle = ground_truth_for(ds)
+    # the robot stays open for the benchmark's lifetime (the process ends with it)
+    gt = _OPEN.enter_context(shipped_ground_truth(ds.robot_identity))
     return ds.training_set(smoothed=True), gt, f"dataset {path}"
+
+
+_OPEN = contextlib.ExitStack()
 
 
 def _load():
@@ -178,7 +179,7 @@ def _per_sample_rate(net):
 
 
 def _bench_epoch_chain(ts, label, settings, args):
-    """One epoch of the chain (``chain_loss``) by rate mode, as ``fit_chain`` steps.
+    """One epoch of the chain (``chain_loss``) by rate mode, as the training loop steps.
 
     Two explicit references: the per-sample Jacobian loop (the issue's, timed on a few
     small batches like the cells') and ``ChainNet.explicit_rate`` (``vmap`` of per-sample
@@ -190,10 +191,9 @@ def _bench_epoch_chain(ts, label, settings, args):
     train = ts.subset(split["train"])
     spec = make_chain_spec(train, s)
     net = ChainNet(spec, generator=torch.Generator().manual_seed(0))
-    data = ChainTargets(
+    data = ChainTargets.of(
         train, spec, rate_gain=s.rate_gain, rate_pitch_limit_deg=s.rate_pitch_limit_deg
     )
-    cols = (data.theta, data.dtheta, data.y, data.dy, data.rate_mask)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4, foreach=True)
     N, bs = len(train), s.batch_size
     vmap_rate, loop_rate = net.explicit_rate, _per_sample_rate(net)
@@ -202,7 +202,7 @@ def _bench_epoch_chain(ts, label, settings, args):
         if mode.startswith("explicit"):  # chain_loss calls net.explicit_rate
             net.explicit_rate = vmap_rate if mode == "explicit-batched" else loop_rate
             mode = "explicit"
-        return chain_loss(net, *(c[rows] for c in cols), weights=w, rate=mode)
+        return chain_loss(net, data.rows(rows), weights=w, rate=mode)
 
     try:
         times = _epoch_times(loss_of, opt, s, N, args, batched=True)

@@ -33,8 +33,8 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kinlearn.cli.fit import ground_truth_for
 from kinlearn.data.dataset import Dataset
+from kinlearn.hal.registry import shipped_ground_truth
 from kinlearn.train.evaluate import evaluate
 from kinlearn.train.fitting import fit
 from kinlearn.train.settings import preset, with_overrides
@@ -57,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     test_ds = Dataset.open(a.test)
     ts_all = big.training_set(smoothed=True)
     test = test_ds.training_set(smoothed=True)
-    gt, _ = ground_truth_for(test_ds)
+    with shipped_ground_truth(test_ds.robot_identity) as gt:
+        return _run(a, ts_all, test, gt)
+
+
+def _run(a, ts_all, test, gt) -> int:
     if gt is None:
         print("the test dataset's robot has no shipped ground truth", file=sys.stderr)
         return 2

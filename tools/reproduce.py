@@ -71,7 +71,7 @@ if str(TOOLS) not in sys.path:
 
 from kinlearn import __version__  # noqa: E402
 from kinlearn.errors import ConfigError, KinlearnError  # noqa: E402
-from kinlearn.fileio import to_jsonable  # noqa: E402
+from kinlearn.fileio import write_json  # noqa: E402
 
 log = logging.getLogger("reproduce")
 
@@ -410,7 +410,7 @@ def train_worker(job: dict) -> dict:
                 "test_ground_truth": held_out,
                 "final_train_loss": result.history[-1]["train_loss"] if result.history else None,
             }
-            Path(fit_file).write_text(json.dumps(to_jsonable(record), indent=1))
+            write_json(fit_file, record, indent=1)
             records.append(record)
     return {
         "condition": job["condition"],
@@ -450,7 +450,7 @@ def execute_worker(job: dict) -> dict:
             record.update(status=status, message=message, **extra)
             out = Path(job["out_file"])
             out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(to_jsonable(record), indent=1))
+            write_json(out, record, indent=1)
             return record
 
         # The IK alone (what the executor's plan runs first), timed on its own.
@@ -507,7 +507,7 @@ def execute_worker(job: dict) -> dict:
     )
     out = Path(job["out_file"])
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(to_jsonable(record)))
+    write_json(out, record, indent=None)
     return record
 
 
@@ -903,7 +903,7 @@ def _main(args: argparse.Namespace, argv: list[str] | None) -> int:
 
     def save_state() -> None:
         invocation["wall_seconds"] = time.perf_counter() - wall0
-        (run / STATE_FILE).write_text(json.dumps(to_jsonable(state), indent=2))
+        write_json(run / STATE_FILE, state, indent=2)
 
     def stage(name: str, t0: float, **extra) -> None:
         invocation["stages"][name] = {"seconds": time.perf_counter() - t0, **extra}

@@ -206,7 +206,7 @@ def plot_motions(dataset, png: Path, *, count: int = 3) -> None:
 # -- calibrate ------------------------------------------------------------------------------
 def run_calibrate(args) -> int:
     from kinlearn.collect.noise_hold import estimate_noise
-    from kinlearn.data.writer import write_atomic
+    from kinlearn.fileio import write_atomic
     from kinlearn.hal.registry import load_robot_config, open_robot
 
     if args.samples < 10:

@@ -15,15 +15,12 @@ prints its counters at the end (``--stats FILE`` also writes them as JSON).
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import threading
 from pathlib import Path
 
 from kinlearn.errors import ConfigError
-
-_REMOTE_BACKENDS = {"zenoh", "can"}
 
 
 def register(sub) -> None:
@@ -83,58 +80,11 @@ def register(sub) -> None:
     c.set_defaults(func=run_can)
 
 
-RT_CPU_LIMIT = 0.2  # s a SCHED_FIFO thread may run without blocking before SIGXCPU
-
-
-def set_realtime_priority(priority: int) -> None:
-    """SCHED_FIFO for this thread and the threads it starts later (transport threads).
-
-    Also shortens Python's thread switch interval (5 ms by default): the cycle thread
-    must get the GIL back from the receive threads well within one control period.
-
-    Under SCHED_FIFO a thread that never blocks starves every normal process on its
-    core (seen here: the host stalled). Nothing in the drivers busy-waits any more,
-    and as a guard ``RLIMIT_RTTIME`` caps the CPU time a real-time thread may take
-    without blocking: past ``RT_CPU_LIMIT`` s the process gets SIGXCPU and drops all
-    its threads to normal scheduling (logged); past 1 s the kernel kills it (the
-    client then sees a silent driver and stops).
-    """
-    sys.setswitchinterval(0.0002)
-    if priority <= 0:
-        return
-    try:
-        import resource
-
-        soft = int(RT_CPU_LIMIT * 1e6)
-        resource.setrlimit(resource.RLIMIT_RTTIME, (soft, 1_000_000))
-        signal.signal(signal.SIGXCPU, _drop_realtime)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError, ValueError) as err:
-        raise ConfigError(
-            f"cannot set SCHED_FIFO priority {priority}: {err}", field="--rt-priority"
-        ) from None
-
-
-def _drop_realtime(signum, frame) -> None:
-    """SIGXCPU: a real-time thread ran too long without blocking; demote every thread."""
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
-    print(
-        f"driver: a SCHED_FIFO thread ran {RT_CPU_LIMIT:g} s without blocking; "
-        "all threads now use normal scheduling",
-        file=sys.stderr,
-        flush=True,
-    )
-
-
 def _open_sim(name: str):
-    from kinlearn.hal.registry import load_robot_config, open_robot
+    from kinlearn.hal.registry import is_simulated, load_robot_config, open_robot
 
     config = load_robot_config(name)
-    if config.backend in _REMOTE_BACKENDS:
+    if not is_simulated(config):
         raise ConfigError(
             f"the driver serves a simulated robot; {name!r} uses the {config.backend!r} "
             "backend (give the simulated robot, e.g. iiwa14)",
@@ -185,6 +135,7 @@ def _latency_note(latency) -> str:
 
 def run_zenoh(args) -> int:
     from kinlearn.drivers.joint_server import JointServer
+    from kinlearn.drivers.realtime import set_realtime_priority
     from kinlearn.drivers.zenoh_config import AuthOptions, LinkOptions, TlsOptions
     from kinlearn.drivers.zenoh_driver import ZenohDriver
 
@@ -232,6 +183,7 @@ def run_can(args) -> int:
     from kinlearn.drivers.can_driver import CanDriver
     from kinlearn.drivers.can_protocol import bus_load
     from kinlearn.drivers.joint_server import JointServer
+    from kinlearn.drivers.realtime import set_realtime_priority
     from kinlearn.drivers.zenoh_config import LinkOptions
 
     set_realtime_priority(args.rt_priority)

@@ -20,14 +20,10 @@ from pathlib import Path
 
 from kinlearn import __version__
 from kinlearn.errors import ConfigError
-from kinlearn.execute.executor import (
-    ExecuteSettings,
-    Executor,
-    plot_run,
-    render_frames,
-    write_run_folder,
-)
+from kinlearn.execute.executor import ExecuteSettings, Executor
 from kinlearn.execute.ik import IKSettings
+from kinlearn.execute.plots import plot_run, render_frames
+from kinlearn.execute.run_folder import write_run_folder
 from kinlearn.execute.tasks import check_robot, load_path
 
 

@@ -56,31 +56,6 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
     return out
 
 
-def ground_truth_for(dataset):
-    """``(ground truth, handle)`` when the dataset's robot is a shipped simulated one."""
-    from kinlearn.hal.registry import open_robot, shipped_robots
-
-    identity = dataset.robot_identity
-    name = identity.get("name")
-    if name not in shipped_robots():
-        return None, None
-    try:
-        handle = open_robot(name)
-    except Exception as err:  # noqa: BLE001 - the report then goes without ground truth
-        log.warning("cannot open robot %r for ground truth: %s", name, err)
-        return None, None
-    gt_fn = getattr(handle.robot, "ground_truth", None)
-    if gt_fn is None:
-        handle.close()
-        return None, None
-    gt = gt_fn()
-    if dict(gt.robot_identity) != dict(identity):
-        log.warning("shipped robot %r differs from the dataset's: no ground truth", name)
-        handle.close()
-        return None, None
-    return gt, handle
-
-
 def _fmt(summary: dict, unit: str, digits: int = 3) -> str:
     keys = ("mean", "median", "p95", "max")
     return "  ".join(f"{k} {summary[k]:.{digits}g}" for k in keys if k in summary) + f"  {unit}"
@@ -111,9 +86,9 @@ def run_fit(args) -> int:
     from tqdm import tqdm
 
     from kinlearn.data.dataset import Dataset
-    from kinlearn.model.folder import METADATA, save_model
-    from kinlearn.train.evaluate import evaluate
-    from kinlearn.train.fitting import fit_dataset, write_summary
+    from kinlearn.hal.registry import shipped_ground_truth
+    from kinlearn.model.folder import METADATA
+    from kinlearn.train.fitting import fit_dataset
 
     overrides = parse_overrides(args.set)
     if args.epochs is not None:
@@ -142,33 +117,22 @@ def run_fit(args) -> int:
         if epoch == epochs:
             bar.close()
 
-    saved = fit_dataset(
-        args.dataset,
-        out,
-        method=args.method,
-        preset=args.preset,
-        seeds=args.seeds,
-        overrides=overrides,
-        progress=progress,
-    )
-    gt, handle = ground_truth_for(dataset)
-    reports = []
-    try:
-        ts = dataset.training_set(smoothed=True)
-        for s in saved:
-            test = ts.subset(s.result.split["test"])
-            if gt is not None:
-                rep = evaluate(s.result.model, test, ground_truth=gt)
-                s.result.meta["metrics"]["test_ground_truth"] = rep
-                save_model(s.folder, s.result.model, meta=s.result.meta)
-            else:
-                rep = s.result.test_metrics
-            reports.append((s, rep))
-    finally:
-        if handle is not None:
-            handle.close()
-    if len(saved) > 1:
-        write_summary(out, saved)
+    # The report is against the simulator's ground truth when the dataset's robot is a
+    # shipped simulated one (training never sees it); each model is saved once, with it.
+    with shipped_ground_truth(dataset.robot_identity) as gt:
+        saved = fit_dataset(
+            args.dataset,
+            out,
+            method=args.method,
+            preset=args.preset,
+            seeds=args.seeds,
+            overrides=overrides,
+            progress=progress,
+            ground_truth=gt,
+        )
+    reports = [
+        (s, s.result.meta["metrics"].get("test_ground_truth", s.result.test_metrics)) for s in saved
+    ]
     if args.json:
         print(json.dumps({str(s.folder): rep for s, rep in reports}, indent=2))
         return 0
@@ -186,17 +150,14 @@ def run_fit(args) -> int:
 
 def run_eval(args) -> int:
     from kinlearn.data.dataset import Dataset
+    from kinlearn.hal.registry import shipped_ground_truth
     from kinlearn.model.folder import load_model
     from kinlearn.train.evaluate import evaluate
 
     model = load_model(args.model)
     dataset = Dataset.open(args.dataset)
-    gt, handle = ground_truth_for(dataset)
-    try:
+    with shipped_ground_truth(dataset.robot_identity) as gt:
         report = evaluate(model, dataset, ground_truth=gt)
-    finally:
-        if handle is not None:
-            handle.close()
     if args.json:
         print(json.dumps(report, indent=2))
     else:

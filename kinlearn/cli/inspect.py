@@ -81,20 +81,18 @@ def cmd_robots(args) -> int:
 
 # -- pose / render ----------------------------------------------------------------------
 def _open_simulated(name: str):
-    from kinlearn.hal.ground_truth import SimulatedRobot
-    from kinlearn.hal.registry import backend_class, load_robot_config
+    from kinlearn.hal.registry import build_robot, is_simulated, load_robot_config
 
     config = load_robot_config(name)
-    cls = backend_class(config.backend, file=config.source)
     # Checked on the class: building a driver client could already open its link.
-    if not (isinstance(cls, type) and issubclass(cls, SimulatedRobot)):
+    if not is_simulated(config):
         raise InputError(
             f"robot {config.name!r} uses backend {config.backend!r}, which has no ground truth: "
             "pose and render need a simulated backend",
             file=config.source,
             field="backend",
         )
-    return config, cls.from_config(config)
+    return config, build_robot(config)
 
 
 def parse_controls(text: str, description, *, option: str) -> np.ndarray:

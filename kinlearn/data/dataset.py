@@ -24,7 +24,6 @@ truncated or edited file is a :class:`~kinlearn.errors.DatasetError` naming it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from functools import cached_property
 from pathlib import Path
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from kinlearn.errors import DatasetError
+from kinlearn.fileio import sha256_bytes, sha256_file
 from kinlearn.data.motion_record import MotionRecord
 from kinlearn.geometry.rotations import wrap_angle
 from kinlearn.data.training_set import TrainingSet
@@ -65,14 +65,6 @@ REQUIRED_KEYS = (
 
 def motion_file_name(index: int) -> str:
     return f"motion_{index:04d}.safetensors"
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 class Dataset:
@@ -165,7 +157,7 @@ class Dataset:
     def checksum(self) -> str:
         """SHA-256 over the motions' ``index:sha256`` lines, in index order."""
         lines = "".join(f"{i}:{self._entries[i]['sha256']}\n" for i in self.motion_indices)
-        return hashlib.sha256(lines.encode()).hexdigest()
+        return sha256_bytes(lines.encode())
 
     # -- data -----------------------------------------------------------------------------
     def motion(self, index: int) -> MotionRecord:
@@ -178,7 +170,7 @@ class Dataset:
         if index not in self._cache:
             file = self.path / self._entries[index]["file"]
             data = file.read_bytes()
-            if hashlib.sha256(data).hexdigest() != self._entries[index]["sha256"]:
+            if sha256_bytes(data) != self._entries[index]["sha256"]:
                 raise DatasetError("checksum mismatch: the file changed since open", file=file)
             record = MotionRecord.from_bytes(data, file=file)
             if record.index != index:

@@ -58,3 +58,15 @@ class TrainingSet:
 
     def motions(self) -> np.ndarray:
         return np.unique(self.motion)
+
+
+def pitch_rate_mask(ts: TrainingSet, limit_deg: float | None) -> np.ndarray:
+    """``(N,)`` bool: rows whose angle rate term is kept (``|pitch| ≤ limit``).
+
+    Near ``|pitch| = 90°`` the ZYX roll and yaw are singular: their increments
+    ``Δα, Δγ ∝ 1 / cos β`` reach radians per sample and would dominate the squared
+    rate loss. ``None`` keeps every row (the paper).
+    """
+    if limit_deg is None:
+        return np.ones(len(ts), dtype=bool)
+    return np.abs(ts.rpy[:, 1]) <= np.deg2rad(limit_deg)

@@ -2,7 +2,8 @@
 
 Layout: ``meta.json`` + ``motion_NNNN.safetensors`` per finished motion (see
 :mod:`kinlearn.data.dataset`). Every file is written atomically: a temporary file in the
-same folder, ``fsync``, ``os.replace`` onto the final name, ``fsync`` of the folder.
+same folder, ``fsync``, ``os.replace`` onto the final name, ``fsync`` of the folder
+(:func:`kinlearn.fileio.write_atomic`).
 A motion file is written first, then ``meta.json`` naming it with its SHA-256; a kill
 between the two leaves a motion that meta does not list, which resume re-records
 (deterministically the same bytes). A kill at any other moment leaves the previous,
@@ -11,8 +12,6 @@ complete ``meta.json`` and the motions it lists.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 from kinlearn import __version__
 from kinlearn.data.dataset import META_FILE, MOTION_GLOB, Dataset, motion_file_name
 from kinlearn.errors import DatasetError
+from kinlearn.fileio import json_text, sha256_bytes, write_atomic
 from kinlearn.data.motion_record import MotionRecord
 
 log = logging.getLogger(__name__)
@@ -33,21 +33,6 @@ UNCOMPARED_KEYS = (
     "software_version",
     "calibration_file",
 )
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def _first_difference(a, b, prefix: str = "") -> str | None:
@@ -155,7 +140,7 @@ class DatasetWriter:
         """Write one motion file, then the meta that lists it; returns its SHA-256."""
         name = motion_file_name(record.index)
         data = record.to_bytes()
-        digest = hashlib.sha256(data).hexdigest()
+        digest = sha256_bytes(data)
         write_atomic(self.path / name, data)
         entry = {"index": record.index, "file": name, "sha256": digest, **summary}
         motions = [m for m in self.meta["motions"] if m["index"] != record.index]
@@ -168,5 +153,4 @@ class DatasetWriter:
         return digest
 
     def _write_meta(self) -> None:
-        text = json.dumps(self.meta, indent=1, sort_keys=True, allow_nan=False)
-        write_atomic(self.path / META_FILE, (text + "\n").encode())
+        write_atomic(self.path / META_FILE, json_text(self.meta, indent=1, sort_keys=True).encode())

@@ -36,13 +36,11 @@ Order of work (nothing moves before step 4):
 
 from __future__ import annotations
 
-import json
 import logging
 import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -50,10 +48,10 @@ from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
 from kinlearn.execute.tasks import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.execute.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
-from kinlearn.fileio import to_jsonable
 from kinlearn.geometry import metrics
-from kinlearn.geometry.rotations import rpy_from_matrix, wrap_angle
+from kinlearn.geometry.rotations import rpy_from_matrix
 from kinlearn.hal.description import RobotDescription, check_identity
+from kinlearn.hal.ground_truth import ground_truth_of
 
 log = logging.getLogger(__name__)
 
@@ -534,7 +532,7 @@ class Executor:
             )
             reached &= rows <= stopped - 1 + 1e-9
         out: dict = {"status": record.status, "samples_reached": int(reached.sum())}
-        gt = robot.ground_truth() if hasattr(robot, "ground_truth") else None
+        gt = ground_truth_of(robot)
         idx = np.flatnonzero(reached)
         actual = np.full((plan.desired.shape[0], 6), np.nan)
         if gt is not None and record.true_theta is not None and idx.size:
@@ -556,10 +554,8 @@ class Executor:
         return out
 
     def ground_truth_poses(self, theta: np.ndarray) -> np.ndarray | None:
-        robot = self.handle.robot
-        if not hasattr(robot, "ground_truth"):
-            return None
-        return robot.ground_truth().pose(theta)
+        gt = ground_truth_of(self.handle.robot)
+        return None if gt is None else gt.pose(theta)
 
 
 # -- helpers ----------------------------------------------------------------------------------
@@ -661,165 +657,3 @@ def _install_sigint(stop: threading.Event):
 def _restore_sigint(previous) -> None:
     if previous is not None:
         signal.signal(signal.SIGINT, previous)
-
-
-# -- the run folder ------------------------------------------------------------------------------
-
-
-def _csv(path: Path, header: list[str], rows: np.ndarray, *, extra: list | None = None) -> None:
-    with path.open("w") as f:
-        f.write(",".join(header) + "\n")
-        for i, row in enumerate(rows):
-            cells = [] if extra is None else [str(extra[i])]
-            cells += [f"{v:.10g}" for v in row]
-            f.write(",".join(cells) + "\n")
-
-
-def write_run_folder(
-    folder: str | Path,
-    *,
-    resolved_config: dict,
-    plan: Plan,
-    record: RunRecord | None,
-    evaluation: dict | None,
-) -> Path:
-    """Write the run folder (see DESIGN.md): config, desired path, trajectories, metrics."""
-    import yaml
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "config.yaml").write_text(yaml.safe_dump(resolved_config, sort_keys=False))
-    d = plan.description
-    names = list(d.control_names)
-    dt = d.control_period
-    offset = record.approach_rows if record is not None else 0
-    desired = np.column_stack(
-        [plan.desired_times, (plan.sample_rows + offset) * dt, plan.desired, plan.predicted]
-    )
-    header = ["t_path", "t_exec", *[f"desired_{c}" for c in COMPONENTS]]
-    header += [f"model_{c}" for c in COMPONENTS]
-    if evaluation is not None and "actual" in evaluation:
-        desired = np.column_stack([desired, evaluation["actual"]])
-        header += [f"actual_{c}" for c in COMPONENTS]
-    _csv(folder / "desired_path.csv", header, desired)
-    _csv(
-        folder / "planned.csv",
-        ["t", *[f"cmd_{c}" for c in names], *[f"vel_{c}" for c in names]],
-        np.column_stack([plan.stream.times, plan.stream.position, plan.stream.velocity]),
-    )
-    result: dict = {"plan": plan.summary()}
-    if record is not None:
-        _csv(
-            folder / "commanded.csv",
-            ["phase", "t", *[f"cmd_{c}" for c in names]],
-            np.column_stack([record.t, record.commanded]),
-            extra=record.phase,
-        )
-        cols = [record.t, record.valid.astype(float), record.measured]
-        header = ["t", "valid", *[f"meas_{c}" for c in names]]
-        if record.true_theta is not None:
-            cols.append(record.true_theta)
-            header += [f"true_{c}" for c in names]
-        _csv(folder / "measured.csv", header, np.column_stack(cols))
-        result["run"] = {
-            "status": record.status,
-            "message": record.message,
-            "cycles": len(record.t),
-        }
-    if evaluation is not None:
-        result["evaluation"] = {k: v for k, v in evaluation.items() if k != "actual"}
-    (folder / "metrics.json").write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
-    return folder
-
-
-def plot_run(folder: str | Path, plan: Plan, evaluation: dict | None) -> list[Path]:
-    """``path.png`` (desired vs actual, like the paper's Fig. 6) and ``error.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    folder = Path(folder)
-    actual = None if evaluation is None else evaluation.get("actual")
-    mask = np.asarray(plan.mask, dtype=bool)
-    comps = [i for i in range(6) if mask[i]]
-    x = plan.desired_times
-    xlabel = "path time (s)" if plan.kind == "path" else "target"
-    files = []
-    fig, axes = plt.subplots(len(comps), 1, figsize=(8, 1.8 * len(comps) + 0.8), sharex=True)
-    axes = np.atleast_1d(axes)
-
-    def near_desired(values, i):
-        # angles drawn next to the desired one (no jumps at ±π)
-        if i < 3:
-            return values[:, i]
-        return plan.desired[:, i] + wrap_angle(values[:, i] - plan.desired[:, i])
-
-    for ax, i in zip(axes, comps, strict=True):
-        scale, unit = (1e3, "mm") if i < 3 else (np.degrees(1.0), "deg")
-        ax.plot(x, plan.desired[:, i] * scale, "k-", lw=1.5, label="desired")
-        ax.plot(x, near_desired(plan.predicted, i) * scale, "b--", lw=1, label="model (planned)")
-        if actual is not None:
-            ax.plot(x, near_desired(actual, i) * scale, "r-", lw=1, label="actual")
-        ax.set_ylabel(f"{COMPONENTS[i]} ({unit})")
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[-1].set_xlabel(xlabel)
-    fig.tight_layout()
-    fig.savefig(folder / "path.png", dpi=110)
-    plt.close(fig)
-    files.append(folder / "path.png")
-    if actual is not None:
-        fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-        ok = np.all(np.isfinite(actual), axis=1)
-        if mask[:3].any():
-            ep = metrics.eps_p(plan.desired[ok][:, :3][:, mask[:3]], actual[ok][:, :3][:, mask[:3]])
-            axes[0].plot(x[ok], ep * 1e3, "r.-")
-        axes[0].set_ylabel("eps_P (mm)")
-        if mask[3:].any():
-            er = metrics.eps_rpy(
-                plan.desired[ok][:, 3:][:, mask[3:]], actual[ok][:, 3:][:, mask[3:]]
-            )
-            axes[1].plot(x[ok], er, "r.-")
-        axes[1].set_ylabel("eps_RPY")
-        axes[1].set_xlabel(xlabel)
-        fig.tight_layout()
-        fig.savefig(folder / "error.png", dpi=110)
-        plt.close(fig)
-        files.append(folder / "error.png")
-    # a 3-D view of the tip path
-    if mask[:3].sum() >= 2:
-        fig = plt.figure(figsize=(5, 5))
-        ax = fig.add_subplot(projection="3d")
-        ax.plot(*plan.desired[:, :3].T, "k-", label="desired")
-        if actual is not None:
-            ok = np.all(np.isfinite(actual), axis=1)
-            ax.plot(*actual[ok][:, :3].T, "r-", label="actual")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("z (m)")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(folder / "path3d.png", dpi=110)
-        plt.close(fig)
-        files.append(folder / "path3d.png")
-    return files
-
-
-def render_frames(folder: str | Path, robot, theta: np.ndarray, *, frames: int = 4) -> list[Path]:
-    """A few MuJoCo frames of the executed motion (needs the backend's ``render_frame``)."""
-    render = getattr(robot, "render_frame", None)
-    if render is None or len(theta) == 0:
-        return []
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.image as mpimg
-
-    folder = Path(folder)
-    files = []
-    for k, i in enumerate(np.linspace(0, len(theta) - 1, frames).round().astype(int)):
-        image = render(theta[i], width=480, height=360)
-        path = folder / f"frame_{k:02d}.png"
-        mpimg.imsave(path, image)
-        files.append(path)
-    return files

@@ -1,7 +1,7 @@
 """Hardware abstraction layer: the robot/sensor interfaces and their typed samples."""
 
 from kinlearn.hal.description import RobotDescription, check_identity
-from kinlearn.hal.ground_truth import GroundTruth, SimulatedRobot
+from kinlearn.hal.ground_truth import GroundTruth, SimulatedRobot, ground_truth_of
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import LifecycleState, Robot
 from kinlearn.hal.samples import Command, JointSample, PoseSample
@@ -17,4 +17,5 @@ __all__ = [
     "RobotDescription",
     "SimulatedRobot",
     "check_identity",
+    "ground_truth_of",
 ]

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 
 import numpy as np
+
+from kinlearn.fileio import sha256_bytes
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,7 @@ class RobotDescription:
         """SHA-256 (16 hex digits) of the limits, rounded to 1e-9 so text round trips agree."""
         rounded = {k: [round(v, 9) for v in vals] for k, vals in self.limits_dict().items()}
         text = json.dumps(rounded, sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return sha256_bytes(text.encode())[:16]
 
     def identity(self) -> dict:
         return {

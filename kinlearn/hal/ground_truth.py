@@ -1,7 +1,9 @@
 """Ground-truth kinematics of a simulated robot: for evaluation and tests only.
 
-Reached through ``SimulatedRobot.ground_truth()`` and nothing else; learning code
-(model, train, ik) never imports it. It satisfies :class:`~kinlearn.model.pose_model.PoseModel`,
+"Is this robot simulated?" has one answer: it is a :class:`SimulatedRobot` (for a backend
+class, :func:`kinlearn.hal.registry.is_simulated`). Its ground truth is reached through
+:func:`ground_truth_of` (``robot.ground_truth()``) and nothing else; learning code
+(model, train, ik) never calls it. It satisfies :class:`~kinlearn.model.pose_model.PoseModel`,
 so the IK can be run on the exact model to show it adds no error of its own.
 """
 
@@ -57,3 +59,8 @@ class SimulatedRobot:
 
     def ground_truth(self) -> GroundTruth:  # pragma: no cover - implemented by backends
         raise NotImplementedError
+
+
+def ground_truth_of(robot) -> GroundTruth | None:
+    """The robot's ground truth if it is simulated, else ``None``."""
+    return robot.ground_truth() if isinstance(robot, SimulatedRobot) else None

@@ -5,12 +5,18 @@ config can name them and ``kinlearn robots`` can list them without importing
 every transport. A backend class provides:
 
 - ``Options``: a pydantic model of its ``backend_options`` (unknown keys are errors),
-- ``from_config(config: RobotConfig) -> Robot``,
+- ``from_config(config: RobotConfig, options: Options) -> Robot``,
 - ``pose_sensor() -> PoseSensor``: the tip tracker that goes with it, used when the
   config names no separate ``pose_sensor``.
 
 Pose sensor backends (``pose_sensor.backend`` in a config) have ``Options`` and
-``from_config(config: RobotConfig, options) -> PoseSensor``.
+``from_config(config: RobotConfig, options) -> PoseSensor``. The options are validated
+here and only here (:func:`backend_options`, :func:`pose_sensor_options`); a backend
+receives them validated.
+
+A backend is simulated if its class is a :class:`~kinlearn.hal.ground_truth.SimulatedRobot`
+(:func:`is_simulated`); :func:`shipped_ground_truth` opens the ground truth of the shipped
+simulated robot a dataset or model was recorded on, for reports.
 
 Shipped robots live in ``kinlearn.robots`` (the repo's ``robots/``): the folder
 ``robots/<name>/robot.yaml`` is robot ``<name>``; another ``robots/<name>/<variant>.yaml``
@@ -20,15 +26,21 @@ is robot ``<name>-<variant>`` (e.g. ``iiwa14-zenoh``). Its shipped path files (t
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 from kinlearn.errors import ConfigError
 from kinlearn.hal.config import RobotConfig, load_yaml_model, validate_model
+from kinlearn.hal.ground_truth import GroundTruth, SimulatedRobot, ground_truth_of
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import Robot
+
+log = logging.getLogger(__name__)
 
 BACKENDS: dict[str, str] = {
     "mujoco": "kinlearn.robots.mujoco_arm:MujocoArm",
@@ -113,19 +125,42 @@ def resolve_robot(name_or_path: str | Path) -> Path:
     return shipped[text]
 
 
+def backend_options(config: RobotConfig):
+    """The config's ``backend_options`` validated by its backend's ``Options``."""
+    cls = backend_class(config.backend, file=config.source)
+    return validate_model(
+        cls.Options, config.backend_options, file=config.source, prefix="backend_options"
+    )
+
+
+def pose_sensor_options(config: RobotConfig):
+    """The config's ``pose_sensor.options`` validated (``None``: no separate pose sensor)."""
+    if config.pose_sensor is None:
+        return None
+    scls = pose_sensor_class(config.pose_sensor.backend, file=config.source)
+    return validate_model(
+        scls.Options, config.pose_sensor.options, file=config.source, prefix="pose_sensor.options"
+    )
+
+
+def is_simulated(config: RobotConfig) -> bool:
+    """Whether the config's backend simulates the robot (has ground truth); checked on the
+    class, so nothing is built or connected."""
+    cls = backend_class(config.backend, file=config.source)
+    return isinstance(cls, type) and issubclass(cls, SimulatedRobot)
+
+
 def load_robot_config(name_or_path: str | Path) -> RobotConfig:
     """Load and fully validate a robot config, including its backend's options."""
+    config, _, _ = _load(name_or_path)
+    return config
+
+
+def _load(name_or_path: str | Path):
     path = resolve_robot(name_or_path)
     config = load_yaml_model(path, RobotConfig)
     config = config.model_copy(update={"source": path.resolve()})
-    cls = backend_class(config.backend, file=path)
-    validate_model(cls.Options, config.backend_options, file=path, prefix="backend_options")
-    if config.pose_sensor is not None:
-        scls = pose_sensor_class(config.pose_sensor.backend, file=path)
-        validate_model(
-            scls.Options, config.pose_sensor.options, file=path, prefix="pose_sensor.options"
-        )
-    return config
+    return config, backend_options(config), pose_sensor_options(config)
 
 
 @dataclass
@@ -149,16 +184,49 @@ class RobotHandle:
         self.close()
 
 
+def build_robot(config: RobotConfig, options=None) -> Robot:
+    """The config's robot (not yet configured); ``options``: its validated backend options
+    (validated here if not given)."""
+    if options is None:
+        options = backend_options(config)
+    return backend_class(config.backend, file=config.source).from_config(config, options)
+
+
 def open_robot(config: RobotConfig | str | Path) -> RobotHandle:
     """Build (not yet configure) the robot and pose sensor a config describes."""
-    if not isinstance(config, RobotConfig):
-        config = load_robot_config(config)
-    cls = backend_class(config.backend, file=config.source)
-    robot = cls.from_config(config)
+    if isinstance(config, RobotConfig):
+        options, sensor_options = backend_options(config), pose_sensor_options(config)
+    else:
+        config, options, sensor_options = _load(config)
+    robot = build_robot(config, options)
     if config.pose_sensor is None:
         sensor = robot.pose_sensor()
     else:
         scls = pose_sensor_class(config.pose_sensor.backend, file=config.source)
-        options = validate_model(scls.Options, config.pose_sensor.options, file=config.source)
-        sensor = scls.from_config(config, options)
+        sensor = scls.from_config(config, sensor_options)
     return RobotHandle(config=config, robot=robot, sensor=sensor)
+
+
+@contextlib.contextmanager
+def shipped_ground_truth(robot_identity: dict) -> Iterator[GroundTruth | None]:
+    """The ground truth of the shipped simulated robot with this identity, while inside.
+
+    ``None`` when no shipped robot has that name, it is not simulated, it cannot be opened
+    (logged) or its identity differs (limits changed since the recording: logged).
+    """
+    name = robot_identity.get("name")
+    if name not in shipped_robots():
+        yield None
+        return
+    try:
+        handle = open_robot(name)
+    except Exception as err:  # noqa: BLE001 - the report then goes without ground truth
+        log.warning("cannot open robot %r for ground truth: %s", name, err)
+        yield None
+        return
+    with handle:
+        gt = ground_truth_of(handle.robot)
+        if gt is not None and dict(gt.robot_identity) != dict(robot_identity):
+            log.warning("shipped robot %r differs from the recorded one: no ground truth", name)
+            gt = None
+        yield gt

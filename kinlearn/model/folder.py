@@ -1,33 +1,42 @@
 """Model folders: ``model.safetensors`` (weights) + ``model.json`` (everything else). No pickle.
 
-``model.json`` holds the architecture (``kind: "chain"`` for a
-:class:`~kinlearn.model.chain.net.ChainNet`, else the paper's cells), the normalisation, the
+``model.json`` holds the architecture (with ``kind`` naming the model kind,
+:mod:`kinlearn.model.kinds`; the cells' architecture names none), the normalisation, the
 robot identity (name, control names, limits hash), the training range per control
-(``training_range: {lower, upper}``), the dataset checksum, the training
-settings, the metrics, the software version and ``weights_sha256`` (of the
-weights file). The weights file's safetensors header in turn stores the SHA-256
-of ``model.json``'s canonical content (all of it but ``weights_sha256``), so an
-edit to either file is detected. :func:`load_model` checks all of it and raises
+(``training_range: {lower, upper}``), the dataset checksum, the training settings, the
+metrics, the software version and ``weights_sha256`` (of the weights file). The weights
+file's safetensors header in turn stores the SHA-256 of ``model.json``'s canonical
+content (all of it but ``weights_sha256``), so an edit to either file is detected. Both
+files are written atomically (:func:`kinlearn.fileio.write_atomic`: fsync, rename,
+fsync of the folder), the weights first. :func:`load_model` checks all of it and raises
 :class:`~kinlearn.errors.ModelError` naming the file and field.
+
+Every kind is saved and loaded the same way, through its registry entry: the spec's
+``to_dict``/``from_dict`` and ``tensor_shapes()``, the evaluator's ``weights()`` and
+``from_weights``. Nothing here imports torch.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
 from kinlearn import __version__
 from kinlearn.errors import InputError, ModelError
+from kinlearn.fileio import (
+    canonical_sha256,
+    json_text,
+    sha256_bytes,
+    sha256_file,
+    to_jsonable,
+    write_atomic,
+)
 from kinlearn.hal.description import check_identity
-from kinlearn.model.cells.evaluator import LearnedPoseModel
-from kinlearn.model.cells.net import AugNetSpec
-from kinlearn.model.chain.evaluator import ChainPoseModel
-from kinlearn.model.chain.net import ChainSpec
+from kinlearn.model import kinds
+from kinlearn.model.trained import TrainedPoseModel
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +45,7 @@ FORMAT_VERSION = 1
 WEIGHTS = "model.safetensors"
 METADATA = "model.json"
 _META_HASH_KEY = "kinlearn_model_json_sha256"
+#: spec fields model.json keeps under "normalization" (those a kind's spec has)
 _NORMALIZATION = ("input_offset", "input_scale", "position_offset", "position_scale")
 _REQUIRED = (
     "format",
@@ -54,77 +64,28 @@ _REQUIRED = (
 )
 
 
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def _canonical_hash(doc: dict) -> str:
-    body = {k: v for k, v in doc.items() if k != "weights_sha256"}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True)
-    return hashlib.sha256(text.encode()).hexdigest()
+    return canonical_sha256({k: v for k, v in doc.items() if k != "weights_sha256"})
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _tensor_name(group: str, kind: str, layer: int) -> str:
-    return f"{group}.{kind}{layer}"
-
-
-def _expected_shapes(spec: AugNetSpec) -> dict[str, list[int]]:
-    shapes = {}
-    for names, hidden, out in spec.groups():
-        key = "+".join(names)
-        sizes = (spec.encoded_dim, *hidden, out)
-        for layer, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-            shapes[_tensor_name(key, "W", layer)] = [len(names), fan_out, fan_in]
-            shapes[_tensor_name(key, "b", layer)] = [len(names), fan_out]
-    return shapes
-
-
-def save_model(folder: str | Path, model: LearnedPoseModel | ChainPoseModel, *, meta: dict) -> Path:
+def save_model(folder: str | Path, model: TrainedPoseModel, *, meta: dict) -> Path:
     """Write ``model`` and ``meta`` (method, settings, metrics, dataset checksum…) to ``folder``."""
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    kinds.kind_of(model)  # a registered kind, or TypeError
     spec_d = model.spec.to_dict()
-    tensors = {}
-    if isinstance(model, ChainPoseModel):
-        tensors = {k: np.ascontiguousarray(v) for k, v in model.tensors.items()}
-    else:
-        for key, layers in model.layers.items():
-            for layer, (w, b) in enumerate(layers):
-                tensors[_tensor_name(key, "W", layer)] = np.ascontiguousarray(w)
-                tensors[_tensor_name(key, "b", layer)] = np.ascontiguousarray(b)
+    tensors = {k: np.ascontiguousarray(v) for k, v in model.weights().items()}
     lo, hi = model.training_range
-    meta = _jsonable(dict(meta))
+    meta = to_jsonable(dict(meta))
     doc = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "software_version": __version__,
         "architecture": {k: v for k, v in spec_d.items() if k not in _NORMALIZATION},
-        "normalization": {k: spec_d[k] for k in _NORMALIZATION},
-        "robot_identity": _jsonable(model.robot_identity),
+        "normalization": {k: spec_d[k] for k in _NORMALIZATION if k in spec_d},
+        "robot_identity": to_jsonable(model.robot_identity),
         "training_range": {"lower": lo.tolist(), "upper": hi.tolist()},
         "dataset_checksum": meta.get("dataset_checksum", ""),
         "settings": meta.get("settings", {}),
@@ -132,14 +93,11 @@ def save_model(folder: str | Path, model: LearnedPoseModel | ChainPoseModel, *, 
         "tensors": {name: list(t.shape) for name, t in sorted(tensors.items())},
         "meta": meta,
     }
-    weights = folder / WEIGHTS
-    tmp_w = folder / (WEIGHTS + ".tmp")
-    save_file(tensors, str(tmp_w), metadata={_META_HASH_KEY: _canonical_hash(doc)})
-    doc["weights_sha256"] = _file_sha256(tmp_w)
-    tmp_j = folder / (METADATA + ".tmp")
-    tmp_j.write_text(json.dumps(doc, indent=1, allow_nan=True) + "\n")
-    os.replace(tmp_w, weights)
-    os.replace(tmp_j, folder / METADATA)
+    doc = to_jsonable(doc)
+    weights = save(tensors, metadata={_META_HASH_KEY: _canonical_hash(doc)})
+    doc["weights_sha256"] = sha256_bytes(weights)
+    write_atomic(folder / WEIGHTS, weights)
+    write_atomic(folder / METADATA, json_text(doc, indent=1).encode())
     log.info("saved model to %s", folder)
     return folder
 
@@ -169,9 +127,7 @@ def read_model_json(folder: str | Path) -> dict:
     return doc
 
 
-def load_model(
-    folder: str | Path, *, robot_identity: dict | None = None
-) -> LearnedPoseModel | ChainPoseModel:
+def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> TrainedPoseModel:
     """Load and verify a model folder; ``robot_identity`` (if given) must match the model's."""
     from safetensors import SafetensorError, safe_open
 
@@ -181,7 +137,7 @@ def load_model(
     wpath = folder / WEIGHTS
     if not wpath.is_file():
         raise ModelError("missing", file=wpath)
-    if _file_sha256(wpath) != doc["weights_sha256"]:
+    if sha256_file(wpath) != doc["weights_sha256"]:
         raise ModelError(
             "weights file does not match its recorded SHA-256 (corrupted or replaced)",
             file=wpath,
@@ -198,13 +154,17 @@ def load_model(
             file=jpath,
         )
     arch = doc["architecture"]
-    chain = isinstance(arch, dict) and arch.get("kind") == "chain"
+    if not isinstance(arch, dict) or not isinstance(doc["normalization"], dict):
+        raise ModelError("not an object", file=jpath, field="architecture")
     try:
-        kind = ChainSpec if chain else AugNetSpec
-        spec = kind.from_dict({**arch, **doc["normalization"]})
+        kind = kinds.kind_of_architecture(arch)
+    except InputError as err:
+        raise ModelError(err.message, file=jpath, field=err.field) from None
+    try:
+        spec = kind.spec.from_dict({**arch, **doc["normalization"]})
     except (TypeError, ValueError) as err:
         raise ModelError(f"bad architecture ({err})", file=jpath, field="architecture") from None
-    expected = spec.tensor_shapes() if chain else _expected_shapes(spec)
+    expected = spec.tensor_shapes()
     got = {name: list(a.shape) for name, a in arrays.items()}
     if got != expected or doc["tensors"] != expected:
         raise ModelError("weights do not fit the architecture", file=wpath, field="tensors")
@@ -229,17 +189,6 @@ def load_model(
         raise ModelError("bad shape or order", file=jpath, field="training_range")
     if doc["software_version"] != __version__:
         log.warning("model %s was saved by kinlearn %s", folder, doc["software_version"])
-    if chain:
-        return ChainPoseModel(
-            spec, arrays, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
-        )
-    layers = {}
-    for names, hidden, _ in spec.groups():
-        key = "+".join(names)
-        layers[key] = [
-            (arrays[_tensor_name(key, "W", i)], arrays[_tensor_name(key, "b", i)])
-            for i in range(len(hidden) + 1)
-        ]
-    return LearnedPoseModel(
-        spec, layers, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
+    return kind.evaluator.from_weights(
+        spec, arrays, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
     )

@@ -2,8 +2,11 @@
 
 The robot identity it was trained for, the training range of each control (recorded
 in the model folder, checked before motion) and the metadata, plus the shape check of
-``θ`` (one configuration ``(n,)`` or a batch ``(N, n)``). Subclasses set ``spec`` (with
-``n_inputs``) and implement ``pose`` / ``pose_and_jacobian``.
+``θ`` (one configuration ``(n,)`` or a batch ``(N, n)``). Each model kind's evaluator
+(:mod:`kinlearn.model.kinds`) subclasses it: it sets ``spec`` (with ``n_inputs``) and
+implements ``pose`` / ``pose_and_jacobian``, the model folder's ``from_weights`` /
+``weights`` and, optionally, ``diagnostics`` (kind-specific checks the evaluation report
+adds).
 """
 
 from __future__ import annotations
@@ -39,6 +42,30 @@ class TrainedPoseModel:
     @property
     def training_range(self) -> tuple[np.ndarray, np.ndarray]:
         return self._range
+
+    @classmethod
+    def from_weights(
+        cls,
+        spec,
+        weights: dict[str, np.ndarray],
+        *,
+        robot_identity: dict,
+        training_range: tuple[np.ndarray, np.ndarray],
+        meta: dict | None = None,
+    ) -> TrainedPoseModel:
+        """The model from the model folder's tensors (named by ``spec.tensor_shapes()``);
+        by default the constructor takes them as they are."""
+        return cls(
+            spec, weights, robot_identity=robot_identity, training_range=training_range, meta=meta
+        )
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """The model folder's tensors (inverse of :meth:`from_weights`)."""
+        raise NotImplementedError
+
+    def diagnostics(self, theta: np.ndarray) -> dict:
+        """Kind-specific figures of the model on ``theta (N, n)`` for the evaluation report."""
+        return {}
 
     @property
     def n_inputs(self) -> int:

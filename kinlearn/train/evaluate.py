@@ -23,6 +23,7 @@ from kinlearn.errors import InputError, ModelError
 from kinlearn.geometry import metrics
 from kinlearn.hal.description import check_identity
 from kinlearn.model.pose_model import PoseModel
+from kinlearn.model.trained import TrainedPoseModel
 
 
 def _as_training_set(data) -> TrainingSet:
@@ -96,11 +97,6 @@ def evaluate(
         report["jacobian_rpy_rel_error"] = metrics.summary(
             metrics.jacobian_rel_error(J[:, 3:], gJ[:, 3:])
         )
-    if hasattr(model, "rotation"):
-        R = model.rotation(ts.theta)
-        dev = np.linalg.norm(R @ np.swapaxes(R, 1, 2) - np.eye(3), axis=(1, 2))
-        report["rotation_orthonormality_max_dev"] = float(np.max(dev))
-    if hasattr(model, "sincos"):
-        sc = model.sincos(ts.theta)
-        report["unit_circle_max_dev"] = float(np.max(np.abs(np.sum(sc**2, axis=-1) - 1.0)))
+    if isinstance(model, TrainedPoseModel):
+        report.update(model.diagnostics(ts.theta))
     return report

@@ -47,10 +47,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 from kinlearn.errors import ConfigError
-from kinlearn.model.cells.cell import ACTIVATIONS
+from kinlearn.model import kinds
+from kinlearn.model.cells.spec import ACTIVATIONS
 
 METHODS = ("augnet", "ffnet")
-ARCHITECTURES = ("cells", "chain")
 METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
 
 
@@ -101,8 +101,8 @@ class TrainSettings:
         problems = []
         if self.activation not in ACTIVATIONS:
             problems.append(f"activation: {self.activation!r} not in {ACTIVATIONS}")
-        if self.architecture not in ARCHITECTURES:
-            problems.append(f"architecture: {self.architecture!r} not in {ARCHITECTURES}")
+        if self.architecture not in kinds.names():  # the registry of model kinds
+            problems.append(f"architecture: {self.architecture!r} not in {kinds.names()}")
         for key in ("chain_rank", "chain_columns", "chain_harmonics"):
             if getattr(self, key) < 1:
                 problems.append(f"{key}: must be >= 1")

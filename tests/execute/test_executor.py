@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 
 from kinlearn.cli.main import main
 from kinlearn.errors import ConfigError, InputError, LinkLostError
-from kinlearn.execute.executor import ExecuteSettings, Executor, write_run_folder
+from kinlearn.execute.executor import ExecuteSettings, Executor
+from kinlearn.execute.run_folder import write_run_folder
 from kinlearn.execute.tasks import load_path, parse_path
 from kinlearn.hal.registry import load_robot_config, open_robot, shipped_paths
 from kinlearn.hal.samples import JointSample
@@ -432,7 +433,7 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
 
 
 def test_render_writes_frames(tmp_path):
-    from kinlearn.execute.executor import render_frames
+    from kinlearn.execute.plots import render_frames
 
     with open_robot("iiwa14") as h:
         d = h.robot.configure()

@@ -14,24 +14,29 @@ import numpy as np
 import pytest
 import torch
 from dh_arm import (
-    IIWA_ALPHA,
-    IIWA_D,
     IIWA_IDENTITY,
     DHArm,
+    dh_chain_model,
     dh_training_set,
     fd_pose_jacobian,
 )
 
+from kinlearn.data.training_set import pitch_rate_mask
 from kinlearn.errors import ConfigError, InputError, ModelError
 from kinlearn.geometry.rotations import matrix_from_rpy, rpy_from_matrix
 from kinlearn.hal.config import validate_model
 from kinlearn.hal.registry import load_robot_config
 from kinlearn.model.chain.evaluator import ChainPoseModel
 from kinlearn.model.chain.net import ChainNet, ChainSpec
+from kinlearn.model.chain.objective import (
+    ChainTargets,
+    chain_loss,
+    make_chain_spec,
+    rotation_targets,
+)
 from kinlearn.model.folder import load_model, save_model
-from kinlearn.train.chain_fit import ChainTargets, chain_loss, make_chain_spec, rotation_targets
 from kinlearn.train.evaluate import evaluate
-from kinlearn.train.fitting import fit, model_hints, pitch_rate_mask
+from kinlearn.train.fitting import fit, model_hints
 from kinlearn.train.settings import TrainSettings, preset, with_overrides
 
 torch.set_num_threads(1)
@@ -59,15 +64,14 @@ def _targets(*, harmonics=2, rank=5, columns=3, pitch_limit=None, seed=0, order=
     )
     spec = make_chain_spec(ts, settings)
     net = ChainNet(spec, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
-    data = ChainTargets(
+    data = ChainTargets.of(
         ts, spec, rate_gain=1.0, rate_pitch_limit_deg=pitch_limit, dtype=torch.float64
     )
     return ts, spec, net, data
 
 
 def _batch(data, rows=None):
-    sl = slice(None) if rows is None else slice(0, rows)
-    return (data.theta[sl], data.dtheta[sl], data.y[sl], data.dy[sl], data.rate_mask[sl])
+    return data.rows(slice(None) if rows is None else slice(0, rows))
 
 
 def _spec(*, harmonics=2, rank=5, columns=3, revolute=MIXED, slots=()):
@@ -128,46 +132,6 @@ def _rx(a):
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def _dh_chain_model() -> ChainPoseModel:
-    """The analytic iiwa14 written exactly as a chain (rank 4, 4 columns, first harmonics).
-
-    Each joint's DH transform is ``Rz(θ) Tz(d) Rx(α) = A0 + cos θ A1 + sin θ A2``;
-    ``V = I`` makes ``H = T(θ)`` and ``W`` reads ``P = T[:3, 3]``, ``R = T[:3, :3]``
-    (with a non-trivial position normalisation folded in).
-    """
-    G = np.zeros((N_IN, 3, 4, 4))
-    for i in range(N_IN):
-        ca, sa, d = math.cos(IIWA_ALPHA[i]), math.sin(IIWA_ALPHA[i]), IIWA_D[i]
-        G[i, 0, 2, 1], G[i, 0, 2, 2], G[i, 0, 2, 3], G[i, 0, 3, 3] = sa, ca, d, 1.0
-        G[i, 1, 0, 0], G[i, 1, 1, 1], G[i, 1, 1, 2] = 1.0, ca, -sa  # cos θ
-        G[i, 2, 0, 1], G[i, 2, 0, 2], G[i, 2, 1, 0] = -ca, sa, 1.0  # sin θ
-    mu, s = np.array([0.05, -0.1, 0.8]), np.array([0.3, 0.4, 0.25])
-    W = np.zeros((12, 16))
-    b = np.zeros(12)
-    for k in range(3):  # P̃ = (T[k, 3] - μ_k) / s_k
-        W[k, 4 * k + 3] = 1.0 / s[k]
-        b[k] = -mu[k] / s[k]
-    for a in range(3):
-        for c in range(3):
-            W[3 + 3 * a + c, 4 * a + c] = 1.0
-    spec = ChainSpec(
-        n_inputs=N_IN,
-        revolute=(True,) * N_IN,
-        rank=4,
-        columns=4,
-        harmonics=1,
-        position_offset=tuple(mu),
-        position_scale=tuple(s),
-    )
-    tensors = {"chain.G": G, "chain.V": np.eye(4), "chain.W": W, "chain.b": b}
-    return ChainPoseModel(
-        spec,
-        tensors,
-        robot_identity=IIWA_IDENTITY,
-        training_range=(np.full(N_IN, -3.0), np.full(N_IN, 3.0)),
-    )
-
-
 # -- the rate term trains the weights ------------------------------------------------------
 @pytest.mark.parametrize("mode", ["tangent", "jvp"])
 def test_rate_term_gradient_nonzero_and_matches_finite_differences(mode):
@@ -176,7 +140,7 @@ def test_rate_term_gradient_nonzero_and_matches_finite_differences(mode):
     w = (0.0, 1.0, 0.0)  # the rate term alone
 
     def loss():
-        return chain_loss(net, *batch, weights=w, rate=mode)
+        return chain_loss(net, batch, weights=w, rate=mode)
 
     params = {"G": net.G, "V": net.V, "W": net.W, "b": net.b}
     grads = dict(zip(params, torch.autograd.grad(loss(), list(params.values())), strict=True))
@@ -207,7 +171,8 @@ def test_rate_term_gradient_nonzero_and_matches_finite_differences(mode):
 def test_rate_mode_equals_explicit_and_same_gradients(order):
     _, spec, net, data = _targets(order=order)
     assert spec.core_controls == (tuple(range(N_IN)) if order is None else SLOTS)
-    theta, dtheta, y, dy, mask = _batch(data, rows=12)
+    batch = _batch(data, rows=12)
+    theta, dtheta = batch.theta, batch.dtheta
     y_t, r_t = net.value_and_rate(theta, dtheta, mode="tangent")
     y_j, r_j = net.value_and_rate(theta, dtheta, mode="jvp")
     r_e = net.explicit_rate(theta, dtheta)
@@ -220,18 +185,14 @@ def test_rate_mode_equals_explicit_and_same_gradients(order):
     params = list(net.parameters())
     w = (0.1, 1.0, 1e-2)
     g = {
-        mode: torch.autograd.grad(
-            chain_loss(net, theta, dtheta, y, dy, mask, weights=w, rate=mode), params
-        )
+        mode: torch.autograd.grad(chain_loss(net, batch, weights=w, rate=mode), params)
         for mode in ("tangent", "jvp", "explicit")
     }
     for mode in ("tangent", "jvp"):
         for a, b in zip(g[mode], g["explicit"], strict=True):
             assert (a - b).norm() <= 1e-8 * max(b.norm(), 1e-30)
     # ...and the rate term changes them (it is not dropped along the way).
-    g_none = torch.autograd.grad(
-        chain_loss(net, theta, dtheta, y, dy, mask, weights=w, rate="none"), params
-    )
+    g_none = torch.autograd.grad(chain_loss(net, batch, weights=w, rate="none"), params)
     assert max((a - b).norm() for a, b in zip(g["tangent"], g_none, strict=True)) > 1e-3
     with pytest.raises(ValueError):
         net.value_and_rate(theta, dtheta, mode="reverse")
@@ -341,7 +302,7 @@ def test_single_sample_path_equals_batched(harmonics, revolute, slots):
 def test_exact_dh_chain_gives_the_arm_pose_rpy_and_jacobian():
     """A chain with the arm's own DH cores is the arm: its raw R is a proper rotation, so
     the model's ZYX angles must equal rpy_from_matrix, and its Jacobian the arm's."""
-    model, arm = _dh_chain_model(), DHArm()
+    model, arm = dh_chain_model(), DHArm()
     rng = np.random.default_rng(6)
     theta = rng.uniform(-3, 3, (20, N_IN))
     P_true, R_true = arm.fk(theta)

@@ -14,8 +14,8 @@ from kinlearn.errors import InputError, ModelError
 from kinlearn.geometry.rotations import rpy_from_matrix
 from kinlearn.model.cells.evaluator import LearnedPoseModel
 from kinlearn.model.cells.net import AugNet
+from kinlearn.model.cells.objective import Targets, cell_losses, make_spec, make_targets
 from kinlearn.model.folder import load_model, save_model
-from kinlearn.train.fitting import Targets, cell_losses, make_spec, make_targets
 from kinlearn.train.settings import TrainSettings
 
 

@@ -11,8 +11,9 @@ from dh_arm import DHArm, dh_training_set
 
 from kinlearn.errors import ConfigError, DatasetError, ModelError
 from kinlearn.train.evaluate import evaluate
-from kinlearn.train.fitting import fit, split_indices
+from kinlearn.train.fitting import fit
 from kinlearn.train.settings import PRESETS, TrainSettings, preset, with_overrides
+from kinlearn.train.split import split_indices
 
 torch.set_num_threads(1)
 
@@ -149,8 +150,9 @@ def test_pitch_limit_drops_angle_rate_terms_near_gimbal_lock():
     Garbage roll/yaw/pitch increments on those rows must then not change any loss,
     while without the limit they do; the position cell and the value terms are untouched.
     """
+    from kinlearn.data.training_set import pitch_rate_mask
     from kinlearn.model.cells.net import AugNet
-    from kinlearn.train.fitting import cell_losses, make_spec, make_targets, pitch_rate_mask
+    from kinlearn.model.cells.objective import cell_losses, make_spec, make_targets
 
     ts = dh_training_set(motions=2, samples=40, seed=3)
     rpy = ts.rpy.copy()
@@ -252,7 +254,7 @@ def test_stack_outputs_equal_its_members_in_both_forward_modes():
     the values and the rate J·Δθ by the hand-written tangent and by torch.func.jvp; the
     members have their own normalisation (different rows) and two cell groups."""
     from kinlearn.model.cells.net import AugNet, AugNetStack
-    from kinlearn.train.fitting import make_spec
+    from kinlearn.model.cells.objective import make_spec
 
     ts = dh_training_set(motions=3, samples=20, seed=2)
     settings = with_overrides(preset("paper"), {"position_layers": (6, 5), "angle_layers": (4,)})

@@ -17,7 +17,7 @@ import math
 import torch
 from torch import nn
 
-ACTIVATIONS = ("sigmoid", "tanh", "silu", "softplus")
+from kinlearn.model.cells.spec import ACTIVATIONS
 
 
 def activation_and_slope(name: str):

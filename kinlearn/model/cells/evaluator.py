@@ -33,7 +33,7 @@ import os
 import numpy as np
 
 from kinlearn.errors import InputError
-from kinlearn.model.cells.net import CELL_NAMES, AugNetSpec
+from kinlearn.model.cells.spec import CELL_NAMES, AugNetSpec, tensor_name
 from kinlearn.model.trained import TrainedPoseModel
 
 log = logging.getLogger(__name__)
@@ -381,6 +381,43 @@ class LearnedPoseModel(TrainedPoseModel):
         self._rev = np.asarray(spec.revolute)
         self._nr = int(self._rev.sum()) if spec.sincos_inputs else 0
         self._fast = _ForwardPath(self._groups, spec)
+
+    # -- the model folder (kinlearn.model.folder) -------------------------------------
+    @classmethod
+    def from_weights(
+        cls,
+        spec: AugNetSpec,
+        weights: dict[str, np.ndarray],
+        *,
+        robot_identity: dict,
+        training_range: tuple[np.ndarray, np.ndarray],
+        meta: dict | None = None,
+    ) -> LearnedPoseModel:
+        """From the model folder's tensors (:meth:`AugNetSpec.tensor_shapes` names them)."""
+        layers = {}
+        for names, hidden, _ in spec.groups():
+            key = "+".join(names)
+            layers[key] = [
+                (weights[tensor_name(key, "W", i)], weights[tensor_name(key, "b", i)])
+                for i in range(len(hidden) + 1)
+            ]
+        return cls(
+            spec, layers, robot_identity=robot_identity, training_range=training_range, meta=meta
+        )
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """The model folder's tensors (inverse of :meth:`from_weights`)."""
+        out = {}
+        for key, layers in self.layers.items():
+            for layer, (w, b) in enumerate(layers):
+                out[tensor_name(key, "W", layer)] = w
+                out[tensor_name(key, "b", layer)] = b
+        return out
+
+    def diagnostics(self, theta: np.ndarray) -> dict:
+        """How far the angle cells' ``[sin, cos]`` leave the unit circle on ``theta``."""
+        sc = self.sincos(theta)
+        return {"unit_circle_max_dev": float(np.max(np.abs(np.sum(sc**2, axis=-1) - 1.0)))}
 
     # -- evaluation ---------------------------------------------------------------
 

@@ -18,102 +18,13 @@ pushes ``Δθ`` through that encoding too.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
 from torch import nn
 
 from kinlearn.model.cells.cell import Cell
-
-CELL_NAMES = ("position", "roll", "pitch", "yaw")
-CELL_OUTPUTS = {"position": 3, "roll": 2, "pitch": 2, "yaw": 2}
-
-
-class SpecDict:
-    """JSON round trip of a frozen spec dataclass (tuples as lists), shared by
-    :class:`AugNetSpec` and :class:`~kinlearn.model.chain.net.ChainSpec`."""
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, data: dict):
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown architecture fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
-
-
-def normalise_spec(spec) -> None:
-    """Check and fill a frozen spec's ``revolute`` and normalisation fields in place.
-
-    Shared by :class:`AugNetSpec` and :class:`~kinlearn.model.chain.net.ChainSpec`: one entry per
-    input for ``revolute``, ``input_offset`` (default 0) and ``input_scale`` (default 1),
-    three for ``position_offset`` and ``position_scale``, every scale positive.
-    """
-    n = spec.n_inputs
-    object.__setattr__(spec, "revolute", tuple(bool(r) for r in spec.revolute))
-    for key in ("input_offset", "input_scale", "position_offset", "position_scale"):
-        object.__setattr__(spec, key, tuple(float(v) for v in getattr(spec, key)))
-    if not spec.input_offset:
-        object.__setattr__(spec, "input_offset", (0.0,) * n)
-    if not spec.input_scale:
-        object.__setattr__(spec, "input_scale", (1.0,) * n)
-    if len(spec.revolute) != n or len(spec.input_offset) != n or len(spec.input_scale) != n:
-        raise ValueError("revolute, input_offset and input_scale need one entry per input")
-    if len(spec.position_offset) != 3 or len(spec.position_scale) != 3:
-        raise ValueError("position_offset and position_scale need 3 entries")
-    if min(spec.input_scale + spec.position_scale) <= 0:
-        raise ValueError("normalisation scales must be positive")
-
-
-@dataclass(frozen=True)
-class AugNetSpec(SpecDict):
-    """Architecture and normalisation: everything needed to rebuild the network."""
-
-    n_inputs: int
-    revolute: tuple[bool, ...]
-    position_layers: tuple[int, ...]
-    angle_layers: tuple[int, ...]
-    activation: str = "silu"
-    sincos_inputs: bool = False
-    input_offset: tuple[float, ...] = ()
-    input_scale: tuple[float, ...] = ()
-    position_offset: tuple[float, ...] = (0.0, 0.0, 0.0)
-    position_scale: tuple[float, ...] = (1.0, 1.0, 1.0)
-    cells: tuple[str, ...] = field(default=CELL_NAMES)
-
-    def __post_init__(self):
-        for key in ("position_layers", "angle_layers"):
-            object.__setattr__(self, key, tuple(int(v) for v in getattr(self, key)))
-        normalise_spec(self)
-        if tuple(self.cells) != CELL_NAMES:
-            raise ValueError(f"cells must be {CELL_NAMES}")
-
-    @property
-    def encoded_dim(self) -> int:
-        if not self.sincos_inputs:
-            return self.n_inputs
-        return self.n_inputs + sum(self.revolute)
-
-    def groups(self) -> list[tuple[tuple[str, ...], tuple[int, ...], int]]:
-        """Cells of the same shape train as one stack: ``[(names, hidden, out_dim)]``."""
-        if self.position_layers == self.angle_layers:
-            return [(CELL_NAMES, self.position_layers, 3)]
-        return [(("position",), self.position_layers, 3), (CELL_NAMES[1:], self.angle_layers, 2)]
-
-
-def encode_numpy(spec: AugNetSpec, theta: np.ndarray) -> np.ndarray:
-    """The network input for ``theta (N, n)`` (float64), same as :meth:`AugNet.encode`."""
-    off = np.asarray(spec.input_offset)
-    scale = np.asarray(spec.input_scale)
-    tn = (theta - off) / scale
-    if not spec.sincos_inputs:
-        return tn
-    rev = np.asarray(spec.revolute)
-    return np.concatenate([np.sin(theta[:, rev]), np.cos(theta[:, rev]), tn[:, ~rev]], axis=1)
+from kinlearn.model.cells.spec import ARCHITECTURE_FIELDS, AugNetSpec
 
 
 class AugNet(nn.Module):
@@ -206,16 +117,6 @@ class AugNet(nn.Module):
             for g, jg in enumerate(jac):  # (copies, 1, out, 1, n)
                 rates[g].append(torch.einsum("kon,n->ko", jg[:, 0, :, 0, :], dtheta[k]))
         return tuple(torch.stack(r, dim=1) for r in rates)
-
-
-ARCHITECTURE_FIELDS = (
-    "n_inputs",
-    "revolute",
-    "position_layers",
-    "angle_layers",
-    "activation",
-    "sincos_inputs",
-)
 
 
 class AugNetStack(nn.Module):

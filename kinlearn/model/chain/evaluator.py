@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from kinlearn.model.chain.net import OUTPUTS, ChainSpec
+from kinlearn.model.chain.spec import OUTPUTS, ChainSpec
 from kinlearn.model.trained import TrainedPoseModel
 
 
@@ -71,6 +71,17 @@ class ChainPoseModel(TrainedPoseModel):
         self._k = np.arange(1, spec.harmonics + 1, dtype=np.float64)
         self._r, self._q = r, q
         self._fast = None  # built on the first single-configuration call
+
+    # -- the model folder (kinlearn.model.folder; from_weights: the constructor) -------
+    def weights(self) -> dict[str, np.ndarray]:
+        """The model folder's tensors (inverse of :meth:`from_weights`)."""
+        return dict(self.tensors)
+
+    def diagnostics(self, theta: np.ndarray) -> dict:
+        """How far the learned ``R`` (not projected onto SO(3)) is from a rotation on ``theta``."""
+        R = self.rotation(theta)
+        dev = np.linalg.norm(R @ np.swapaxes(R, 1, 2) - np.eye(3), axis=(1, 2))
+        return {"rotation_orthonormality_max_dev": float(np.max(dev))}
 
     def raw(self, th: np.ndarray, *, jacobian: bool):
         """``y (N, 12)`` (de-normalised ``[P; R]``) and ``∂y/∂θ (N, 12, n)``."""
