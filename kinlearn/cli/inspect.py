@@ -1,7 +1,7 @@
 """Inspection sub-commands: ``kinlearn robots``, ``kinlearn pose``, ``kinlearn render``.
 
 ``pose`` and ``render`` need a simulated backend: they read the simulator's ground
-truth (``SimulatedRobot.ground_truth()``), never a learned model.
+truth (``kinlearn.hal.ground_truth_of``), never a learned model.
 """
 
 from __future__ import annotations
@@ -126,11 +126,12 @@ def parse_controls(text: str, description, *, option: str) -> np.ndarray:
 
 def cmd_pose(args) -> int:
     from kinlearn.geometry.rotations import RPY_CONVENTION, rpy_from_matrix
+    from kinlearn.hal.ground_truth import ground_truth_of
 
     config, robot = _open_simulated(args.robot)
     description = config.robot_description()
     q = parse_controls(args.q, description, option="--q")
-    P, R = robot.ground_truth().fk(q[None])
+    P, R = ground_truth_of(robot).fk(q[None])
     position, rotation = P[0], R[0]
     rpy = rpy_from_matrix(rotation)
     if args.json:

@@ -68,6 +68,32 @@ def test_fit_seeds_and_ffnet(dataset, tmp_path, capsys):
     assert "seed 1" in capsys.readouterr().out
 
 
+def test_fit_saves_each_model_and_the_summary_once(dataset, tmp_path, monkeypatch):
+    import kinlearn.model.folder as folder
+    import kinlearn.train.fitting as fitting
+
+    saves, summaries = [], []
+    save, summary = folder.save_model, fitting.write_summary
+
+    def counted_save(path, model, *, meta):
+        saves.append(path.name)
+        return save(path, model, meta=meta)
+
+    def counted_summary(*args, **kwargs):
+        summaries.append(1)
+        return summary(*args, **kwargs)
+
+    monkeypatch.setattr(folder, "save_model", counted_save)
+    monkeypatch.setattr(fitting, "write_summary", counted_summary)
+    out = tmp_path / "two"
+    args = ["fit", str(dataset), "-o", str(out), "--seeds", "2", "--epochs", "1"]
+    assert main([*args, "--no-progress", *FAST]) == 0
+    assert saves == ["seed_0", "seed_1"] and summaries == [1]
+    # the ground-truth report is in that one save
+    doc = json.loads((out / "seed_1" / "model.json").read_text())
+    assert doc["metrics"]["test_ground_truth"]["reference"] == "ground_truth"
+
+
 def test_bad_input_exits_2_with_one_line(dataset, model, tmp_path, capsys):
     cases = [
         ["fit", str(dataset), "-o", str(tmp_path / "x"), "--set", "bogus=1"],

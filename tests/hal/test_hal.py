@@ -179,3 +179,40 @@ def test_rotation_from_vector_is_exact():
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
         assert geodesic_angle(np.eye(3), R) == pytest.approx(np.linalg.norm(w), abs=1e-12)
         np.testing.assert_allclose(R @ w, w, atol=1e-14)  # the axis is fixed
+
+
+# -- the registry: one answer to "simulated?", options validated once ---------------------
+def test_simulated_is_answered_one_way():
+    from kinlearn.hal import ground_truth_of
+    from kinlearn.hal.registry import is_simulated, shipped_ground_truth
+
+    for name, simulated in (("iiwa14", True), ("soft3cc", True), ("iiwa14-zenoh", False),
+                            ("iiwa14-can", False)):  # fmt: skip
+        assert is_simulated(load_robot_config(name)) is simulated, name
+    with open_robot("soft3cc") as handle:
+        gt = ground_truth_of(handle.robot)
+        assert gt is not None and gt.robot_identity == handle.robot.configure().identity()
+    assert ground_truth_of(object()) is None
+    identity = gt.robot_identity
+    with shipped_ground_truth(identity) as found:
+        assert found is not None and found.robot_identity == identity
+    with shipped_ground_truth({**identity, "limits_hash": "0" * 16}) as found:
+        assert found is None  # the shipped robot changed since: no ground truth
+    with shipped_ground_truth({**identity, "name": "not-shipped"}) as found:
+        assert found is None
+
+
+def test_backend_options_are_validated_once(monkeypatch):
+    from kinlearn.robots.mujoco_arm import MujocoArmOptions
+
+    calls = []
+    validate = MujocoArmOptions.model_validate.__func__
+
+    def counted(cls, data, **kwargs):
+        calls.append(data)
+        return validate(cls, data, **kwargs)
+
+    monkeypatch.setattr(MujocoArmOptions, "model_validate", classmethod(counted))
+    with open_robot("iiwa14"):
+        pass
+    assert len(calls) == 1  # by the registry; the backend gets them validated
