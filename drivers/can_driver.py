@@ -5,9 +5,23 @@ Each control cycle (on the :class:`JointServer` clock) the controllers send one
 counter, state bits, last command counter applied); every 100 ms, and on each
 enable/disable, one ``Heartbeat`` per node (NMT state, owner, error counters).
 They take ``Enable`` (per node or all, with the master's id) and ``Command`` frames
-(position target, rolling counter, master id). Stale counters are dropped, malformed
-frames rejected and counted, commands of a master that did not enable the node are
-refused; the joint server's watchdog halts a node its master stopped commanding.
+(position target, rolling counter, master id). Malformed frames are rejected and
+counted, commands of a master that did not enable the node are refused; the joint
+server's watchdog halts a node its master stopped commanding.
+
+CAN has no authentication: any node on the bus can send any frame, and the master id
+(8 bits, in every heartbeat) is an address, not a credential. What the controllers do
+about forged frames (they cannot refuse one that looks right, so they detect and stop):
+
+- frames arrive in order from one sender, so a command under the owner's id whose
+  counter is not ahead of the last one is either the same frame again (ignored as
+  stale) or proof of a second sender under that id: the owner's joints halt and are
+  released (``conflicts``; one forged command may have been applied first, within the
+  limits, the step check and the rate limiter). A forged far-ahead counter therefore
+  stops the joint instead of locking its master out;
+- a frame on an id this driver transmits (its ``Sync``, ``Status``, ``Heartbeat``) comes
+  from an impostor: every joint halts and is released (``impostors``);
+- halted joints report state bit FORGERY until their next enable.
 
 The tip tracker is a separate device: the driver publishes the simulated tracker on
 Zenoh (``kinlearn/<robot>/pose``, see :mod:`zenoh_driver`), not on the bus.
@@ -41,6 +55,7 @@ log = logging.getLogger(__name__)
 
 _ENABLED, _WATCHDOG = int(StateBit.ENABLED), int(StateBit.WATCHDOG)
 _FAULT, _VALID = int(StateBit.FAULT), int(StateBit.VALID)
+_FORGERY = int(StateBit.FORGERY)
 
 
 class CanDriver:
@@ -71,6 +86,8 @@ class CanDriver:
         self._own_bus = bus is None
         self._tx_lock = threading.Lock()
         self._last_counter: list[int | None] = [None] * dof
+        self._last_frame: list[bytes] = [b""] * dof
+        self._forgery = [False] * dof
         self._ack = [0] * dof
         self._cycle = 0
         self._next_heartbeat = 0.0
@@ -94,7 +111,7 @@ class CanDriver:
                 msg = self.bus.recv(timeout=0.05)
             except (can.CanError, ValueError, TypeError, struct.error) as err:
                 # a garbled serial frame, say: count it, go on
-                self.server.count_malformed()
+                self.server.count("malformed")
                 log.debug("bus receive error: %s", err)
                 in_row += 1
                 # A hung-up port (EIO) fails at once, again and again: back off, never spin.
@@ -121,11 +138,15 @@ class CanDriver:
         try:
             frame = self.proto.decode(msg)
         except CodecError as err:
-            self.server.count_malformed()
+            self.server.count("malformed")
             log.debug("rejected frame: %s", err)
             return
         f = frame.fields
-        if frame.name == "Enable":
+        if frame.name in ("Sync", "Status", "Heartbeat") and (
+            frame.name == "Sync" or frame.node in self.joint_of
+        ):
+            self._impostor(frame)
+        elif frame.name == "Enable":
             joints = (
                 list(range(len(self.node_ids)))
                 if frame.node == 0
@@ -139,6 +160,7 @@ class CanDriver:
                 if self.server.activate(f["MasterId"], joints):
                     for j in joints:
                         self._last_counter[j] = None
+                        self._forgery[j] = False
             else:
                 self.server.deactivate(f["MasterId"], joints)
             for j in joints:
@@ -147,13 +169,20 @@ class CanDriver:
             j = self.joint_of.get(frame.node)
             if j is None:
                 return  # another node's frame
-            if self.server.owner_of(j) != f["MasterId"]:
-                self.server.submit(f["MasterId"], [0.0], [j])  # counted as rejected
+            master = f["MasterId"]
+            if self.server.owner_of(j) != master:
+                self.server.count("rejected")
                 return
-            if not newer(f["Counter"], self._last_counter[j]):
-                self.server.count_stale()
+            data = bytes(msg.data)
+            last = self._last_counter[j]
+            if not newer(f["Counter"], last):
+                if f["Counter"] == last and data == self._last_frame[j]:
+                    self.server.count("stale")  # the same frame again (a double reception)
+                else:
+                    self._conflict(master, frame.node, f["Counter"], last)
                 return
             self._last_counter[j] = f["Counter"]
+            self._last_frame[j] = data
             if j == 0:
                 self.server.record_rtt(f["Ref"], now)
             reason = self.server.submit(
@@ -164,6 +193,30 @@ class CanDriver:
             else:
                 log.debug("node %d: command refused: %s", frame.node, reason)
         # Sync/Status/Heartbeat are ours (or another controller's): nothing to do.
+
+    def _conflict(self, master: int, node: int, counter: int, last: int | None) -> None:
+        """Two senders under ``master``: halt and release every joint it owns."""
+        joints = [j for j in range(len(self.node_ids)) if self.server.owner_of(j) == master]
+        self.server.count("conflicts")
+        self._halt(
+            joints,
+            f"node {node}: a command under master {master} with counter {counter} after "
+            f"{last}: a second sender uses that master id (forged frames)",
+        )
+
+    def _impostor(self, frame) -> None:
+        self.server.count("impostors")
+        self._halt(
+            list(range(len(self.node_ids))),
+            f"a {frame.name} frame on this driver's own id (node {frame.node}): "
+            "another sender poses as it",
+        )
+
+    def _halt(self, joints: list[int], why: str) -> None:
+        for j in joints:
+            self._forgery[j] = True
+        for j in self.server.halt(joints, why=why):
+            self._send_heartbeat(j)
 
     # -- transmit -----------------------------------------------------------------
     def _send(self, *msgs: can.Message) -> None:
@@ -199,7 +252,7 @@ class CanDriver:
         common = _FAULT if cycle.fault else 0
         can_be_valid = joints.valid and not cycle.fault
         for j, node in enumerate(self.node_ids):
-            state = common
+            state = common | (_FORGERY if self._forgery[j] else 0)
             if cycle.owner[j]:
                 state |= _ENABLED
             if cycle.watchdog[j]:

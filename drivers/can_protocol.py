@@ -55,6 +55,7 @@ class StateBit(enum.IntFlag):
     WATCHDOG = 2
     FAULT = 4
     VALID = 8
+    FORGERY = 16  # halted: forged frames seen (two senders under one master id, or on our ids)
 
 
 def _crc8_table() -> list[int]:
@@ -220,7 +221,7 @@ class CanProtocol:
         fields = {
             "Position": self._counts(position) if math.isfinite(position) else 0,
             "Counter": counter & 0xFF,
-            "State": int(state) & 0x0F,
+            "State": int(state) & 0x1F,
             "Ack": ack & 0xFF,
         }
         return self._frame(self.status, STATUS_BASE + node, fields, crc=True)

@@ -22,6 +22,14 @@ interface over one end of a socat pty pair (the driver on the other end), or
 
 The tip pose is not on the bus: ``pose_sensor()`` is the Zenoh tracker at
 ``tracker_endpoint`` (or the config's ``pose_sensor`` section, see the registry).
+
+CAN has no authentication, so the client watches for forged frames and stops
+(``LinkLostError``) when it sees one: a ``Command`` or ``Enable`` under its own master
+id (it never receives its own frames), two different ``Status`` frames for one node in
+one cycle, or two different ``Sync`` frames for one cycle; it then disables its nodes at
+once. Nodes that halted on forged frames say so (state bit FORGERY). Cycle numbers pass
+a ``SequenceWindow``, so one forged ``Sync`` with a huge number cannot make the real
+cycles look stale.
 """
 
 from __future__ import annotations
@@ -35,10 +43,11 @@ from collections import deque
 
 import can
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from kinlearn.drivers.can_protocol import (
     HEARTBEAT_PERIOD,
+    MAX_NODE,
     CanProtocol,
     PreparedCommands,
     StateBit,
@@ -47,6 +56,7 @@ from kinlearn.drivers.can_protocol import (
 )
 from kinlearn.drivers.codec import CodecError
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+from kinlearn.drivers.sequence_window import SequenceWindow, Verdict
 from kinlearn.errors import LifecycleError, LinkLostError
 from kinlearn.hal.config import RobotConfig, validate_model
 from kinlearn.hal.description import RobotDescription
@@ -89,6 +99,13 @@ class CanRobot(Robot):
             None, ge=0, description="µs: hold this CPU wake-up latency limit while configured"
         )
 
+        @field_validator("node_ids")
+        @classmethod
+        def _node_range(cls, v):
+            if v is not None and not all(1 <= n <= MAX_NODE for n in v):
+                raise ValueError(f"CAN node ids are 1..{MAX_NODE}, got {v}")
+            return v
+
     def __init__(self, config: RobotConfig, options: Options | None = None, *, bus=None) -> None:
         super().__init__()
         self.config = config
@@ -115,7 +132,12 @@ class CanRobot(Robot):
         self._beat_owner = np.zeros(n, dtype=int)
         self._time_offset = 0.0
         self._last_ticks: int | None = None
+        self._cycles = SequenceWindow(period=config.control_period)
+        self._sync_data = b""
+        self._status_data: list[bytes] = [b""] * n
+        self.forgery: str | None = None  # what forged frame was seen (sticky until close)
         self.malformed = 0
+        self.stale = 0
         self._tx_lock = threading.Lock()
         self._arm_lock = threading.Lock()  # _armed, _answered, _hold; taken before _tx_lock
         self._armed: PreparedCommands | None = None  # write()'s, until a cycle takes them
@@ -181,7 +203,7 @@ class CanRobot(Robot):
             except CodecError:
                 self.malformed += 1
                 continue
-            self._on_frame(frame)
+            self._on_frame(frame, bytes(msg.data))
 
     def _robot_time(self, ticks: int) -> float:
         if self._last_ticks is not None and ticks < self._last_ticks:
@@ -189,25 +211,57 @@ class CanRobot(Robot):
         self._last_ticks = ticks
         return self._time_offset + self.proto.time(ticks)
 
-    def _on_frame(self, frame) -> None:
+    def _forged(self, what: str) -> None:
+        """Forged frames seen: stop trusting the bus, and disable the nodes we enabled.
+
+        The disable matters: a forger who got one command in under our id would
+        otherwise become, for the nodes, their owner the moment we stop sending.
+        """
+        first = self.forgery is None
+        if first:
+            self.forgery = what
+            log.warning("CAN %s: forged frames: %s", self.options.channel, what)
+        if first and self._active.is_set():
+            self._active.clear()
+            try:
+                self._send_enable(False)
+            except (can.CanError, OSError) as err:
+                log.warning("could not send disable: %s", err)
+        with self._cond:
+            self._cond.notify_all()
+
+    def _on_frame(self, frame, data: bytes = b"") -> None:
         f = frame.fields
         if frame.name == "Sync":
-            self._sync = (f["Cycle"], self._robot_time(f["Time"]))
+            cycle = f["Cycle"]
+            if self._sync is not None and cycle == self._sync[0]:
+                if data != self._sync_data:
+                    self._forged(f"two different Sync frames for cycle {cycle}")
+                return
+            verdict = self._cycles.offer(cycle, time.monotonic())
+            if verdict in (Verdict.STALE, Verdict.JUMP):
+                self.stale += 1
+                return
+            if verdict is Verdict.RESYNC:
+                self._latest = None  # a restarted driver counts from 1 again
+            self._sync = (cycle, self._robot_time(f["Time"]))
+            self._sync_data = data
             self._seen[:] = False
         elif frame.name == "Status":
             j = self.joint_of.get(frame.node)
             if j is None or self._sync is None or f["Counter"] != self._sync[0] & 0xFF:
                 return
+            if self._seen[j]:
+                if data != self._status_data[j]:
+                    self._forged(f"two different Status frames from node {frame.node} in a cycle")
+                return
+            self._status_data[j] = data
             self._positions[j] = self.proto.position(f["Position"])
             self._states[j] = f["State"]
             self._seen[j] = True
             if self._seen.all():
                 cycle, t = self._sync
                 self._seen[:] = False
-                # Only this thread writes _latest, so it reads it without the lock.
-                latest = self._latest
-                if latest is not None and cycle <= latest.seq and cycle >= 16:
-                    return  # stale (a restarted driver counts from 1 again)
                 valid = self._states & StateBit.VALID
                 theta = np.where(valid, self._positions, np.nan)
                 c = _CycleState(cycle, t, theta, self._states.copy())
@@ -224,6 +278,10 @@ class CanRobot(Robot):
                     self._beat_time[j] = time.monotonic()
                     self._beat_owner[j] = f["Owner"]
                     self._cond.notify_all()
+        elif frame.name in ("Command", "Enable") and f["MasterId"] == self.master_id:
+            # We never receive our own frames: another sender uses our master id.
+            if frame.name == "Enable" or frame.node in self.joint_of:
+                self._forged(f"a {frame.name} frame under our master id {self.master_id}")
 
     def _answer_armed(self, c: _CycleState) -> None:
         """The receive thread: send write()'s armed commands the moment cycle ``c`` completes.
@@ -259,8 +317,23 @@ class CanRobot(Robot):
                 f"CAN nodes {late}: no heartbeat for {self._heartbeat_limit:g} s (link lost)"
             )
 
+    def _check_forgery(self) -> None:
+        if self.forgery is not None:
+            self._active.clear()
+            raise LinkLostError(
+                f"CAN {self.options.channel}: forged frames on the bus ({self.forgery}); "
+                "a CAN bus has no authentication: find the other sender"
+            )
+
     def _refusal(self, c: _CycleState) -> str | None:
         """Why the nodes would not follow a command answering cycle ``c`` (None: they would)."""
+        if self.forgery is not None:
+            return f"forged frames on the bus ({self.forgery})"
+        if (c.state & StateBit.FORGERY).any():
+            return (
+                "they halted on forged frames (another sender uses our master id, or their "
+                "node ids)"
+            )
         if not (c.state & StateBit.ENABLED).all():
             if (c.state & StateBit.WATCHDOG).any():
                 return "their watchdog stopped the robot"
@@ -282,6 +355,7 @@ class CanRobot(Robot):
         deadline = time.monotonic() + timeout
         with self._cond:
             while self._latest is None or self._latest.seq <= seq:
+                self._check_forgery()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise LinkLostError(
@@ -316,6 +390,7 @@ class CanRobot(Robot):
         return self.config.robot_description()
 
     def _read(self) -> JointSample:
+        self._check_forgery()
         self._check_heartbeats()
         c = self._latest_cycle()
         if c.seq == self._last_read_seq and self._last_read_invalid:
@@ -326,6 +401,7 @@ class CanRobot(Robot):
         return sample
 
     def _read_since(self, seq: int) -> list[JointSample]:
+        self._check_forgery()
         self._check_heartbeats()
         self._latest_cycle()  # raises after a silence
         with self._cond:

@@ -1,4 +1,4 @@
-"""The kinlearn driver wire format, version 1: the one module that encodes and decodes it.
+"""The kinlearn driver wire format, version 2: the one module that encodes and decodes it.
 
 Why a fixed binary layout and not a general serializer: every cyclic message is a
 handful of float64 values, sent 200 to 1,000 times a second; ``struct`` packs one in
@@ -11,31 +11,45 @@ Cyclic message (little endian)::
 
     offset size field
     0      2    magic   b"KL"
-    2      1    version 1
-    3      1    kind    1 state, 2 command, 3 control, 4 pose
-    4      2    flags   kind-specific bits (below)
-    6      2    n       number of float64 values that follow the header
+    2      1    version 2
+    3      1    kind    1 state, 2 command, 3 control, 4 pose, 5 reply
+    4      2    flags   kind-specific bits (below); 0x8000 SIGNED: a MAC follows the body
+    6      2    n       number of 8-byte words in the body
     8      8    seq     sequence number of the sender, strictly increasing
-    16     8    client  state: the activated client (0 = none); command/control: sender id
+    16     8    tag     the session (``session_keys.tag_of`` of the client's public key):
+                        state: the session it is signed for (0 = none); command/control:
+                        the sender's; reply: the requester's
     24     8    ref     state: seq of the last command applied; command: seq of the state
-                        it answers (for round-trip measurement); otherwise 0
+                        it answers (for round-trip measurement); reply: seq of the control
+                        it answers; otherwise 0
     32     8    t       float64 timestamp, s, on the sender's monotonic clock
-    40     8n   values  float64[n]
-    40+8n  4    crc     CRC-32 (zlib) of bytes [0, 40+8n)
+    40     8n   body    float64[n] values, or a 32-byte X25519 public key (n = 4)
+    40+8n  16   mac     only if SIGNED: keyed BLAKE2b-128 of bytes [0, 40+8n)
+    ...    4    crc     CRC-32 (zlib) of every byte before it
 
-Kinds and values:
+Kinds, bodies and what must be signed (``session_keys``: one key per direction):
 
-- ``state``   (driver → client) ``theta[dof]``; flags VALID, ACTIVE, WATCHDOG, FAULT.
-- ``command`` (client → driver) ``theta[dof]`` target positions.
-- ``control`` (client → driver) no values; flags ACTIVATE or DEACTIVATE.
+- ``state``   (driver → all) ``theta[dof]``; flags VALID, ACTIVE, WATCHDOG, FAULT. Signed
+  with the driver→client key of the session in ``tag`` (the owner, or the last one);
+  ACTIVE says that session still owns the robot. Unsigned while no client ever activated.
+- ``command`` (client → driver) ``theta[dof]`` target positions. Always signed.
+- ``control`` (client → driver, a query on the control key): ACTIVATE carries the
+  client's public key (unsigned: there is no key yet; ``tag`` must be its tag);
+  DEACTIVATE has no body and is signed.
+- ``reply``   (driver → the querier) GRANTED or REFUSED; a granted activation carries the
+  driver's public key and is signed with the new session's driver→client key.
 - ``pose``    (tracker → client) position[3] (m) then the rotation matrix row by row
-  [9]; flag VALID.
+  [9]; flag VALID. Unsigned (the CAN driver's tracker has no session).
+
+Version 1 put the owner's client id, the only credential, in every state: any session
+on the endpoint could deactivate or command as the owner. Version 2 sends no credential.
 
 Decoding checks, in order: length, magic, version, kind, n against the length, CRC,
-kind-specific value count, finite timestamp and (for commands and valid poses)
-finite values. Any failure raises :class:`CodecError`; the caller counts it and
-moves on. A receiver drops a message whose ``seq`` is not above the last one it
-accepted from that sender (stale or out of order).
+kind-specific body size and signing, the tag of an activation key, finite timestamp and
+(for commands and valid poses) finite values. Any failure raises :class:`CodecError`; the
+caller counts it and moves on. The MAC is checked by the receiver that holds the key
+(:func:`signed_by`), then ``seq``: a message whose ``seq`` is not above the last one
+accepted from that session is dropped (stale or replayed).
 """
 
 from __future__ import annotations
@@ -50,14 +64,16 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kinlearn.drivers.session_keys import MAC_SIZE, PUBLIC_KEY_SIZE, mac, mac_ok, tag_of
 from kinlearn.errors import RuntimeFailure
 from kinlearn.hal.description import RobotDescription
 
 MAGIC = b"KL"
-VERSION = 1
+VERSION = 2
 HEADER = struct.Struct("<2sBBHHQQQd")
 CRC = struct.Struct("<I")
 MAX_VALUES = 256
+KEY_WORDS = PUBLIC_KEY_SIZE // 8
 DESCRIPTION_SCHEMA = "kinlearn.driver.description"
 STATS_SCHEMA = "kinlearn.driver.stats"
 
@@ -71,15 +87,19 @@ class Kind(enum.IntEnum):
     COMMAND = 2
     CONTROL = 3
     POSE = 4
+    REPLY = 5
 
 
 class Flag(enum.IntFlag):
     VALID = 1  # state/pose: the measurement is good
-    ACTIVE = 2  # state: the driver follows commands of ``client``
+    ACTIVE = 2  # state: the session in ``tag`` owns the robot
     WATCHDOG = 4  # state: the watchdog halted the robot since the last activation
     FAULT = 8  # state: the driver's robot raised; holding
     ACTIVATE = 16  # control
     DEACTIVATE = 32  # control
+    GRANTED = 64  # reply
+    REFUSED = 128  # reply
+    SIGNED = 0x8000  # any kind: a MAC follows the body
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,36 +109,39 @@ class Message:
     kind: Kind
     seq: int
     t: float
-    values: np.ndarray
+    values: np.ndarray  # float64 body (empty for key-carrying and empty messages)
     flags: int = 0
-    client: int = 0
+    tag: int = 0
     ref: int = 0
+    key: bytes | None = None  # an X25519 public key (activate, granted reply)
 
     def has(self, flag: Flag) -> bool:
         return bool(self.flags & flag)
 
 
-def encode(message: Message) -> bytes:
-    values = np.ascontiguousarray(message.values, dtype="<f8")
-    n = values.size
+def _pack(kind, flags, seq, tag, ref, t, body: bytes, key: bytes | None) -> bytes:
+    if len(body) % 8:
+        raise ValueError("the body is a whole number of 8-byte words")
+    n = len(body) // 8
     if n > MAX_VALUES:
         raise ValueError(f"{n} values exceed the maximum of {MAX_VALUES}")
-    head = HEADER.pack(
-        MAGIC,
-        VERSION,
-        int(message.kind),
-        int(message.flags) & 0xFFFF,
-        n,
-        message.seq,
-        message.client,
-        message.ref,
-        float(message.t),
+    flags = (int(flags) & 0x7FFF) | (int(Flag.SIGNED) if key is not None else 0)
+    head = HEADER.pack(MAGIC, VERSION, int(kind), flags, n, seq, tag, ref, float(t))
+    data = head + body
+    if key is not None:
+        data += mac(key, data)
+    return data + CRC.pack(zlib.crc32(data))
+
+
+def encode(message: Message, *, key: bytes | None = None) -> bytes:
+    """The wire bytes of ``message``; signed (MAC appended) when ``key`` is given."""
+    if message.key is not None:
+        body = bytes(message.key)
+    else:
+        body = np.ascontiguousarray(message.values, dtype="<f8").tobytes()
+    return _pack(
+        message.kind, message.flags, message.seq, message.tag, message.ref, message.t, body, key
     )
-    body = head + values.tobytes()
-    return body + CRC.pack(zlib.crc32(body))
-
-
-_VALUE_COUNT = {Kind.CONTROL: 0, Kind.POSE: 12}
 
 
 class Header(NamedTuple):
@@ -128,21 +151,37 @@ class Header(NamedTuple):
     flags: int
     n: int
     seq: int
-    client: int
+    tag: int
     ref: int
     t: float
 
 
+def _words(kind: Kind, flags: int, dof: int | None) -> tuple[int | None, ...]:
+    """The body sizes (in words) a message of this kind and flags may have."""
+    if kind is Kind.POSE:
+        return (12,)
+    if kind is Kind.CONTROL:
+        return (KEY_WORDS,) if flags & Flag.ACTIVATE else (0,)
+    if kind is Kind.REPLY:
+        return (KEY_WORDS, 0) if flags & Flag.GRANTED else (0,)
+    return (dof,)
+
+
+def _exactly_one(flags: int, a: Flag, b: Flag) -> bool:
+    return bool(flags & a) != bool(flags & b)
+
+
 def decode_header(data: bytes, *, dof: int | None = None) -> Header:
-    """Check everything but the values and return the header, or raise :class:`CodecError`.
+    """Check everything but the values and the MAC; return the header or raise CodecError.
 
     The checks of :func:`decode` up to the timestamp (length, magic, version, kind,
-    n against the length, CRC, value count, finite ``t``), without building the value
-    array: the client's receive thread answers a state from its header alone.
+    n against the length, CRC, body size, signing rules, finite ``t``), without
+    building the value array: the client's receive thread answers a state from its
+    header alone (after :func:`signed_by`).
     """
     if len(data) < HEADER.size + CRC.size:
         raise CodecError(f"truncated: {len(data)} bytes, the header alone is {HEADER.size}")
-    magic, version, kind, flags, n, seq, client, ref, t = HEADER.unpack_from(data)
+    magic, version, kind, flags, n, seq, tag, ref, t = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise CodecError("bad magic")
     if version != VERSION:
@@ -151,80 +190,128 @@ def decode_header(data: bytes, *, dof: int | None = None) -> Header:
         kind = Kind(kind)
     except ValueError:
         raise CodecError(f"unknown message kind {kind}") from None
-    expected = HEADER.size + 8 * n + CRC.size
+    signed = bool(flags & Flag.SIGNED)
+    expected = HEADER.size + 8 * n + (MAC_SIZE if signed else 0) + CRC.size
     if n > MAX_VALUES or len(data) != expected:
         raise CodecError(f"length {len(data)} does not match {n} values ({expected} bytes)")
     (crc,) = CRC.unpack_from(data, expected - CRC.size)
     if crc != zlib.crc32(memoryview(data)[: expected - CRC.size]):
         raise CodecError("CRC mismatch")
-    want = _VALUE_COUNT.get(kind, dof)
-    if want is not None and n != want:
-        raise CodecError(f"{kind.name.lower()} carries {n} values, expected {want}")
+    allowed = _words(kind, flags, dof)
+    if None not in allowed and n not in allowed:
+        raise CodecError(f"{kind.name.lower()} carries {n} values, expected {allowed[0]}")
+    if kind is Kind.COMMAND and not signed:
+        raise CodecError("an unsigned command")
+    if kind is Kind.CONTROL:
+        if not _exactly_one(flags, Flag.ACTIVATE, Flag.DEACTIVATE):
+            raise CodecError("control must set exactly one of ACTIVATE, DEACTIVATE")
+        if bool(flags & Flag.DEACTIVATE) != signed:
+            raise CodecError("a deactivation is signed, an activation is not")
+    if kind is Kind.REPLY and not _exactly_one(flags, Flag.GRANTED, Flag.REFUSED):
+        raise CodecError("reply must set exactly one of GRANTED, REFUSED")
+    if kind is Kind.POSE and signed:
+        raise CodecError("a signed pose")
     if not math.isfinite(t):
         raise CodecError("timestamp is not finite")
-    return Header(kind, flags, n, seq, client, ref, t)
+    return Header(kind, flags, n, seq, tag, ref, t)
+
+
+def signed_by(data: bytes, key: bytes) -> bool:
+    """Whether checked message ``data`` carries a valid MAC under ``key`` (False if unsigned)."""
+    (flags,) = _FLAGS.unpack_from(data, 4)
+    if not flags & Flag.SIGNED:
+        return False
+    end = len(data) - CRC.size
+    view = memoryview(data)
+    return mac_ok(key, view[: end - MAC_SIZE], bytes(view[end - MAC_SIZE : end]))
 
 
 def decode(payload: bytes, *, dof: int | None = None) -> Message:
-    """Decode one cyclic message or raise :class:`CodecError`.
+    """Decode one cyclic message or raise :class:`CodecError` (the MAC is not checked here).
 
     ``dof``: when given, state and command messages must carry exactly that many values.
     """
     data = bytes(payload)
     h = decode_header(data, dof=dof)
     kind, flags = h.kind, h.flags
+    if h.n == KEY_WORDS and kind in (Kind.CONTROL, Kind.REPLY):
+        key = data[HEADER.size : HEADER.size + PUBLIC_KEY_SIZE]
+        if kind is Kind.CONTROL and tag_of(key) != h.tag:
+            raise CodecError("activation: the tag is not that of the key")
+        return Message(kind, h.seq, h.t, np.zeros(0), flags, h.tag, h.ref, key)
     values = np.frombuffer(data, dtype="<f8", count=h.n, offset=HEADER.size).astype(np.float64)
     must_be_finite = kind is Kind.COMMAND or (kind is Kind.POSE and flags & Flag.VALID)
     if must_be_finite and not np.all(np.isfinite(values)):
         raise CodecError(f"{kind.name.lower()} contains NaN or inf")
-    if kind is Kind.CONTROL and bool(flags & Flag.ACTIVATE) == bool(flags & Flag.DEACTIVATE):
-        raise CodecError("control must set exactly one of ACTIVATE, DEACTIVATE")
-    return Message(kind, h.seq, h.t, values, flags, h.client, h.ref)
+    return Message(kind, h.seq, h.t, values, flags, h.tag, h.ref)
 
 
 # -- typed helpers ---------------------------------------------------------------
-def state(seq: int, t: float, theta, *, flags: int, owner: int, ack: int) -> bytes:
-    return encode(Message(Kind.STATE, seq, t, np.asarray(theta), flags, owner, ack))
+def _f8(values) -> bytes:
+    return np.ascontiguousarray(values, dtype="<f8").tobytes()
 
 
-def command(seq: int, t: float, theta, *, client: int, ref: int = 0) -> bytes:
-    return encode(Message(Kind.COMMAND, seq, t, np.asarray(theta), 0, client, ref))
+def state(seq: int, t: float, theta, *, flags: int, tag: int, ack: int, key=None) -> bytes:
+    """A state for session ``tag`` (0: none), signed with its driver→client ``key``."""
+    return _pack(Kind.STATE, flags, seq, tag, ack, t, _f8(theta), key)
+
+
+def command(seq: int, t: float, theta, *, tag: int, key: bytes, ref: int = 0) -> bytes:
+    return _pack(Kind.COMMAND, 0, seq, tag, ref, t, _f8(theta), key)
+
+
+def activate(seq: int, t: float, *, public_key: bytes) -> bytes:
+    """The activation request of the session whose public key is ``public_key``."""
+    return _pack(
+        Kind.CONTROL, Flag.ACTIVATE, seq, tag_of(public_key), 0, t, bytes(public_key), None
+    )
+
+
+def deactivate(seq: int, t: float, *, tag: int, key: bytes) -> bytes:
+    return _pack(Kind.CONTROL, Flag.DEACTIVATE, seq, tag, 0, t, b"", key)
+
+
+def reply(
+    t: float, *, tag: int, ref: int, granted: bool, public_key: bytes | None = None, key=None
+) -> bytes:
+    """The driver's answer to control ``ref`` of session ``tag``."""
+    flags = Flag.GRANTED if granted else Flag.REFUSED
+    return _pack(Kind.REPLY, flags, 0, tag, ref, t, bytes(public_key or b""), key)
 
 
 class PreparedCommand:
     """A command encoded ahead of time; :meth:`finish` fills in ``seq``, ``t`` and ``ref``.
 
     The client arms one before it waits for a state, so the receive thread only
-    patches three header fields and the CRC (bytes 8, 24 and 32, see the layout above)
-    before it publishes: the result is byte for byte ``command(seq, t, theta, …)``.
+    patches three header fields, the MAC and the CRC (bytes 8, 24 and 32, see the
+    layout above) before it publishes: the result is byte for byte ``command(…)``.
     """
 
-    __slots__ = ("theta", "_body")
+    __slots__ = ("theta", "_body", "_key")
 
-    def __init__(self, theta, *, client: int):
+    def __init__(self, theta, *, tag: int, key: bytes):
         self.theta = np.asarray(theta, dtype=np.float64)
-        self._body = bytearray(command(0, 0.0, self.theta, client=client)[: -CRC.size])
+        self._key = key
+        size = HEADER.size + 8 * self.theta.size
+        self._body = bytearray(command(0, 0.0, self.theta, tag=tag, key=key)[:size])
 
     def finish(self, seq: int, t: float, ref: int) -> bytes:
         body = self._body
         _U64.pack_into(body, 8, seq)
         _U64.pack_into(body, 24, ref)
         _F64.pack_into(body, 32, t)
-        return bytes(body) + CRC.pack(zlib.crc32(body))
+        data = bytes(body) + mac(self._key, body)
+        return data + CRC.pack(zlib.crc32(data))
 
 
 _U64 = struct.Struct("<Q")
 _F64 = struct.Struct("<d")
-
-
-def control(seq: int, t: float, *, client: int, activate: bool) -> bytes:
-    flag = Flag.ACTIVATE if activate else Flag.DEACTIVATE
-    return encode(Message(Kind.CONTROL, seq, t, np.zeros(0), int(flag), client, 0))
+_FLAGS = struct.Struct("<H")
 
 
 def pose(seq: int, t: float, position, rotation, *, valid: bool) -> bytes:
     values = np.concatenate([np.asarray(position, float).ravel(), np.asarray(rotation).ravel()])
-    return encode(Message(Kind.POSE, seq, t, values, int(Flag.VALID) if valid else 0))
+    return _pack(Kind.POSE, Flag.VALID if valid else 0, seq, 0, 0, t, _f8(values), None)
 
 
 def pose_parts(message: Message) -> tuple[np.ndarray, np.ndarray]:

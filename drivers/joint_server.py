@@ -66,7 +66,10 @@ class ServerStats:
     command_gaps: int = 0  # commands missing in an owner's sequence
     stale: int = 0
     malformed: int = 0
-    rejected: int = 0
+    rejected: int = 0  # commands of a client that does not own the joint
+    forged: int = 0  # messages naming the owner's session that fail its MAC
+    conflicts: int = 0  # CAN: two senders under one master id (halted)
+    impostors: int = 0  # CAN: frames on an id this driver transmits (halted)
     refused_activations: int = 0
     activations: int = 0
     watchdog_trips: int = 0
@@ -206,13 +209,27 @@ class JointServer:
             self.stats.accepted += 1
             return None
 
-    def count_malformed(self) -> None:
+    def count(self, counter: str) -> None:
+        """Add one to the ``ServerStats`` field ``counter``."""
         with self._lock:
-            self.stats.malformed += 1
+            setattr(self.stats, counter, getattr(self.stats, counter) + 1)
 
-    def count_stale(self) -> None:
+    def halt(self, joints=None, *, why: str) -> list[int]:
+        """Hold ``joints`` (default all) where they are and release their owners.
+
+        The reaction to evidence that a joint's commands cannot be trusted (two senders
+        under one id on a bus): stopping is safe, following either sender is not.
+        Returns the joints that had an owner.
+        """
+        j = self._joints(joints)
         with self._lock:
-            self.stats.stale += 1
+            owned = j[self._owner[j] != 0]
+            self._owner[j] = 0
+            self._target[j] = self._sent[j]
+            self._pending[j] = False
+        if owned.size:
+            log.warning("halting joints %s: %s", owned.tolist(), why)
+        return owned.tolist()
 
     def record_rtt(self, cycle_id: int, now: float) -> None:
         sent = self.publish_times.get(cycle_id)

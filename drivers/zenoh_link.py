@@ -1,8 +1,15 @@
 """A client's view of one cyclic key: the newest decoded message, with freshness checks.
 
-Used by :class:`ZenohRobot` (state) and :class:`ZenohPoseSensor` (pose): decode, drop
-stale or out-of-order ``seq``, count malformed, keep the newest, and let the caller
-wait for one newer than a given ``seq`` or fail with ``LinkLostError`` after a timeout.
+Used by :class:`ZenohRobot` (state) and :class:`ZenohPoseSensor` (pose): decode, count
+malformed, keep the newest, and let the caller wait for one newer than a given ``seq``
+or fail with ``LinkLostError`` after a timeout. Which messages count as newer:
+
+- before :meth:`trust` (no session, or a reader that never activates): a
+  :class:`SequenceWindow`, so one forged message with a huge ``seq`` cannot make the real
+  stream look stale;
+- after ``trust(tag, key)`` (the robot is activated): only messages signed for that
+  session with its driver→client key, each with a ``seq`` above the last one that
+  verified. Anything else, however it is numbered, is dropped and counted.
 """
 
 from __future__ import annotations
@@ -16,28 +23,59 @@ import zenoh
 
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Kind
+from kinlearn.drivers.sequence_window import SequenceWindow, Verdict
 from kinlearn.errors import LinkLostError
 
 log = logging.getLogger(__name__)
 
 
 class LatestMessage:
-    def __init__(self, kind: Kind, *, dof: int | None, what: str, history: int = 0):
+    def __init__(self, kind: Kind, *, dof: int | None, what: str, period: float, history: int = 0):
         self.kind = kind
         self.dof = dof
         self.what = what
         self.malformed = 0
         self.stale = 0
+        self.implausible = 0  # seq jumps the window refused
+        self.resyncs = 0
+        self.unauthenticated = 0  # dropped while trusting a session: unsigned or bad MAC
+        self.window = SequenceWindow(period=period)
         self._cond = threading.Condition()
         self._latest: codec.Message | None = None
         self._received = 0.0
         self._history: deque[codec.Message] = deque(maxlen=history or 1)
+        self._trust: tuple[int, bytes] | None = None
+        self._trusted_seq = -1
 
+    # -- trust ------------------------------------------------------------------------
+    def trust(self, tag: int, key: bytes) -> None:
+        """From now on accept only messages signed for session ``tag`` with ``key``.
+
+        The newest message is forgotten (it was not checked): :meth:`wait_newer` then
+        returns the first one that verifies. The history stays.
+        """
+        with self._cond:
+            self._trust = (tag, key)
+            self._trusted_seq = -1
+            self._latest = None
+
+    def distrust(self) -> None:
+        with self._cond:
+            self._trust = None
+
+    @property
+    def trusting(self) -> bool:
+        return self._trust is not None
+
+    # -- receive ----------------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
         self.on_payload(sample.payload.to_bytes())
 
-    def on_payload(self, data: bytes) -> None:
-        """Decode, check freshness and keep ``data`` (zenoh's receive thread; never raises)."""
+    def on_payload(self, data: bytes, *, verified: bool = False) -> None:
+        """Decode, check freshness and keep ``data`` (zenoh's receive thread; never raises).
+
+        ``verified``: the caller already checked the MAC under the trusted key.
+        """
         try:
             msg = codec.decode(data, dof=self.dof)
             if msg.kind is not self.kind:
@@ -49,23 +87,51 @@ class LatestMessage:
         except Exception:  # a callback must never raise into zenoh
             log.exception("%s: decoding failed", self.what)
             return
+        now = time.monotonic()
         with self._cond:
-            if self._latest is not None and msg.seq <= self._latest.seq:
-                # A restarted driver starts again at 1: accept it after a silence.
-                if time.monotonic() - self._received < 1.0:
+            trust = self._trust
+            if trust is not None:
+                tag, key = trust
+                if msg.tag != tag or not (verified or codec.signed_by(data, key)):
+                    self.unauthenticated += 1
+                    return
+                if msg.seq <= self._trusted_seq:
                     self.stale += 1
                     return
+                self._trusted_seq = msg.seq
+                self.window.force(msg.seq, now)
+            else:
+                verdict = self.window.offer(msg.seq, now)
+                if verdict is Verdict.STALE:
+                    self.stale += 1
+                    return
+                if verdict is Verdict.JUMP:
+                    self.implausible += 1
+                    log.debug("%s: seq %d jumps too far; dropped", self.what, msg.seq)
+                    return
+                if verdict is Verdict.RESYNC:
+                    self.resyncs += 1
+                    self._history.clear()
+                    log.info("%s: the sequence moved to %d; following it", self.what, msg.seq)
             self._latest = msg
-            self._received = time.monotonic()
+            self._received = now
             self._history.append(msg)
             self._cond.notify_all()
 
     def _alive(self, timeout: float) -> bool:
         return self._latest is not None and time.monotonic() - self._received <= timeout
 
+    def _lost(self, timeout: float, what: str = "message") -> LinkLostError:
+        if self._trust is not None:
+            return LinkLostError(
+                f"{self.what}: no {what} signed for this session for {timeout:g} s (link lost, "
+                "or the driver serves another client now)"
+            )
+        return LinkLostError(f"{self.what}: no {what} for {timeout:g} s (link lost)")
+
     def _check_alive(self, timeout: float) -> None:
         if not self._alive(timeout):
-            raise LinkLostError(f"{self.what}: no message for {timeout:g} s (link lost)")
+            raise self._lost(timeout)
 
     def latest(self, *, timeout: float) -> codec.Message:
         """The newest message; ``LinkLostError`` if none arrived within ``timeout`` s."""
@@ -91,9 +157,7 @@ class LatestMessage:
                 if left <= 0 or not self._cond.wait(left):
                     if self._latest is not None and self._latest.seq > seq:
                         break
-                    raise LinkLostError(
-                        f"{self.what}: no new message for {timeout:g} s (link lost)"
-                    )
+                    raise self._lost(timeout, "new message")
             return self._latest
 
     def since(self, seq: int, *, timeout: float) -> list[codec.Message]:

@@ -41,7 +41,11 @@ class ZenohPoseSensor(PoseSensor):
         self._session = None
         self._sub = None
         self._latest = LatestMessage(
-            Kind.POSE, dof=None, what=self.key, history=self.options.history
+            Kind.POSE,
+            dof=None,
+            what=self.key,
+            period=config.control_period,
+            history=self.options.history,
         )
 
     @classmethod

@@ -5,10 +5,14 @@ Lifecycle on the wire:
 - ``configure()`` opens a client session to ``endpoint`` (loopback unless
   ``allow_remote``), subscribes to the state, queries the driver's description and
   checks it against this config (identity = name + controls + limits hash, control
-  period, units): a mismatch is a ``ConfigError``, no answer a ``LinkLostError``;
-- ``activate()`` sends ``activate`` with this client's random 63-bit id and waits for
-  a state naming it as owner; a driver owned by another client refuses
-  (``LifecycleError``);
+  period, units): a mismatch is a ``ConfigError``, no answer a ``LinkLostError``, and
+  two different answers (another session posing as the driver) a ``LinkLostError``;
+- ``activate()`` opens a session (``session_keys``): it queries the control key with
+  an ephemeral public key, takes the driver's key from the one answer (two answers:
+  refused, an impostor is on the endpoint), derives the session keys and waits for a
+  state signed for the session that shows it owns the robot. A driver owned by another
+  client refuses (``LifecycleError``). From then on only states signed for this
+  session count (``LatestMessage.trust``); commands and the deactivation are signed;
 - ``write()`` is paced by the driver's clock: it waits for a state newer than the
   one the previous command answered, then publishes one command referring to it, so a
   loop of ``write()`` calls runs at the driver's control period. It raises
@@ -29,7 +33,6 @@ the driver's watchdog stops the robot.
 from __future__ import annotations
 
 import logging
-import secrets
 import threading
 import time
 
@@ -40,6 +43,7 @@ from pydantic import Field
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+from kinlearn.drivers.session_keys import KeyPair, SessionKeys
 from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
 from kinlearn.drivers.zenoh_link import LatestMessage
 from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
@@ -92,8 +96,8 @@ class ZenohRobot(Robot):
         super().__init__()
         self.config = config
         self.options = options or self.Options()
-        self.client_id = secrets.randbits(63) | 1
         self.keys = keys(config.name, self.options.prefix)
+        self._session_keys: SessionKeys | None = None  # this activation's
         self._dof = len(config.controls)
         self._session = None
         self._handles: list = []
@@ -112,6 +116,11 @@ class ZenohRobot(Robot):
         self._theta_hold: np.ndarray | None = None
         self.driver_info: dict = {}
         self._latency: CpuLatencyRequest | None = None
+
+    @property
+    def tag(self) -> int | None:
+        """The public name of this activation's session (None while not activated)."""
+        return None if self._session_keys is None else self._session_keys.tag
 
     @classmethod
     def from_config(cls, config: RobotConfig) -> ZenohRobot:
@@ -141,7 +150,11 @@ class ZenohRobot(Robot):
         dof = self._dof
         self._session = open_session(o, listen=False)
         self._rx = LatestMessage(
-            Kind.STATE, dof=dof, what=f"{self.keys['state']}", history=o.history
+            Kind.STATE,
+            dof=dof,
+            what=f"{self.keys['state']}",
+            period=self.config.control_period,
+            history=o.history,
         )
         # Direct: _on_state runs on zenoh's receive thread, not on a Python thread fed
         # by a channel; one thread wake-up less in the state→command round trip.
@@ -154,10 +167,7 @@ class ZenohRobot(Robot):
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
-        self._control_pub = self._session.declare_publisher(
-            self.keys["control"], congestion_control=zenoh.CongestionControl.BLOCK
-        )
-        self._handles += [self._command_pub, self._control_pub]
+        self._handles.append(self._command_pub)
         description = self._query_description()
         check_description(self.config, description)
         # A state must flow before we call the driver alive.
@@ -165,17 +175,37 @@ class ZenohRobot(Robot):
         self._latency = CpuLatencyRequest.for_backend(o.cpu_latency, file=self.config.source)
         return self.config.robot_description()
 
+    def _ask(self, key: str, *, payload: bytes | None = None, timeout: float) -> list[bytes]:
+        """Every answer to a query on ``key``: all queryables, no consolidation.
+
+        A driver is the only session that may answer its keys; a second answer means
+        another session poses as it, so the callers refuse rather than pick one.
+        """
+        replies = self._session.get(
+            key,
+            payload=payload,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+    def _impostor(self, key: str, n: int) -> LinkLostError:
+        return LinkLostError(
+            f"{n} sessions answer {key} at {self.options.endpoint}: another process poses "
+            "as the driver; refusing (run the driver with authentication and access control)"
+        )
+
     def _query_description(self) -> RobotDescription:
         deadline = time.monotonic() + self.options.connect_timeout
         last_error = "no answer"
         while time.monotonic() < deadline:
-            for reply in self._session.get(self.keys["description"], timeout=0.5):
-                if reply.ok is None:
-                    continue
+            answers = set(self._ask(self.keys["description"], timeout=0.5))
+            if len(answers) > 1:
+                raise self._impostor(self.keys["description"], len(answers))
+            for payload in answers:
                 try:
-                    description, self.driver_info = codec.decode_description(
-                        reply.ok.payload.to_bytes()
-                    )
+                    description, self.driver_info = codec.decode_description(payload)
                     return description
                 except CodecError as err:
                     last_error = str(err)
@@ -199,31 +229,63 @@ class ZenohRobot(Robot):
     def _read_since(self, seq: int) -> list[JointSample]:
         return [self._sample(m) for m in self._rx.since(seq, timeout=self.options.timeout)]
 
-    def _send_control(self, activate: bool) -> None:
-        with self._send_lock:
-            self._ctl_seq += 1
-            self._control_pub.put(
-                codec.control(
-                    self._ctl_seq, time.monotonic(), client=self.client_id, activate=activate
-                )
-            )
+    def _answer(self, request: bytes, tag: int, seq: int, *, timeout: float):
+        """The driver's one reply to control ``request`` as ``(message, raw)``, or None."""
+        answers = []
+        for payload in self._ask(self.keys["control"], payload=request, timeout=timeout):
+            try:
+                msg = codec.decode(payload, dof=self._dof)
+            except CodecError:
+                continue
+            if msg.kind is Kind.REPLY and msg.tag == tag and msg.ref == seq:
+                answers.append((msg, payload))
+        if len(answers) > 1:
+            raise self._impostor(self.keys["control"], len(answers))
+        return answers[0] if answers else None
 
     def _activate(self, hold: np.ndarray) -> None:
-        self._send_control(True)
-        deadline = time.monotonic() + self.options.connect_timeout
-        seq = self._rx.latest(timeout=self.options.timeout).seq
-        seen = 0
-        while True:
-            msg = self._rx.wait_newer(seq, timeout=self.options.timeout)
-            seq, seen = msg.seq, seen + 1
-            if msg.has(Flag.ACTIVE) and msg.client == self.client_id:
-                break
-            # States sent before our request arrived may show the old owner: wait 3.
-            if msg.has(Flag.ACTIVE) and seen >= 3:
-                raise LifecycleError(f"driver {self.keys['state']} is activated by another client")
+        o = self.options
+        pair = KeyPair()
+        self._ctl_seq += 1
+        seq = self._ctl_seq
+        request = codec.activate(seq, time.monotonic(), public_key=pair.public)
+        tag = codec.decode(request).tag
+        answer = self._answer(request, tag, seq, timeout=o.connect_timeout)
+        if answer is None:
+            raise LinkLostError(f"driver {self.keys['control']} did not answer the activation")
+        msg, raw = answer
+        if msg.has(Flag.REFUSED):
+            raise LifecycleError(f"driver {self.keys['state']} is activated by another client")
+        try:
+            session = pair.session(msg.key, client_side=True)
+        except (TypeError, ValueError) as err:
+            raise LinkLostError(f"driver's activation answer is unusable: {err}") from None
+        if not codec.signed_by(raw, session.driver_to_client):
+            raise LinkLostError("driver's activation answer does not verify")
+        self._session_keys = session
+        self._rx.trust(session.tag, session.driver_to_client)
+        # The first state signed for this session that shows it owns the robot.
+        deadline = time.monotonic() + o.connect_timeout
+        state = self._rx.wait_newer(-1, timeout=o.connect_timeout)
+        while not (state.has(Flag.ACTIVE) and state.tag == session.tag):
             if time.monotonic() > deadline:
-                raise LinkLostError("driver did not confirm activation")
-        self._answered = seq
+                self._rx.distrust()
+                self._session_keys = None
+                raise LinkLostError("driver did not confirm the activation")
+            state = self._rx.wait_newer(state.seq, timeout=o.timeout)
+        # The hold came from states read before the session existed, unchecked: it must
+        # be where the driver's signed state says the robot is (within the command step).
+        d = self.config.robot_description()
+        step = d.velocity * d.control_period * 4.0
+        if state.has(Flag.VALID) and np.any(np.abs(state.values - hold) > step):
+            self._rx.distrust()
+            self._session_keys = None
+            self._send_deactivate(session)
+            raise LinkLostError(
+                "the state read before activation is not where the driver's signed state "
+                "puts the robot (a forged state on the endpoint?); deactivated"
+            )
+        self._answered = state.seq
         self._theta_hold = np.array(hold, dtype=np.float64)
         self._last_sent = time.monotonic()
         self._active.set()
@@ -236,52 +298,63 @@ class ZenohRobot(Robot):
             self._command_pub.put(prepared.finish(self._cmd_seq, time.monotonic(), ref))
             self._last_sent = time.monotonic()
 
+    def _prepare(self, theta: np.ndarray) -> codec.PreparedCommand:
+        keys = self._session_keys
+        return codec.PreparedCommand(theta, tag=keys.tag, key=keys.client_to_driver)
+
     def _send_command(self, theta: np.ndarray, ref: int) -> None:
-        self._send_prepared(codec.PreparedCommand(theta, client=self.client_id), ref)
+        self._send_prepared(self._prepare(theta), ref)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         """zenoh's receive thread: answer the armed command first, then store the state."""
         data = sample.payload.to_bytes()
+        verified = False
         if self._armed is not None:
             try:
-                self._answer_armed(data)
+                verified = self._answer_armed(data)
             except Exception:  # never raise into zenoh; write() answers the state instead
                 log.exception("%s: answering the state failed", self.keys["state"])
-        self._rx.on_payload(data)
+        self._rx.on_payload(data, verified=verified)
 
-    def _answer_armed(self, data: bytes) -> None:
+    def _answer_armed(self, data: bytes) -> bool:
         """Publish the armed command for this state, from its checked header alone.
 
         The state→command round trip runs through here: on this machine every
         Python line after a wake-up costs several µs, so no value array, no lock
         but the arm lock, and the command is pre-encoded (``PreparedCommand``).
+        Returns whether ``data`` was found signed for this session (so that
+        ``on_payload`` need not check the MAC again).
         """
+        keys = self._session_keys
         try:
             head = codec.decode_header(data, dof=self._dof)
         except CodecError:
-            return  # on_payload counts it
-        if head.kind is not Kind.STATE or not (
-            head.flags & Flag.ACTIVE and head.client == self.client_id
-        ):
-            return  # write() wakes on it and raises if the driver released us
+            return False  # on_payload counts it
+        if keys is None or head.kind is not Kind.STATE or head.tag != keys.tag:
+            return False
+        if not codec.signed_by(data, keys.driver_to_client):
+            return False  # a forgery: on_payload counts it
+        if not head.flags & Flag.ACTIVE:
+            return True  # write() wakes on it and raises: the driver released us
         # Only the newest state: an out-of-order one is left to on_payload to drop.
         # After a silence there is no newest: write() decides.
         newest = self._rx.newest_seq(timeout=self.options.timeout)
         if newest is None or head.seq <= newest:
-            return
+            return True
         with self._arm_lock:
             armed = self._armed
             if armed is None or head.seq <= self._answered or not self._active.is_set():
-                return
+                return True
             self._send_prepared(armed, head.seq)  # raises: left armed for write()
             self._armed = None
             self._answered = head.seq
             self._theta_hold = armed.theta
             self.commands_on_receive += 1
+        return True
 
     def _write(self, theta: np.ndarray) -> None:
         theta = np.array(theta, dtype=np.float64)
-        prepared = codec.PreparedCommand(theta, client=self.client_id)
+        prepared = self._prepare(theta)
         with self._arm_lock:
             answered = self._answered
             self._armed = prepared
@@ -294,7 +367,7 @@ class ZenohRobot(Robot):
         if sent:  # the receive thread answered a state with it
             return
         with self._arm_lock:
-            if not (msg.has(Flag.ACTIVE) and msg.client == self.client_id):
+            if not (msg.has(Flag.ACTIVE) and msg.tag == self.tag):
                 why = (
                     "its watchdog stopped the robot" if msg.has(Flag.WATCHDOG) else "it released us"
                 )
@@ -327,7 +400,24 @@ class ZenohRobot(Robot):
             self._armed = None
         if self._keepalive is not None:
             self._keepalive.join(timeout=1.0)
-        self._send_control(False)
+        keys = self._session_keys
+        try:
+            if keys is not None:
+                self._send_deactivate(keys)
+        finally:
+            self._rx.distrust()
+            self._session_keys = None
+
+    def _send_deactivate(self, keys: SessionKeys) -> None:
+        """Send the signed deactivation; a lost answer is no failure (the watchdog releases)."""
+        with self._send_lock:
+            self._ctl_seq += 1
+            seq = self._ctl_seq
+        request = codec.deactivate(seq, time.monotonic(), tag=keys.tag, key=keys.client_to_driver)
+        try:
+            self._answer(request, keys.tag, seq, timeout=min(self.options.timeout, 0.5))
+        except LinkLostError as err:
+            log.warning("deactivation: %s", err)
 
     def _close(self) -> None:
         self._active.clear()

@@ -8,22 +8,60 @@ Examples::
 
 The robot named by ``--robot`` must be an in-process backend (a simulator); the
 client then uses ``iiwa14-zenoh`` or ``iiwa14-can``, which describe the same robot.
-The driver runs until interrupted (Ctrl-C / SIGTERM) or for ``--duration`` s, and
-prints its counters at the end (``--stats FILE`` also writes them as JSON).
+The driver runs until interrupted or for ``--duration`` s, then stops the cycle (the
+robot holds), closes, and prints its counters (``--stats FILE`` also writes them as
+JSON; the file is opened before serving). Exit codes: 0 after ``--duration``, 130 after
+Ctrl-C, 143 after SIGTERM, 2 for bad input (checked before anything opens), 1 when the
+link cannot be opened.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import signal
 import sys
-import threading
 from pathlib import Path
 
-from kinlearn.errors import ConfigError
+from kinlearn.errors import ConfigError, RuntimeFailure
 
 _REMOTE_BACKENDS = {"zenoh", "can"}
+
+WATCHDOG_RANGE = (0.02, 5.0)  # s; and at least WATCHDOG_MIN_PERIODS control periods
+WATCHDOG_MIN_PERIODS = 4
+MAX_BITRATE = 1_000_000  # ISO 11898: classic CAN and CAN FD's arbitration phase
+MAX_DATA_BITRATE = 10_000_000  # CAN FD data phase with SIC transceivers (CiA 601-4: 8 Mbit/s)
+MAX_NODE = 127  # CANopen-style node ids 1..127
+
+
+def _seconds(low: float, high: float):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(
+                f"{text}: must be a finite number of seconds from {low:g} to {high:g}"
+            )
+        return value
+
+    return parse
+
+
+def _integer(low: int, high: int, what: str = ""):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text}: not an integer") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text}: must be {low}..{high}{what}")
+        return value
+
+    return parse
 
 
 def register(sub) -> None:
@@ -32,9 +70,20 @@ def register(sub) -> None:
 
     def common(p) -> None:
         p.add_argument("--robot", required=True, help="simulated robot name or config file")
-        p.add_argument("--watchdog", type=float, default=0.2, help="s without commands → halt")
-        p.add_argument("--duration", type=float, default=None, help="stop after this many s")
-        p.add_argument("--stats", type=Path, default=None, help="write the counters here (JSON)")
+        lo, hi = WATCHDOG_RANGE
+        p.add_argument(
+            "--watchdog",
+            type=_seconds(lo, hi),
+            default=0.2,
+            help=f"s without commands from the owner -> halt and release ({lo:g}-{hi:g} s, "
+            f"at least {WATCHDOG_MIN_PERIODS} control periods; default 0.2)",
+        )
+        p.add_argument(
+            "--duration", type=_seconds(0.001, 1e7), default=None, help="stop after this many s"
+        )
+        p.add_argument(
+            "--stats", type=Path, default=None, help="write the counters here (JSON) at the end"
+        )
         p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
         p.add_argument(
             "--no-low-latency",
@@ -44,9 +93,9 @@ def register(sub) -> None:
         )
         p.add_argument(
             "--rt-priority",
-            type=int,
+            type=_integer(0, 99),
             default=0,
-            help="run under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE)",
+            help="run under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE; 0 = off)",
         )
         p.add_argument(
             "--cpu-latency",
@@ -63,20 +112,55 @@ def register(sub) -> None:
     z.add_argument("--prefix", default="kinlearn", help="key expression prefix")
     z.add_argument("--tls-certificate", type=Path, help="PEM certificate (tls/ endpoints)")
     z.add_argument("--tls-private-key", type=Path, help="PEM private key (tls/ endpoints)")
-    z.add_argument("--tls-root-ca", type=Path, help="PEM root CA (optional)")
-    z.add_argument("--auth-user", help="user/password authentication: this side's user")
-    z.add_argument("--auth-password", help="this side's password")
-    z.add_argument("--auth-dictionary", type=Path, help="file of user:password lines accepted")
+    z.add_argument(
+        "--mtls", action="store_true", help="require client certificates signed by --tls-root-ca"
+    )
+    z.add_argument("--tls-root-ca", type=Path, help="PEM CA of the client certificates (--mtls)")
+    z.add_argument(
+        "--auth-dictionary", type=Path, help="user/password authentication: user:password lines"
+    )
+    z.add_argument(
+        "--operator",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="may command (repeatable): a user name, or a client certificate's common name "
+        "with --mtls (user:NAME / cn:NAME when both are on); default: every authenticated "
+        "client",
+    )
+    z.add_argument(
+        "--observer",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="may only read state, pose, description, stats (repeatable); default: every "
+        "authenticated client may read",
+    )
     z.set_defaults(func=run_zenoh)
 
     c = kinds.add_parser("can", help="emulate per-joint motor controllers on a CAN bus")
     common(c)
     c.add_argument("--interface", default="socketcan", help="python-can interface (serial, …)")
     c.add_argument("--channel", required=True, help="e.g. can0, or /dev/pts/N for serial")
-    c.add_argument("--bitrate", type=int, default=1_000_000, help="nominal bit rate, bit/s")
+    c.add_argument(
+        "--bitrate",
+        type=_integer(1, MAX_BITRATE, " bit/s"),
+        default=1_000_000,
+        help=f"nominal bit rate, bit/s (1..{MAX_BITRATE:,})",
+    )
     c.add_argument("--fd", action="store_true", help="CAN FD (socketcan hardware)")
-    c.add_argument("--data-bitrate", type=int, default=5_000_000, help="CAN FD data bit rate")
-    c.add_argument("--node-base", type=int, default=1, help="node id of the first joint")
+    c.add_argument(
+        "--data-bitrate",
+        type=_integer(1, MAX_DATA_BITRATE, " bit/s"),
+        default=5_000_000,
+        help=f"CAN FD data bit rate, bit/s (1..{MAX_DATA_BITRATE:,})",
+    )
+    c.add_argument(
+        "--node-base",
+        type=int,
+        default=1,
+        help=f"node id of the first joint; the joints take consecutive ids within 1..{MAX_NODE}",
+    )
     c.add_argument(
         "--tracker", default="tcp/127.0.0.1:7448", help="Zenoh endpoint of the tip tracker"
     )
@@ -130,8 +214,9 @@ def _drop_realtime(signum, frame) -> None:
     )
 
 
-def _open_sim(name: str):
-    from kinlearn.hal.registry import load_robot_config, open_robot
+def _sim_config(name: str):
+    """The simulated robot's config (checked: not a remote backend); nothing opened yet."""
+    from kinlearn.hal.registry import load_robot_config
 
     config = load_robot_config(name)
     if config.backend in _REMOTE_BACKENDS:
@@ -141,7 +226,27 @@ def _open_sim(name: str):
             file=config.source,
             field="backend",
         )
-    return config, open_robot(config)
+    return config
+
+
+def _check_watchdog(watchdog: float, config) -> None:
+    least = WATCHDOG_MIN_PERIODS * config.control_period
+    if watchdog < least - 1e-12:
+        raise ConfigError(
+            f"{watchdog:g} s is shorter than {WATCHDOG_MIN_PERIODS} control periods of "
+            f"{config.name} ({least:g} s)",
+            field="--watchdog",
+        )
+
+
+def _open_stats(path: Path | None):
+    """Open ``--stats`` for writing now, so a bad path fails before serving, not after."""
+    if path is None:
+        return None
+    try:
+        return open(path, "w")  # kept open until the end of the run
+    except OSError as err:
+        raise ConfigError(f"cannot write: {err.strerror}", file=path, field="--stats") from None
 
 
 def _hold_cpu_latency(args):
@@ -153,29 +258,49 @@ def _hold_cpu_latency(args):
     return CpuLatencyRequest(args.cpu_latency)
 
 
-def _serve(server, serve, close, args, banner: str, *, latency=None) -> int:
-    stop = threading.Event()
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def on_term(signum, frame):  # SIGTERM: stop cleanly and report, like Ctrl-C
-        stop.set()
+
+def _serve(server, serve, close, args, banner: str, *, latency=None, stats_file=None) -> int:
+    """Serve until ``--duration``, Ctrl-C or SIGTERM; then stop, report and exit.
+
+    A signal stops the cycle at its next deadline (the robot holds where it is), the
+    driver closes, the counters are printed (and written to ``--stats``), and the exit
+    code is 130 for Ctrl-C, 143 for SIGTERM (128 + the signal), 0 after ``--duration``.
+    A second signal during that stop interrupts it.
+    """
+    got: list[int] = []
+
+    def on_signal(signum, frame):
+        got.append(signum)
         server.stop()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
-    signal.signal(signal.SIGTERM, on_term)
-    print(banner, flush=True)
+    previous = {s: signal.signal(s, on_signal) for s in _SIGNALS}
     try:
-        serve(duration=args.duration)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        stats = server.stats.as_dict()
+        print(banner, flush=True)
         try:
-            close()
+            serve(duration=args.duration)
         finally:
-            if latency is not None:
-                latency.close()
-    if args.stats is not None:
-        args.stats.write_text(json.dumps(stats, indent=2))
+            stats = server.stats.as_dict()
+            try:
+                close()
+            finally:
+                if latency is not None:
+                    latency.close()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     print("driver stats: " + json.dumps(stats), flush=True)
+    if stats_file is not None:
+        try:
+            with stats_file:
+                stats_file.write(json.dumps(stats, indent=2))
+        except OSError as err:
+            raise RuntimeFailure(f"{stats_file.name}: --stats: cannot write: {err}") from None
+    if got:
+        return 128 + got[0]
     return 0
 
 
@@ -183,68 +308,104 @@ def _latency_note(latency) -> str:
     return "" if latency is None else f"; CPU latency limit {latency.microseconds} us"
 
 
-def run_zenoh(args) -> int:
-    from kinlearn.drivers.joint_server import JointServer
-    from kinlearn.drivers.zenoh_config import AuthOptions, LinkOptions, TlsOptions
-    from kinlearn.drivers.zenoh_driver import ZenohDriver
+def _link(args):
+    from kinlearn.drivers.zenoh_config import AuthOptions, LinkOptions, TlsOptions, check_endpoint
 
+    check_endpoint(args.listen, allow_remote=args.allow_remote, field="--listen")
     tls = None
-    if args.tls_certificate or args.tls_private_key:
+    if args.tls_root_ca and not args.mtls:
+        raise ConfigError(
+            "the listener's root CA is for client certificates: add --mtls", field="--tls-root-ca"
+        )
+    if args.tls_certificate or args.tls_private_key or args.mtls:
         tls = TlsOptions(
             certificate=args.tls_certificate,
             private_key=args.tls_private_key,
             root_ca_certificate=args.tls_root_ca,
+            mtls=args.mtls,
         )
-    auth = None
-    if args.auth_user or args.auth_dictionary:
-        if not (args.auth_user and args.auth_password and args.auth_dictionary):
-            raise ConfigError(
-                "--auth-user, --auth-password and --auth-dictionary go together", field="auth"
-            )
-        auth = AuthOptions(
-            user=args.auth_user, password=args.auth_password, dictionary_file=args.auth_dictionary
+    auth = AuthOptions(dictionary_file=args.auth_dictionary) if args.auth_dictionary else None
+    return LinkOptions(
+        endpoint=args.listen,
+        allow_remote=args.allow_remote,
+        tls=tls,
+        auth=auth,
+        low_latency=args.low_latency,
+    )
+
+
+def run_zenoh(args) -> int:
+    from kinlearn.drivers.zenoh_config import AccessOptions, keys, session_config
+
+    link = _link(args)
+    access = None
+    if args.operator or args.observer is not None:
+        access = AccessOptions(
+            operators=tuple(args.operator),
+            observers=None if args.observer is None else tuple(args.observer),
         )
-    try:
-        link = LinkOptions(
-            endpoint=args.listen,
-            allow_remote=args.allow_remote,
-            tls=tls,
-            auth=auth,
-            low_latency=args.low_latency,
-        )
-    except ValueError as err:
-        raise ConfigError(str(err).splitlines()[-1], field="--listen") from None
+    config = _sim_config(args.robot)
+    _check_watchdog(args.watchdog, config)
+    # Every setting checked before anything opens (TLS files, names in the ACL, ...).
+    session_config(link, listen=True, access=access, robot_keys=keys(config.name, args.prefix))
+    stats_file = _open_stats(args.stats)
+
+    from kinlearn.drivers.joint_server import JointServer
+    from kinlearn.drivers.zenoh_driver import ZenohDriver
+    from kinlearn.hal.registry import open_robot
+
     set_realtime_priority(args.rt_priority)
     latency = _hold_cpu_latency(args)
-    config, handle = _open_sim(args.robot)
+    handle = open_robot(config)
     server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
-    driver = ZenohDriver(server, link, prefix=args.prefix)
+    driver = ZenohDriver(server, link, prefix=args.prefix, access=access)
     d = server.description
+    who = ""
+    if driver.access_control:
+        ops = ", ".join(args.operator) or "every authenticated client"
+        who = f"; access control on, operators: {ops}"
     banner = (
         f"kinlearn driver zenoh: serving {d.name} on {args.listen} under {args.prefix}/{d.name} "
         f"(period {d.control_period * 1e3:g} ms, watchdog {args.watchdog:g} s"
-        f"{_latency_note(latency)})"
+        f"{_latency_note(latency)}{who})"
     )
-    return _serve(server, driver.serve, driver.close, args, banner, latency=latency)
+    return _serve(
+        server, driver.serve, driver.close, args, banner, latency=latency, stats_file=stats_file
+    )
 
 
 def run_can(args) -> int:
-    from kinlearn.drivers.can_driver import CanDriver
-    from kinlearn.drivers.can_protocol import bus_load
-    from kinlearn.drivers.joint_server import JointServer
-    from kinlearn.drivers.zenoh_config import LinkOptions
+    from kinlearn.drivers.zenoh_config import LinkOptions, check_endpoint
 
-    set_realtime_priority(args.rt_priority)
-    latency = _hold_cpu_latency(args)
-    config, handle = _open_sim(args.robot)
-    server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
-    d = server.description
-    node_ids = list(range(args.node_base, args.node_base + d.dof))
+    config = _sim_config(args.robot)
+    _check_watchdog(args.watchdog, config)
+    dof = len(config.controls)
+    last = args.node_base + dof - 1
+    if args.node_base < 1 or last > MAX_NODE:
+        raise ConfigError(
+            f"{args.node_base}: the {dof} joints take node ids {args.node_base}..{last}, and "
+            f"CAN node ids are 1..{MAX_NODE}: use 1..{MAX_NODE - dof + 1}",
+            field="--node-base",
+        )
     tracker = None
     if args.tracker:
+        check_endpoint(args.tracker, allow_remote=args.allow_remote, field="--tracker")
         tracker = LinkOptions(
             endpoint=args.tracker, allow_remote=args.allow_remote, low_latency=args.low_latency
         )
+    stats_file = _open_stats(args.stats)
+
+    from kinlearn.drivers.can_driver import CanDriver
+    from kinlearn.drivers.can_protocol import bus_load
+    from kinlearn.drivers.joint_server import JointServer
+    from kinlearn.hal.registry import open_robot
+
+    set_realtime_priority(args.rt_priority)
+    latency = _hold_cpu_latency(args)
+    handle = open_robot(config)
+    server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
+    d = server.description
+    node_ids = list(range(args.node_base, args.node_base + d.dof))
     driver = CanDriver(
         server,
         interface=args.interface,
@@ -268,7 +429,9 @@ def run_can(args) -> int:
         f"watchdog {args.watchdog:g} s; tracker on {args.tracker or 'none'}"
         f"{_latency_note(latency)})\n{load.summary()}"
     )
-    return _serve(server, driver.serve, driver.close, args, banner, latency=latency)
+    return _serve(
+        server, driver.serve, driver.close, args, banner, latency=latency, stats_file=stats_file
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -122,3 +122,160 @@ class PtyPair:
         if self.proc.poll() is None:
             self.proc.terminate()
             self.proc.wait(timeout=5)
+
+
+# -- TLS material and a hand-made wire client ------------------------------------------
+def certificates(folder: Path, *, clients=("alice", "mallory"), ca_name="kinlearn-test-ca"):
+    """A throw-away CA, a server certificate for localhost/127.0.0.1 and client certificates.
+
+    Made with ``cryptography`` at test time (EC P-256, valid one day). rustls refuses a
+    self-signed CA certificate used directly as the server's, hence the CA. Returns a
+    dict of paths: ``ca``, ``server``, ``server_key`` and ``<client>``/``<client>_key``.
+    """
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    folder.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.UTC)
+    out: dict[str, Path] = {}
+
+    def name(cn):
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    def save(stem, key, cert):
+        out[stem] = folder / f"{stem}.pem"
+        out[f"{stem}_key"] = folder / f"{stem}.key"
+        out[stem].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        out[f"{stem}_key"].write_bytes(
+            key.private_bytes(
+                serialization.Encoding.PEM,
+                serialization.PrivateFormat.PKCS8,
+                serialization.NoEncryption(),
+            )
+        )
+
+    def builder(subject, issuer, key):
+        return (
+            x509.CertificateBuilder()
+            .subject_name(subject)
+            .issuer_name(issuer)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=1))
+        )
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    usage = x509.KeyUsage(
+        digital_signature=True,
+        key_cert_sign=True,
+        crl_sign=True,
+        content_commitment=False,
+        key_encipherment=False,
+        data_encipherment=False,
+        key_agreement=False,
+        encipher_only=False,
+        decipher_only=False,
+    )
+    ca = (
+        builder(name(ca_name), name(ca_name), ca_key)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .add_extension(usage, critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    save("ca", ca_key, ca)
+
+    def leaf(stem, cn, server):
+        key = ec.generate_private_key(ec.SECP256R1())
+        b = builder(name(cn), ca.subject, key).add_extension(
+            x509.BasicConstraints(ca=False, path_length=None), critical=True
+        )
+        eku = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+        b = b.add_extension(x509.ExtendedKeyUsage([eku]), critical=False)
+        if server:
+            alt = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+            b = b.add_extension(x509.SubjectAlternativeName(alt), critical=False)
+        save(stem, key, b.sign(ca_key, hashes.SHA256()))
+
+    leaf("server", "kinlearn-driver", True)
+    for client in clients:
+        leaf(client, client, False)
+    return out
+
+
+class RawClient:
+    """A session that speaks the driver's wire protocol by hand: a minimal or hostile peer.
+
+    It records every state it receives (``states``: (time, message) pairs) and can
+    activate, command and deactivate like ``ZenohRobot`` does, or send anything else.
+    """
+
+    def __init__(self, link, robot: str = "iiwa14") -> None:
+        from kinlearn.drivers.zenoh_config import keys, open_session
+
+        self.session = open_session(link, listen=False)
+        self.keys = keys(robot)
+        self.states: list = []
+        self.session_keys = None
+        self._sub = self.session.declare_subscriber(self.keys["state"], self._on_state)
+
+    def _on_state(self, sample) -> None:
+        from kinlearn.drivers import codec
+
+        try:
+            self.states.append((time.monotonic(), codec.decode(sample.payload.to_bytes())))
+        except Exception:
+            pass
+
+    def latest(self, timeout: float = 5.0):
+        deadline = time.monotonic() + timeout
+        while not self.states and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert self.states, "no state arrived"
+        return self.states[-1][1]
+
+    def ask(self, key: str, payload: bytes, timeout: float = 2.0) -> list[bytes]:
+        import zenoh
+
+        replies = self.session.get(
+            key,
+            payload=payload,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+    def activate(self, seq: int = 1):
+        from kinlearn.drivers import codec
+        from kinlearn.drivers.codec import Flag
+        from kinlearn.drivers.session_keys import KeyPair
+
+        pair = KeyPair()
+        for payload in self.ask(
+            self.keys["control"], codec.activate(seq, 0.0, public_key=pair.public)
+        ):
+            msg = codec.decode(payload)
+            if msg.has(Flag.GRANTED):
+                self.session_keys = pair.session(msg.key, client_side=True)
+                return self.session_keys
+        return None
+
+    def command(self, seq: int, theta, *, tag=None, key=None) -> None:
+        from kinlearn.drivers import codec
+
+        k = self.session_keys
+        tag = k.tag if tag is None else tag
+        key = k.client_to_driver if key is None else key
+        self.session.put(
+            self.keys["command"], codec.command(seq, time.monotonic(), theta, tag=tag, key=key)
+        )
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()

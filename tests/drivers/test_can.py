@@ -133,6 +133,136 @@ def test_virtual_watchdog_and_malformed(virtual_driver):
     assert server.stats.watchdog_trips >= 1
 
 
+# -- forged frames: CAN has no authentication ------------------------------------------
+def _until(predicate, timeout: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return predicate()
+
+
+def test_forged_commands_under_our_master_id_do_not_hijack(virtual_driver):
+    """Another node sends commands as the owner, with a counter far ahead (item 3 on CAN).
+
+    In version 1 the forged counter made the owner's own commands stale and the forger
+    drove the joint. Now the client sees a Command under its own id (it never receives
+    its own), raises and disables the nodes at once, so the forger's later commands are
+    refused: the joint takes at most the one forged step, within the limits.
+    """
+    channel, server = virtual_driver
+    a = _robot(channel, master_id=1)
+    raw = can.Bus(interface="virtual", channel=channel)
+    try:
+        a.configure()
+        q = np.array(a.activate().theta)
+        for _ in range(10):
+            a.write(q)
+        counter = a._counter
+        target = float(q[0]) + 0.01  # within one command step: accepted once
+        raw.send(PROTO.encode_command(1, target, counter=counter + 100, master=1, ref=0))
+        with pytest.raises(LinkLostError, match="forged frames"):
+            for _ in range(100):
+                a.write(q)
+        assert _until(lambda: all(server.owner_of(j) == 0 for j in range(7)))  # disabled
+        time.sleep(0.05)
+        held = server._sent.copy()
+        assert abs(held[0] - q[0]) <= 0.0101  # at most the one forged step
+        rejected = server.stats.rejected
+        for k in range(20):  # the forger goes on: refused, nothing moves
+            raw.send(PROTO.encode_command(1, target, counter=counter + 101 + k, master=1, ref=0))
+        assert _until(lambda: server.stats.rejected >= rejected + 20)
+        assert abs(server._sent[0] - held[0]) < 1e-9
+    finally:
+        raw.shutdown()
+        a.close()
+
+
+def test_a_second_sender_under_one_master_id_halts_the_joints():
+    """The driver's side: a command whose counter is behind the last one accepted is
+    either the same frame again (a double reception: ignored) or proof of two senders
+    under that id: its joints halt and are released, and report FORGERY."""
+    channel = "kinlearn-two-senders"
+    handle = open_robot("iiwa14")
+    server = JointServer(handle.robot, handle.sensor, watchdog=60.0)
+    bus = can.Bus(interface="virtual", channel=channel)
+    driver = CanDriver(server, bus=bus)
+    try:
+        assert server.activate(7)
+        driver.handle(PROTO.encode_enable(0, master=7, enable=True))
+        q0 = float(server._sent[0])
+
+        def command(counter, value):
+            driver.handle(PROTO.encode_command(1, value, counter=counter, master=7, ref=0))
+
+        command(5, q0)
+        command(5, q0)  # the same frame twice: stale, harmless
+        assert server.stats.stale == 1 and server.owner_of(0) == 7
+        command(105, q0 + 0.01)  # a forger, far ahead: accepted once (looks newer)
+        command(6, q0)  # the owner's next one is now behind: two senders
+        assert server.stats.conflicts == 1
+        assert all(server.owner_of(j) == 0 for j in range(7)) and all(driver._forgery)
+        frames = []
+        driver._send = lambda *m: frames.extend(m)
+        driver.publish(server.step())
+        states = [
+            PROTO.decode(m).fields["State"] for m in frames if 0x180 < m.arbitration_id < 0x200
+        ]
+        assert states and all(s & StateBit.FORGERY and not s & StateBit.ENABLED for s in states)
+    finally:
+        driver.close()
+        bus.shutdown()
+
+
+def test_impostor_status_halts_the_driver_and_stops_the_client(virtual_driver):
+    """A node that sends Status frames as joint 3: the driver halts, the client raises."""
+    channel, server = virtual_driver
+    a = _robot(channel, master_id=1)
+    raw = can.Bus(interface="virtual", channel=channel)
+    try:
+        a.configure()
+        q = np.array(a.activate().theta)
+        for _ in range(10):
+            a.write(q)
+        cycle = a._latest.seq
+        for k in range(3):  # fake positions for the next cycles
+            raw.send(PROTO.encode_status(3, 1.0, counter=cycle + k + 1, state=9, ack=0))
+        with pytest.raises(LinkLostError, match="forged frames|halted on forged frames"):
+            for _ in range(100):
+                a.write(q)
+        assert _until(lambda: server.stats.impostors >= 1)
+        assert all(server.owner_of(j) == 0 for j in range(7))
+    finally:
+        raw.shutdown()
+        a.close()
+
+
+def test_one_forged_sync_does_not_stall_the_client():
+    """A Sync with a huge cycle number (no driver sees it here) is refused by the cycle
+    window; the real cycles go on being assembled. (Version 1 took it, and every real
+    cycle after it was stale: the link was lost.)"""
+    from kinlearn.drivers.can_protocol import Frame
+
+    robot = CanRobot(load_robot_config("iiwa14-can"), CanRobot.Options(channel="x"))
+
+    def cycle(n: int, t: float) -> None:
+        robot._on_frame(PROTO.decode(PROTO.encode_sync(n, t)), bytes(PROTO.encode_sync(n, t).data))
+        for node in robot.node_ids:
+            frame = PROTO.encode_status(node, 0.1, counter=n, state=9, ack=0)
+            robot._on_frame(PROTO.decode(frame), bytes(frame.data))
+
+    for n in range(1, 6):
+        cycle(n, 0.005 * n)
+    assert robot._latest.seq == 5
+    robot._on_frame(Frame("Sync", 0, {"Cycle": 2**31, "Time": 0}), b"forged")
+    for n in range(6, 9):
+        cycle(n, 0.005 * n)
+    assert robot._latest.seq == 8 and robot.stale == 1 and robot.forgery is None
+    # the same cycle's Sync twice with different contents: forged
+    robot._on_frame(PROTO.decode(PROTO.encode_sync(9, 1.0)), b"one")
+    robot._on_frame(PROTO.decode(PROTO.encode_sync(9, 2.0)), b"two")
+    assert robot.forgery and "two different Sync" in robot.forgery
+
+
 # -- across processes over a pty pair --------------------------------------------------
 @pytest.fixture(scope="module")
 def pty_driver():
@@ -160,8 +290,10 @@ def pty_driver():
         pty.close()
         raise
     yield pty, tracker, proc
-    stop(proc)
+    out = stop(proc)
     pty.close()
+    # SIGTERM (or the SIGKILL of the link-lost test): a controlled stop exits 143
+    assert proc.returncode in (143, -signal.SIGKILL), (proc.returncode, out)
 
 
 def _pty_config(tmp_path, pty, tracker, **options):

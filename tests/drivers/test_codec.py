@@ -29,22 +29,40 @@ from kinlearn.drivers.codec import CodecError, Flag, Kind
 
 DOF = 7
 THETA = np.linspace(-1.0, 1.0, DOF)
+KEY = bytes(range(32))
+OTHER = bytes(range(1, 33))
 
 
 def test_state_round_trip():
-    payload = codec.state(5, 1.25, THETA, flags=int(Flag.VALID | Flag.ACTIVE), owner=9, ack=4)
+    payload = codec.state(
+        5, 1.25, THETA, flags=int(Flag.VALID | Flag.ACTIVE), tag=9, ack=4, key=KEY
+    )
     msg = codec.decode(payload, dof=DOF)
     assert msg.kind is Kind.STATE and msg.seq == 5 and msg.t == 1.25
-    assert msg.client == 9 and msg.ref == 4 and msg.has(Flag.ACTIVE)
+    assert msg.tag == 9 and msg.ref == 4 and msg.has(Flag.ACTIVE) and msg.has(Flag.SIGNED)
     np.testing.assert_array_equal(msg.values, THETA)
-    assert len(payload) == codec.HEADER.size + 8 * DOF + codec.CRC.size == 100
+    assert len(payload) == codec.HEADER.size + 8 * DOF + 16 + codec.CRC.size == 116
+    assert codec.signed_by(payload, KEY) and not codec.signed_by(payload, OTHER)
+    unsigned = codec.state(5, 1.25, THETA, flags=0, tag=0, ack=0)
+    assert len(unsigned) == 100 and not codec.signed_by(unsigned, KEY)
 
 
-def test_command_control_pose_round_trip():
-    msg = codec.decode(codec.command(7, 2.0, THETA, client=3, ref=6), dof=DOF)
-    assert (msg.kind, msg.seq, msg.client, msg.ref) == (Kind.COMMAND, 7, 3, 6)
-    msg = codec.decode(codec.control(1, 0.0, client=3, activate=False))
-    assert msg.kind is Kind.CONTROL and msg.has(Flag.DEACTIVATE) and not msg.has(Flag.ACTIVATE)
+def test_command_control_reply_pose_round_trip():
+    from kinlearn.drivers.session_keys import KeyPair, tag_of
+
+    msg = codec.decode(codec.command(7, 2.0, THETA, tag=3, key=KEY, ref=6), dof=DOF)
+    assert (msg.kind, msg.seq, msg.tag, msg.ref) == (Kind.COMMAND, 7, 3, 6)
+    pair = KeyPair()
+    msg = codec.decode(codec.activate(1, 0.0, public_key=pair.public))
+    assert msg.kind is Kind.CONTROL and msg.has(Flag.ACTIVATE) and msg.key == pair.public
+    assert msg.tag == tag_of(pair.public) and not msg.has(Flag.SIGNED)
+    msg = codec.decode(codec.deactivate(2, 0.0, tag=3, key=KEY))
+    assert msg.has(Flag.DEACTIVATE) and msg.has(Flag.SIGNED) and msg.key is None
+    granted = codec.reply(0.0, tag=3, ref=1, granted=True, public_key=pair.public, key=KEY)
+    msg = codec.decode(granted)
+    assert msg.kind is Kind.REPLY and msg.has(Flag.GRANTED) and msg.key == pair.public
+    assert codec.signed_by(granted, KEY)
+    assert codec.decode(codec.reply(0.0, tag=3, ref=1, granted=False)).has(Flag.REFUSED)
     R = np.eye(3)[[1, 0, 2]]
     msg = codec.decode(codec.pose(2, 0.5, [1, 2, 3], R, valid=True))
     p, R2 = codec.pose_parts(msg)
@@ -52,22 +70,72 @@ def test_command_control_pose_round_trip():
     np.testing.assert_array_equal(R2, R)
 
 
+def test_session_keys_agree_and_differ_per_activation():
+    from kinlearn.drivers.session_keys import KeyPair, tag_of
+
+    client, driver = KeyPair(), KeyPair()
+    a = client.session(driver.public, client_side=True)
+    b = driver.session(client.public, client_side=False)
+    assert a == b and a.tag == tag_of(client.public) != 0
+    assert a.client_to_driver != a.driver_to_client  # one key per direction
+    again = KeyPair().session(client.public, client_side=False)  # a new driver key pair
+    assert again.tag == a.tag and again.client_to_driver != a.client_to_driver
+    with pytest.raises(ValueError):
+        driver.session(bytes(32), client_side=False)  # a small-order point: refused
+
+
+def _recrc(data: bytes) -> bytes:
+    """What a forger without the key can do: edit a message and fix its CRC."""
+    import zlib
+
+    body = data[: -codec.CRC.size]
+    return body + codec.CRC.pack(zlib.crc32(body))
+
+
 def test_rejections_name_the_problem():
-    good = codec.command(1, 0.0, THETA, client=3)
+    good = codec.command(1, 0.0, THETA, tag=3, key=KEY)
     with pytest.raises(CodecError, match="expected 7"):
-        codec.decode(codec.command(1, 0.0, THETA[:6], client=3), dof=DOF)
+        codec.decode(codec.command(1, 0.0, THETA[:6], tag=3, key=KEY), dof=DOF)
     with pytest.raises(CodecError, match="NaN"):
-        codec.decode(codec.command(1, 0.0, [np.nan] * DOF, client=3), dof=DOF)
+        codec.decode(codec.command(1, 0.0, [np.nan] * DOF, tag=3, key=KEY), dof=DOF)
     with pytest.raises(CodecError, match="version"):
         bad = bytearray(good)
-        bad[2] = 2
+        bad[2] = 1  # a version-1 sender
         codec.decode(bytes(bad), dof=DOF)
     with pytest.raises(CodecError, match="CRC"):
         bad = bytearray(good)
         bad[50] ^= 1
         codec.decode(bytes(bad), dof=DOF)
+    # an unsigned command, a signed activation, an unsigned deactivation: refused
+    unsigned = bytearray(codec.state(1, 0.0, THETA, flags=0, tag=3, ack=0))
+    unsigned[3] = int(Kind.COMMAND)
+    with pytest.raises(CodecError, match="unsigned command"):
+        codec.decode(_recrc(bytes(unsigned)), dof=DOF)
+    deact = bytearray(codec.deactivate(1, 0.0, tag=3, key=KEY))
+    deact[4:6] = int(Flag.ACTIVATE | Flag.SIGNED).to_bytes(2, "little")
+    with pytest.raises(CodecError, match="values|signed"):
+        codec.decode(_recrc(bytes(deact)))
+    act = bytearray(codec.activate(1, 0.0, public_key=bytes(range(32))))
+    act[16] ^= 1  # the tag no longer names the key
+    with pytest.raises(CodecError, match="tag"):
+        codec.decode(_recrc(bytes(act)))
     # a NaN state is legal (a dropped measurement), a NaN command is not
-    codec.decode(codec.state(1, 0.0, [np.nan] * DOF, flags=0, owner=0, ack=0), dof=DOF)
+    codec.decode(codec.state(1, 0.0, [np.nan] * DOF, flags=0, tag=0, ack=0), dof=DOF)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 8 * (40 + 8 * DOF) - 1))
+def test_a_forger_without_the_key_fails_the_mac(bit):
+    """Any edit to a signed command (CRC fixed up) decodes but does not verify."""
+    good = codec.command(3, 1.0, THETA, tag=11, key=KEY, ref=2)
+    edited = bytearray(good)
+    edited[bit // 8] ^= 1 << (bit % 8)
+    edited = _recrc(bytes(edited))
+    try:
+        codec.decode_header(edited, dof=DOF)
+    except CodecError:
+        return  # a structural field: refused before the MAC
+    assert not codec.signed_by(edited, KEY)
 
 
 def test_description_round_trip_and_garbage():
@@ -95,7 +163,7 @@ def test_fuzz_random_payloads_are_rejected(data):
 @given(st.binary(max_size=200))
 def test_fuzz_header_check_is_decode_without_the_values(data):
     """decode_header (the client's receive-thread path) refuses what decode refuses,
-    but for the checks on the values themselves (finite command values, control flags)."""
+    but for the checks on the values themselves (finite command values, activation tag)."""
     try:
         head = codec.decode_header(data, dof=DOF)
     except CodecError as err:
@@ -105,13 +173,13 @@ def test_fuzz_header_check_is_decode_without_the_values(data):
     try:
         msg = codec.decode(data, dof=DOF)
     except CodecError as err:
-        assert "NaN" in str(err) or "control must" in str(err)
+        assert "NaN" in str(err) or "tag" in str(err)
         return
-    assert (msg.kind, msg.flags, msg.seq, msg.client, msg.ref) == (
+    assert (msg.kind, msg.flags, msg.seq, msg.tag, msg.ref) == (
         head.kind,
         head.flags,
         head.seq,
-        head.client,
+        head.tag,
         head.ref,
     )
 
@@ -124,24 +192,45 @@ def test_fuzz_header_check_is_decode_without_the_values(data):
     st.lists(st.floats(-10, 10), min_size=DOF, max_size=DOF),
 )
 def test_prepared_command_is_the_encoded_command(seq, ref, t, theta):
-    prepared = codec.PreparedCommand(theta, client=77)
-    assert prepared.finish(seq, t, ref) == codec.command(seq, t, theta, client=77, ref=ref)
+    prepared = codec.PreparedCommand(theta, tag=77, key=KEY)
+    want = codec.command(seq, t, theta, tag=77, key=KEY, ref=ref)
+    assert prepared.finish(seq, t, ref) == want
     # reusable: a second finish overwrites every patched field
-    assert prepared.finish(1, 0.5, 2) == codec.command(1, 0.5, theta, client=77, ref=2)
+    assert prepared.finish(1, 0.5, 2) == codec.command(1, 0.5, theta, tag=77, key=KEY, ref=2)
     h = codec.decode_header(prepared.finish(seq, t, ref), dof=DOF)
-    assert (h.kind, h.seq, h.ref, h.client) == (Kind.COMMAND, seq, ref, 77)
+    assert (h.kind, h.seq, h.ref, h.tag) == (Kind.COMMAND, seq, ref, 77)
+    assert codec.signed_by(want, KEY)
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(0, 99), st.integers(0, 8 * 100 - 1))
+@given(st.integers(0, 115), st.integers(0, 8 * 116 - 1))
 def test_fuzz_truncation_and_bit_flips(cut, bit):
-    good = codec.command(3, 1.0, THETA, client=11, ref=2)
+    good = codec.command(3, 1.0, THETA, tag=11, key=KEY, ref=2)
     with pytest.raises(CodecError):
         codec.decode(good[:cut], dof=DOF)
     flipped = bytearray(good)
     flipped[bit // 8] ^= 1 << (bit % 8)
     with pytest.raises(CodecError):
         codec.decode(bytes(flipped), dof=DOF)
+
+
+def test_sequence_window_is_not_poisoned_by_one_forged_number():
+    from kinlearn.drivers.sequence_window import SequenceWindow, Verdict
+
+    w = SequenceWindow(period=0.005)
+    t = 0.0
+    assert w.offer(100, t) is Verdict.ACCEPT
+    assert w.offer(2**62, t + 0.005) is Verdict.JUMP  # a forged huge number: refused
+    assert w.offer(101, t + 0.005) is Verdict.ACCEPT  # the real stream goes on
+    assert w.offer(101, t + 0.006) is Verdict.STALE
+    assert w.offer(150, t + 0.2) is Verdict.ACCEPT  # 0.2 s later, 49 ahead: plausible
+    # a forged number inside the window gets through once; the real stream takes over
+    # again after 3 consecutive numbers instead of looking stale for good
+    assert w.offer(158, t + 0.2) is Verdict.ACCEPT
+    verdicts = [w.offer(151 + i, t + 0.2) for i in range(3)]
+    assert verdicts == [Verdict.STALE, Verdict.STALE, Verdict.RESYNC] and w.last == 153
+    # a restarted sender (numbers from 1 again) is followed after 3 of them
+    assert [w.offer(i, t + 0.3).name for i in (1, 2, 3)] == ["STALE", "STALE", "RESYNC"]
 
 
 # -- CAN frames ---------------------------------------------------------------------
@@ -269,14 +358,30 @@ def served_robot():
 
 
 def _fuzz_inputs():
-    good = codec.command(10**6, 0.0, THETA * 0.01, client=42)
+    good = codec.command(10**6, 0.0, THETA * 0.01, tag=42, key=KEY)
     return st.one_of(
-        st.binary(max_size=120),
+        st.binary(max_size=140),
         st.integers(0, len(good) - 1).map(lambda n: good[:n]),
         st.integers(0, 8 * len(good) - 1).map(
             lambda b: bytes(x ^ (1 << (b % 8)) if i == b // 8 else x for i, x in enumerate(good))
         ),
+        # edited and CRC fixed up (what a forger without the key can do)
+        st.integers(0, 8 * (len(good) - 20) - 1).map(
+            lambda b: _recrc(
+                bytes(x ^ (1 << (b % 8)) if i == b // 8 else x for i, x in enumerate(good))
+            )
+        ),
     )
+
+
+class _Query(_Sample):
+    def __init__(self, data: bytes):
+        super().__init__(data)
+        self.key_expr = "kinlearn/iiwa14/control"
+        self.replies = []
+
+    def reply(self, key, payload):
+        self.replies.append(payload)
 
 
 @settings(
@@ -284,30 +389,39 @@ def _fuzz_inputs():
 )
 @given(_fuzz_inputs())
 def test_fuzz_zenoh_driver_handlers_do_not_move(served_robot, data):
-    from kinlearn.drivers.zenoh_driver import ZenohDriver
+    import threading
+
+    from kinlearn.drivers.session_keys import SessionKeys
+    from kinlearn.drivers.zenoh_driver import ZenohDriver, _Session
 
     server = served_robot
     driver = ZenohDriver.__new__(ZenohDriver)  # the handlers only, no session
     driver.server, driver.dof = server, DOF
-    from collections import OrderedDict
-
-    driver._last_seq = OrderedDict()
-    before = server.stats.malformed + server.stats.stale + server.stats.rejected
+    driver._session_lock = threading.Lock()
+    driver._current = _Session(SessionKeys(42, KEY, OTHER), bytes(32), last_command=10**6)
+    counters = ("malformed", "stale", "rejected", "forged")
+    before = sum(getattr(server.stats, c) for c in counters)
     hold = server._sent.copy()
     driver._on_command(_Sample(data))
-    driver._on_control(_Sample(data))
+    query = _Query(data)
+    driver._on_control(query)
     server.step()
-    after = server.stats.malformed + server.stats.stale + server.stats.rejected
+    after = sum(getattr(server.stats, c) for c in counters)
     assert after >= before + 1  # each bad payload was rejected and counted
     np.testing.assert_array_equal(server._sent, hold)  # and nothing moved
     assert server.owner_of(0) == 42
+    assert not any(codec.decode(r).has(Flag.GRANTED) for r in query.replies)
 
 
 @settings(
     max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
-@given(st.integers(0x000, 0x7FF), st.binary(max_size=8))
+@given(
+    st.one_of(st.integers(0x000, 0x7FF), st.sampled_from([0x080, 0x181, 0x187, 0x701])),
+    st.binary(max_size=8),
+)
 def test_fuzz_can_driver_handler_does_not_move(served_robot, frame_id, data):
+    """Random frames move nothing; one on the driver's own ids (an impostor) halts it."""
     from kinlearn.drivers.can_driver import CanDriver
 
     server = served_robot
@@ -316,9 +430,15 @@ def test_fuzz_can_driver_handler_does_not_move(served_robot, frame_id, data):
     driver.node_ids = list(range(1, DOF + 1))
     driver.joint_of = {n: j for j, n in enumerate(driver.node_ids)}
     driver._last_counter, driver._ack = [None] * DOF, [0] * DOF
+    driver._last_frame, driver._forgery = [b""] * DOF, [False] * DOF
     driver._send_heartbeat = lambda j: None
     hold = server._sent.copy()
+    impostors = server.stats.impostors
     driver.handle(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
     server.step()
     np.testing.assert_array_equal(server._sent, hold)
+    if server.stats.impostors > impostors:
+        own = {0x080} | {base + n for base in (0x180, 0x700) for n in driver.node_ids}
+        assert frame_id in own and server.owner_of(0) == 0 and all(driver._forgery)
+        assert server.activate(client=42)  # for the next example
     assert server.owner_of(0) == 42

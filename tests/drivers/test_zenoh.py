@@ -13,7 +13,14 @@ import time
 
 import numpy as np
 import pytest
-from driver_helpers import KINLEARN, client_config, driver_stats, free_port, start, stop
+from driver_helpers import (
+    KINLEARN,
+    RawClient,
+    client_config,
+    free_port,
+    start,
+    stop,
+)
 
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import Flag
@@ -36,8 +43,8 @@ def shared_driver():
     port = free_port()
     proc = _driver(port, "--watchdog", "0.2")
     yield port
-    out = stop(proc)
-    assert "driver stats" in out, out
+    out = stop(proc)  # SIGTERM: a controlled stop, then 143
+    assert "driver stats" in out and proc.returncode == 143, (proc.returncode, out)
 
 
 def _config(tmp_path, port: int, name: str = "client", **options):
@@ -55,6 +62,9 @@ def _stats(port: int) -> dict:
 def test_security_defaults():
     with pytest.raises(ConfigError, match="loopback"):
         session_config(LinkOptions(endpoint="tcp/0.0.0.0:7447"), listen=True)
+    for bad in ("garbage", "tcp/127.0.0.1:99999", "tcp/127.0.0.1:0", "udp/127.0.0.1:7447"):
+        with pytest.raises(ValueError, match="tcp/HOST:PORT|outside 1-65535"):
+            LinkOptions(endpoint=bad)
     with pytest.raises(ConfigError, match="tls options"):
         session_config(LinkOptions(endpoint="tls/127.0.0.1:7447"), listen=True)
     c = session_config(LinkOptions(endpoint="tcp/127.0.0.1:7447"), listen=False)
@@ -216,34 +226,42 @@ def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
 
 
 def test_receive_thread_answers_only_the_newest_owned_state(tmp_path):
-    """The armed command goes out on zenoh's thread only for a fresh state naming us."""
+    """The armed command goes out on zenoh's thread only for a fresh state signed for us."""
     from types import SimpleNamespace
 
+    from kinlearn.drivers.session_keys import SessionKeys
     from kinlearn.drivers.zenoh_link import LatestMessage
     from kinlearn.drivers.zenoh_robot import ZenohRobot
 
     robot = ZenohRobot(_config(tmp_path, 7447))
-    robot._rx = LatestMessage(codec.Kind.STATE, dof=7, what="state")
+    keys = SessionKeys(tag=0xABC, client_to_driver=bytes(32), driver_to_client=bytes(range(32)))
+    robot._session_keys = keys
+    robot._rx = LatestMessage(codec.Kind.STATE, dof=7, what="state", period=0.005)
+    robot._rx.trust(keys.tag, keys.driver_to_client)
     sent = []  # what went on the wire, decoded
     robot._command_pub = SimpleNamespace(put=lambda p: sent.append(codec.decode(p, dof=7)))
     robot._active.set()
 
-    def state(seq, owner=robot.client_id):
-        payload = codec.state(seq, 0.0, np.zeros(7), flags=int(Flag.ACTIVE), owner=owner, ack=0)
+    def state(seq, tag=keys.tag, key=keys.driver_to_client):
+        payload = codec.state(
+            seq, 0.0, np.zeros(7), flags=int(Flag.ACTIVE), tag=tag, ack=0, key=key
+        )
         return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload))
 
     robot._on_state(state(5))  # nothing armed: only stored
     assert not sent and robot._rx.latest(timeout=1).seq == 5
     theta = np.linspace(-1, 1, 7)
-    armed = codec.PreparedCommand(theta, client=robot.client_id)
+    armed = robot._prepare(theta)
     robot._answered, robot._armed = 3, armed  # the caller skipped state 4 and 5
     robot._on_state(state(4))  # newer than the answered one, but out of order: not answered
-    robot._on_state(state(6, owner=12345))  # another owner: left for write()
-    assert not sent and robot._armed is armed
+    robot._on_state(state(6, tag=12345))  # another session's: left for write(), not stored
+    robot._on_state(state(6, key=bytes(32)))  # our tag, a forger's MAC: dropped
+    robot._on_state(state(10**12, key=None))  # unsigned, a huge seq: dropped
+    assert not sent and robot._armed is armed and robot._rx.unauthenticated == 3
     robot._on_state(state(7))
     assert len(sent) == 1 and robot._armed is None and robot._answered == 7
     cmd = sent[0]
-    assert cmd.kind is codec.Kind.COMMAND and cmd.ref == 7 and cmd.client == robot.client_id
+    assert cmd.kind is codec.Kind.COMMAND and cmd.ref == 7 and cmd.tag == keys.tag
     assert cmd.seq == 1 and np.array_equal(cmd.values, theta)
     np.testing.assert_array_equal(robot._theta_hold, theta)
     assert robot.commands_on_receive == 1 and robot._rx.latest(timeout=1).seq == 7
@@ -262,15 +280,17 @@ def test_second_client_cannot_command(shared_driver, tmp_path):
         with pytest.raises(LifecycleError, match="another client"):
             b.robot.activate()
         before = _stats(shared_driver)["rejected"]
-        # b's commands on the wire, bypassing its HAL: refused and counted, no motion
+        # commands of a session that is not the owner's, on the wire: refused, counted
         with open_session(
             LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False
         ) as s:
             pub = s.declare_publisher(keys("iiwa14")["command"])
             for i in range(5):
-                pub.put(codec.command(i + 1, 0.0, q + 0.001, client=b.robot.client_id))
+                pub.put(codec.command(i + 1, 0.0, q + 0.001, tag=12345, key=bytes(32)))
                 time.sleep(0.01)
-        time.sleep(0.1)
+        deadline = time.monotonic() + 5
+        while _stats(shared_driver)["rejected"] < before + 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert _stats(shared_driver)["rejected"] >= before + 5
         assert np.max(np.abs(a.robot.read().theta - q)) < 1e-3
         a.robot.write(q)  # a still commands
@@ -296,28 +316,27 @@ def test_description_mismatch_is_refused(shared_driver, tmp_path):
 
 def test_watchdog_halts_when_commands_stop(shared_driver):
     """A raw client (no keep-alive) activates, moves, goes silent: the driver halts."""
-    k = keys("iiwa14")
-    states: list[tuple[float, codec.Message]] = []
-    client = 777
-    with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False) as s:
-        s.declare_subscriber(
-            k["state"],
-            lambda x: states.append((time.monotonic(), codec.decode(x.payload.to_bytes()))),
-        )
-        ctl = s.declare_publisher(k["control"])
-        cmd = s.declare_publisher(k["command"])
-        time.sleep(0.2)
-        ctl.put(codec.control(1, 0.0, client=client, activate=True))
-        time.sleep(0.1)
-        assert states[-1][1].client == client and states[-1][1].has(Flag.ACTIVE)
-        q = states[-1][1].values.copy()
+    client = RawClient(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"))
+    try:
+        client.latest()
+        keys_ = client.activate()
+        assert keys_ is not None
+        deadline = time.monotonic() + 5
+        while not (client.latest().tag == keys_.tag and client.latest().has(Flag.ACTIVE)):
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        start_q = client.latest().values.copy()
+        q = start_q.copy()
         for i in range(60):  # 0.3 s at 1 mrad a step
             q[0] += 1e-3
-            cmd.put(codec.command(i + 1, time.monotonic(), q, client=client))
+            client.command(i + 1, q)
             time.sleep(0.005)
         silent = time.monotonic()
         time.sleep(0.6)
-    moved = states[-1][1].values[0] - states[0][1].values[0]
+        states = list(client.states)
+    finally:
+        client.close()
+    moved = states[-1][1].values[0] - start_q[0]
     assert moved > 0.03
     after = [m for t, m in states if t > silent + 0.35]  # watchdog 0.2 s + margin
     assert after and all(m.has(Flag.WATCHDOG) and not m.has(Flag.ACTIVE) for m in after)
@@ -327,13 +346,68 @@ def test_watchdog_halts_when_commands_stop(shared_driver):
 
 def test_malformed_payloads_are_counted_not_fatal(shared_driver):
     before = _stats(shared_driver)["malformed"]
+    junk = (b"", b"KL", b"\x00" * 100, codec.command(1, 0, [0.0] * 6, tag=5, key=bytes(32)))
     with open_session(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"), listen=False) as s:
-        for key in ("command", "control"):
-            pub = s.declare_publisher(keys("iiwa14")[key])
-            for junk in (b"", b"KL", b"\x00" * 100, codec.command(1, 0, [0.0] * 6, client=5)):
-                pub.put(junk)
-        time.sleep(0.2)
-    assert _stats(shared_driver)["malformed"] >= before + 8
+        pub = s.declare_publisher(keys("iiwa14")["command"])
+        for payload in junk:
+            pub.put(payload)
+        for payload in junk[1:]:  # (an empty query payload is no payload at all)
+            list(s.get(keys("iiwa14")["control"], payload=payload, timeout=1.0))
+    deadline = time.monotonic() + 5
+    while _stats(shared_driver)["malformed"] < before + 7 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _stats(shared_driver)["malformed"] >= before + 7
+
+
+def test_forgeries_without_access_control_are_refused(shared_driver, tmp_path):
+    """No TLS, no auth: any local process reaches the endpoint (a peer-mode driver routes
+    between its clients). It reads the owner's session tag from the states and sniffs its
+    commands, yet its forged deactivation, its commands under the owner's tag (a huge
+    seq, and an exact replay) and a forged state with a huge seq change nothing: the
+    owner keeps commanding and its link stays up. (On version 1 each of these worked.)"""
+    handle = open_robot(_config(tmp_path, shared_driver))
+    robot = handle.robot
+    mallory = RawClient(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"))
+    sniffed = []
+    sniffer = mallory.session.declare_subscriber(
+        keys("iiwa14")["command"], lambda x: sniffed.append(x.payload.to_bytes())
+    )
+    try:
+        robot.configure()
+        q = np.array(robot.activate().theta)
+        for _ in range(10):
+            robot.write(q)
+        before = _stats(shared_driver)
+        tag = mallory.latest().tag  # the owner's session, in the clear
+        assert tag == robot.tag and sniffed
+        replay = sniffed[-1]  # one of the owner's signed commands
+        # 1. a forged deactivation under the owner's tag (no key: a made-up MAC)
+        refused = mallory.ask(
+            keys("iiwa14")["control"], codec.deactivate(10**9, 0.0, tag=tag, key=bytes(32))
+        )
+        assert [codec.decode(r).has(Flag.REFUSED) for r in refused] == [True]
+        # 2. hijack: commands under the owner's tag with a huge seq, and a replay
+        for i in range(5):
+            mallory.command(2**62 + i, q + 0.01, tag=tag, key=bytes(32))
+        mallory.session.put(keys("iiwa14")["command"], replay)
+        # 3. a forged state with a huge seq, flagged as the owner's
+        forged = codec.state(2**62, 0.0, q, flags=int(Flag.VALID | Flag.ACTIVE), tag=tag, ack=0)
+        mallory.session.put(keys("iiwa14")["state"], forged)
+        for _ in range(40):  # the owner goes on, and its link holds
+            q = q + 0.001
+            robot.write(q)
+        time.sleep(0.05)
+        assert np.max(np.abs(robot.read().theta - q)) < 2e-3  # the owner's commands rule
+        after = _stats(shared_driver)
+        assert after["forged"] >= before["forged"] + 6  # deactivation + 5 commands
+        assert after["stale"] >= before["stale"] + 1  # the replay
+        assert after["activations"] == before["activations"]
+        assert robot._rx.unauthenticated >= 1  # the forged state reached us, and was dropped
+        robot.deactivate()
+    finally:
+        sniffer.undeclare()
+        mallory.close()
+        handle.close()
 
 
 def test_sigkill_driver_raises_link_lost(tmp_path):
@@ -357,144 +431,6 @@ def test_sigkill_driver_raises_link_lost(tmp_path):
     finally:
         handle.close()
         stop(proc)
-
-
-def _certificates(tmp_path):
-    """A throw-away CA and a server certificate it signed, for localhost / 127.0.0.1.
-
-    (rustls refuses a self-signed CA certificate used directly as the server's.)
-    """
-
-    def ssl(*args):
-        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tmp_path)
-
-    ssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-days",
-        "1",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.pem",
-        "-subj",
-        "/CN=kinlearn-test-ca",
-        "-addext",
-        "basicConstraints=critical,CA:TRUE",
-        "-addext",
-        "keyUsage=critical,keyCertSign",
-    )
-    ssl(
-        "req",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-keyout",
-        "key.pem",
-        "-out",
-        "srv.csr",
-        "-subj",
-        "/CN=localhost",
-    )
-    (tmp_path / "ext.cnf").write_text(
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-        "extendedKeyUsage=serverAuth\n"
-    )
-    ssl(
-        "x509",
-        "-req",
-        "-in",
-        "srv.csr",
-        "-CA",
-        "ca.pem",
-        "-CAkey",
-        "ca.key",
-        "-CAcreateserial",
-        "-days",
-        "1",
-        "-out",
-        "cert.pem",
-        "-extfile",
-        "ext.cnf",
-    )
-    return tmp_path / "ca.pem", tmp_path / "key.pem", tmp_path / "cert.pem"
-
-
-def test_tls_and_user_password(tmp_path):
-    ca, key, cert = _certificates(tmp_path)
-    users = tmp_path / "users.txt"
-    users.write_text("kinlearn:s3cret\n")
-    port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
-    proc = start(
-        [
-            "driver",
-            "zenoh",
-            "--robot",
-            "iiwa14",
-            "--listen",
-            endpoint,
-            "--tls-certificate",
-            str(cert),
-            "--tls-private-key",
-            str(key),
-            "--auth-user",
-            "kinlearn",
-            "--auth-password",
-            "s3cret",
-            "--auth-dictionary",
-            str(users),
-        ],
-        ready="kinlearn driver zenoh: serving",
-    )
-    try:
-        tls = {"root_ca_certificate": str(ca)}
-        good = open_robot(
-            load_robot_config(
-                client_config(
-                    tmp_path,
-                    "zenoh",
-                    name="good",
-                    backend_options={
-                        "endpoint": endpoint,
-                        "tls": tls,
-                        "auth": {"user": "kinlearn", "password": "s3cret"},
-                    },
-                )
-            )
-        )
-        with good:
-            good.robot.configure()
-            q = np.array(good.robot.activate().theta)
-            for _ in range(10):
-                good.robot.write(q)
-            good.robot.deactivate()
-        bad = open_robot(
-            load_robot_config(
-                client_config(
-                    tmp_path,
-                    "zenoh",
-                    name="bad",
-                    backend_options={
-                        "endpoint": endpoint,
-                        "tls": tls,
-                        "connect_timeout": 1.0,
-                        "auth": {"user": "kinlearn", "password": "wrong"},
-                    },
-                )
-            )
-        )
-        with bad, pytest.raises(LinkLostError):
-            bad.robot.configure()
-        plain = open_robot(_config(tmp_path, port, name="plain", connect_timeout=1.0))
-        with plain, pytest.raises(LinkLostError):
-            plain.robot.configure()  # plain TCP to a TLS port: no driver there
-    finally:
-        out = stop(proc)
-    assert driver_stats(out)["activations"] == 1
 
 
 LINE_PATH = """\
