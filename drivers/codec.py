@@ -39,7 +39,8 @@ Kinds, bodies and what must be signed (``session_keys``: one key per direction):
 - ``reply``   (driver → the querier) GRANTED or REFUSED; a granted activation carries the
   driver's public key and is signed with the new session's driver→client key.
 - ``pose``    (tracker → client) position[3] (m) then the rotation matrix row by row
-  [9]; flag VALID. Unsigned (the CAN driver's tracker has no session).
+  [9]; flag VALID. The Zenoh driver signs it like the state (same session, same key);
+  the CAN driver's tracker has no session and sends it unsigned.
 
 Version 1 put the owner's client id, the only credential, in every state: any session
 on the endpoint could deactivate or command as the owner. Version 2 sends no credential.
@@ -209,8 +210,6 @@ def decode_header(data: bytes, *, dof: int | None = None) -> Header:
             raise CodecError("a deactivation is signed, an activation is not")
     if kind is Kind.REPLY and not _exactly_one(flags, Flag.GRANTED, Flag.REFUSED):
         raise CodecError("reply must set exactly one of GRANTED, REFUSED")
-    if kind is Kind.POSE and signed:
-        raise CodecError("a signed pose")
     if not math.isfinite(t):
         raise CodecError("timestamp is not finite")
     return Header(kind, flags, n, seq, tag, ref, t)
@@ -309,9 +308,10 @@ _F64 = struct.Struct("<d")
 _FLAGS = struct.Struct("<H")
 
 
-def pose(seq: int, t: float, position, rotation, *, valid: bool) -> bytes:
+def pose(seq: int, t: float, position, rotation, *, valid: bool, tag: int = 0, key=None) -> bytes:
+    """A tracker pose; signed for session ``tag`` when ``key`` is given (as the state)."""
     values = np.concatenate([np.asarray(position, float).ravel(), np.asarray(rotation).ravel()])
-    return _pack(Kind.POSE, Flag.VALID if valid else 0, seq, 0, 0, t, _f8(values), None)
+    return _pack(Kind.POSE, Flag.VALID if valid else 0, seq, tag, 0, t, _f8(values), key)
 
 
 def pose_parts(message: Message) -> tuple[np.ndarray, np.ndarray]:

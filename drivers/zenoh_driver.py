@@ -13,7 +13,8 @@ Sessions (``session_keys``): an activation brings the client's ephemeral public 
 the robot is free the driver answers with its own, and from then on accepts only
 commands and a deactivation signed with that session's client→driver key, each with a
 ``seq`` above the last one that verified, and signs every state with the driver→client
-key. Nothing on the wire lets another session command or deactivate: a forged or
+key (the tracker's poses too). Nothing on the wire lets another session command or
+deactivate: a forged or
 replayed message fails the MAC and is counted (``forged``), never reaching the seq
 check. Malformed payloads are rejected and counted, never raised into zenoh;
 ownership, limits and the watchdog are enforced by :class:`JointServer`.
@@ -262,7 +263,16 @@ class ZenohDriver:
         )
         if cycle.pose is not None:  # before the state: a reader of state k finds pose k
             p = cycle.pose
-            self._pose_pub.put(codec.pose(self._seq, p.t, p.position, p.rotation, valid=p.valid))
+            pose = codec.pose(
+                self._seq,
+                p.t,
+                p.position,
+                p.rotation,
+                valid=p.valid,
+                tag=session.tag if session is not None else 0,
+                key=session.keys.driver_to_client if session is not None else None,
+            )
+            self._pose_pub.put(pose)
         # The round trip starts when the state is handed to zenoh (after the pose put).
         times = self.server.publish_times
         times[self._seq] = time.monotonic()

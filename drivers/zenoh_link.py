@@ -48,16 +48,17 @@ class LatestMessage:
         self._trusted_seq = -1
 
     # -- trust ------------------------------------------------------------------------
-    def trust(self, tag: int, key: bytes) -> None:
+    def trust(self, tag: int, key: bytes, *, forget_latest: bool = True) -> None:
         """From now on accept only messages signed for session ``tag`` with ``key``.
 
-        The newest message is forgotten (it was not checked): :meth:`wait_newer` then
-        returns the first one that verifies. The history stays.
+        ``forget_latest``: the newest message (not checked) is forgotten, so that
+        :meth:`wait_newer` returns the first one that verifies. The history stays.
         """
         with self._cond:
             self._trust = (tag, key)
             self._trusted_seq = -1
-            self._latest = None
+            if forget_latest:
+                self._latest = None
 
     def distrust(self) -> None:
         with self._cond:

@@ -5,6 +5,10 @@ The kinlearn drivers publish their simulated tracker there, once per control per
 joints: a ``read()`` right after a robot ``read()`` returns the pose of the same
 cycle. ``read_seq(seq)`` returns a given cycle's pose exactly, from a short history.
 ``read()`` raises ``LinkLostError`` when no pose arrived for ``timeout`` s.
+
+Made by ``ZenohRobot.pose_sensor()``, it follows the robot's session: while the robot
+is activated it takes only poses the driver signed for that session (as the robot does
+with states), so no other process on the endpoint can slip poses into a recording.
 """
 
 from __future__ import annotations
@@ -69,6 +73,13 @@ class ZenohPoseSensor(PoseSensor):
         return PoseSample(
             t=msg.t, position=position, rotation=rotation, valid=msg.has(Flag.VALID), seq=msg.seq
         )
+
+    def trust(self, tag: int, key: bytes) -> None:
+        """Take only poses signed for session ``tag`` (the robot activated)."""
+        self._latest.trust(tag, key, forget_latest=False)
+
+    def distrust(self) -> None:
+        self._latest.distrust()
 
     def _read(self) -> PoseSample:
         return self._sample(self._latest.latest(timeout=self.options.timeout))

@@ -98,6 +98,7 @@ class ZenohRobot(Robot):
         self.options = options or self.Options()
         self.keys = keys(config.name, self.options.prefix)
         self._session_keys: SessionKeys | None = None  # this activation's
+        self._sensors: list = []  # pose sensors made by pose_sensor()
         self._dof = len(config.controls)
         self._session = None
         self._handles: list = []
@@ -133,7 +134,7 @@ class ZenohRobot(Robot):
         from kinlearn.drivers.zenoh_pose_sensor import ZenohPoseSensor
 
         o = self.options
-        return ZenohPoseSensor(
+        sensor = ZenohPoseSensor(
             self.config,
             ZenohPoseSensor.Options(
                 **o.model_dump(
@@ -143,6 +144,8 @@ class ZenohRobot(Robot):
                 connect_timeout=o.connect_timeout,
             ),
         )
+        self._sensors.append(sensor)  # follows this robot's sessions
+        return sensor
 
     # -- hooks --------------------------------------------------------------------
     def _configure(self) -> RobotDescription:
@@ -264,33 +267,39 @@ class ZenohRobot(Robot):
             raise LinkLostError("driver's activation answer does not verify")
         self._session_keys = session
         self._rx.trust(session.tag, session.driver_to_client)
-        # The first state signed for this session that shows it owns the robot.
-        deadline = time.monotonic() + o.connect_timeout
-        state = self._rx.wait_newer(-1, timeout=o.connect_timeout)
-        while not (state.has(Flag.ACTIVE) and state.tag == session.tag):
-            if time.monotonic() > deadline:
-                self._rx.distrust()
-                self._session_keys = None
-                raise LinkLostError("driver did not confirm the activation")
-            state = self._rx.wait_newer(state.seq, timeout=o.timeout)
-        # The hold came from states read before the session existed, unchecked: it must
-        # be where the driver's signed state says the robot is (within the command step).
-        d = self.config.robot_description()
-        step = d.velocity * d.control_period * 4.0
-        if state.has(Flag.VALID) and np.any(np.abs(state.values - hold) > step):
-            self._rx.distrust()
-            self._session_keys = None
-            self._send_deactivate(session)
-            raise LinkLostError(
-                "the state read before activation is not where the driver's signed state "
-                "puts the robot (a forged state on the endpoint?); deactivated"
-            )
+        for sensor in self._sensors:
+            sensor.trust(session.tag, session.driver_to_client)
+        try:
+            state = self._confirmed(session, hold)
+        except BaseException:
+            self._distrust()
+            self._send_deactivate(session)  # the driver may have granted it
+            raise
         self._answered = state.seq
         self._theta_hold = np.array(hold, dtype=np.float64)
         self._last_sent = time.monotonic()
         self._active.set()
         self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
         self._keepalive.start()
+
+    def _confirmed(self, session: SessionKeys, hold: np.ndarray) -> codec.Message:
+        """The first state signed for ``session`` that shows it owns the robot, checked
+        against ``hold`` (read before the session existed, so unchecked until now)."""
+        o = self.options
+        deadline = time.monotonic() + o.connect_timeout
+        state = self._rx.wait_newer(-1, timeout=o.connect_timeout)
+        while not (state.has(Flag.ACTIVE) and state.tag == session.tag):
+            if time.monotonic() > deadline:
+                raise LinkLostError("driver did not confirm the activation")
+            state = self._rx.wait_newer(state.seq, timeout=o.timeout)
+        d = self.config.robot_description()
+        step = d.velocity * d.control_period * 4.0  # the driver's command step
+        if state.has(Flag.VALID) and np.any(np.abs(state.values - hold) > step):
+            raise LinkLostError(
+                "the state read before activation is not where the driver's signed state "
+                "puts the robot (a forged state on the endpoint?); deactivated"
+            )
+        return state
 
     def _send_prepared(self, prepared: codec.PreparedCommand, ref: int) -> None:
         with self._send_lock:
@@ -405,8 +414,13 @@ class ZenohRobot(Robot):
             if keys is not None:
                 self._send_deactivate(keys)
         finally:
-            self._rx.distrust()
-            self._session_keys = None
+            self._distrust()
+
+    def _distrust(self) -> None:
+        self._rx.distrust()
+        for sensor in self._sensors:
+            sensor.distrust()
+        self._session_keys = None
 
     def _send_deactivate(self, keys: SessionKeys) -> None:
         """Send the signed deactivation; a lost answer is no failure (the watchdog releases)."""

@@ -374,6 +374,7 @@ def test_forgeries_without_access_control_are_refused(shared_driver, tmp_path):
     )
     try:
         robot.configure()
+        handle.sensor.configure()
         q = np.array(robot.activate().theta)
         for _ in range(10):
             robot.write(q)
@@ -393,6 +394,9 @@ def test_forgeries_without_access_control_are_refused(shared_driver, tmp_path):
         # 3. a forged state with a huge seq, flagged as the owner's
         forged = codec.state(2**62, 0.0, q, flags=int(Flag.VALID | Flag.ACTIVE), tag=tag, ack=0)
         mallory.session.put(keys("iiwa14")["state"], forged)
+        # 4. a pose for the coming cycle, unsigned: the robot's own tracker drops it
+        fake = codec.pose(mallory.latest().seq + 2, 0.0, [9, 9, 9], np.eye(3), valid=True)
+        mallory.session.put(keys("iiwa14")["pose"], fake)
         for _ in range(40):  # the owner goes on, and its link holds
             q = q + 0.001
             robot.write(q)
@@ -403,6 +407,7 @@ def test_forgeries_without_access_control_are_refused(shared_driver, tmp_path):
         assert after["stale"] >= before["stale"] + 1  # the replay
         assert after["activations"] == before["activations"]
         assert robot._rx.unauthenticated >= 1  # the forged state reached us, and was dropped
+        assert handle.sensor._latest.unauthenticated >= 1  # and so was the pose
         robot.deactivate()
     finally:
         sniffer.undeclare()
