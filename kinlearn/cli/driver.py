@@ -99,7 +99,7 @@ def register(sub) -> None:
         )
         p.add_argument(
             "--cpu-latency",
-            type=int,
+            type=_integer(0, 1_000_000),
             default=None,
             metavar="US",
             help="hold the CPUs' wake-up latency at most US µs while serving "

@@ -41,6 +41,7 @@ CASES = [
     ),
     ([*Z, "--duration", "nan"], "--duration: nan: must be a finite number"),
     ([*Z, "--rt-priority", "100"], "--rt-priority: 100: must be 0..99"),
+    ([*Z, "--cpu-latency", "-5"], "--cpu-latency: -5: must be 0..1000000"),
     # item 13: endpoints and output files
     ([*Z, "--listen", "garbage"], "--listen: 'garbage' is not an endpoint of the form tcp/"),
     ([*Z, "--listen", "tcp/127.0.0.1:99999"], "--listen: .*port 99999 is outside 1-65535"),

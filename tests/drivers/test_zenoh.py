@@ -104,15 +104,7 @@ def test_cpu_latency_request_holds_until_closed(tmp_path):
         CpuLatencyRequest(0, device=str(tmp_path / "missing"))
     with pytest.raises(ConfigError, match="--cpu-latency: -1 µs: must be >= 0"):
         CpuLatencyRequest(-1, device=str(device))
-    # the driver CLI refuses it in one line, exit 2, before serving anything
-    run = subprocess.run(
-        [*KINLEARN, "driver", "zenoh", "--robot", "iiwa14", "--cpu-latency", "-5"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert run.returncode == 2 and "--cpu-latency" in run.stderr, run.stderr
-    assert len(run.stderr.strip().splitlines()) == 1
+    # (the driver CLI's own check: tests/drivers/test_driver_cli.py)
     # a client backend's own request: a bad value is refused in its config (file, field)
     with pytest.raises(ConfigError, match=r"client\.yaml: backend_options\.cpu_latency"):
         open_robot(_config(tmp_path, 7447, cpu_latency=-1))
