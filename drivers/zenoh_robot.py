@@ -255,7 +255,10 @@ class ZenohRobot(Robot):
         tag = codec.decode(request).tag
         answer = self._answer(request, tag, seq, timeout=o.connect_timeout)
         if answer is None:
-            raise LinkLostError(f"driver {self.keys['control']} did not answer the activation")
+            raise LinkLostError(
+                f"driver {self.keys['control']} did not answer the activation (with access "
+                "control on, only an operator's activation reaches it)"
+            )
         msg, raw = answer
         if msg.has(Flag.REFUSED):
             raise LifecycleError(f"driver {self.keys['state']} is activated by another client")

@@ -133,6 +133,16 @@ def test_virtual_watchdog_and_malformed(virtual_driver):
     assert server.stats.watchdog_trips >= 1
 
 
+def test_bad_node_ids_name_the_file_and_field(tmp_path):
+    from driver_helpers import client_config
+
+    from kinlearn.errors import ConfigError
+
+    cfg = client_config(tmp_path, "can", backend_options={"node_ids": [0, 1, 2, 3, 4, 5, 6]})
+    with pytest.raises(ConfigError, match=r"backend_options\.node_ids: .*1\.\.127"):
+        load_robot_config(cfg)
+
+
 # -- forged frames: CAN has no authentication ------------------------------------------
 def _until(predicate, timeout: float = 3.0) -> bool:
     deadline = time.monotonic() + timeout

@@ -65,6 +65,13 @@ def test_security_defaults():
     for bad in ("garbage", "tcp/127.0.0.1:99999", "tcp/127.0.0.1:0", "udp/127.0.0.1:7447"):
         with pytest.raises(ValueError, match="tcp/HOST:PORT|outside 1-65535"):
             LinkOptions(endpoint=bad)
+
+
+def test_bad_backend_options_name_the_file_and_field(tmp_path):
+    with pytest.raises(ConfigError, match=r"client\.yaml: backend_options\.endpoint: .*99999"):
+        _config(tmp_path, 99999)
+    with pytest.raises(ConfigError, match=r"client\.yaml: backend_options\.auth\.password"):
+        _config(tmp_path, 7447, auth={"user": "alice", "password": ""})
     with pytest.raises(ConfigError, match="tls options"):
         session_config(LinkOptions(endpoint="tls/127.0.0.1:7447"), listen=True)
     c = session_config(LinkOptions(endpoint="tcp/127.0.0.1:7447"), listen=False)
