@@ -18,6 +18,17 @@ REPO = Path(__file__).resolve().parents[2]
 KINLEARN = [sys.executable, "-m", "kinlearn.cli.main"]
 
 
+def until(predicate, timeout: float = 5.0, step: float = 0.01) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout`` s passed; its last value.
+
+    For conditions another process makes true: under load, a fixed sleep is either too
+    short (flaky) or too long (slow)."""
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(step)
+    return bool(predicate())
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -13,7 +13,7 @@ import time
 import can
 import numpy as np
 import pytest
-from driver_helpers import KINLEARN, PtyPair, client_config, free_port, start, stop
+from driver_helpers import KINLEARN, PtyPair, client_config, free_port, start, stop, until
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -144,13 +144,6 @@ def test_bad_node_ids_name_the_file_and_field(tmp_path):
 
 
 # -- forged frames: CAN has no authentication ------------------------------------------
-def _until(predicate, timeout: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate() and time.monotonic() < deadline:
-        time.sleep(0.005)
-    return predicate()
-
-
 def test_forged_commands_under_our_master_id_do_not_hijack(virtual_driver):
     """Another node sends commands as the owner, with a counter far ahead (item 3 on CAN).
 
@@ -173,14 +166,14 @@ def test_forged_commands_under_our_master_id_do_not_hijack(virtual_driver):
         with pytest.raises(LinkLostError, match="forged frames"):
             for _ in range(100):
                 a.write(q)
-        assert _until(lambda: all(server.owner_of(j) == 0 for j in range(7)))  # disabled
+        assert until(lambda: all(server.owner_of(j) == 0 for j in range(7)))  # disabled
         time.sleep(0.05)
         held = server._sent.copy()
         assert abs(held[0] - q[0]) <= 0.0101  # at most the one forged step
         rejected = server.stats.rejected
         for k in range(20):  # the forger goes on: refused, nothing moves
             raw.send(PROTO.encode_command(1, target, counter=counter + 101 + k, master=1, ref=0))
-        assert _until(lambda: server.stats.rejected >= rejected + 20)
+        assert until(lambda: server.stats.rejected >= rejected + 20)
         assert abs(server._sent[0] - held[0]) < 1e-9
     finally:
         raw.shutdown()
@@ -239,7 +232,7 @@ def test_impostor_status_halts_the_driver_and_stops_the_client(virtual_driver):
         with pytest.raises(LinkLostError, match="forged frames|halted on forged frames"):
             for _ in range(100):
                 a.write(q)
-        assert _until(lambda: server.stats.impostors >= 1)
+        assert until(lambda: server.stats.impostors >= 1)
         assert all(server.owner_of(j) == 0 for j in range(7))
     finally:
         raw.shutdown()

@@ -24,6 +24,7 @@ from driver_helpers import (
     free_port,
     start,
     stop,
+    until,
 )
 
 from kinlearn.drivers import codec
@@ -126,8 +127,8 @@ def test_forgeries_are_refused_by_access_control(acl_driver):
         for _ in range(10):
             robot.write(q)
         before = _stats(alice_link)
+        assert until(lambda: mallory.latest().tag == robot.tag)
         tag = mallory.latest().tag  # a reader sees whose session owns the robot
-        assert tag == robot.tag
         # 1. a deactivation as alice: the query never reaches the driver (no answer)
         assert mallory.ask(K["control"], codec.deactivate(5, 0.0, tag=tag, key=bytes(32))) == []
         # 2. a hijack under alice's session
@@ -139,8 +140,8 @@ def test_forgeries_are_refused_by_access_control(acl_driver):
         for _ in range(40):
             q = q + 0.001
             robot.write(q)
-        time.sleep(0.05)
-        assert np.max(np.abs(robot.read().theta - q)) < 2e-3  # alice's commands rule
+        assert until(lambda: np.max(np.abs(robot.read().theta - q)) < 2e-3)  # alice rules
+        time.sleep(0.2)  # anything of mallory's that got through would be counted by now
         after = _stats(alice_link)
         # Nothing of mallory's reached the driver's handlers: dropped by the ACL, not by
         # the MAC; and her forged state never reached alice.

@@ -20,6 +20,7 @@ from driver_helpers import (
     free_port,
     start,
     stop,
+    until,
 )
 
 from kinlearn.drivers import codec
@@ -378,8 +379,8 @@ def test_forgeries_without_access_control_are_refused(shared_driver, tmp_path):
         for _ in range(10):
             robot.write(q)
         before = _stats(shared_driver)
+        assert until(lambda: mallory.latest().tag == robot.tag and sniffed)
         tag = mallory.latest().tag  # the owner's session, in the clear
-        assert tag == robot.tag and sniffed
         replay = sniffed[-1]  # one of the owner's signed commands
         # 1. a forged deactivation under the owner's tag (no key: a made-up MAC)
         refused = mallory.ask(
@@ -399,10 +400,11 @@ def test_forgeries_without_access_control_are_refused(shared_driver, tmp_path):
         for _ in range(40):  # the owner goes on, and its link holds
             q = q + 0.001
             robot.write(q)
-        time.sleep(0.05)
-        assert np.max(np.abs(robot.read().theta - q)) < 2e-3  # the owner's commands rule
+        assert until(lambda: np.max(np.abs(robot.read().theta - q)) < 2e-3)  # the owner's
+        assert until(
+            lambda: _stats(shared_driver)["forged"] >= before["forged"] + 6, step=0.1
+        )  # the deactivation + 5 commands
         after = _stats(shared_driver)
-        assert after["forged"] >= before["forged"] + 6  # deactivation + 5 commands
         assert after["stale"] >= before["stale"] + 1  # the replay
         assert after["activations"] == before["activations"]
         assert robot._rx.unauthenticated >= 1  # the forged state reached us, and was dropped
