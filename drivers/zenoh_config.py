@@ -339,10 +339,14 @@ def access_control(robot_keys: dict[str, str], access: AccessOptions, link: Link
         rule("ask", "ingress", ["query"], ask),
         rule("answer", "egress", ["reply", "declare_queryable"], ask),
     ]
+    if access.observers and not access.operators:
+        raise ConfigError(
+            "observers need named operators (without them every authenticated client "
+            "operates, observers included)",
+            field="access",
+        )
     operators = list(access.operators) or None
-    readers = None if access.observers is None else [*(operators or []), *access.observers]
-    if operators is None and access.observers is not None:
-        readers = None  # every authenticated client operates, so every one reads
+    readers = None if access.observers is None else [*access.operators, *access.observers]
     subjects = [subject("operators", operators), subject("readers", readers)]
     policies = [
         {

@@ -19,7 +19,8 @@ Lifecycle on the wire:
   ``LinkLostError`` when no state arrived for ``timeout`` s or the driver released
   this client (watchdog). The command is *armed* while ``write()`` waits: zenoh's
   receive thread publishes it the moment the state arrives (if the state is the
-  newest and names this client as owner), before waking the waiting thread, so
+  newest, signed for this session and shows it owns the robot), before waking the
+  waiting thread, so
   that wake-up (tens of µs on a loaded host) is not in the state→command round
   trip. A state that arrived before ``write()`` was called is answered by
   ``write()`` itself, as is one the receive thread declined (``write()`` raises);

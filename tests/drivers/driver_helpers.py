@@ -29,6 +29,15 @@ def until(predicate, timeout: float = 5.0, step: float = 0.01) -> bool:
     return bool(predicate())
 
 
+def valid_theta(robot, tries: int = 20):
+    """The joints of the next valid reading (the simulated encoders drop 0.5 % on purpose)."""
+    for _ in range(tries):
+        sample = robot.read()
+        if sample.valid:
+            return sample.theta
+    raise AssertionError(f"{tries} readings in a row were invalid")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

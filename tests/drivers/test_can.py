@@ -13,7 +13,16 @@ import time
 import can
 import numpy as np
 import pytest
-from driver_helpers import KINLEARN, PtyPair, client_config, free_port, start, stop, until
+from driver_helpers import (
+    KINLEARN,
+    PtyPair,
+    client_config,
+    free_port,
+    start,
+    stop,
+    until,
+    valid_theta,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -83,7 +92,7 @@ def test_virtual_stream_and_second_master(virtual_driver):
         time.sleep(0.1)
         raw.shutdown()
         assert server.stats.rejected >= rejected + 3
-        assert abs(a.read().theta[0] - q[0]) < 1e-3
+        assert abs(valid_theta(a)[0] - q[0]) < 1e-3
         a.deactivate()
     finally:
         a.close()

@@ -22,6 +22,7 @@ from kinlearn.cli.main import main
 Z = ["driver", "zenoh", "--robot", "iiwa14"]
 C = ["driver", "can", "--robot", "iiwa14", "--interface", "virtual", "--channel", "bad-input"]
 WATCHDOG = "--watchdog: .*must be a finite number of seconds from 0.02 to 5"
+USERS = "users.txt"  # written by the test into its working directory
 
 # (arguments, what stderr must say); every case exits 2 before anything is opened.
 CASES = [
@@ -66,6 +67,10 @@ CASES = [
     ([*Z, "--listen", "tls/127.0.0.1:7447"], "tls: a tls/ endpoint needs tls options"),
     ([*Z, "--tls-root-ca", "ca.pem"], "--tls-root-ca: the listener's root CA is for client"),
     ([*Z, "--operator", "alice"], "access: access control matches authenticated names"),
+    (
+        [*Z, "--auth-dictionary", USERS, "--observer", "bob"],
+        "access: observers need named operators",
+    ),
     ([*Z, "--auth-dictionary", "/nonexistent/users"], "/nonexistent/users: auth.dictionary_file"),
     # item 10: the CAN bus settings
     ([*C, "--bitrate", "0"], "--bitrate: 0: must be 1..1000000 bit/s"),
@@ -87,9 +92,11 @@ def _run(argv) -> int:
 
 
 @pytest.mark.parametrize(("argv", "says"), CASES, ids=[" ".join(a[1:]) for a, _ in CASES])
-def test_bad_driver_input_is_one_line_exit_2(argv, says, capsys):
+def test_bad_driver_input_is_one_line_exit_2(argv, says, capsys, tmp_path, monkeypatch):
     import re
 
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / USERS).write_text("alice:pw\nbob:pw\n")
     code = _run(argv)
     out, err = capsys.readouterr()
     assert code == 2, (code, out, err)

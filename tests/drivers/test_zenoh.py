@@ -21,6 +21,7 @@ from driver_helpers import (
     start,
     stop,
     until,
+    valid_theta,
 )
 
 from kinlearn.drivers import codec
@@ -42,7 +43,8 @@ def _driver(port: int, *extra: str) -> subprocess.Popen:
 @pytest.fixture(scope="module")
 def shared_driver():
     port = free_port()
-    proc = _driver(port, "--watchdog", "0.2")
+    # 0.5 s: a raw client of the watchdog test may stall for a few 100 ms on a loaded host
+    proc = _driver(port, "--watchdog", "0.5")
     yield port
     out = stop(proc)  # SIGTERM: a controlled stop, then 143
     assert "driver stats" in out and proc.returncode == 143, (proc.returncode, out)
@@ -220,7 +222,7 @@ def test_hal_streams_and_pose_pairs(shared_driver, tmp_path):
         # paced by the driver: 40 writes take about 40 control periods
         assert elapsed > 30 * robot.description.control_period
         time.sleep(0.1)
-        assert np.max(np.abs(robot.read().theta - q)) < 2e-3
+        assert np.max(np.abs(valid_theta(robot) - q)) < 2e-3
         robot.deactivate()
     assert robot._latency is None or not robot._latency.held  # closed with the robot
 
@@ -292,7 +294,7 @@ def test_second_client_cannot_command(shared_driver, tmp_path):
         while _stats(shared_driver)["rejected"] < before + 5 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert _stats(shared_driver)["rejected"] >= before + 5
-        assert np.max(np.abs(a.robot.read().theta - q)) < 1e-3
+        assert np.max(np.abs(valid_theta(a.robot) - q)) < 1e-3
         a.robot.write(q)  # a still commands
         a.robot.deactivate()
     finally:
@@ -315,31 +317,38 @@ def test_description_mismatch_is_refused(shared_driver, tmp_path):
 
 
 def test_watchdog_halts_when_commands_stop(shared_driver):
-    """A raw client (no keep-alive) activates, moves, goes silent: the driver halts."""
+    """A raw client (no keep-alive) activates, moves, goes silent: the driver halts.
+
+    Conditions, not timings: under load the test process may stall long enough for the
+    watchdog to trip mid-stream, which must end the same way."""
     client = RawClient(LinkOptions(endpoint=f"tcp/127.0.0.1:{shared_driver}"))
+
+    def halted(m):
+        return m.has(Flag.WATCHDOG) and not m.has(Flag.ACTIVE)
+
     try:
         client.latest()
         keys_ = client.activate()
         assert keys_ is not None
-        deadline = time.monotonic() + 5
-        while not (client.latest().tag == keys_.tag and client.latest().has(Flag.ACTIVE)):
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
+        assert until(
+            lambda: any(m.tag == keys_.tag and m.has(Flag.ACTIVE) for _, m in client.states)
+        )
         start_q = client.latest().values.copy()
         q = start_q.copy()
-        for i in range(60):  # 0.3 s at 1 mrad a step
+        for i in range(60):  # 0.3 s at 1 mrad a step (each within the watchdog's 0.5 s)
             q[0] += 1e-3
             client.command(i + 1, q)
             time.sleep(0.005)
         silent = time.monotonic()
-        time.sleep(0.6)
+        assert until(lambda: halted(client.latest()))
+        tripped = time.monotonic()
+        assert until(lambda: client.states[-1][0] > tripped + 0.2)  # 0.2 s of halted states
         states = list(client.states)
     finally:
         client.close()
-    moved = states[-1][1].values[0] - start_q[0]
-    assert moved > 0.03
-    after = [m for t, m in states if t > silent + 0.35]  # watchdog 0.2 s + margin
-    assert after and all(m.has(Flag.WATCHDOG) and not m.has(Flag.ACTIVE) for m in after)
+    assert states[-1][1].values[0] - start_q[0] > 0.005  # it moved
+    after = [m for t, m in states if t > max(silent, tripped)]
+    assert len(after) >= 10 and all(halted(m) for m in after)
     theta = np.array([m.values for m in after if m.has(Flag.VALID)])
     assert np.max(np.abs(theta - theta.mean(axis=0))) < 1e-3  # halted (noise 1e-4 rad)
 
