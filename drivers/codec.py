@@ -126,7 +126,7 @@ def _pack(kind, flags, seq, tag, ref, t, body: bytes, key: bytes | None) -> byte
     n = len(body) // 8
     if n > MAX_VALUES:
         raise ValueError(f"{n} values exceed the maximum of {MAX_VALUES}")
-    flags = (int(flags) & 0x7FFF) | (int(Flag.SIGNED) if key is not None else 0)
+    flags = (int(flags) & 0x7FFF) | (_SIGNED if key is not None else 0)
     head = HEADER.pack(MAGIC, VERSION, int(kind), flags, n, seq, tag, ref, float(t))
     data = head + body
     if key is not None:
@@ -157,19 +157,10 @@ class Header(NamedTuple):
     t: float
 
 
-def _words(kind: Kind, flags: int, dof: int | None) -> tuple[int | None, ...]:
-    """The body sizes (in words) a message of this kind and flags may have."""
-    if kind is Kind.POSE:
-        return (12,)
-    if kind is Kind.CONTROL:
-        return (KEY_WORDS,) if flags & Flag.ACTIVATE else (0,)
-    if kind is Kind.REPLY:
-        return (KEY_WORDS, 0) if flags & Flag.GRANTED else (0,)
-    return (dof,)
-
-
-def _exactly_one(flags: int, a: Flag, b: Flag) -> bool:
-    return bool(flags & a) != bool(flags & b)
+# Plain ints on the receive path: IntFlag arithmetic costs about a µs an operation.
+_SIGNED, _ACTIVATE, _DEACTIVATE = int(Flag.SIGNED), int(Flag.ACTIVATE), int(Flag.DEACTIVATE)
+_GRANTED, _REFUSED = int(Flag.GRANTED), int(Flag.REFUSED)
+_KINDS = {int(k): k for k in Kind}
 
 
 def decode_header(data: bytes, *, dof: int | None = None) -> Header:
@@ -187,29 +178,38 @@ def decode_header(data: bytes, *, dof: int | None = None) -> Header:
         raise CodecError("bad magic")
     if version != VERSION:
         raise CodecError(f"unsupported wire version {version} (this side speaks {VERSION})")
-    try:
-        kind = Kind(kind)
-    except ValueError:
-        raise CodecError(f"unknown message kind {kind}") from None
-    signed = bool(flags & Flag.SIGNED)
+    if kind not in _KINDS:
+        raise CodecError(f"unknown message kind {kind}")
+    kind = _KINDS[kind]
+    signed = flags & _SIGNED
     expected = HEADER.size + 8 * n + (MAC_SIZE if signed else 0) + CRC.size
     if n > MAX_VALUES or len(data) != expected:
         raise CodecError(f"length {len(data)} does not match {n} values ({expected} bytes)")
     (crc,) = CRC.unpack_from(data, expected - CRC.size)
     if crc != zlib.crc32(memoryview(data)[: expected - CRC.size]):
         raise CodecError("CRC mismatch")
-    allowed = _words(kind, flags, dof)
-    if None not in allowed and n not in allowed:
-        raise CodecError(f"{kind.name.lower()} carries {n} values, expected {allowed[0]}")
-    if kind is Kind.COMMAND and not signed:
-        raise CodecError("an unsigned command")
-    if kind is Kind.CONTROL:
-        if not _exactly_one(flags, Flag.ACTIVATE, Flag.DEACTIVATE):
+    if kind is Kind.STATE or kind is Kind.COMMAND:
+        if dof is not None and n != dof:
+            raise CodecError(f"{kind.name.lower()} carries {n} values, expected {dof}")
+        if kind is Kind.COMMAND and not signed:
+            raise CodecError("an unsigned command")
+    elif kind is Kind.POSE:
+        if n != 12:
+            raise CodecError(f"pose carries {n} values, expected 12")
+    elif kind is Kind.CONTROL:
+        if bool(flags & _ACTIVATE) == bool(flags & _DEACTIVATE):
             raise CodecError("control must set exactly one of ACTIVATE, DEACTIVATE")
-        if bool(flags & Flag.DEACTIVATE) != signed:
+        if n != (KEY_WORDS if flags & _ACTIVATE else 0):
+            raise CodecError(
+                f"control carries {n} values, expected {KEY_WORDS if flags & _ACTIVATE else 0}"
+            )
+        if bool(flags & _DEACTIVATE) != bool(signed):
             raise CodecError("a deactivation is signed, an activation is not")
-    if kind is Kind.REPLY and not _exactly_one(flags, Flag.GRANTED, Flag.REFUSED):
-        raise CodecError("reply must set exactly one of GRANTED, REFUSED")
+    else:  # REPLY
+        if bool(flags & _GRANTED) == bool(flags & _REFUSED):
+            raise CodecError("reply must set exactly one of GRANTED, REFUSED")
+        if n not in ((KEY_WORDS, 0) if flags & _GRANTED else (0,)):
+            raise CodecError(f"reply carries {n} values, expected {KEY_WORDS} or 0")
     if not math.isfinite(t):
         raise CodecError("timestamp is not finite")
     return Header(kind, flags, n, seq, tag, ref, t)
@@ -218,11 +218,11 @@ def decode_header(data: bytes, *, dof: int | None = None) -> Header:
 def signed_by(data: bytes, key: bytes) -> bool:
     """Whether checked message ``data`` carries a valid MAC under ``key`` (False if unsigned)."""
     (flags,) = _FLAGS.unpack_from(data, 4)
-    if not flags & Flag.SIGNED:
+    if not flags & _SIGNED:
         return False
     end = len(data) - CRC.size
     view = memoryview(data)
-    return mac_ok(key, view[: end - MAC_SIZE], bytes(view[end - MAC_SIZE : end]))
+    return mac_ok(key, view[: end - MAC_SIZE], view[end - MAC_SIZE : end])
 
 
 def decode(payload: bytes, *, dof: int | None = None) -> Message:
@@ -286,21 +286,23 @@ class PreparedCommand:
     layout above) before it publishes: the result is byte for byte ``command(…)``.
     """
 
-    __slots__ = ("theta", "_body", "_key")
+    __slots__ = ("theta", "_buf", "_view", "_key", "_end")
 
     def __init__(self, theta, *, tag: int, key: bytes):
         self.theta = np.asarray(theta, dtype=np.float64)
         self._key = key
-        size = HEADER.size + 8 * self.theta.size
-        self._body = bytearray(command(0, 0.0, self.theta, tag=tag, key=key)[:size])
+        self._buf = bytearray(command(0, 0.0, self.theta, tag=tag, key=key))
+        self._view = memoryview(self._buf)
+        self._end = HEADER.size + 8 * self.theta.size  # where the MAC starts
 
     def finish(self, seq: int, t: float, ref: int) -> bytes:
-        body = self._body
-        _U64.pack_into(body, 8, seq)
-        _U64.pack_into(body, 24, ref)
-        _F64.pack_into(body, 32, t)
-        data = bytes(body) + mac(self._key, body)
-        return data + CRC.pack(zlib.crc32(data))
+        buf, view, end = self._buf, self._view, self._end
+        _U64.pack_into(buf, 8, seq)
+        _U64.pack_into(buf, 24, ref)
+        _F64.pack_into(buf, 32, t)
+        buf[end : end + MAC_SIZE] = mac(self._key, view[:end])
+        CRC.pack_into(buf, end + MAC_SIZE, zlib.crc32(view[: end + MAC_SIZE]))
+        return bytes(buf)
 
 
 _U64 = struct.Struct("<Q")
