@@ -123,9 +123,11 @@ def test_forgeries_are_refused_by_access_control(acl_driver):
     )
     try:
         robot.configure()
+        handle.sensor.configure()  # the tracker's poses reach an operator too
         q = np.array(robot.activate().theta)
         for _ in range(10):
             robot.write(q)
+        assert until(lambda: handle.sensor.read_seq(robot.read().seq, timeout=0.1) is not None)
         before = _stats(alice_link)
         assert until(lambda: mallory.latest().tag == robot.tag)
         tag = mallory.latest().tag  # a reader sees whose session owns the robot
