@@ -49,7 +49,8 @@ from kinlearn.drivers.can_protocol import (
 )
 from kinlearn.drivers.codec import CodecError
 from kinlearn.drivers.joint_server import Cycle, JointServer
-from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
+from kinlearn.drivers.zenoh_config import LinkOptions, keys
+from kinlearn.drivers.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ otherwise, so both are set explicitly here):
   and its thread. It has no QoS, so publisher priorities are ignored;
 - zenoh's own log is never switched on: zenoh-python writes it to stdout only, which
   carries the driver's own output. Failures reach us as exceptions, and
-  :func:`open_session` says which one it was (:mod:`zenoh_diagnosis`).
+  :func:`kinlearn.drivers.zenoh_session.open_session` says which one it was.
 
 TLS (``tls/127.0.0.1:PORT`` endpoints) and user/password authentication, as a robot
 config's ``backend_options`` would state them::
@@ -46,7 +46,7 @@ from pathlib import Path
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from kinlearn.errors import ConfigError, LinkLostError
+from kinlearn.errors import ConfigError
 
 LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "[::1]", "::1"}
 _ENDPOINT = re.compile(r"^(tcp|tls)/(\[[^\]]+\]|[^:/\[\]]+):(\d{1,5})$")
@@ -404,40 +404,6 @@ def session_config(
             raise ValueError("access control needs the robot's keys")
         _put(c, "access_control", access_control(robot_keys, access or AccessOptions(), link))
     return c
-
-
-_ZENOH_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?")
-
-
-def zenoh_reason(err: Exception) -> str:
-    """A zenoh error's text without its Rust source locations, on one line."""
-    return " ".join(_ZENOH_SOURCE.sub("", str(err)).split()).rstrip(".")
-
-
-def open_session(
-    link: LinkOptions,
-    *,
-    listen: bool,
-    access: AccessOptions | None = None,
-    robot_keys: dict[str, str] | None = None,
-) -> zenoh.Session:
-    """Open a session; ``LinkLostError`` saying why if a client cannot connect or a driver bind.
-
-    zenoh reports every failed connection the same way ("Unable to connect"), so a
-    client's failure is examined (:func:`zenoh_diagnosis.diagnose`): nothing listening,
-    the TLS certificate, or the credentials.
-    """
-    config = session_config(link, listen=listen, access=access, robot_keys=robot_keys)
-    try:
-        return zenoh.open(config)
-    except zenoh.ZError as err:
-        if listen:
-            raise LinkLostError(
-                f"zenoh cannot listen on {link.endpoint}: {zenoh_reason(err)}"
-            ) from None
-        from kinlearn.drivers.zenoh_diagnosis import diagnose
-
-        raise LinkLostError(f"cannot connect to {link.endpoint}: {diagnose(link)}") from None
 
 
 def keys(robot: str, prefix: str = "kinlearn") -> dict[str, str]:

@@ -33,7 +33,8 @@ from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.joint_server import Cycle, JointServer
 from kinlearn.drivers.session_keys import KeyPair, SessionKeys
-from kinlearn.drivers.zenoh_config import AccessOptions, LinkOptions, keys, open_session
+from kinlearn.drivers.zenoh_config import AccessOptions, LinkOptions, keys
+from kinlearn.drivers.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
 

@@ -19,8 +19,9 @@ from pydantic import Field
 
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import Flag, Kind
-from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
+from kinlearn.drivers.zenoh_config import LinkOptions, keys
 from kinlearn.drivers.zenoh_link import LatestMessage
+from kinlearn.drivers.zenoh_session import open_session
 from kinlearn.errors import LinkLostError
 from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.pose_sensor import PoseSensor

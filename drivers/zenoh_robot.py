@@ -45,8 +45,9 @@ from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from kinlearn.drivers.session_keys import KeyPair, SessionKeys
-from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
+from kinlearn.drivers.zenoh_config import LinkOptions, keys
 from kinlearn.drivers.zenoh_link import LatestMessage
+from kinlearn.drivers.zenoh_session import open_session
 from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
 from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.description import RobotDescription, check_identity

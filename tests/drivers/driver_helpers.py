@@ -236,7 +236,8 @@ class RawClient:
     """
 
     def __init__(self, link, robot: str = "iiwa14") -> None:
-        from kinlearn.drivers.zenoh_config import keys, open_session
+        from kinlearn.drivers.zenoh_config import keys
+        from kinlearn.drivers.zenoh_session import open_session
 
         self.session = open_session(link, listen=False)
         self.keys = keys(robot)

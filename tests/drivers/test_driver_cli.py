@@ -109,7 +109,8 @@ def test_bad_driver_input_is_one_line_exit_2(argv, says, capsys, tmp_path, monke
 def test_ctrl_c_stops_the_driver_and_exits_130(tmp_path, capsys):
     """Ctrl-C: the cycle stops, the driver closes, the stats are printed and written."""
     from kinlearn.drivers import codec
-    from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session
+    from kinlearn.drivers.zenoh_config import LinkOptions, keys
+    from kinlearn.drivers.zenoh_session import open_session
 
     port = free_port()
     stats = tmp_path / "stats.json"

@@ -35,9 +35,9 @@ from kinlearn.drivers.zenoh_config import (
     LinkOptions,
     TlsOptions,
     keys,
-    open_session,
     session_config,
 )
+from kinlearn.drivers.zenoh_session import open_session
 from kinlearn.errors import ConfigError, LinkLostError
 from kinlearn.hal.registry import load_robot_config, open_robot
 

@@ -26,7 +26,8 @@ from driver_helpers import (
 
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import Flag
-from kinlearn.drivers.zenoh_config import LinkOptions, keys, open_session, session_config
+from kinlearn.drivers.zenoh_config import LinkOptions, keys, session_config
+from kinlearn.drivers.zenoh_session import open_session
 from kinlearn.errors import ConfigError, LifecycleError, LinkLostError
 from kinlearn.hal.registry import load_robot_config, open_robot
 

@@ -1,4 +1,7 @@
-"""Why a Zenoh client could not connect: nothing listening, the certificate, or the credentials.
+"""Opening a Zenoh session, and saying why a client could not connect.
+
+:func:`open_session` opens one from a :class:`LinkOptions`; on failure :func:`diagnose`
+tells nothing listening, the certificate and the credentials apart.
 
 zenoh 1.10 raises the same "Unable to connect to any of [...]" for every cause (a
 refused password, no password, an untrusted certificate, no process on the port, plain
@@ -17,12 +20,17 @@ The probes open one short connection each and send nothing but a TLS hello.
 
 from __future__ import annotations
 
+import re
 import socket
 import ssl
 
-from kinlearn.drivers.zenoh_config import LinkOptions, split_endpoint
+import zenoh
+
+from kinlearn.drivers.zenoh_config import AccessOptions, LinkOptions, session_config, split_endpoint
+from kinlearn.errors import LinkLostError
 
 _TIMEOUT = 1.0
+_ZENOH_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?")
 
 
 def _tls_problem(sock: socket.socket, link: LinkOptions, host: str) -> str | None:
@@ -97,3 +105,32 @@ def diagnose(link: LinkOptions) -> str:
         f"{link_ok}, but it closed the zenoh session: it may require credentials "
         "(auth.user / auth.password), or it is not a zenoh endpoint"
     )
+
+
+def zenoh_reason(err: Exception) -> str:
+    """A zenoh error's text without its Rust source locations, on one line."""
+    return " ".join(_ZENOH_SOURCE.sub("", str(err)).split()).rstrip(".")
+
+
+def open_session(
+    link: LinkOptions,
+    *,
+    listen: bool,
+    access: AccessOptions | None = None,
+    robot_keys: dict[str, str] | None = None,
+) -> zenoh.Session:
+    """Open a session; ``LinkLostError`` saying why if a client cannot connect or a driver bind.
+
+    zenoh reports every failed connection the same way ("Unable to connect"), so a
+    client's failure is examined (:func:`diagnose`): nothing listening,
+    the TLS certificate, or the credentials.
+    """
+    config = session_config(link, listen=listen, access=access, robot_keys=robot_keys)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as err:
+        if listen:
+            raise LinkLostError(
+                f"zenoh cannot listen on {link.endpoint}: {zenoh_reason(err)}"
+            ) from None
+        raise LinkLostError(f"cannot connect to {link.endpoint}: {diagnose(link)}") from None
