@@ -1,0 +1,1 @@
+"""The dataset folder (collect → fit): its writer, reader, motion records and the training set."""
