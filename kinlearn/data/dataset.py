@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from kinlearn.data.motion_record import MotionRecord
+from kinlearn.data.training_set import TrainingSet
 from kinlearn.errors import DatasetError
 from kinlearn.fileio import sha256_bytes, sha256_file
-from kinlearn.data.motion_record import MotionRecord
 from kinlearn.geometry.rotations import wrap_angle
-from kinlearn.data.training_set import TrainingSet
 
 SCHEMA_VERSION = 1
 DATASET_FORMAT = "kinlearn-dataset"

@@ -18,9 +18,9 @@ from pathlib import Path
 
 from kinlearn import __version__
 from kinlearn.data.dataset import META_FILE, MOTION_GLOB, Dataset, motion_file_name
+from kinlearn.data.motion_record import MotionRecord
 from kinlearn.errors import DatasetError
 from kinlearn.fileio import json_text, sha256_bytes, write_atomic
-from kinlearn.data.motion_record import MotionRecord
 
 log = logging.getLogger(__name__)
 

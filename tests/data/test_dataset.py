@@ -10,8 +10,8 @@ import pytest
 
 from kinlearn.collect.collector import collect
 from kinlearn.data.dataset import META_FILE, Dataset
-from kinlearn.errors import DatasetError
 from kinlearn.data.motion_record import MotionRecord
+from kinlearn.errors import DatasetError
 from kinlearn.geometry.rotations import RPY_CONVENTION
 
 SAMPLES = 80
