@@ -37,7 +37,7 @@ from kinlearn.train.loop import MemberRun, SeedProgress, run_training
 from kinlearn.train.seeds import StackJob
 from kinlearn.train.settings import TrainSettings, with_overrides
 from kinlearn.train.settings import preset as get_preset
-from kinlearn.train.split import check_training_set, split_indices
+from kinlearn.train.split import check_training_set, split_indices, split_motions
 
 log = logging.getLogger(__name__)
 
@@ -347,6 +347,7 @@ def fit_meta(
         "dataset_checksum": training_set.checksum,
         "split": {k: int(len(v)) for k, v in split.items()},
         "split_kind": settings.split,
+        "split_motions": split_motions(training_set, split) if settings.split == "motion" else None,
         "train_seconds": train_seconds,
         "software_version": __version__,
     }

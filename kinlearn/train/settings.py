@@ -24,12 +24,12 @@ tools/fit_scaling.py: 40 mm / 50° with the best MLP recipe we found, against 0.
 0.12° for the chain in less time; the MLP's error falls only as N^-1.6 with more data).
 ``--set architecture=cells --set epochs=2000`` gives the MLP recipe of earlier versions:
 [sin θ, cos θ] inputs for revolute controls, SiLU, four [64, 64, 64] cells.
-Whole motions are held out for the test set; a separate
-validation set of rows from the training motions (``val_split="samples"``) picks the
-checkpoint (each cell's, or the chain's, lowest validation loss). Whole validation motions
-(``val_split="motion"``) made the angle cells keep near-untrained checkpoints: on an
-unseen motion an untrained [sin, cos] output (≈ 0) has a smaller squared error than a
-confident wrong one, although its angle is worse (iiwa14, 600 epochs: 104° vs 57°).
+The default split holds out disjoint sets of whole motions (DESIGN.md "Held-out"): test
+(``test_fraction``), validation (``val_fraction``: checkpoints and form selection) and
+calibration (``calib_fraction``: the uncertainty), the rest trains; rows of a training
+motion never validate. (``val_split="samples"`` draws validation rows from the training
+motions instead; it suited the MLP cells, whose untrained [sin, cos] outputs (≈ 0) score
+better on unseen motions than confident wrong ones: iiwa14, 600 epochs, 57° vs 104°.)
 The loss terms are not rebalanced (``rate_gain`` = 1, recorded in the model).
 Rows with |pitch| > 75° (ZYX) drop the angle cells' rate term (``rate_pitch_limit_deg``):
 near gimbal lock the roll/yaw increments reach radians per sample (median 0.036 rad on
@@ -88,6 +88,9 @@ class TrainSettings:
     split: str = "motion"  # "motion": whole motions held out; "random": samples
     test_fraction: float = 0.2
     val_fraction: float = 0.1
+    # whole motions (or rows, split="random") kept for calibrating the uncertainty: never
+    # trained on, never used for checkpoints or form selection (DESIGN.md "Held-out")
+    calib_fraction: float = 0.0
     eval_every: int = 10  # epochs between validation checks (checkpointing)
     checkpoint_on: str = "loss"  # per-cell checkpoint by validation "loss" or "value" error
     val_split: str = "samples"  # with split="motion": validation "samples" or whole "motion"s
@@ -125,8 +128,10 @@ class TrainSettings:
             problems.append("lr: must be > 0 (lr_final >= 0)")
         if not 0 < self.test_fraction < 1 or not 0 <= self.val_fraction < 1:
             problems.append("test_fraction must be in (0, 1) and val_fraction in [0, 1)")
-        if self.test_fraction + self.val_fraction >= 0.9:
-            problems.append("test_fraction + val_fraction must leave training data")
+        if not 0 <= self.calib_fraction < 1:
+            problems.append("calib_fraction must be in [0, 1)")
+        if self.test_fraction + self.val_fraction + self.calib_fraction >= 0.9:
+            problems.append("test, val and calib fractions must leave training data")
         if self.rate_gain <= 0:
             problems.append("rate_gain: must be > 0")
         if self.rate_pitch_limit_deg is not None and not 0 < self.rate_pitch_limit_deg <= 90:
@@ -204,6 +209,8 @@ PRESETS: dict[str, TrainSettings] = {
         split="motion",
         test_fraction=0.2,
         val_fraction=0.1,
+        calib_fraction=0.1,
+        val_split="motion",
         rate_pitch_limit_deg=75.0,
     ),
     "paper": TrainSettings(

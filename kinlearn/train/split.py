@@ -1,17 +1,22 @@
 """What training may use of a training set, and the seeded split of its rows.
 
-``split="motion"`` holds whole motions out for the test set (and, with
-``val_split="motion"``, for validation); ``val_split="samples"`` draws the validation rows
-from the training motions. ``split="random"`` is the paper's split of samples.
+``split="motion"`` holds disjoint sets of whole motions out for test, validation and
+calibration (DESIGN.md "Held-out"); ``split="random"`` is the paper's split of samples.
 """
 
 from __future__ import annotations
+
+import logging
 
 import numpy as np
 
 from kinlearn.data.training_set import TrainingSet
 from kinlearn.errors import DatasetError
 from kinlearn.train.settings import TrainSettings
+
+log = logging.getLogger(__name__)
+
+MIN_TEST_MOTIONS = 6
 
 
 def check_training_set(ts: TrainingSet) -> None:
@@ -44,44 +49,73 @@ def check_training_set(ts: TrainingSet) -> None:
 
 
 def split_indices(ts: TrainingSet, settings: TrainSettings, *, seed: int) -> dict[str, np.ndarray]:
-    """Seeded train/val/test rows: whole motions (``split="motion"``) or samples."""
+    """Seeded, disjoint ``train`` / ``val`` / ``calib`` / ``test`` rows.
+
+    ``split="motion"``: whole motions for test, validation (``val_split="motion"``) and
+    calibration, the rest trains; ``split="random"``: rows, as the paper. Every key is
+    present (possibly empty).
+    """
     rng = np.random.default_rng(seed)
     N = len(ts)
     if settings.split == "random":
         perm = rng.permutation(N)
-        n_test = int(round(settings.test_fraction * N))
-        n_val = int(round(settings.val_fraction * N))
+        sizes = [int(round(f * N)) for f in (settings.test_fraction, settings.val_fraction)]
+        sizes.append(int(round(settings.calib_fraction * N)))
+        ends = np.cumsum(sizes)
         parts = {
-            "test": perm[:n_test],
-            "val": perm[n_test : n_test + n_val],
-            "train": perm[n_test + n_val :],
+            "test": perm[: ends[0]],
+            "val": perm[ends[0] : ends[1]],
+            "calib": perm[ends[1] : ends[2]],
+            "train": perm[ends[2] :],
         }
-    else:
-        motions = ts.motions()
-        need = 2 + (settings.val_fraction > 0)
-        if len(motions) < need:
-            raise DatasetError(
-                f"{len(motions)} motion(s): a whole-motion split needs at least {need} "
-                "(or use --set split=random)",
-                field="motion",
-            )
-        perm = rng.permutation(motions)
-        n_test = max(1, int(round(settings.test_fraction * len(motions))))
-        n_val = max(1, int(round(settings.val_fraction * len(motions))))
-        if settings.val_fraction == 0 or settings.val_split == "samples":
-            n_val = 0
-        n_test = min(n_test, len(motions) - 1 - n_val)
-        groups = {
-            "test": perm[:n_test],
-            "val": perm[n_test : n_test + n_val],
-            "train": perm[n_test + n_val :],
-        }
-        parts = {k: np.flatnonzero(np.isin(ts.motion, v)) for k, v in groups.items()}
-        if settings.val_split == "samples" and settings.val_fraction > 0:
-            # Validation rows drawn from the training motions: checkpoints then follow
-            # the fit, not extrapolation to unseen motions, which favoured near-untrained
-            # angle cells (held-out orientation 104° vs 57° at 600 epochs, iiwa14).
-            rows = rng.permutation(parts["train"])
-            n_val = int(round(settings.val_fraction * len(ts)))
-            parts["val"], parts["train"] = rows[:n_val], rows[n_val:]
+        return {k: np.sort(v) for k, v in parts.items()}
+    motions = ts.motions()
+    val_motions = settings.val_fraction > 0 and settings.val_split == "motion"
+    calib = settings.calib_fraction
+    if calib > 0 and len(motions) < 3 + int(val_motions):
+        log.warning(
+            "%d motion(s): none kept for calibration (the model's uncertainty stays "
+            "uncalibrated); record more motions",
+            len(motions),
+        )
+        calib = 0.0
+    need = 2 + int(val_motions) + int(calib > 0)
+    if len(motions) < need:
+        raise DatasetError(
+            f"{len(motions)} motion(s): this whole-motion split needs at least {need} "
+            "(or use --set split=random)",
+            field="motion",
+        )
+
+    def count(fraction: float) -> int:
+        return max(1, int(round(fraction * len(motions)))) if fraction > 0 else 0
+
+    n_val = count(settings.val_fraction) if val_motions else 0
+    n_calib = count(calib)
+    n_test = min(count(settings.test_fraction), len(motions) - 1 - n_val - n_calib)
+    if n_test < MIN_TEST_MOTIONS:
+        log.warning(
+            "only %d test motion(s) held out (DESIGN.md asks for at least %d): "
+            "its figures are rough",
+            n_test,
+            MIN_TEST_MOTIONS,
+        )
+    perm = rng.permutation(motions)
+    ends = np.cumsum([n_test, n_val, n_calib])
+    groups = {
+        "test": perm[: ends[0]],
+        "val": perm[ends[0] : ends[1]],
+        "calib": perm[ends[1] : ends[2]],
+        "train": perm[ends[2] :],
+    }
+    parts = {k: np.flatnonzero(np.isin(ts.motion, v)) for k, v in groups.items()}
+    if settings.val_split == "samples" and settings.val_fraction > 0:
+        rows = rng.permutation(parts["train"])
+        n_rows = int(round(settings.val_fraction * len(ts)))
+        parts["val"], parts["train"] = rows[:n_rows], rows[n_rows:]
     return {k: np.sort(v) for k, v in parts.items()}
+
+
+def split_motions(ts: TrainingSet, split: dict[str, np.ndarray]) -> dict[str, list[int]]:
+    """The motion indices each part of a split holds (recorded in model.json)."""
+    return {k: sorted(int(m) for m in np.unique(ts.motion[v])) for k, v in split.items()}

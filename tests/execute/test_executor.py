@@ -413,7 +413,15 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
         gt = h.robot.ground_truth()
     ts = _local_training_set(gt, d, load_path(file).task)
     settings = dataclasses.replace(
-        PRESETS["default"], epochs=400, batch_size=128, threads=1, chain_rank=16
+        PRESETS["default"],
+        epochs=400,
+        batch_size=128,
+        threads=1,
+        chain_rank=16,
+        # this test is about the executor: train on all but the test motions and a few
+        # validation rows (no calibration motions, no uncertainty here)
+        calib_fraction=0.0,
+        val_split="samples",
     )
     result = fit(ts, method="augnet", settings=settings, seed=0)
     folder = save_model(tmp_path / "model", result.model, meta=result.meta)

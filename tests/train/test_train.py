@@ -18,29 +18,37 @@ from kinlearn.train.split import split_indices
 torch.set_num_threads(1)
 
 
-def test_motion_split_holds_out_whole_motions_and_val_is_not_test():
+def test_default_split_is_disjoint_whole_motions():
     ts = dh_training_set(motions=10, samples=20)
     parts = split_indices(ts, preset("default"), seed=3)
     motions = {k: set(ts.motion[v]) for k, v in parts.items()}
-    # test: whole motions; validation: rows of the training motions, never test rows
-    assert motions["train"].isdisjoint(motions["test"])
-    assert motions["val"].isdisjoint(motions["test"])
-    assert motions["val"] <= motions["train"]
-    assert len(motions["test"]) == 2 and len(parts["val"]) == round(0.1 * len(ts))
-    assert set(parts["val"]).isdisjoint(parts["train"])
+    # DESIGN.md "Held-out": train, val, calib and test are disjoint sets of whole motions
+    assert set(parts) == {"train", "val", "calib", "test"}
+    for a in parts:
+        for b in parts:
+            if a < b:
+                assert motions[a].isdisjoint(motions[b]), (a, b)
+    assert [len(motions[k]) for k in ("test", "val", "calib")] == [2, 1, 1]
     assert sum(len(v) for v in parts.values()) == len(ts)
+    assert all(np.isin(ts.motion[v], list(motions[k])).all() for k, v in parts.items())
     again = split_indices(ts, preset("default"), seed=3)
     assert all(np.array_equal(parts[k], again[k]) for k in parts)
-    # whole validation motions remain available
-    whole = split_indices(ts, with_overrides(preset("default"), {"val_split": "motion"}), seed=3)
-    wm = {k: set(ts.motion[v]) for k, v in whole.items()}
-    assert len(wm["val"]) == 1 and wm["val"].isdisjoint(wm["train"] | wm["test"])
+    # validation rows from the training motions remain available on request
+    rows = split_indices(ts, with_overrides(preset("default"), {"val_split": "samples"}), seed=3)
+    assert len(parts["val"]) and set(ts.motion[rows["val"]]) <= set(ts.motion[rows["train"]])
+    assert set(rows["val"]).isdisjoint(rows["train"])
+    # too few motions for four parts: no calibration motions (warned), then an error
+    three = split_indices(dh_training_set(motions=3, samples=20), preset("default"), seed=0)
+    assert len(three["calib"]) == 0 and all(len(three[k]) for k in ("train", "val", "test"))
+    with pytest.raises(DatasetError, match="at least 3"):
+        split_indices(dh_training_set(motions=2, samples=20), preset("default"), seed=0)
 
 
 def test_paper_split_is_random_70_30():
     ts = dh_training_set(motions=4, samples=50)
     parts = split_indices(ts, preset("paper"), seed=0)
     assert len(parts["test"]) == 60 and len(parts["train"]) == 140 and len(parts["val"]) == 0
+    assert len(parts["calib"]) == 0
     assert len(set(ts.motion[parts["test"]])) > 1  # samples, not motions
 
 
@@ -213,6 +221,7 @@ def test_stacked_seeds_train_exactly_like_separate_fits(kind):
     over = {"epochs": 3, "batch_size": 32, "threads": 1, "eval_every": 1}
     if kind == "default":  # the default recipe on the cells (the chain does not stack)
         over.update(architecture="cells", position_layers=(8, 8), angle_layers=(8, 8))
+        over.update(val_split="samples")  # validation rows: the seeds' training sets differ
     else:  # two cell groups (position differs from the angle cells), random split, no val
         over.update(position_layers=(8, 6), angle_layers=(5,))
     settings = with_overrides(preset(kind), over)
