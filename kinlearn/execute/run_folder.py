@@ -17,11 +17,14 @@ from kinlearn.fileio import write_json
 
 
 def _csv(path: Path, header: list[str], rows: np.ndarray, *, extra: list | None = None) -> None:
+    """Numbers as the shortest text that reads back to the same float (``repr``): a driver's
+    time is an epoch stamp (~1.8e9 s), which a fixed number of significant digits rounds to
+    whole seconds."""
     with path.open("w") as f:
         f.write(",".join(header) + "\n")
         for i, row in enumerate(rows):
             cells = [] if extra is None else [str(extra[i])]
-            cells += [f"{v:.10g}" for v in row]
+            cells += [repr(float(v)) for v in row]
             f.write(",".join(cells) + "\n")
 
 
