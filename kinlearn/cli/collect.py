@@ -29,6 +29,11 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue an interrupted dataset")
     p.add_argument("--force", action="store_true", help="replace an existing dataset")
     p.add_argument(
+        "--rerecord-damaged",
+        action="store_true",
+        help="with --resume: record a damaged motion again (its file is kept in DIR/damaged/)",
+    )
+    p.add_argument(
         "--plot",
         nargs="?",
         const="",
@@ -83,6 +88,13 @@ def run_collect(args) -> int:
     last = {"samples": 0}
 
     def progress(p: CollectProgress) -> None:
+        if p.event == "set_aside":
+            line = f"kinlearn collect: warning: {p.note}"
+            if bar is not None:
+                bar.write(line, file=sys.stderr)
+            else:
+                print(line, file=sys.stderr)
+            return
         if bar is None:
             return
         if p.event == "skipped":
@@ -106,6 +118,7 @@ def run_collect(args) -> int:
             calibration=args.calibration,
             resume=args.resume,
             force=args.force,
+            rerecord_damaged=args.rerecord_damaged,
             progress=progress,
             smoother=SmootherSettings(engine=args.smoother_engine),
             excitation=args.excitation,

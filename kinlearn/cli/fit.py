@@ -101,6 +101,8 @@ def run_fit(args) -> int:
             raise ModelError("exists already (use --force to replace it)", file=out)
         raise ModelError("exists and is not empty", file=out)
     dataset = Dataset.open(args.dataset)  # fail early on a bad dataset
+    if dataset.incomplete_note:
+        print(f"kinlearn fit: warning: {dataset.incomplete_note}", file=sys.stderr)
 
     bars: dict[int, tqdm] = {}
 

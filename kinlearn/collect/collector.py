@@ -48,7 +48,8 @@ from kinlearn.calibration.rts_smoother import RtsSmoother, SmootherSettings
 from kinlearn.collect.contact_checker import ContactChecker
 from kinlearn.collect.excitation import Excitation, ExcitationMotion, ExcitationSettings
 from kinlearn.collect.sample_merger import SampleMerger
-from kinlearn.data.dataset import DATASET_FORMAT, SCHEMA_VERSION, Dataset
+from kinlearn.data.dataset import Dataset
+from kinlearn.data.meta import DATASET_FORMAT, SCHEMA_VERSION
 from kinlearn.data.motion_record import MotionRecord
 from kinlearn.data.writer import DatasetWriter
 from kinlearn.errors import ConfigError
@@ -63,13 +64,15 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CollectProgress:
-    """What the progress callback gets: ``event`` is start, sample, done or skipped."""
+    """What the progress callback gets: ``event`` is start, sample, done, skipped or
+    set_aside (a damaged motion file moved to ``damaged/``; ``note`` says which and why)."""
 
     event: str
     motion: int
     motions_total: int
     samples_done: int
     samples_per_motion: int
+    note: str = ""
 
 
 ProgressCallback = Callable[[CollectProgress], None]
@@ -372,9 +375,35 @@ class Collector:
         *,
         resume: bool = False,
         force: bool = False,
+        rerecord_damaged: bool = False,
         progress: ProgressCallback | None = None,
     ) -> Dataset:
-        writer = DatasetWriter.start(out_dir, self.settings(), resume=resume, force=force)
+        writer = DatasetWriter.start(
+            out_dir,
+            self.settings(),
+            resume=resume,
+            force=force,
+            rerecord_damaged=rerecord_damaged,
+        )
+        reported = 0
+
+        def report_set_aside() -> None:
+            nonlocal reported
+            for moved in writer.set_aside[reported:]:
+                if progress is not None:
+                    progress(
+                        CollectProgress(
+                            "set_aside",
+                            moved.index,
+                            self.motions,
+                            0,
+                            self.samples_per_motion,
+                            note=moved.note(),
+                        )
+                    )
+            reported = len(writer.set_aside)
+
+        report_set_aside()
         done = writer.finished
         for i in range(self.motions):
             if i in done:
@@ -387,6 +416,7 @@ class Collector:
                 progress(CollectProgress("start", i, self.motions, 0, self.samples_per_motion))
             record, summary = self.record_motion(i, progress=progress)
             writer.write_motion(record, summary)
+            report_set_aside()
             log.info("motion %d: %d/%d samples valid", i, summary["valid"], summary["samples"])
             if progress is not None:
                 progress(
@@ -407,6 +437,7 @@ def collect(
     calibration: NoiseCalibration | str | Path | None = None,
     resume: bool = False,
     force: bool = False,
+    rerecord_damaged: bool = False,
     progress: ProgressCallback | None = None,
     smoother: SmootherSettings | None = None,
     excitation: str | None = None,
@@ -417,7 +448,9 @@ def collect(
     (:class:`kinlearn.collect.excitation.ExcitationSettings`; None: its default), in the meta.
     ``motions``/``samples_per_motion`` default to the config's ``excitation`` section;
     ``calibration`` (R of the smoother) defaults to the robot's shipped calibration.
-    An existing dataset in ``out_dir`` is a ``DatasetError`` unless ``resume`` or ``force``.
+    An existing dataset in ``out_dir`` is a ``DatasetError`` unless ``resume`` or ``force``;
+    ``rerecord_damaged`` (with ``resume``) records a damaged motion again, its file kept in
+    ``out_dir/damaged/`` (:class:`kinlearn.data.writer.DatasetWriter`).
     """
     config = robot_config
     if not isinstance(config, RobotConfig):
@@ -437,4 +470,6 @@ def collect(
         smoother=smoother,
         excitation=excitation,
     )
-    return collector.run(out_dir, resume=resume, force=force, progress=progress)
+    return collector.run(
+        out_dir, resume=resume, force=force, rerecord_damaged=rerecord_damaged, progress=progress
+    )

@@ -2,122 +2,174 @@
 
 A dataset is a folder::
 
-    meta.json                 self-description (below), rewritten atomically per motion
+    meta.json                 self-description, rewritten atomically per motion
     motion_0000.safetensors   one file per finished motion (kinlearn.data.motion_record)
     motion_0001.safetensors
     ...
+    damaged/                  motion files `collect --resume --rerecord-damaged` set aside
 
-``meta.json`` keys: ``format`` ("kinlearn-dataset"), ``schema_version``,
-``software_version``, ``robot_identity`` (``RobotDescription.identity()``),
-``robot_config`` (``RobotConfig.to_dict()``), ``controls`` (names, units, revolute),
-``sample_period``, ``control_period``, ``rpy_convention`` ("ZYX", see
-:mod:`kinlearn.geometry.rotations`), ``seed``, ``motions_planned``, ``samples_per_motion``,
-``noise`` (the configured simulated noise and how it is seeded per motion),
-``excitation`` (generator settings), ``merge`` (how readings are put on the sample
-grid), ``smoother`` (model, Q choice, R and the calibration file it came from),
-``motions`` (per finished motion: index, file, SHA-256, samples, valid count,
-coverage, alignment error), ``motions_finished`` and ``complete``.
+``meta.json``'s fields and their schema are in :mod:`kinlearn.data.meta` (recording
+settings, per-motion entries, provenance and progress).
 
-:meth:`Dataset.open` checks the schema and every listed file's SHA-256, so a
-truncated or edited file is a :class:`~kinlearn.errors.DatasetError` naming it.
+:meth:`Dataset.open` validates ``meta.json`` (types, consistency), checks every listed
+file's SHA-256, and checks that each motion file was recorded with the recording
+settings ``meta.json`` states (robot identity, periods, limits, …): a truncated, edited
+or foreign file, or an edited ``meta.json``, is a :class:`~kinlearn.errors.DatasetError`
+naming the file and the field. (This detects edits and mix-ups, not a forger who
+rewrites every file consistently: there is no secret.)
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from kinlearn.data.meta import (
+    DATASET_FORMAT,
+    META_FILE,
+    SCHEMA_VERSION,
+    dataset_checksum,
+    first_difference,
+    motion_file_name,
+    recording_json,
+    validate_meta,
+    validate_recording,
+    value_at,
+)
 from kinlearn.data.motion_record import MotionRecord
 from kinlearn.data.training_set import TrainingSet
 from kinlearn.errors import DatasetError
-from kinlearn.fileio import sha256_bytes, sha256_file
+from kinlearn.fileio import sha256_bytes
 from kinlearn.geometry.rotations import wrap_angle
 
-SCHEMA_VERSION = 1
-DATASET_FORMAT = "kinlearn-dataset"
-META_FILE = "meta.json"
+__all__ = [
+    "DATASET_FORMAT",
+    "META_FILE",
+    "MOTION_GLOB",
+    "SCHEMA_VERSION",
+    "Dataset",
+    "motion_file_name",
+]
+
+log = logging.getLogger(__name__)
+
 MOTION_GLOB = "motion_*.safetensors"
-
-REQUIRED_KEYS = (
-    "format",
-    "schema_version",
-    "software_version",
-    "robot_identity",
-    "robot_config",
-    "controls",
-    "sample_period",
-    "control_period",
-    "rpy_convention",
-    "seed",
-    "motions_planned",
-    "samples_per_motion",
-    "noise",
-    "excitation",
-    "smoother",
-    "motions",
-    "motions_finished",
-    "complete",
-)
+_warned_old: set[Path] = set()
 
 
-def motion_file_name(index: int) -> str:
-    return f"motion_{index:04d}.safetensors"
+def _no_constant(token: str):
+    raise ValueError(f"{token} is not a JSON number")
+
+
+def read_meta(path: Path) -> dict:
+    """``path/meta.json`` parsed and validated (:func:`kinlearn.data.meta.validate_meta`)."""
+    meta_path = path / META_FILE
+    if not path.is_dir():
+        raise DatasetError("dataset folder not found", file=path)
+    if not meta_path.is_file():
+        raise DatasetError(f"not a dataset folder (no {META_FILE})", file=path)
+    try:
+        meta = json.loads(meta_path.read_bytes().decode("utf-8"), parse_constant=_no_constant)
+    except (OSError, ValueError) as err:  # JSONDecodeError, UnicodeDecodeError are ValueErrors
+        raise DatasetError(f"cannot read: {err}", file=meta_path) from None
+    validate_meta(meta, file=meta_path)
+    return meta
+
+
+def check_motion_file(
+    path: Path, meta: dict, entry: dict, *, ours: dict | None = None
+) -> DatasetError | None:
+    """What is wrong with one listed motion file (None: it is the one ``meta.json`` lists).
+
+    ``ours``: :func:`~kinlearn.data.meta.recording_json` of ``meta``, when the caller
+    checks many files.
+    """
+    file = path / entry["file"]
+    try:
+        data = file.read_bytes()
+    except FileNotFoundError:
+        return DatasetError("motion file listed in meta.json is missing", file=file)
+    except OSError as err:
+        return DatasetError(f"cannot read: {err.strerror}", file=file)
+    if sha256_bytes(data) != entry["sha256"]:
+        return DatasetError("checksum mismatch: the file was truncated or edited", file=file)
+    try:
+        header = MotionRecord.read_header(data, file=file)
+    except DatasetError as err:
+        return err
+    if header["index"] != entry["index"]:
+        return DatasetError(
+            f"holds motion {header['index']}, meta.json says {entry['index']}", file=file
+        )
+    if meta["schema_version"] < 2:
+        return None  # schema 1 motion files carry no recording settings
+    recording = header.get("recording")
+    if recording is None:
+        return DatasetError(
+            "a schema 1 motion file (no recording settings) in a schema 2 dataset", file=file
+        )
+    try:
+        theirs = validate_recording(recording, file=file, what="recording").model_dump(mode="json")
+    except DatasetError as err:
+        return err
+    ours = ours if ours is not None else recording_json(meta, file=path / META_FILE)
+    diff = first_difference(ours, theirs)
+    if diff is not None:
+        return DatasetError(
+            f"{value_at(ours, diff)!r}, but {entry['file']} was recorded with "
+            f"{value_at(theirs, diff)!r} (meta.json edited after recording, or the motion "
+            "comes from another dataset)",
+            file=path / META_FILE,
+            field=diff,
+        )
+    return None
 
 
 class Dataset:
     """A validated dataset folder. Use :meth:`open`."""
 
-    def __init__(self, path: Path, meta: dict) -> None:
+    def __init__(self, path: Path, meta: dict, damaged: dict[int, DatasetError] | None = None):
         self.path = path
         self._meta = meta
         self._cache: dict[int, MotionRecord] = {}
-        self._entries = {int(m["index"]): m for m in meta["motions"]}
+        #: motions listed in meta.json whose file is damaged (only with ``allow_damaged``)
+        self.damaged = dict(damaged or {})
+        self._entries = {
+            int(m["index"]): m for m in meta["motions"] if int(m["index"]) not in self.damaged
+        }
 
     @classmethod
-    def open(cls, path: str | Path) -> Dataset:
+    def open(cls, path: str | Path, *, allow_damaged: bool = False) -> Dataset:
+        """Open and verify a dataset folder (see the module docstring).
+
+        ``allow_damaged``: a damaged motion file is not an error but listed in
+        :attr:`damaged` and left out (``collect --resume --rerecord-damaged`` uses it);
+        ``meta.json`` itself must still be valid.
+        """
         path = Path(path)
-        meta_path = path / META_FILE
-        if not path.is_dir():
-            raise DatasetError("dataset folder not found", file=path)
-        if not meta_path.is_file():
-            raise DatasetError(f"not a dataset folder (no {META_FILE})", file=path)
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise DatasetError(f"cannot read: {err}", file=meta_path) from None
-        if not isinstance(meta, dict):
-            raise DatasetError("expected a JSON object", file=meta_path)
-        missing = [k for k in REQUIRED_KEYS if k not in meta]
-        if missing:
-            raise DatasetError(f"missing keys {missing}", file=meta_path)
-        if meta["format"] != DATASET_FORMAT:
-            raise DatasetError(f"not a kinlearn dataset ({meta['format']!r})", file=meta_path)
-        if meta["schema_version"] != SCHEMA_VERSION:
-            raise DatasetError(
-                f"schema version {meta['schema_version']} (this kinlearn reads {SCHEMA_VERSION})",
-                file=meta_path,
-                field="schema_version",
+        meta = read_meta(path)
+        damaged = {}
+        ours = recording_json(meta, file=path / META_FILE)
+        for entry in meta["motions"]:
+            problem = check_motion_file(path, meta, entry, ours=ours)
+            if problem is not None:
+                if not allow_damaged:
+                    raise problem
+                damaged[int(entry["index"])] = problem
+        if meta["schema_version"] < SCHEMA_VERSION and path.resolve() not in _warned_old:
+            _warned_old.add(path.resolve())
+            log.warning(
+                "%s: dataset schema %d (read-only: its motion files carry no recording "
+                "settings, so meta.json is checked on its own); record it again for the "
+                "full check",
+                path,
+                meta["schema_version"],
             )
-        if not isinstance(meta["motions"], list):
-            raise DatasetError("expected a list", file=meta_path, field="motions")
-        for i, entry in enumerate(meta["motions"]):
-            if not isinstance(entry, dict) or not {"index", "file", "sha256"} <= set(entry):
-                raise DatasetError(
-                    "needs index, file and sha256", file=meta_path, field=f"motions.{i}"
-                )
-            file = path / entry["file"]
-            if Path(entry["file"]).name != entry["file"]:
-                raise DatasetError(
-                    "file must be a plain name", file=meta_path, field=f"motions.{i}"
-                )
-            if not file.is_file():
-                raise DatasetError("motion file listed in meta.json is missing", file=file)
-            if sha256_file(file) != entry["sha256"]:
-                raise DatasetError("checksum mismatch: the file was truncated or edited", file=file)
-        return cls(path, meta)
+        return cls(path, meta, damaged)
 
     # -- description ------------------------------------------------------------------
     @property
@@ -153,11 +205,23 @@ class Dataset:
     def revolute(self) -> tuple[bool, ...]:
         return tuple(bool(r) for r in self._meta["controls"]["revolute"])
 
+    @property
+    def incomplete_note(self) -> str | None:
+        """One line saying how incomplete the dataset is (None: complete)."""
+        if self.complete:
+            return None
+        return (
+            f"dataset {self.path} is incomplete: {self.num_motions} of "
+            f"{self._meta['motions_planned']} planned motions finished "
+            "(`kinlearn collect ... --resume` continues it)"
+        )
+
     @cached_property
     def checksum(self) -> str:
-        """SHA-256 over the motions' ``index:sha256`` lines, in index order."""
-        lines = "".join(f"{i}:{self._entries[i]['sha256']}\n" for i in self.motion_indices)
-        return sha256_bytes(lines.encode())
+        """SHA-256 of ``meta.json``'s canonical content (see
+        :func:`kinlearn.data.meta.dataset_checksum`): the recording settings, the progress,
+        and every motion file's SHA-256."""
+        return dataset_checksum(self._meta)
 
     # -- data -----------------------------------------------------------------------------
     def motion(self, index: int) -> MotionRecord:
@@ -177,6 +241,20 @@ class Dataset:
                 raise DatasetError(f"holds motion {record.index}, meta says {index}", file=file)
             if record.theta_raw.shape[1] != len(self.control_names):
                 raise DatasetError("number of controls differs from meta.json", file=file)
+            entry = self._entries[index]
+            counts = {
+                "samples": record.num_samples,
+                "valid": int(record.valid.sum()),
+                "theta_valid": int(record.theta_valid.sum()),
+                "pose_valid": int(record.pose_valid.sum()),
+            }
+            for key, value in counts.items():
+                if entry[key] != value:
+                    raise DatasetError(
+                        f"{entry[key]}, but {file.name} has {value}",
+                        file=self.path / META_FILE,
+                        field=f"motions.{self._meta['motions'].index(entry)}.{key}",
+                    )
             self._cache[index] = record
         return self._cache[index]
 

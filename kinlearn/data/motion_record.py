@@ -24,14 +24,17 @@ Per sample ``k`` (``N`` samples, ``n`` controls), arrays are float64 unless note
 ===================  ========  ==========================================================
 
 The file is safetensors (no pickle; deterministic bytes for the same content, so a
-resumed collection reproduces an uninterrupted one byte for byte).
+resumed collection reproduces an uninterrupted one byte for byte). Its header holds the
+motion's index and (format 2, dataset schema 2) ``recording``: a copy of the dataset's
+recording settings, robot identity included (:mod:`kinlearn.data.meta`), so a motion
+file says on its own which robot and settings it was recorded with.
 """
 
 from __future__ import annotations
 
 import json
 import struct
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +43,9 @@ from safetensors import SafetensorError
 
 from kinlearn.errors import DatasetError
 
-RECORD_FORMAT = "kinlearn-motion/1"
+RECORD_FORMAT = "kinlearn-motion/2"
+#: formats read: 1 (dataset schema 1, no recording copy) and 2
+READABLE_FORMATS = ("kinlearn-motion/1", RECORD_FORMAT)
 
 _PER_SAMPLE_N = ("theta_raw", "theta_cmd", "dtheta_cmd", "theta", "dtheta")
 _PER_SAMPLE_3 = ("position_raw", "rpy_raw", "position", "rpy", "dposition", "drpy")
@@ -69,6 +74,8 @@ class MotionRecord:
     drpy: np.ndarray
     q_theta: np.ndarray
     q_pose: np.ndarray
+    #: the dataset's recording settings (None: a format-1 file, or not yet written)
+    recording: dict | None = field(default=None, compare=False, repr=False)
 
     @property
     def num_samples(self) -> int:
@@ -80,34 +87,45 @@ class MotionRecord:
         return self.theta_valid & self.pose_valid
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "index"}
+        return {name: getattr(self, name) for name in _ARRAYS}
 
     def to_bytes(self) -> bytes:
+        if self.recording is None:
+            raise ValueError("a motion is written with its recording settings")
         tensors = {k: np.ascontiguousarray(v) for k, v in self.arrays().items()}
-        # One metadata key: safetensors keeps metadata in a hash map whose key order
-        # changes between processes, and the bytes must not (resume == uninterrupted).
-        meta = {"kinlearn": json.dumps({"format": RECORD_FORMAT, "index": self.index})}
+        # One metadata key, its JSON with sorted keys: safetensors keeps metadata in a hash
+        # map whose key order changes between processes, and the bytes must not (resume ==
+        # uninterrupted).
+        head = {"format": RECORD_FORMAT, "index": self.index, "recording": self.recording}
+        meta = {"kinlearn": json.dumps(head, sort_keys=True, allow_nan=False)}
         return safetensors.numpy.save(tensors, metadata=meta)
+
+    @staticmethod
+    def read_header(data: bytes, *, file: str | Path) -> dict:
+        """The ``kinlearn`` header of a motion file's bytes: format, index, recording."""
+        try:
+            (size,) = struct.unpack("<Q", data[:8])
+            if size > len(data) - 8:
+                raise ValueError("header longer than the file")
+            header = json.loads(data[8 : 8 + size])
+            meta = json.loads(header.get("__metadata__", {}).get("kinlearn", "{}"))
+        except (ValueError, struct.error, UnicodeDecodeError, AttributeError) as err:
+            raise DatasetError(f"not a readable motion file ({err})", file=file) from None
+        if not isinstance(meta, dict) or meta.get("format") not in READABLE_FORMATS:
+            got = meta.get("format") if isinstance(meta, dict) else None
+            raise DatasetError(f"unknown motion format {got!r}", file=file)
+        if type(meta.get("index")) is not int:
+            raise DatasetError("motion header has no index", file=file)
+        return meta
 
     @classmethod
     def from_bytes(cls, data: bytes, *, file: str | Path) -> MotionRecord:
+        meta = cls.read_header(data, file=file)
         try:
             tensors = safetensors.numpy.load(data)
-            # the metadata is read separately: load() drops it
-            (size,) = struct.unpack("<Q", data[:8])
-            header = json.loads(data[8 : 8 + size])
-            meta = json.loads(header.get("__metadata__", {}).get("kinlearn", "{}"))
-        except (
-            SafetensorError,
-            ValueError,
-            struct.error,
-            UnicodeDecodeError,
-            AttributeError,
-        ) as err:
+        except (SafetensorError, ValueError) as err:
             raise DatasetError(f"not a readable motion file ({err})", file=file) from None
-        if meta.get("format") != RECORD_FORMAT:
-            raise DatasetError(f"unknown motion format {meta.get('format')!r}", file=file)
-        names = [f.name for f in fields(cls) if f.name != "index"]
+        names = list(_ARRAYS)
         missing = [k for k in names if k not in tensors]
         if missing:
             raise DatasetError(f"missing arrays {missing}", file=file)
@@ -125,4 +143,9 @@ class MotionRecord:
             want = np.bool_ if key in _BOOL else np.float64
             if tensors[key].dtype != want:
                 raise DatasetError(f"array {key} has dtype {tensors[key].dtype}", file=file)
-        return cls(index=int(meta.get("index", -1)), **tensors)
+        return cls(
+            index=meta["index"], recording=meta.get("recording"), **{k: tensors[k] for k in names}
+        )
+
+
+_ARRAYS = tuple(f.name for f in fields(MotionRecord) if f.name not in ("index", "recording"))

@@ -133,3 +133,29 @@ def test_eval_refuses_other_robot_and_tampered_model(dataset, model, tmp_path, c
     (bad / "model.safetensors").write_bytes((model / "model.safetensors").read_bytes())
     assert main(["eval", str(bad), str(dataset)]) == 2
     assert "edited" in capsys.readouterr().err
+
+
+def test_fit_on_an_incomplete_dataset_warns(tmp_path, capsys):
+    """Issue #15 item 6: one warning line on stderr, then the fit runs on what is there."""
+    from kinlearn.collect.collector import collect
+
+    class Stop(Exception):
+        pass
+
+    def progress(p):
+        if p.event == "done" and p.motion == 2:
+            raise Stop
+
+    data = tmp_path / "partial"
+    with pytest.raises(Stop):
+        collect("iiwa14", data, motions=5, samples_per_motion=40, seed=1, progress=progress)
+    out = tmp_path / "m"
+    argv = ["fit", str(data), "-o", str(out), "--epochs", "1", "--no-progress", *FAST]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    warning = [line for line in err.splitlines() if "incomplete" in line]
+    assert warning == [
+        f"kinlearn fit: warning: dataset {data} is incomplete: 3 of 5 planned motions "
+        "finished (`kinlearn collect ... --resume` continues it)"
+    ]
+    assert (out / "model.json").is_file()

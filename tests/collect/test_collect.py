@@ -346,3 +346,57 @@ def test_real_time_backend_is_paced_and_read_every_period(tmp_path, monkeypatch)
     assert elapsed >= 0.9 * ticks * config.control_period
     rec = ds.motion(0)
     assert rec.valid.sum() >= 13 and np.nanmax(np.abs(rec.align_theta)) < 1e-6
+
+
+# -- issue #15 item 5: resume re-records a damaged motion, keeping the damaged file ------
+def test_resume_rerecords_a_damaged_motion_only_when_asked(tmp_path, capsys):
+    out = tmp_path / "ds"
+    base = ["collect", "--robot", "soft3cc", "--motions", "3", "--samples", "20", "--seed", "2"]
+    base += ["-o", str(out), "--no-progress"]
+    assert cli_main(base) == 0
+    capsys.readouterr()
+    original = Dataset.open(out)
+    good = (out / "motion_0001.safetensors").read_bytes()
+    damaged = bytearray(good)
+    damaged[-5] ^= 0x10
+    (out / "motion_0001.safetensors").write_bytes(bytes(damaged))
+    (out / "motion_0002.safetensors").unlink()
+    state, meta = _file_state(out), (out / META_FILE).read_bytes()
+    # plain resume refuses, names the file and the option, touches nothing
+    assert cli_main([*base, "--resume"]) == 2
+    err = _one_line_error(capsys)
+    assert "motion_0001.safetensors: checksum mismatch" in err and "--rerecord-damaged" in err
+    assert _file_state(out) == state and (out / META_FILE).read_bytes() == meta
+    assert cli_main([*base, "--rerecord-damaged"]) == 2  # needs --resume
+    assert "--rerecord-damaged needs --resume" in _one_line_error(capsys)
+    # with the option: the damaged file is kept aside, the motions recorded again
+    assert cli_main([*base, "--resume", "--rerecord-damaged"]) == 0
+    err = capsys.readouterr().err
+    assert "motion 1: checksum mismatch" in err and "damaged/motion_0001.safetensors" in err
+    assert "motion 2: motion file listed in meta.json is missing" in err
+    assert (out / "damaged" / "motion_0001.safetensors").read_bytes() == bytes(damaged)
+    assert (out / "motion_0001.safetensors").read_bytes() == good  # deterministic
+    again = Dataset.open(out)
+    assert again.complete and again.checksum == original.checksum
+
+
+def test_resume_keeps_an_unlisted_motion_file_that_differs(tmp_path):
+    """A motion file meta.json does not list is replaced only by the same bytes."""
+    out = tmp_path / "ds"
+    stop_after = 0
+
+    class Stop(Exception):
+        pass
+
+    def progress(p):
+        if p.event == "done" and p.motion == stop_after:
+            raise Stop
+
+    with pytest.raises(Stop):
+        collect("soft3cc", out, motions=3, samples_per_motion=20, seed=2, progress=progress)
+    (out / "motion_0001.safetensors").write_bytes(b"not ours")
+    (out / "motion_0002.safetensors").write_bytes(b"")
+    ds = collect("soft3cc", out, motions=3, samples_per_motion=20, seed=2, resume=True)
+    assert ds.complete
+    assert (out / "damaged" / "motion_0001.safetensors").read_bytes() == b"not ours"
+    assert (out / "damaged" / "motion_0002.safetensors").read_bytes() == b""

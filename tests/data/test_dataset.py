@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,7 +36,7 @@ def copy(dataset_dir, tmp_path):
 def test_meta_is_self_describing(dataset_dir):
     ds = Dataset.open(dataset_dir)
     meta = ds.meta
-    assert meta["schema_version"] == 1
+    assert meta["schema_version"] == 2
     assert meta["rpy_convention"] == RPY_CONVENTION == "ZYX"
     assert ds.robot_identity["name"] == "iiwa14"
     assert meta["robot_config"]["name"] == "iiwa14"
@@ -133,3 +135,135 @@ def test_not_a_dataset(tmp_path):
         Dataset.open(tmp_path)
     with pytest.raises(DatasetError, match="not found"):
         Dataset.open(tmp_path / "nope")
+
+
+# -- issue #15 item 4: meta.json validated, covered by the checksum, cross-checked ---------
+def _edit_meta(folder, edit):
+    meta = json.loads((folder / META_FILE).read_text())
+    edit(meta)
+    (folder / META_FILE).write_text(json.dumps(meta, indent=1))
+    return meta
+
+
+def _identity_of(config_dict):
+    from kinlearn.hal.config import RobotConfig
+
+    return RobotConfig.model_validate(config_dict).robot_description().identity()
+
+
+@pytest.mark.parametrize(
+    ("edit", "says"),
+    [
+        (lambda m: m.update(sample_period="0.1"), r"meta.json: sample_period: .*valid number"),
+        (lambda m: m.pop("seed"), r"meta.json: seed: required field is missing"),
+        (lambda m: m.update(seed=1.5), r"meta.json: seed: .*valid integer"),
+        (lambda m: m.update(surprise=1), r"meta.json: surprise: unknown field"),
+        (lambda m: m["robot_config"]["limits"].update(lower=["-1"] * 7), r"robot_config.limits"),
+        (lambda m: m["motions"][0].update(sha256="x"), r"meta.json: motions.0.sha256"),
+        (lambda m: m["motions"][0].update(file="../x"), r"meta.json: motions.0: file must be"),
+        (lambda m: m.update(motions_finished=5), r"meta.json: motions_finished: 5, but 2"),
+        (lambda m: m.update(complete=False), r"meta.json: complete"),
+        (lambda m: m.update(format="other"), r"meta.json: format: not a kinlearn dataset"),
+        (lambda m: m.update(schema_version="2"), r"meta.json: schema_version: .*reads versions"),
+        # a limit edited without its identity, an identity edited without the config
+        (lambda m: m["robot_config"]["limits"]["upper"].__setitem__(0, 1.0), "limits_hash"),
+        (lambda m: m["robot_identity"].update(name="paper7dof"), r"robot_identity.name"),
+        (lambda m: m.update(sample_period=0.2), r"meta.json: sample_period: 0.2 differs"),
+    ],
+)
+def test_meta_json_is_validated_naming_the_field(copy, edit, says):
+    _edit_meta(copy, edit)
+    with pytest.raises(DatasetError, match=says) as info:
+        Dataset.open(copy)
+    assert "\n" not in str(info.value)
+
+
+def _consistent(meta, **config_update):
+    """Edit the robot config and every field derived from it, so meta.json is consistent."""
+    meta["robot_config"].update(config_update)
+    meta["robot_identity"] = _identity_of(meta["robot_config"])
+    for key in ("sample_period", "control_period"):
+        meta[key] = meta["excitation"][key] = meta["robot_config"][key]
+
+
+@pytest.mark.parametrize(
+    ("edit", "field", "recorded"),
+    [
+        # relabelled as another robot: the motion files still say iiwa14
+        (lambda m: _consistent(m, name="paper7dof"), "robot_config.name", "'iiwa14'"),
+        (lambda m: _consistent(m, sample_period=0.2), "robot_config.sample_period", "0.1"),
+        (
+            lambda m: _consistent(m, limits={**m["robot_config"]["limits"], "velocity": [9.0] * 7}),
+            "robot_config.limits.velocity.0",
+            "",
+        ),
+        (lambda m: m["noise"].update(seed=12), "noise.seed", ""),
+    ],
+)
+def test_consistent_meta_edit_is_refused_by_the_motion_files(copy, edit, field, recorded):
+    """Every motion file carries the recording settings, robot identity included."""
+    _edit_meta(copy, edit)
+    with pytest.raises(
+        DatasetError,
+        match=f"meta.json: {field}: .*motion_0000.safetensors was recorded with {recorded}",
+    ):
+        Dataset.open(copy)
+
+
+def test_motion_file_carries_identity_and_checksum_covers_meta(dataset_dir, copy):
+    ds = Dataset.open(dataset_dir)
+    rec = MotionRecord.from_bytes((dataset_dir / "motion_0001.safetensors").read_bytes(), file="x")
+    assert rec.recording["robot_identity"] == ds.robot_identity
+    assert rec.recording["sample_period"] == ds.sample_period
+    # the checksum a model records covers meta.json (here a provenance field), not only
+    # the motion files' SHA-256
+    _edit_meta(copy, lambda m: m.update(calibration_file="elsewhere.yaml"))
+    assert Dataset.open(copy).checksum != ds.checksum
+
+
+def test_motion_from_another_dataset_is_named(dataset_dir, copy, tmp_path):
+    other = tmp_path / "other"
+    collect("iiwa14", other, motions=2, samples_per_motion=SAMPLES, seed=4)
+    foreign = (other / "motion_0000.safetensors").read_bytes()
+    (copy / "motion_0000.safetensors").write_bytes(foreign)
+    _edit_meta(copy, lambda m: m["motions"][0].update(sha256=hashlib.sha256(foreign).hexdigest()))
+    with pytest.raises(DatasetError, match=r"meta.json: seed: 3, but motion_0000.*recorded with 4"):
+        Dataset.open(copy)
+
+
+def test_summary_counts_are_checked_against_the_motion(copy):
+    _edit_meta(copy, lambda m: m["motions"][1].update(valid=3))
+    ds = Dataset.open(copy)
+    with pytest.raises(DatasetError, match=r"meta.json: motions.1.valid: 3, but motion_0001"):
+        ds.motion(1)
+
+
+def test_non_utf8_meta_is_one_line(copy):
+    (copy / META_FILE).write_bytes(b'{"format": "\xff\xfe"}')
+    with pytest.raises(DatasetError, match="meta.json: cannot read: 'utf-8' codec"):
+        Dataset.open(copy)
+
+
+def test_nan_in_meta_is_refused(copy):
+    text = (copy / META_FILE).read_text().replace('"tolerance": ', '"tolerance": NaN, "x": ', 1)
+    (copy / META_FILE).write_text(text)
+    with pytest.raises(DatasetError, match="meta.json: cannot read: NaN is not a JSON number"):
+        Dataset.open(copy)
+
+
+SCHEMA1 = Path(__file__).parent / "fixtures" / "schema1_soft3cc"
+
+
+def test_schema_1_dataset_still_opens_read_only(tmp_path, caplog):
+    """Schema 1 (written by kinlearn before #15): opens, trains; resume is refused by name."""
+    ds = Dataset.open(SCHEMA1)
+    assert ds.meta["schema_version"] == 1 and ds.num_motions == 2
+    assert ds.motion(1).recording is None and len(ds.training_set()) > 0
+    target = tmp_path / "old"
+    shutil.copytree(SCHEMA1, target)
+    with pytest.raises(DatasetError, match=r"meta.json: schema_version: a schema 1 dataset cannot"):
+        collect("soft3cc", target, motions=2, samples_per_motion=10, seed=1, resume=True)
+    # its meta.json is still validated on its own
+    _edit_meta(target, lambda m: m["robot_identity"].update(name="paper7dof"))
+    with pytest.raises(DatasetError, match="robot_identity.name"):
+        Dataset.open(target)
