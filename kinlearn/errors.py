@@ -6,6 +6,8 @@ and carries the process exit code the CLI uses for it (see DESIGN.md):
 - ``2`` bad input: :class:`InputError` and its children (config, path, dataset, model).
 - ``1`` a failure while running: :class:`RuntimeFailure` and its children
   (robot link lost, IK diverged, lifecycle misuse).
+- ``143`` terminated: :class:`Terminated` (SIGTERM), like ``KeyboardInterrupt`` (130) a
+  ``BaseException``, so that no ``except Exception`` swallows it.
 
 The CLI prints ``str(error)`` as one line and exits with ``error.exit_code``.
 """
@@ -76,3 +78,9 @@ class LinkLostError(RuntimeFailure):
 
 class IKError(RuntimeFailure):
     """Inverse kinematics diverged or cannot reach the target."""
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived (raised by the CLI's handler, exit code 143 = 128 + SIGTERM)."""
+
+    exit_code = 143

@@ -20,8 +20,10 @@ def render_scene(
     elevation: float = -20.0,
 ) -> np.ndarray:
     """Render ``data`` (kinematics already computed) from a free camera: ``(H, W, 3)`` uint8."""
-    width = min(int(width), int(model.vis.global_.offwidth))
-    height = min(int(height), int(model.vis.global_.offheight))
+    # the offscreen framebuffer is the model's (MJCF <visual><global offwidth>): grown to the
+    # size asked for, never a silently smaller image
+    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
+    model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))
     camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     camera.lookat[:] = lookat
@@ -29,7 +31,7 @@ def render_scene(
     camera.azimuth = azimuth
     camera.elevation = elevation
     try:
-        renderer = mujoco.Renderer(model, height, width)
+        renderer = mujoco.Renderer(model, int(height), int(width))
     except Exception as err:  # no GL context: name the usual fix
         raise RuntimeFailure(
             f"cannot create an offscreen OpenGL context ({err}); try MUJOCO_GL=egl"

@@ -22,6 +22,14 @@ import pytest
 
 from kinlearn.cli.main import main
 from kinlearn.hal.config import RobotConfig
+from kinlearn.hal.registry import shipped_paths, shipped_robots
+
+SOFT3CC = shipped_robots()["soft3cc"]
+REGULATION = shipped_paths()["soft3cc/regulation"]
+
+
+def _bytes(x: str | bytes) -> bytes:
+    return x if isinstance(x, bytes) else x.encode()
 
 
 @dataclass(frozen=True)
@@ -29,7 +37,30 @@ class Env:
     """What a case builds its arguments from: shared fixtures and a fresh folder."""
 
     dataset: Path  # a finished soft3cc dataset (never modified: cases edit copies)
+    model: Path  # a (tiny) soft3cc model fitted on it
     tmp: Path  # this case's own empty folder
+
+    def file(self, name: str, data: bytes | str) -> str:
+        """A file in this case's folder."""
+        path = self.tmp / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data if isinstance(data, bytes) else data.encode())
+        return str(path)
+
+    def robot_yaml(self, old: str, new: str | bytes) -> str:
+        """soft3cc's robot.yaml with ``old`` replaced by ``new``."""
+        text = SOFT3CC.read_bytes()
+        assert old.encode() in text
+        return self.file("robot.yaml", text.replace(old.encode(), _bytes(new)))
+
+    def path_yaml(self, old: str = "", new: str | bytes = "") -> str:
+        """soft3cc's shipped regulation path with ``old`` replaced by ``new``."""
+        text = REGULATION.read_bytes()
+        assert old.encode() in text
+        return self.file("path.yaml", text.replace(old.encode(), _bytes(new), 1))
+
+    def execute(self, path: str, *extra: str) -> list[str]:
+        return ["execute", path, "--model", str(self.model), *extra]
 
     def dataset_copy(self, edit: Callable[[dict], object] | None = None) -> str:
         """A copy of the dataset, its meta.json edited by ``edit(meta)``."""
@@ -168,9 +199,225 @@ CASES: list[Case] = [
         ],
         META + r"seed: cannot resume: the dataset was recorded with 2, this run has 9",
     ),
+    # -- item 1: outputs checked before anything moves or trains ---------------------------
+    Case(
+        "execute -o an existing file",
+        "1",
+        lambda e: e.execute(str(REGULATION), "-o", e.file("a_file", "x")),
+        r"/a_file: --output: exists and is not a folder",
+    ),
+    Case(
+        "execute -o FILE/sub",
+        "1",
+        lambda e: e.execute(str(REGULATION), "-o", e.file("a_file", "x") + "/sub"),
+        r"/a_file/sub: --output: cannot write the run folder: Not a directory",
+    ),
+    Case(
+        "execute -o /proc/x",
+        "1",
+        lambda e: e.execute(str(REGULATION), "-o", "/proc/kinlearn-x"),
+        r"^kinlearn execute: error: /proc/kinlearn-x: --output: cannot write the run folder",
+    ),
+    Case(
+        "execute -o a previous run",
+        "1",
+        lambda e: e.execute(
+            str(REGULATION), "-o", str(Path(e.file("run/metrics.json", "{}")).parent)
+        ),
+        r"/run: --output: holds a run already \(--force replaces it\)",
+    ),
+    *[
+        Case(
+            f"fit -o {name}",
+            "1",
+            lambda e, target=target: ["fit", str(e.dataset), "-o", target(e), "--no-progress"],
+            says,
+        )
+        for name, target, says in (
+            ("an existing file", lambda e: e.file("a_file", "x"), r"/a_file: --output: exists and"),
+            (
+                "FILE/sub",
+                lambda e: e.file("a_file", "x") + "/sub",
+                r"/a_file/sub: --output: cannot write the model folder: Not a directory",
+            ),
+            ("/proc/x", lambda e: "/proc/kinlearn-x", r"/proc/kinlearn-x: --output: cannot write"),
+        )
+    ],
+    # -- item 7: a YAML file that is not UTF-8 (robot config, path file, calibration) -------
+    Case(
+        "robot config not UTF-8",
+        "7",
+        lambda e: ["pose", "--robot", e.robot_yaml("summary: 3-segment", b"summary: caf\xe9")],
+        r"/robot.yaml: line 7: not UTF-8 text \(byte 0xe9 cannot be decoded\)",
+    ),
+    Case(
+        "path file not UTF-8",
+        "7",
+        lambda e: e.execute(e.file("path.yaml", b"robot: soft3cc\n# \xff\xfe\n")),
+        r"/path.yaml: line 2: not UTF-8 text \(byte 0xff",
+    ),
+    Case(
+        "calibration not UTF-8",
+        "7",
+        lambda e: [
+            "collect",
+            *SMALL,
+            "-o",
+            str(e.tmp / "d"),
+            "--calibration",
+            e.file("calib.yaml", b"\xef\xbb\xbfrobot: soft3cc\n\x80\n"),
+            "--no-progress",
+        ],
+        r"/calib.yaml: line 2: not UTF-8 text \(byte 0x80",
+    ),
+    Case(
+        "robot config duplicate key",
+        "7",
+        lambda e: ["pose", "--robot", e.robot_yaml("units: rad", "units: rad\nunits: deg")],
+        r"/robot.yaml: line 11: duplicate key 'units' \(also on line 10\)",
+    ),
+    Case(
+        "path file alias bomb",
+        "8",
+        lambda e: e.execute(e.file("path.yaml", BOMB)),
+        r"/path.yaml: line \d+: expands to more than 1000000 values through its aliases",
+    ),
+    # -- item 8: bounded path files, waypoint CSV ---------------------------------------------
+    Case(
+        "path file of 300 KiB",
+        "8",
+        lambda e: e.execute(e.path_yaml("robot:", "#" + "x" * 300_000 + "\nrobot:")),
+        r"/path.yaml: file is larger than 256 KiB \(path files are limited: give long "
+        r"waypoint lists as waypoints_csv: FILE\)",
+    ),
+    Case(
+        "waypoint CSV with a bad header",
+        "8",
+        lambda e: e.execute(_csv_path(e, "t,x,y,q\n0,0,0,0.08\n1,0,0,0.07\n")),
+        r"/wp.csv: line 1: header 't,x,y,q': expected t,x,y,z or t,x,y,z,roll,pitch,yaw",
+    ),
+    Case(
+        "waypoint CSV of 100001 rows",
+        "8",
+        lambda e: e.execute(_csv_path(e, "t,x,y,z\n" + "0,0,0,0.08\n" * 100_001)),
+        r"/wp.csv: 100001 waypoints, more than 100000",
+    ),
+    Case(
+        "waypoint CSV missing",
+        "8",
+        lambda e: e.execute(e.file("path.yaml", "robot: soft3cc\npath: {waypoints_csv: no.csv}\n")),
+        r"/no.csv: file not found",
+    ),
+    # -- item 10: numbers that must be numbers, and in range -----------------------------------
+    *[
+        Case(
+            f"execute --gain {g}",
+            "10",
+            lambda e, g=g: e.execute(str(REGULATION), "--gain", g),
+            rf"--gain: {re.escape(g)}: must be a finite 0..1000 \(1/s\)",
+        )
+        for g in ("inf", "nan", "-1", "1e+09")
+    ],
+    Case(
+        "robot config limit as a string",
+        "10",
+        lambda e: ["pose", "--robot", e.robot_yaml("velocity: [2.0,", "velocity: ['2.0',")],
+        r"/robot.yaml: limits.velocity.0: Input should be a valid number",
+    ),
+    Case(
+        "robot config period as a string",
+        "10",
+        lambda e: [
+            "pose",
+            "--robot",
+            e.robot_yaml("control_period: 0.01", "control_period: '0.01'"),
+        ],
+        r"/robot.yaml: control_period: Input should be a valid number",
+    ),
+    Case(
+        "path file tolerance as a string",
+        "10",
+        lambda e: e.execute(e.path_yaml("position: 0.001", "position: '1'")),
+        r"/path.yaml: tolerance.position: Input should be a valid number",
+    ),
+    Case(
+        "render --width 100000",
+        "10",
+        lambda e: ["render", "--robot", "soft3cc", "-o", str(e.tmp / "f.png"), "--width", "100000"],
+        r"--width: 100000: must be 16..4096 pixels",
+    ),
+    Case(
+        "render --height 0",
+        "10",
+        lambda e: ["render", "--robot", "soft3cc", "-o", str(e.tmp / "f.png"), "--height", "0"],
+        r"--height: 0: must be 16..4096 pixels",
+    ),
+    # -- item 11: a negative vector after a space is a value ----------------------------------
+    Case(
+        "pose --q -0.5,0.3 (too few)",
+        "11",
+        lambda e: ["pose", "--robot", "soft3cc", "--q", "-0.5,0.3"],
+        r"--q: expected 6 values \(rho1, psi1, rho2, psi2, rho3, psi3\), got 2",
+    ),
+    Case(
+        "pose --q -9,0,0,0,0,0 (outside)",
+        "11",
+        lambda e: ["pose", "--robot", "soft3cc", "--q", "-9,0,0,0,0,0"],
+        r"--q: rho1 = -9 outside \[-1.5708, 1.5708\] rad",
+    ),
+    # -- held before #15 (kept so they stay held) -----------------------------------------------
+    Case(
+        "unknown robot",
+        "held",
+        lambda e: ["pose", "--robot", "nosuchbot"],
+        r"unknown robot 'nosuchbot'",
+    ),
+    Case(
+        "path file missing",
+        "held",
+        lambda e: e.execute(str(e.tmp / "nope.yaml")),
+        r"/nope.yaml: file not found",
+    ),
+    Case(
+        "path for another robot",
+        "held",
+        lambda e: e.execute(str(shipped_paths()["iiwa14/infinity"])),
+        r"/infinity.yaml: robot: path is for robot 'iiwa14', but the robot is 'soft3cc'",
+    ),
+    Case(
+        "path file NaN size",
+        "held",
+        lambda e: e.execute(e.path_yaml("position: 0.001", "position: .nan")),
+        r"/path.yaml: tolerance.position: Input should be a finite number",
+    ),
+    Case(
+        "fit --set unknown",
+        "held",
+        lambda e: ["fit", str(e.dataset), "-o", str(e.tmp / "m"), "--set", "bogus=1"],
+        r"bogus",
+    ),
+    Case(
+        "model folder missing",
+        "held",
+        lambda e: ["execute", str(REGULATION), "--model", str(e.tmp / "no-model")],
+        r"/no-model: model folder not found",
+    ),
 ]
 
-SMALL = ["--robot", "soft3cc", "--motions", "2", "--samples", "20", "--seed", "2"]
+# a "billion laughs": 10 aliases per level, 7 levels = 10^7 values from 200 bytes
+BOMB = b"l0: &l0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + b"".join(
+    f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 10)}]\n".encode() for i in range(1, 7)
+)
+
+
+def _csv_path(e: Env, csv: str) -> str:
+    e.file("wp.csv", csv)
+    return e.file(
+        "path.yaml", "robot: soft3cc\ncontrolled: [x, y, z]\npath:\n  waypoints_csv: wp.csv\n"
+    )
+
+
+SMALL = ["--robot", "soft3cc", "--motions", "4", "--samples", "20", "--seed", "2"]
 
 
 def _write(folder: str, name: str, data: bytes) -> str:
@@ -185,10 +432,12 @@ def _truncate(folder: str, name: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def env_dataset(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("corpus") / "soft3cc"
-    assert main(["collect", *SMALL, "-o", str(folder), "--no-progress"]) == 0
-    return folder
+def shared(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("corpus")
+    assert main(["collect", *SMALL, "-o", str(root / "soft3cc"), "--no-progress"]) == 0
+    fit = ["fit", str(root / "soft3cc"), "-o", str(root / "model"), "--epochs", "2"]
+    assert main([*fit, "--set", "threads=1", "--no-progress"]) == 0
+    return root / "soft3cc", root / "model"
 
 
 def _run(argv: list[str]) -> int:
@@ -199,14 +448,15 @@ def _run(argv: list[str]) -> int:
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input(case: Case, env_dataset, tmp_path, capsys):
-    env = Env(dataset=env_dataset, tmp=tmp_path)
+def test_bad_input(case: Case, shared, tmp_path, capsys):
+    env = Env(dataset=shared[0], model=shared[1], tmp=tmp_path)
     argv = case.argv(env)
     capsys.readouterr()
     code = _run(argv)
     out, err = capsys.readouterr()
     assert "Traceback" not in out + err, err
     assert code == case.code, (code, err)
-    lines = err.strip().splitlines()
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("WARNING ")]
     assert len(lines) == 1, err
     assert re.search(case.says, lines[0]), lines[0]
+    assert "moved" not in out and "run folder:" not in out  # refused before anything ran

@@ -10,5 +10,5 @@ start=$(date +%s)
 echo "== kinlearn demo: collect -> fit -> execute on the simulated iiwa14 (output in $out)"
 "$bin/kinlearn" collect --robot iiwa14 -o "$out/data" --force --plot
 "$bin/kinlearn" fit "$out/data" -o "$out/model" --force
-"$bin/kinlearn" execute robots/iiwa14/paths/infinity.yaml --model "$out/model" -o "$out/run" --plot
+"$bin/kinlearn" execute robots/iiwa14/paths/infinity.yaml --model "$out/model" -o "$out/run" --force --plot
 echo "== demo finished in $(( $(date +%s) - start )) s; dataset $out/data, model $out/model, run $out/run"

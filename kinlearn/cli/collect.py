@@ -54,7 +54,11 @@ def register(sub) -> None:
         help="excitation motions: time-scaled sums of cosines or Ruckig segments between "
         "random waypoints (default: kinlearn.collect.excitation's default)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress (default: a bar on a terminal, a line per motion elsewhere)",
+    )
     p.set_defaults(func=run_collect)
 
     c = sub.add_parser("calibrate", help="estimate measurement noise from a stationary hold")
@@ -71,41 +75,37 @@ def register(sub) -> None:
 
 # -- collect ------------------------------------------------------------------------------
 def run_collect(args) -> int:
-    from tqdm import tqdm
-
     from kinlearn.calibration.rts_smoother import SmootherSettings
+    from kinlearn.cli.progress import Progress
     from kinlearn.collect.collector import CollectProgress, collect
     from kinlearn.hal.registry import load_robot_config
 
     config = load_robot_config(args.robot)
     motions = args.motions or config.excitation.motions
     samples = args.samples or config.excitation.samples_per_motion
-    bar = None
-    if not args.no_progress:
-        bar = tqdm(
-            total=motions * samples, unit="sample", desc="collect", dynamic_ncols=True, leave=True
-        )
-    last = {"samples": 0}
+    bar = Progress(
+        total=motions * samples, desc="collect", unit="sample", enabled=not args.no_progress
+    )
+    last = {"samples": 0, "kept": 0}
 
     def progress(p: CollectProgress) -> None:
+        where = f"motion {p.motion + 1}/{p.motions_total}"
         if p.event == "set_aside":
-            line = f"kinlearn collect: warning: {p.note}"
-            if bar is not None:
-                bar.write(line, file=sys.stderr)
-            else:
-                print(line, file=sys.stderr)
-            return
-        if bar is None:
-            return
-        if p.event == "skipped":
-            bar.update(p.samples_per_motion)
-            bar.set_postfix_str(f"motion {p.motion + 1}/{p.motions_total} kept")
+            bar.note(f"kinlearn collect: warning: {p.note}")
+        elif p.event == "skipped":
+            bar.update(p.samples_per_motion, postfix=f"{where} kept")
+            last["kept"] += 1
         elif p.event == "start":
+            if last["kept"]:
+                bar.stage(f"{last['kept']} finished motions kept (--resume)")
+                last["kept"] = 0
             last["samples"] = 0
-            bar.set_postfix_str(f"motion {p.motion + 1}/{p.motions_total}")
+            bar.update(0, postfix=where)
         elif p.event == "sample":
             bar.update(p.samples_done - last["samples"])
             last["samples"] = p.samples_done
+        elif p.event == "done":
+            bar.stage(f"{where} recorded ({p.samples_per_motion} samples)")
 
     start = time.perf_counter()
     try:
@@ -124,8 +124,7 @@ def run_collect(args) -> int:
             excitation=args.excitation,
         )
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     elapsed = time.perf_counter() - start
     print(summary_text(dataset, elapsed=elapsed))
     if args.plot is not None:

@@ -1,8 +1,13 @@
 """``kinlearn execute PATH.yaml --model DIR``: learned IK, Ruckig smoothing, open-loop run.
 
-Exit codes: 0 done; 2 bad path file, model or robot (nothing moved); 1 a failure
-while running (link lost, IK diverged; the partial run is saved); 130 Ctrl-C
-(after a controlled stop; the partial run is saved).
+Exit codes: 0 done; 2 bad path file, model, robot or output folder (nothing moved); 1
+a failure while running (link lost, IK diverged; the partial run is saved); 130 Ctrl-C,
+143 SIGTERM (after a controlled stop; the partial run is saved).
+
+The run folder (``-o``) is created and checked writable before anything moves. If it
+cannot be written after the motion (disk full, folder removed), the run is saved in a
+rescue folder under the system's temporary folder instead and its name printed (exit 1);
+a signal that arrives while saving waits until the run is saved.
 
 The IK searches the model's training range (within the limits); with
 ``--ik-range limits`` it may use the whole joint range, and joint solutions
@@ -15,11 +20,13 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import math
 import sys
 from pathlib import Path
 
 from kinlearn import __version__
-from kinlearn.errors import ConfigError
+from kinlearn.cli.outputs import DeferSignals, remove_if_empty, save_with_rescue, writable_folder
+from kinlearn.errors import ConfigError, RuntimeFailure
 from kinlearn.execute.executor import ExecuteSettings, Executor
 from kinlearn.execute.ik import IKSettings
 from kinlearn.execute.plots import plot_run, render_frames
@@ -40,8 +47,8 @@ def register(sub) -> None:
         "--gain",
         type=float,
         default=IKSettings.gain,
-        help=f"IK feedback gain K on the model's own pose error, 1/s (0 = the paper's "
-        f"scheme; default {IKSettings.gain:g})",
+        help=f"IK feedback gain K on the model's own pose error, 1/s, 0..{MAX_GAIN:g} (0 = "
+        f"the paper's scheme; default {IKSettings.gain:g})",
     )
     p.add_argument("--dry-run", action="store_true", help="plan and check only; nothing moves")
     p.add_argument(
@@ -59,7 +66,20 @@ def register(sub) -> None:
     p.add_argument("--plot", action="store_true", help="write path.png and error.png")
     p.add_argument("--render", action="store_true", help="write a few MuJoCo frames")
     p.add_argument("-o", "--output", help="run folder (default runs/<path>-<UTC time>)")
+    p.add_argument("--force", action="store_true", help="replace a run folder that holds a run")
     p.set_defaults(func=run)
+
+
+MAX_GAIN = 1000.0  # 1/s; the IK uses min(K, 1/dt) anyway
+RUN_FILES = ("metrics.json", "config.yaml", "commanded.csv", "measured.csv")
+
+
+def prepare_output(out: Path, *, force: bool) -> bool:
+    """Refuse a run folder holding a run (unless ``force``); create it and check it is
+    writable before anything moves. Returns whether it was created here."""
+    if out.is_dir() and not force and any((out / f).exists() for f in RUN_FILES):
+        raise ConfigError("holds a run already (--force replaces it)", file=out, field="--output")
+    return writable_folder(out, option="--output", what="the run folder")
 
 
 def _load_model(folder: str):
@@ -78,10 +98,8 @@ def _resolve_robot(args, model):
 
 
 def run(args) -> int:
-    from kinlearn.hal.registry import open_robot
-
-    if args.gain < 0 or args.gain != args.gain:
-        raise ConfigError("must be >= 0", field="--gain")
+    if not (math.isfinite(args.gain) and 0.0 <= args.gain <= MAX_GAIN):
+        raise ConfigError(f"{args.gain:g}: must be a finite 0..{MAX_GAIN:g} (1/s)", field="--gain")
     spec = load_path(args.path)
     model = _load_model(args.model)
     config = _resolve_robot(args, model)
@@ -108,33 +126,82 @@ def run(args) -> int:
             "ik_range": args.ik_range,
         },
     }
+    created = prepare_output(out, force=args.force)
+    try:
+        return _execute(args, config, model, spec, settings, resolved, out)
+    finally:
+        if created:
+            remove_if_empty(out)  # nothing was saved (refused before motion)
+
+
+def _execute(args, config, model, spec, settings, resolved, out: Path) -> int:
+    from kinlearn.hal.registry import open_robot
+
     with open_robot(config) as handle:
         executor = Executor(handle, model, settings=settings)
         executor.connect()
         plan = executor.plan(spec)
         _print_plan(plan)
         if args.dry_run:
-            write_run_folder(out, resolved_config=resolved, plan=plan, record=None, evaluation=None)
-            if args.plot:
-                plot_run(out, plan, None)
-            print(f"dry run: nothing moved; plan written to {out}")
-            return 0
+
+            def write_plan(folder: Path) -> None:
+                write_run_folder(
+                    folder, resolved_config=resolved, plan=plan, record=None, evaluation=None
+                )
+
+            with DeferSignals():
+                saved, failed = save_with_rescue(out, write_plan)
+                if args.plot:
+                    _extra("plots", lambda: plot_run(saved, plan, None))
+            _say_saved(out, saved, failed)
+            print(f"dry run: nothing moved; plan written to {saved}")
+            return 1 if failed else 0
         record = executor.run(plan)
-        evaluation = executor.evaluate(plan, record)
-        write_run_folder(
-            out, resolved_config=resolved, plan=plan, record=record, evaluation=evaluation
-        )
-        if args.plot:
-            plot_run(out, plan, evaluation)
-        if args.render:
-            frames = render_frames(out, handle.robot, record.commanded)
-            if not frames:
-                print("render: this robot has no renderer", file=sys.stderr)
+        with DeferSignals():
+            evaluation = executor.evaluate(plan, record)
+
+            def write_all(folder: Path) -> None:
+                write_run_folder(
+                    folder,
+                    resolved_config=resolved,
+                    plan=plan,
+                    record=record,
+                    evaluation=evaluation,
+                )
+
+            saved, failed = save_with_rescue(out, write_all)
+            if args.plot:
+                _extra("plots", lambda: plot_run(saved, plan, evaluation))
+            if args.render:
+                frames = _extra(
+                    "render", lambda: render_frames(saved, handle.robot, record.commanded)
+                )
+                if frames == []:
+                    print("render: this robot has no renderer", file=sys.stderr)
     _print_metrics(evaluation)
-    print(f"run folder: {out}" + (" (metrics.json, path.png, error.png)" if args.plot else ""))
+    print(f"run folder: {saved}" + (" (metrics.json, path.png, error.png)" if args.plot else ""))
+    _say_saved(out, saved, failed)
     if record.status != "completed":
         print(f"kinlearn execute: error: {record.message}; partial run saved", file=sys.stderr)
-    return record.exit_code
+    return record.exit_code or (1 if failed else 0)
+
+
+def _extra(what: str, make):
+    """Plots and frames after the run is saved: a failure is a warning, not a lost run."""
+    try:
+        return make()
+    except (OSError, RuntimeFailure) as err:
+        print(f"kinlearn execute: warning: {what} not written: {err}", file=sys.stderr)
+        return None
+
+
+def _say_saved(out: Path, saved: Path, failed: str | None) -> None:
+    if failed:
+        print(
+            f"kinlearn execute: error: {out}: --output: cannot save the run ({failed}); "
+            f"it is kept in the rescue folder {saved}",
+            file=sys.stderr,
+        )
 
 
 def _print_plan(plan) -> None:

@@ -14,6 +14,7 @@ import logging
 import sys
 from pathlib import Path
 
+from kinlearn.cli.outputs import remove_if_empty, writable_folder
 from kinlearn.errors import ConfigError, ModelError
 
 log = logging.getLogger(__name__)
@@ -36,7 +37,11 @@ def register(sub) -> None:
     )
     p.add_argument("--force", action="store_true", help="replace an existing model folder")
     p.add_argument("--json", action="store_true", help="print the final report as JSON")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress (default: a bar on a terminal, a line per quarter elsewhere)",
+    )
     p.set_defaults(func=run_fit)
 
     e = sub.add_parser("eval", help="report a model's accuracy on a dataset")
@@ -83,12 +88,8 @@ def format_report(report: dict, *, title: str) -> str:
 
 
 def run_fit(args) -> int:
-    from tqdm import tqdm
-
     from kinlearn.data.dataset import Dataset
-    from kinlearn.hal.registry import shipped_ground_truth
     from kinlearn.model.folder import METADATA
-    from kinlearn.train.fitting import fit_dataset
 
     overrides = parse_overrides(args.set)
     if args.epochs is not None:
@@ -96,26 +97,45 @@ def run_fit(args) -> int:
     if args.seeds < 1:
         raise ConfigError("must be >= 1", field="--seeds")
     out = args.output
-    if out.exists() and any(out.iterdir()) and not args.force:
+    if out.is_dir() and any(out.iterdir()) and not args.force:
         if (out / METADATA).exists() or (out / "summary.json").exists():
             raise ModelError("exists already (use --force to replace it)", file=out)
         raise ModelError("exists and is not empty", file=out)
     dataset = Dataset.open(args.dataset)  # fail early on a bad dataset
+    # the model folder must be writable before hours of training, not after
+    created = writable_folder(out, option="--output", what="the model folder", error=ModelError)
+    try:
+        return _fit(args, dataset, overrides)
+    except BaseException:
+        if created:
+            remove_if_empty(out)
+        raise
+
+
+def _fit(args, dataset, overrides) -> int:
+    from kinlearn.cli.progress import Progress
+    from kinlearn.hal.registry import shipped_ground_truth
+    from kinlearn.train.fitting import fit_dataset
+
+    out = args.output
     if dataset.incomplete_note:
         print(f"kinlearn fit: warning: {dataset.incomplete_note}", file=sys.stderr)
 
-    bars: dict[int, tqdm] = {}
+    bars: dict[int, Progress] = {}
+    quarter: dict[int, int] = {}
 
     def progress(seed, epoch, epochs, train_loss, val_loss):
-        if args.no_progress:
-            return
         bar = bars.get(seed)
         if bar is None:
-            bar = bars[seed] = tqdm(
-                total=epochs, desc=f"fit seed {seed}", unit="epoch", file=sys.stderr
+            bar = bars[seed] = Progress(
+                total=epochs, desc=f"fit seed {seed}", unit="epoch", enabled=not args.no_progress
             )
-        bar.update(epoch - bar.n)
-        bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}", refresh=False)
+            quarter[seed] = 0
+        bar.advance_to(epoch, postfix=f"train={train_loss:.3g}, val={val_loss:.3g}")
+        # off a terminal: a line per quarter of the training
+        while quarter[seed] < 4 and epoch >= epochs * (quarter[seed] + 1) / 4:
+            quarter[seed] += 1
+            bar.stage(f"epoch {epoch}/{epochs}, train loss {train_loss:.4g}, val {val_loss:.4g}")
         if epoch == epochs:
             bar.close()
 

@@ -24,6 +24,9 @@ if sys.platform.startswith("linux") and not (
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+MIN_PIXELS, MAX_PIXELS = 16, 4096
+
+
 def register(sub) -> None:
     p = sub.add_parser("robots", help="list the shipped robots and the registered backends")
     p.add_argument("--json", action="store_true", help="print JSON")
@@ -43,8 +46,8 @@ def register(sub) -> None:
     p.add_argument("--robot", required=True, help="shipped robot name or robot config .yaml")
     p.add_argument("--pose", default="home", help="'home' or comma-separated control values")
     p.add_argument("-o", "--output", required=True, help="PNG file to write")
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--width", type=int, default=640, help=f"pixels, {MIN_PIXELS}..{MAX_PIXELS}")
+    p.add_argument("--height", type=int, default=480, help=f"pixels, {MIN_PIXELS}..{MAX_PIXELS}")
     p.set_defaults(func=cmd_render)
 
 
@@ -164,6 +167,9 @@ def cmd_pose(args) -> int:
 
 
 def cmd_render(args) -> int:
+    for option, value in (("--width", args.width), ("--height", args.height)):
+        if not MIN_PIXELS <= value <= MAX_PIXELS:
+            raise InputError(f"{value}: must be {MIN_PIXELS}..{MAX_PIXELS} pixels", field=option)
     config, robot = _open_simulated(args.robot)
     if not hasattr(robot, "render_frame"):
         raise InputError(
@@ -175,8 +181,6 @@ def cmd_render(args) -> int:
         raise InputError("output must be a .png file", field="--output")
     if not out.parent.is_dir():
         raise InputError(f"folder {out.parent} does not exist", field="--output")
-    if args.width < 16 or args.height < 16:
-        raise InputError("width and height must be at least 16 pixels", field="--width")
     image = robot.render_frame(q, width=args.width, height=args.height)
     import matplotlib
 

@@ -22,10 +22,11 @@ Order of work (nothing moves before step 4):
    are guesses).
 4. **Run** (:meth:`Executor.run`): activate, a single-target move from the
    measured state to the plan's start, the planned stream with ``write()``,
-   ``read()`` after each command, deactivate. Ctrl-C (SIGINT) or a lost link
+   ``read()`` after each command, deactivate. Ctrl-C (SIGINT), SIGTERM or a lost link
    (``LinkLostError``, or ``lost_link_reads`` invalid reads in a row) stops the
    motion: a Ruckig brake to zero velocity within the limits if the link still
-   takes commands, then deactivate; the partial record is kept.
+   takes commands, then deactivate; the partial record is kept (exit codes 130, 143,
+   1). A second signal during the brake stops at once.
 5. **Evaluate** (:meth:`Executor.evaluate`, simulated robots): the paper's mean
    ε_P and ε_RPY and the mean geodesic angle, from the ground-truth tip pose at
    the desired samples' times (after time scaling), over the controlled
@@ -44,7 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure
+from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
 from kinlearn.execute.tasks import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.execute.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
@@ -65,6 +66,10 @@ class ExecuteSettings:
     # that Ruckig then rounded off by 0.37 rad), coarse enough to be a smooth estimate
     warp_grid: float = 0.02
     max_ik_steps: int = 20000  # the IK step is a multiple of the control period under this
+    # ... and a path gets at least this many IK steps, however short: the IK is geometric
+    # (the time scaling slows a path too fast for the limits afterwards), so a 0.1 s path
+    # must be solved as finely as its 3 s version (20 steps at 5 ms left 5 mm of IK error)
+    min_ik_steps: int = 300
     ik_period: float | None = None  # force the IK step (s, rounded to control periods)
     allow_extrapolation: bool = False
     # "trained": the IK's box is the model's training range ∩ the limits; "limits": the limits
@@ -77,12 +82,14 @@ class ExecuteSettings:
 
     def ik_period_for(self, control_period: float, duration: float) -> float:
         """The IK step: ``ik_period`` rounded to control periods, or the control period
-        coarsened so a path of ``duration`` takes at most ``max_ik_steps`` steps."""
+        coarsened so a path of ``duration`` takes at most ``max_ik_steps`` steps, refined
+        so that it takes at least ``min_ik_steps``."""
         if self.ik_period is not None:
             return control_period * max(1, round(self.ik_period / control_period))
-        return control_period * max(
+        coarse = control_period * max(
             1, int(np.ceil(duration / (control_period * self.max_ik_steps)))
         )
+        return min(coarse, duration / self.min_ik_steps)
 
 
 @dataclass
@@ -133,7 +140,7 @@ class Plan:
 class RunRecord:
     """What was commanded and measured, one row per control cycle (row 0 = activation)."""
 
-    status: str  # "completed" | "interrupted" | "link_lost" | "failed"
+    status: str  # "completed" | "interrupted" | "terminated" | "link_lost" | "failed"
     message: str
     t: np.ndarray  # (M,) robot clock of each read
     commanded: np.ndarray  # (M, n)
@@ -146,7 +153,7 @@ class RunRecord:
 
     @property
     def exit_code(self) -> int:
-        return {"completed": 0, "interrupted": 130}.get(self.status, 1)
+        return {"completed": 0, "interrupted": 130, "terminated": 143}.get(self.status, 1)
 
 
 def task_metrics(desired: np.ndarray, actual: np.ndarray, mask: np.ndarray) -> dict:
@@ -176,6 +183,7 @@ class Executor:
         self.settings = settings or ExecuteSettings()
         self.description: RobotDescription | None = None
         self._stop = threading.Event()
+        self._stop_reason = "interrupted"  # or "terminated" (SIGTERM)
 
     # -- 1. identity --------------------------------------------------------------------
     def connect(self) -> RobotDescription:
@@ -301,9 +309,9 @@ class Executor:
         )
         if lam > 1.0 + 1e-9:
             plan.warnings.append(
-                f"time scaling: the path is slowed by {lam:.3f}x overall (up to {local:.3f}x "
-                f"locally) to stay within the joint limits ({path.duration:.3f} s -> "
-                f"{path.duration * lam:.3f} s)"
+                f"time scaling: the path is too fast for the joint limits and is slowed by "
+                f"{lam:.3f}x overall (up to {local:.3f}x locally): {path.duration:.3f} s -> "
+                f"{path.duration * lam:.3f} s"
             )
         if report.max_deviation > 1e-6:
             plan.warnings.append(
@@ -407,8 +415,10 @@ class Executor:
             )
 
     # -- 4. run ---------------------------------------------------------------------------
-    def request_stop(self) -> None:
-        """Ask a running :meth:`run` for a controlled stop (thread- and signal-safe)."""
+    def request_stop(self, reason: str = "interrupted") -> None:
+        """Ask a running :meth:`run` for a controlled stop (thread- and signal-safe);
+        ``reason``: ``"interrupted"`` (Ctrl-C, exit 130) or ``"terminated"`` (SIGTERM, 143)."""
+        self._stop_reason = reason
         self._stop.set()
 
     def run(self, plan: Plan) -> RunRecord:
@@ -434,7 +444,8 @@ class Executor:
             if true_fn is not None:
                 rec_true.append(np.array(true_fn(), dtype=float))
 
-        previous_handler = _install_sigint(self._stop)
+        self._stop_reason = "interrupted"
+        previous_handlers = _install_stop_handlers(self)
         try:
             first = robot.activate()
             hold = np.clip(first.theta, d.lower, d.upper)
@@ -451,7 +462,8 @@ class Executor:
             t0 = time.monotonic()
             for j in range(1, len(stream)):
                 if self._stop.is_set():
-                    status, message = "interrupted", "interrupted: controlled stop"
+                    status = self._stop_reason
+                    message = f"{status}: controlled stop"
                     self._controlled_stop(smoother, stream, j - 1, record)
                     break
                 if robot.realtime:
@@ -483,7 +495,7 @@ class Executor:
                 str(err),
             )
         finally:
-            _restore_sigint(previous_handler)
+            _restore_handlers(previous_handlers)
             try:
                 if robot.state.value == "active":
                     robot.deactivate()
@@ -642,18 +654,22 @@ def _sleep_until(deadline: float) -> None:
         time.sleep(delay)
 
 
-def _install_sigint(stop: threading.Event):
+_STOP_SIGNALS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
+
+
+def _install_stop_handlers(executor: Executor) -> dict | None:
+    """SIGINT and SIGTERM ask for a controlled stop; a second one stops at once."""
     if threading.current_thread() is not threading.main_thread():
         return None
 
     def handler(signum, frame):
-        if stop.is_set():  # a second Ctrl-C: stop at once
-            raise KeyboardInterrupt
-        stop.set()
+        if executor._stop.is_set():  # a second signal: stop at once
+            raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+        executor.request_stop(_STOP_SIGNALS[signum])
 
-    return signal.signal(signal.SIGINT, handler)
+    return {s: signal.signal(s, handler) for s in _STOP_SIGNALS}
 
 
-def _restore_sigint(previous) -> None:
-    if previous is not None:
-        signal.signal(signal.SIGINT, previous)
+def _restore_handlers(previous: dict | None) -> None:
+    for s, handler in (previous or {}).items():
+        signal.signal(s, handler)

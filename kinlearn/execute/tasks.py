@@ -22,7 +22,12 @@ yaw]`` in the robot's base frame (m, rad; RPY in the ZYX convention of
 
 or, instead of ``generator``, explicit ``waypoints: [{t, position, rpy}, …]`` with
 increasing times (the pose is linearly interpolated between them, angles on the
-circle). A regulation file has ``regulation: {targets: [{position, rpy}, …],
+circle), or ``waypoints_csv: FILE`` (relative to the path file) with the header
+``t,x,y,z`` or ``t,x,y,z,roll,pitch,yaw`` and one waypoint per row: the form for long
+lists (a YAML parser spends milliseconds per waypoint; numpy reads a CSV row in
+microseconds). Bounds: a path file at most :data:`MAX_PATH_FILE_BYTES`, a CSV at most
+:data:`MAX_CSV_BYTES`, :data:`MAX_WAYPOINTS` waypoints or samples, :data:`MAX_TARGETS`
+regulation targets. A regulation file has ``regulation: {targets: [{position, rpy}, …],
 settle: 0.5, on_unreachable: error}`` instead of ``path``; ``on_unreachable: run``
 executes the IK's best solution for targets it does not reach on the model (and
 reports them) instead of refusing the file.
@@ -64,6 +69,11 @@ from kinlearn.geometry.rotations import wrap_angle
 from kinlearn.hal.config import StrictModel, read_yaml, validate_model
 
 COMPONENTS = ("x", "y", "z", "roll", "pitch", "yaw")
+MAX_PATH_FILE_BYTES = 256 * 1024
+MAX_CSV_BYTES = 32 * 1024 * 1024
+MAX_WAYPOINTS = 100_000
+MAX_TARGETS = 10_000
+CSV_HEADERS = (("t", "x", "y", "z"), ("t", "x", "y", "z", "roll", "pitch", "yaw"))
 _PLANES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -132,15 +142,19 @@ class Waypoint(StrictModel):
 class PathSection(StrictModel):
     duration: float | None = Field(None, gt=0, description="s; or give sample_period")
     sample_period: float | None = Field(None, gt=0, description="s between samples")
-    samples: int | None = Field(None, ge=2)
+    samples: int | None = Field(None, ge=2, le=MAX_WAYPOINTS)
     timing: Literal["smooth", "constant"] = "smooth"
     generator: Generator | None = None
-    waypoints: list[Waypoint] | None = Field(None, min_length=2)
+    waypoints: list[Waypoint] | None = Field(None, min_length=2, max_length=MAX_WAYPOINTS)
+    waypoints_csv: str | None = Field(None, min_length=1, description="CSV file, see above")
 
     @model_validator(mode="after")
     def _one_source(self):
-        if (self.generator is None) == (self.waypoints is None):
-            raise ValueError("give exactly one of generator or waypoints")
+        sources = (self.generator, self.waypoints, self.waypoints_csv)
+        if sum(x is not None for x in sources) != 1:
+            raise ValueError("give exactly one of generator, waypoints or waypoints_csv")
+        if self.waypoints_csv is not None:
+            return self
         if self.generator is not None:
             given = [v is not None for v in (self.duration, self.sample_period)]
             if self.samples is None:
@@ -160,7 +174,7 @@ class RegulationTarget(StrictModel):
 
 
 class RegulationSection(StrictModel):
-    targets: list[RegulationTarget] = Field(min_length=1)
+    targets: list[RegulationTarget] = Field(min_length=1, max_length=MAX_TARGETS)
     settle: float = Field(0.5, ge=0, description="s held at each target before measuring")
     on_unreachable: Literal["error", "run"] = Field(
         "error",
@@ -295,10 +309,8 @@ def _generator_fn(gen, timing: str, duration: float) -> Callable[[np.ndarray], n
     return pose_at
 
 
-def _waypoint_fn(waypoints: list[Waypoint]) -> Callable[[np.ndarray], np.ndarray]:
-    tw = np.array([w.t for w in waypoints])
-    pos = np.array([w.position for w in waypoints])
-    rpy = np.array([w.rpy if w.rpy is not None else [0.0, 0.0, 0.0] for w in waypoints])
+def _waypoint_fn(tw: np.ndarray, pos: np.ndarray, rpy: np.ndarray) -> Callable:
+    """Linear interpolation between waypoints ``(times (W,), positions (W, 3), rpy (W, 3))``."""
     rpy = np.unwrap(rpy, axis=0)  # interpolate angles on the circle, the short way
 
     def pose_at(t) -> np.ndarray:
@@ -312,6 +324,97 @@ def _waypoint_fn(waypoints: list[Waypoint]) -> Callable[[np.ndarray], np.ndarray
 
 def _needs_rpy(mask: np.ndarray) -> bool:
     return bool(mask[3:].any())
+
+
+def _yaml_waypoints(wps: list[Waypoint], mask, *, file):
+    for i, w in enumerate(wps):
+        if _needs_rpy(mask) and w.rpy is None:
+            raise ConfigError(
+                "rpy is required when an angle is controlled",
+                file=file,
+                field=f"path.waypoints.{i}.rpy",
+            )
+    if wps[0].t != 0.0:
+        raise ConfigError(
+            "the first waypoint must be at t = 0", file=file, field="path.waypoints.0.t"
+        )
+    tw = np.array([w.t for w in wps])
+    pos = np.array([w.position for w in wps])
+    rpy = np.array([w.rpy if w.rpy is not None else [0.0, 0.0, 0.0] for w in wps])
+    return tw, pos, rpy
+
+
+def _beside(file: str | Path | None, name: str) -> Path:
+    """``name`` resolved against the folder of the path file that gives it."""
+    p = Path(name)
+    if p.is_absolute() or file is None:
+        return p
+    return Path(file).parent / p
+
+
+def read_waypoints_csv(path: Path, mask: np.ndarray | None = None):
+    """``(t (W,), position (W, 3), rpy (W, 3))`` from a waypoint CSV (see the module
+    docstring); every problem a ``ConfigError`` naming the file and the line or column."""
+    import io
+
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_CSV_BYTES + 1)
+    except FileNotFoundError:
+        raise ConfigError("file not found", file=path) from None
+    except OSError as err:
+        raise ConfigError(f"cannot read: {err.strerror}", file=path) from None
+    if len(data) > MAX_CSV_BYTES:
+        raise ConfigError(f"file is larger than {MAX_CSV_BYTES >> 20} MiB", file=path)
+    data = data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte order mark
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[: err.start].count(b"\n") + 1
+        raise ConfigError("not UTF-8 text", file=path, field=f"line {line}") from None
+    head, _, body = text.partition("\n")
+    header = tuple(h.strip() for h in head.strip().split(","))
+    if header not in CSV_HEADERS:
+        raise ConfigError(
+            f"header {','.join(header)!r}: expected {' or '.join(map(','.join, CSV_HEADERS))}",
+            file=path,
+            field="line 1",
+        )
+    lines = body.count("\n") + (0 if body.endswith("\n") or not body else 1)
+    if lines > MAX_WAYPOINTS:  # before parsing them
+        raise ConfigError(f"{lines} waypoints, more than {MAX_WAYPOINTS}", file=path)
+    try:
+        rows = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2, dtype=np.float64)
+    except ValueError as err:
+        msg = str(err).replace("row ", "data row ")
+        raise ConfigError(f"not a table of numbers: {msg}", file=path) from None
+    if rows.shape[0] < 2 or rows.shape[1] != len(header):
+        raise ConfigError(
+            f"needs at least 2 rows of {len(header)} numbers, has {rows.shape[0]} rows",
+            file=path,
+        )
+    if rows.shape[0] > MAX_WAYPOINTS:
+        raise ConfigError(f"{rows.shape[0]} waypoints, more than {MAX_WAYPOINTS}", file=path)
+    bad = np.flatnonzero(~np.all(np.isfinite(rows), axis=1))
+    if bad.size:
+        raise ConfigError("non-finite value", file=path, field=f"line {int(bad[0]) + 2}")
+    t = rows[:, 0]
+    if t[0] != 0.0:
+        raise ConfigError("the first waypoint must be at t = 0", file=path, field="line 2")
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size:
+        raise ConfigError("waypoint times must increase", file=path, field=f"line {back[0] + 3}")
+    if len(header) == 4:
+        if mask is not None and _needs_rpy(mask):
+            raise ConfigError(
+                "roll,pitch,yaw columns are required when an angle is controlled",
+                file=path,
+                field="line 1",
+            )
+        rpy = np.zeros((rows.shape[0], 3))
+    else:
+        rpy = rows[:, 4:7]
+    return t, rows[:, 1:4].copy(), np.ascontiguousarray(rpy)
 
 
 def build_task(spec: PathFile, *, file: str | Path | None = None) -> DesiredPath | RegulationTask:
@@ -343,20 +446,12 @@ def build_task(spec: PathFile, *, file: str | Path | None = None) -> DesiredPath
         duration = path.duration if path.duration else path.sample_period * (n - 1)
         fn = _generator_fn(gen, path.timing, duration)
     else:
-        wps = path.waypoints
-        for i, w in enumerate(wps):
-            if _needs_rpy(mask) and w.rpy is None:
-                raise ConfigError(
-                    "rpy is required when an angle is controlled",
-                    file=file,
-                    field=f"path.waypoints.{i}.rpy",
-                )
-        if wps[0].t != 0.0:
-            raise ConfigError(
-                "the first waypoint must be at t = 0", file=file, field="path.waypoints.0.t"
-            )
-        fn = _waypoint_fn(wps)
-        duration = wps[-1].t
+        if path.waypoints is not None:
+            tw, pos, rpy = _yaml_waypoints(path.waypoints, mask, file=file)
+        else:
+            tw, pos, rpy = read_waypoints_csv(_beside(file, path.waypoints_csv), mask)
+        fn = _waypoint_fn(tw, pos, rpy)
+        duration = float(tw[-1])
         if path.duration is not None and abs(path.duration - duration) > 1e-9:
             raise ConfigError(
                 f"duration {path.duration} differs from the last waypoint's t = {duration}",
@@ -369,7 +464,11 @@ def build_task(spec: PathFile, *, file: str | Path | None = None) -> DesiredPath
             n = int(round(duration / path.sample_period)) + 1
         else:
             n = None
-    times = np.array([w.t for w in path.waypoints]) if n is None else np.linspace(0, duration, n)
+    if n is not None and n > MAX_WAYPOINTS:
+        raise ConfigError(
+            f"{n} samples, more than {MAX_WAYPOINTS}", file=file, field="path.sample_period"
+        )
+    times = tw if n is None else np.linspace(0, duration, n)
     poses = fn(times)
     if not np.all(np.isfinite(poses)):
         raise ConfigError("the path has non-finite poses", file=file, field="path")
@@ -380,7 +479,7 @@ def parse_path(data: Any, *, file: str | Path | None = None) -> PathSpec:
     """Validate a path file's content (already parsed YAML)."""
     if not isinstance(data, dict):
         raise ConfigError("expected a mapping at the top level", file=file)
-    spec = validate_model(PathFile, data, file=file)
+    spec = validate_model(PathFile, data, file=file, strict=True)
     task = build_task(spec, file=file)
     return PathSpec(
         robot=spec.robot,
@@ -391,8 +490,10 @@ def parse_path(data: Any, *, file: str | Path | None = None) -> PathSpec:
 
 
 def load_path(file: str | Path) -> PathSpec:
-    """Load and validate a ``path.yaml`` (``yaml.safe_load`` + the schema above)."""
-    return parse_path(read_yaml(file), file=file)
+    """Load and validate a ``path.yaml`` (:func:`kinlearn.hal.config.read_yaml`, at most
+    :data:`MAX_PATH_FILE_BYTES`, + the schema above, strictly: no coercion)."""
+    hint = " (path files are limited: give long waypoint lists as waypoints_csv: FILE)"
+    return parse_path(read_yaml(file, max_bytes=MAX_PATH_FILE_BYTES, hint=hint), file=file)
 
 
 def check_robot(spec: PathSpec, robot_name: str) -> None:

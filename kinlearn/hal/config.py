@@ -1,13 +1,15 @@
 """Validated configuration: robot configs (YAML) and the one helper that loads them.
 
-Every YAML file goes through :func:`load_yaml_model`, which uses ``yaml.safe_load``
-and a pydantic model with ``extra="forbid"``, and turns the first problem into a
+Every YAML file goes through :func:`read_yaml` (UTF-8, bounded size, a safe loader, no
+duplicate keys or alias bombs) and, for configs, :func:`load_yaml_model`: a pydantic model
+with ``extra="forbid"``, validated strictly (no coercion), whose first problem becomes a
 one-line :class:`~kinlearn.errors.ConfigError` naming the file and the field.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -213,36 +215,144 @@ def format_validation_error(err: ValidationError) -> tuple[str, str]:
     return field, msg
 
 
-def validate_model(model: type[M], data: Any, *, file: str | Path | None, prefix: str = "") -> M:
+def validate_model(
+    model: type[M],
+    data: Any,
+    *,
+    file: str | Path | None,
+    prefix: str = "",
+    strict: bool | None = None,
+) -> M:
+    """``model.model_validate(data)`` with the first problem as a one-line ``ConfigError``.
+
+    ``strict=True``: no coercion (a number written as a string is an error, not converted).
+    """
     try:
-        return model.model_validate(data)
+        return model.model_validate(data, strict=strict)
     except ValidationError as err:
         field, msg = format_validation_error(err)
         field = ".".join(p for p in (prefix, field) if p)
         raise ConfigError(msg, file=file, field=field or None) from None
 
 
-def read_yaml(path: str | Path) -> Any:
+#: the largest YAML file read (robot configs, calibrations; path files: see execute.tasks)
+MAX_YAML_BYTES = 1 << 20
+#: nodes a YAML document may expand to through its aliases (a "billion laughs" file
+#: is a few hundred bytes)
+MAX_YAML_NODES = 1_000_000
+
+
+class _Loader(yaml.CSafeLoader if yaml.__with_libyaml__ else yaml.SafeLoader):
+    """Safe loader (libyaml's parser when available) that reads ``1e-3`` as a number, as
+    YAML 1.2 does (YAML 1.1's float needs a dot, so PyYAML reads ``1e-3`` as a string)."""
+
+
+_Loader.yaml_implicit_resolvers = {k: list(v) for k, v in _Loader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def _line(node) -> str:
+    return f"line {node.start_mark.line + 1}"
+
+
+def _check_nodes(root, path: Path) -> None:
+    """Refuse duplicate mapping keys and documents whose aliases expand beyond
+    :data:`MAX_YAML_NODES` (or refer to themselves)."""
+    size: dict[int, int] = {}
+    stack = [(root, False)]
+    open_ids: set[int] = set()
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if done:
+            open_ids.discard(key)
+            children = _children(node)
+            size[key] = 1 + sum(size[id(c)] for c in children)
+            if size[key] > MAX_YAML_NODES:
+                raise ConfigError(
+                    f"expands to more than {MAX_YAML_NODES} values through its aliases",
+                    file=path,
+                    field=_line(node),
+                )
+            continue
+        if key in size:
+            continue
+        if key in open_ids:
+            raise ConfigError("an alias refers to itself", file=path, field=_line(node))
+        open_ids.add(key)
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[object, int] = {}
+            for k, _ in node.value:
+                if isinstance(k, yaml.ScalarNode):
+                    ident = (k.tag, k.value)
+                    if ident in seen:
+                        raise ConfigError(
+                            f"duplicate key {k.value!r} (also on line {seen[ident]})",
+                            file=path,
+                            field=_line(k),
+                        )
+                    seen[ident] = k.start_mark.line + 1
+        stack.append((node, True))
+        stack.extend((c, False) for c in _children(node) if id(c) not in size)
+
+
+def _children(node) -> list:
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    return []
+
+
+def read_yaml(path: str | Path, *, max_bytes: int = MAX_YAML_BYTES, hint: str = "") -> Any:
+    """A YAML file's content: UTF-8, at most ``max_bytes`` (``hint`` says what to do
+    instead), no duplicate keys, no alias bombs; every problem a one-line ``ConfigError``."""
     path = Path(path)
     try:
-        text = path.read_text()
+        with open(path, "rb") as fh:
+            data = fh.read(max_bytes + 1)
     except FileNotFoundError:
         raise ConfigError("file not found", file=path) from None
     except IsADirectoryError:
         raise ConfigError("is a directory, expected a YAML file", file=path) from None
     except OSError as err:
         raise ConfigError(f"cannot read: {err.strerror}", file=path) from None
+    if len(data) > max_bytes:
+        raise ConfigError(f"file is larger than {max_bytes // 1024} KiB{hint}", file=path)
+    data = data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte order mark
     try:
-        return yaml.safe_load(text)
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[: err.start].count(b"\n") + 1
+        raise ConfigError(
+            f"not UTF-8 text (byte 0x{data[err.start]:02x} cannot be decoded)",
+            file=path,
+            field=f"line {line}",
+        ) from None
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_nodes(node, path)
+        return loader.construct_document(node)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else None
         problem = getattr(err, "problem", None) or "invalid YAML"
         raise ConfigError(f"invalid YAML: {problem}", file=path, field=where) from None
+    finally:
+        loader.dispose()
 
 
 def load_yaml_model(path: str | Path, model: type[M]) -> M:
+    """A YAML file (:func:`read_yaml`) validated strictly: a number written as a string
+    (``"0.5"``) or a boolean where a number belongs is an error, never converted."""
     data = read_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError("expected a mapping at the top level", file=path)
-    return validate_model(model, data, file=path)
+    return validate_model(model, data, file=path, strict=True)

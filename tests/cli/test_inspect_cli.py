@@ -65,8 +65,16 @@ def test_pose_needs_a_simulated_backend(tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
 
 
-@pytest.mark.parametrize(("robot", "pose"), [("iiwa14", "home"), ("soft3cc", "0.5,0,0.5,1,0.5,-1")])
-def test_render_writes_a_png(tmp_path, robot, pose):
+@pytest.mark.parametrize(
+    ("robot", "pose", "size"),
+    [
+        ("iiwa14", "home", (160, 120)),
+        # a negative first value after a space (#15 item 11), a frame larger than the
+        # model's default 640x480 framebuffer (item 10: it was silently clamped)
+        ("soft3cc", "-0.5,0,0.5,1,0.5,-1", (720, 500)),
+    ],
+)
+def test_render_writes_a_png(tmp_path, robot, pose, size):
     out = tmp_path / "frame.png"
     env = dict(os.environ, MUJOCO_GL="egl")
     proc = subprocess.run(
@@ -82,9 +90,9 @@ def test_render_writes_a_png(tmp_path, robot, pose):
             "-o",
             str(out),
             "--width",
-            "160",
+            str(size[0]),
             "--height",
-            "120",
+            str(size[1]),
         ],
         capture_output=True,
         text=True,
@@ -95,7 +103,7 @@ def test_render_writes_a_png(tmp_path, robot, pose):
     from matplotlib import image as mpimg
 
     img = mpimg.imread(out)
-    assert img.shape[:2] == (120, 160)
+    assert img.shape[:2] == (size[1], size[0])
     assert img[..., :3].std() > 0.02  # not a blank frame
 
 
@@ -103,3 +111,12 @@ def test_render_bad_output(tmp_path, capsys):
     code = main(["render", "--robot", "iiwa14", "-o", str(tmp_path / "x.jpg")])
     err = capsys.readouterr().err
     assert code == 2 and "--output" in err
+
+
+def test_negative_vector_values_after_a_space(capsys):
+    """#15 item 11: ``--q -0.5,0.3,…`` is a value, not an unknown option."""
+    assert main(["pose", "--robot", "iiwa14", "--q", "-0.5,0.3,0,-1.2,0,0,0", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["controls"]["joint1"] == -0.5 and data["controls"]["joint4"] == -1.2
+    assert main(["pose", "--robot", "iiwa14", "--q", "-.5, -1e-3,0,0,0,0,0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["controls"]["joint2"] == -0.001

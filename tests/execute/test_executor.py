@@ -266,8 +266,8 @@ def _dying(handle, *, after: int, mode: str):
         writes["n"] += 1
         if mode == "raise" and writes["n"] > after:
             raise LinkLostError("simulated cable pull")
-        if mode == "sigint" and writes["n"] == after:
-            os.kill(os.getpid(), signal.SIGINT)
+        if mode in ("sigint", "sigterm") and writes["n"] == after:
+            os.kill(os.getpid(), signal.SIGINT if mode == "sigint" else signal.SIGTERM)
         real_write(theta)
 
     def read():
@@ -491,3 +491,112 @@ def test_property_streamed_commands_respect_random_limits(slow, duration, width,
     assert np.all(cmd >= d.lower) and np.all(cmd <= d.upper)
     assert np.all(np.abs(v) <= d.velocity + 1e-9)
     assert np.all(np.abs(a) <= d.acceleration + d.jerk * dt + 1e-6)
+
+
+# -- issue #15 items 1 and 14: outputs checked before motion, rescue, SIGTERM ------------
+def _counting(monkeypatch):
+    """Count what reaches the robot: (activations, writes)."""
+    import kinlearn.hal.registry as registry
+
+    real = registry.open_robot
+    seen = {"activate": 0, "write": 0}
+
+    def counting(config):
+        h = real(config)
+        activate, write = h.robot.activate, h.robot._write
+
+        def counted_activate():
+            seen["activate"] += 1
+            return activate()
+
+        def counted_write(theta):
+            seen["write"] += 1
+            write(theta)
+
+        h.robot.activate, h.robot._write = counted_activate, counted_write
+        return h
+
+    monkeypatch.setattr(registry, "open_robot", counting)
+    return seen
+
+
+@pytest.mark.parametrize(
+    ("output", "says"),
+    [
+        ("a_file", "a_file: --output: exists and is not a folder"),
+        ("a_file/sub", "a_file/sub: --output: cannot write the run folder: Not a directory"),
+        ("/proc/kinlearn-run", "/proc/kinlearn-run: --output: cannot write the run folder"),
+        ("old_run", "old_run: --output: holds a run already (--force replaces it)"),
+    ],
+)
+def test_bad_output_is_refused_before_anything_moves(
+    gt_model, tmp_path, monkeypatch, capsys, output, says
+):
+    seen = _counting(monkeypatch)
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "old_run").mkdir()
+    (tmp_path / "old_run" / "metrics.json").write_text("{}")
+    out = output if output.startswith("/") else str(tmp_path / output)
+    code = main(["execute", str(_write(tmp_path, SHORT)), "--model", "iiwa14", "-o", out])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and says in err and len(err.splitlines()) == 1, err
+    assert seen == {"activate": 0, "write": 0}
+    assert (tmp_path / "old_run" / "metrics.json").read_text() == "{}"
+
+
+def test_failed_save_after_the_motion_keeps_the_run_in_a_rescue_folder(
+    gt_model, tmp_path, monkeypatch, capsys
+):
+    import kinlearn.cli.execute as cli
+
+    real = cli.write_run_folder
+    out = tmp_path / "run"
+
+    def disk_full(folder, **kw):
+        if Path(folder) == out:
+            raise OSError(28, "No space left on device", str(folder / "measured.csv"))
+        return real(folder, **kw)
+
+    monkeypatch.setattr(cli, "write_run_folder", disk_full)
+    code = main(["execute", str(_write(tmp_path, SHORT)), "--model", "iiwa14", "-o", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    (line,) = [e for e in err if "rescue" in e]
+    assert "cannot save the run (No space left on device" in line
+    rescue = Path(line.rsplit("rescue folder ", 1)[1])
+    m = json.loads((rescue / "metrics.json").read_text())
+    assert m["run"]["status"] == "completed" and m["evaluation"]["samples_reached"] == 60
+
+
+def test_sigterm_makes_a_controlled_stop_and_exits_143(gt_model, tmp_path, monkeypatch):
+    import kinlearn.hal.registry as registry
+
+    real = registry.open_robot
+
+    def terminated(config):
+        h = real(config)
+        _dying(h, after=400, mode="sigterm")
+        return h
+
+    monkeypatch.setattr(registry, "open_robot", terminated)
+    out = tmp_path / "run"
+    code = main(["execute", str(_write(tmp_path, SHORT)), "--model", "iiwa14", "-o", str(out)])
+    assert code == 143
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["run"]["status"] == "terminated"
+    phases = [ln.split(",")[0] for ln in (out / "commanded.csv").read_text().splitlines()[1:]]
+    assert phases[-1] == "stop"
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+
+
+def test_a_path_too_fast_for_the_robot_says_by_how_much_it_is_slowed(gt_model, tmp_path, capsys):
+    """Issue #15 item 12: 0.1 s for a figure eight is too fast; that is what is said (it
+    was "unreachable … IK error 5.5 mm": 20 IK steps of 5 ms), with the factor."""
+    fast = {**SHORT, "path": {**SHORT["path"], "duration": 0.1}}
+    code = main(["execute", str(_write(tmp_path, fast)), "--model", "iiwa14", "--dry-run",
+                 "-o", str(tmp_path / "plan")])  # fmt: skip
+    out = capsys.readouterr().out
+    assert code == 0, out
+    (line,) = [ln for ln in out.splitlines() if "too fast" in ln]
+    factor = float(line.split("slowed by ")[1].split("x")[0])
+    assert factor > 5 and f"0.100 s -> {0.1 * factor:.3f} s" in line

@@ -186,3 +186,61 @@ def test_cli_bad_path_exits_2_with_one_line(tmp_path, capsys):
     assert code == 2
     assert len(err.splitlines()) == 1
     assert f"{file}: path.generator.infinity.size.1:" in err and "finite" in err
+
+
+# -- issue #15 item 8: bounded path files, long waypoint lists as CSV ------------------------
+def _csv_path(tmp_path, csv: str, **path):
+    (tmp_path / "wp.csv").write_text(csv)
+    file = tmp_path / "path.yaml"
+    extra = "".join(f"  {k}: {v}\n" for k, v in path.items())
+    file.write_text(f"robot: iiwa14\npath:\n  waypoints_csv: wp.csv\n{extra}")
+    return file
+
+
+def test_waypoints_from_csv_equal_the_same_waypoints_in_yaml(tmp_path):
+    rows = [(0.0, 0.5, 0.0, 0.5, 0.0, 0.0, 3.1), (1.0, 0.6, 0.0, 0.5, 0.0, 0.0, -3.1)]
+    csv = "t,x,y,z,roll,pitch,yaw\n" + "".join(",".join(map(str, r)) + "\n" for r in rows)
+    from_csv = load_path(_csv_path(tmp_path, csv, samples=11)).task
+    wps = [{"t": r[0], "position": list(r[1:4]), "rpy": list(r[4:])} for r in rows]
+    from_yaml = parse_path({"robot": "iiwa14", "path": {"waypoints": wps, "samples": 11}}).task
+    np.testing.assert_array_equal(from_csv.poses, from_yaml.poses)
+    np.testing.assert_array_equal(from_csv.times, from_yaml.times)
+
+
+@pytest.mark.parametrize(
+    ("csv", "says"),
+    [
+        ("t,x,y\n0,1,2\n", r"wp.csv: line 1: header 't,x,y': expected t,x,y,z or t,x,y,z,roll"),
+        (
+            "t,x,y,z,roll,pitch,yaw\n0,1,2,3,0,0,0\n1,a,2,3,0,0,0\n",
+            r"wp.csv: not a table of numbers",
+        ),
+        ("t,x,y,z,roll,pitch,yaw\n0,1,2,3,0,0,0\n", r"wp.csv: needs at least 2 rows"),
+        ("t,x,y,z,roll,pitch,yaw\n0,1,2,3,0,0,0\n1,1,2,nan,0,0,0\n", r"wp.csv: line 3: non-finite"),
+        ("t,x,y,z,roll,pitch,yaw\n0,1,2,3,0,0,0\n0,1,2,3,0,0,0\n", r"wp.csv: line 3: .*increase"),
+        ("t,x,y,z\n0,1,2,3\n1,1,2,3\n", r"wp.csv: line 1: roll,pitch,yaw columns are required"),
+        ("t,x,y,z,roll,pitch,yaw\n\xff", r"wp.csv: (line 2: )?not UTF-8"),
+    ],
+)
+def test_bad_waypoint_csv_is_one_line(tmp_path, csv, says):
+    file = _csv_path(tmp_path, "")
+    (tmp_path / "wp.csv").write_bytes(csv.encode("latin-1"))
+    with pytest.raises(ConfigError, match=says) as info:
+        load_path(file)
+    assert "\n" not in str(info.value)
+
+
+def test_path_file_size_and_waypoint_count_are_bounded(tmp_path, monkeypatch):
+    import kinlearn.execute.tasks as tasks
+
+    big = tmp_path / "big.yaml"
+    big.write_text("robot: iiwa14\n" + "#" * tasks.MAX_PATH_FILE_BYTES)
+    with pytest.raises(ConfigError, match=r"big.yaml: file is larger than 256 KiB .*waypoints_csv"):
+        load_path(big)
+    monkeypatch.setattr(tasks, "MAX_WAYPOINTS", 5)
+    rows = "".join(f"{t},0.5,0,0.5,0,0,0\n" for t in range(7))
+    with pytest.raises(ConfigError, match=r"wp.csv: 7 waypoints, more than 5"):
+        load_path(_csv_path(tmp_path, "t,x,y,z,roll,pitch,yaw\n" + rows))
+    wps = [{"t": float(t), "position": [0.5, 0, 0.5], "rpy": [0, 0, 0]} for t in range(100_001)]
+    with pytest.raises(ConfigError, match=r"path.waypoints: List should have at most 100000"):
+        parse_path({"robot": "iiwa14", "path": {"waypoints": wps}})

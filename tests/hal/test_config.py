@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from kinlearn.cli.main import main
+from kinlearn.errors import ConfigError
 from kinlearn.hal.registry import load_robot_config, robots_dir
 
 Q7 = "0,0.785,0,-1.571,0,0,0"
@@ -128,3 +129,68 @@ def test_shipped_configs_are_valid(name):
     )
     if config.collision_model:
         assert config.resolve(config.collision_model).is_file()
+
+
+# -- issue #15 items 7, 8, 10: every YAML file read the same careful way -----------------
+# a "billion laughs": 10 aliases per level, 7 levels = 10^7 values from 200 bytes
+BOMB = b"l0: &l0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + b"".join(
+    f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 10)}]\n".encode() for i in range(1, 7)
+)
+
+
+def _robot_yaml(tmp_path, text: str | bytes, name="robot.yaml"):
+    from kinlearn.hal.registry import shipped_robots
+
+    base = shipped_robots()["iiwa14"].read_text()
+    file = tmp_path / name
+    data = text if isinstance(text, bytes) else base.replace(*text.split("|", 1)).encode()
+    file.write_bytes(data)
+    return file
+
+
+@pytest.mark.parametrize(
+    ("edit", "says"),
+    [
+        (b"name: iiwa14\nsummary: caf\xe9\n", r"robot.yaml: line 2: not UTF-8 text \(byte 0xe9"),
+        (b"\xff\xfe n\x00a\x00", r"robot.yaml: line 1: not UTF-8 text \(byte 0xff"),
+        (b"a: 1\nb: 2\na: 3\n", r"robot.yaml: line 3: duplicate key 'a' \(also on line 1\)"),
+        (BOMB, r"robot.yaml: line 6: expands to more than 1000000 values through its aliases"),
+        (b"x: " + b"1" * (1 << 20) + b"\n", r"robot.yaml: file is larger than 1024 KiB"),
+    ],
+)
+def test_yaml_problems_are_one_line(tmp_path, edit, says):
+    from kinlearn.hal.config import read_yaml
+
+    with pytest.raises(ConfigError, match=says) as info:
+        read_yaml(_robot_yaml(tmp_path, edit))
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("edit", "says"),
+    [
+        # a limit written as a string was silently converted to a number
+        (
+            "control_period: 0.005|control_period: '0.005'",
+            "control_period: Input should be a valid number",
+        ),
+        ("sample_period: 0.1|sample_period: true", "sample_period: Input should be a valid number"),
+    ],
+)
+def test_robot_config_is_strict(tmp_path, edit, says):
+    from kinlearn.hal.registry import load_robot_config
+
+    file = _robot_yaml(tmp_path, edit)
+    assert edit.split("|")[1] in file.read_text()  # the edit applied
+    with pytest.raises(ConfigError, match=f"robot.yaml: {says}"):
+        load_robot_config(file)
+
+
+def test_yaml_exponent_without_a_dot_is_a_number(tmp_path):
+    """YAML 1.1 (PyYAML) reads ``1e-3`` as a string; strict validation would then refuse
+    what a user means as a number: kinlearn reads it as YAML 1.2 does."""
+    from kinlearn.hal.config import read_yaml
+
+    file = tmp_path / "n.yaml"
+    file.write_text("a: 1e-3\nb: -2E+2\nc: '1e-3'\nd: 5\n")
+    assert read_yaml(file) == {"a": 0.001, "b": -200.0, "c": "1e-3", "d": 5}
