@@ -5,8 +5,8 @@ A case is an argument list (built from the shared fixtures), the exit code it mu
 and a regular expression the **one** line it prints on stderr must match (it names the
 file and the field). No case may print a traceback. ``item`` is the issue's item number;
 ``held`` marks cases that were already handled before #15 (kept so they stay handled).
-The driver's cases (items 2, 10-CAN, 13) live in tests/drivers/test_driver_cli.py with the
-same rules.
+The driver's cases (items 2, 3, 10, 13, from the drvsec branch) are here too; its Ctrl-C
+exit code test stays in tests/drivers/test_driver_cli.py.
 """
 
 from __future__ import annotations
@@ -404,6 +404,90 @@ CASES: list[Case] = [
     ),
 ]
 
+# -- the drivers (items 2, 3, 10-CAN, 13; drvsec): exit 2 before anything is opened ------------
+Z = ["driver", "zenoh", "--robot", "iiwa14"]
+C = ["driver", "can", "--robot", "iiwa14", "--interface", "virtual", "--channel", "bad-input"]
+WATCHDOG = "--watchdog: .*must be a finite number of seconds from 0.02 to 5"
+USERS = "users.txt"  # written into the case's folder, the working directory of every case
+
+# item -> [(arguments, what the one stderr line must say)]
+DRIVER_CASES: dict[str, list[tuple[list[str], str]]] = {
+    # a watchdog that would never trip, or trip at once
+    "2": [
+        ([*Z, "--watchdog", "nan"], WATCHDOG),
+        ([*Z, "--watchdog", "inf"], WATCHDOG),
+        ([*Z, "--watchdog=-inf"], WATCHDOG),
+        ([*Z, "--watchdog", "0"], WATCHDOG),
+        ([*Z, "--watchdog=-1"], WATCHDOG),
+        ([*Z, "--watchdog", "-1"], WATCHDOG),  # a negative value after a space (item 11)
+        ([*Z, "--watchdog", "1e9"], WATCHDOG),
+        ([*Z, "--watchdog", "0.01"], WATCHDOG),
+        ([*Z, "--watchdog", "fast"], WATCHDOG),
+        ([*C, "--watchdog", "nan"], WATCHDOG),
+        (
+            ["driver", "zenoh", "--robot", "soft3cc", "--watchdog", "0.03"],
+            "--watchdog: 0.03 s is shorter than 4 control periods of soft3cc",
+        ),
+    ],
+    # the driver's other numbers
+    "10": [
+        ([*Z, "--duration", "nan"], "--duration: nan: must be a finite number"),
+        ([*Z, "--rt-priority", "100"], "--rt-priority: 100: must be 0..99"),
+        ([*Z, "--cpu-latency", "-5"], "--cpu-latency: -5: must be 0..1000000"),
+    ],
+    # the CAN bus settings
+    "10-CAN": [
+        ([*C, "--bitrate", "0"], "--bitrate: 0: must be 1..1000000 bit/s"),
+        ([*C, "--bitrate=-5"], "--bitrate: -5: must be 1..1000000"),
+        ([*C, "--bitrate", "2000000"], "--bitrate: 2000000: must be 1..1000000"),
+        ([*C, "--data-bitrate", "0"], "--data-bitrate: 0: must be 1..10000000"),
+        ([*C, "--node-base", "0"], "--node-base: 0: .*CAN node ids are 1..127: use 1..121"),
+        ([*C, "--node-base", "125"], "--node-base: 125: the 7 joints take node ids 125..131"),
+        ([*C, "--tracker", "garbage"], "--tracker: 'garbage' is not an endpoint"),
+    ],
+    # endpoints and output files
+    "13": [
+        ([*Z, "--listen", "garbage"], "--listen: 'garbage' is not an endpoint of the form tcp/"),
+        ([*Z, "--listen", "tcp/127.0.0.1:99999"], "--listen: .*port 99999 is outside 1-65535"),
+        ([*Z, "--listen", "tcp/127.0.0.1:0"], "port 0 is outside 1-65535"),
+        ([*Z, "--listen", "tcp/0.0.0.0:7447"], "--listen: .*not on loopback"),
+        ([*Z, "--listen", "udp/127.0.0.1:7447"], "--listen: .*not an endpoint"),
+        ([*Z, "--stats", "/proc/x"], "/proc/x: --stats: cannot write"),
+        ([*Z, "--stats", "/"], "/: --stats: cannot write: Is a directory"),
+        ([*C, "--stats", "/proc/x"], "/proc/x: --stats: cannot write"),
+        ([*Z, "--robot", "iiwa14-zenoh"], "backend: the driver serves a simulated robot"),
+        ([*Z, "--robot", "no-such-robot"], "no-such-robot"),
+    ],
+    # TLS, authentication, access control
+    "3": [
+        (
+            [*Z, "--tls-certificate", "c.pem", "--tls-private-key", "k.pem"],
+            "endpoint: tls options need a tls/ endpoint",
+        ),
+        (
+            [*Z, "--listen", "tls/127.0.0.1:7447", "--tls-certificate", "/nonexistent/c.pem"]
+            + ["--tls-private-key", "/nonexistent/k.pem"],
+            "/nonexistent/c.pem: tls.root_ca_certificate|/nonexistent/c.pem: tls.certificate: file",
+        ),
+        ([*Z, "--listen", "tls/127.0.0.1:7447"], "tls: a tls/ endpoint needs tls options"),
+        ([*Z, "--tls-root-ca", "ca.pem"], "--tls-root-ca: the listener's root CA is for client"),
+        ([*Z, "--operator", "alice"], "access: access control matches authenticated names"),
+        (
+            [*Z, "--auth-dictionary", USERS, "--observer", "bob"],
+            "access: observers need named operators",
+        ),
+        (
+            [*Z, "--auth-dictionary", "/nonexistent/users"],
+            "/nonexistent/users: auth.dictionary_file",
+        ),
+    ],
+}
+CASES += [
+    Case(" ".join(argv[1:]), item, lambda e, argv=argv: argv, says)
+    for item, cases in DRIVER_CASES.items()
+    for argv, says in cases
+]
+
 # a "billion laughs": 10 aliases per level, 7 levels = 10^7 values from 200 bytes
 BOMB = b"l0: &l0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + b"".join(
     f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 10)}]\n".encode() for i in range(1, 7)
@@ -448,7 +532,9 @@ def _run(argv: list[str]) -> int:
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input(case: Case, shared, tmp_path, capsys):
+def test_bad_input(case: Case, shared, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # relative names (the driver's users.txt) are the case's own
+    (tmp_path / USERS).write_text("alice:pw\nbob:pw\n")
     env = Env(dataset=shared[0], model=shared[1], tmp=tmp_path)
     argv = case.argv(env)
     capsys.readouterr()
@@ -459,4 +545,5 @@ def test_bad_input(case: Case, shared, tmp_path, capsys):
     lines = [ln for ln in err.strip().splitlines() if not ln.startswith("WARNING ")]
     assert len(lines) == 1, err
     assert re.search(case.says, lines[0]), lines[0]
-    assert "moved" not in out and "run folder:" not in out  # refused before anything ran
+    # refused before anything ran, moved or was served
+    assert "moved" not in out and "run folder:" not in out and "serving" not in out
