@@ -243,6 +243,82 @@ CASES: list[Case] = [
             ("/proc/x", lambda e: "/proc/kinlearn-x", r"/proc/kinlearn-x: --output: cannot write"),
         )
     ],
+    # -- item 9: every training setting finite and in its range, refused before training ----
+    *[
+        Case(
+            f"fit --set {setting}",
+            item,
+            lambda e, setting=setting: [
+                "fit",
+                str(e.dataset),
+                "-o",
+                str(e.tmp / "m"),
+                "--epochs",
+                "1",
+                "--no-progress",
+                "--set",
+                setting,
+            ],
+            r"^kinlearn fit: error: settings: " + says,
+        )
+        for setting, says, item in (
+            ("lr=nan", r"lr: nan must be a finite number in \(0, 1\]$", "9"),
+            ("lr=inf", r"lr: inf must be a finite number in \(0, 1\]$", "9"),
+            ("lr=0", r"lr: 0.0 must be a finite number in \(0, 1\]$", "9 held"),
+            ("lr_final=0.5", r"lr_final: 0.5 is above lr \(0.003\)$", "9"),
+            ("w1=nan", r"w1: nan must be a finite number in \[0, 1e\+06\]$", "9"),
+            ("w2=inf", r"w2: inf must be a finite number in \[0, 1e\+06\]$", "9"),
+            ("w3=-1", r"w3: -1.0 must be a finite number in \[0, 1e\+06\]$", "9"),
+            ("rate_gain=nan", r"rate_gain: nan must be a finite number in \(0, 1e\+06\]$", "9"),
+            (
+                "chain_rank=100000",
+                r"chain_rank: 100000 must be a finite number in \[1, 128\]$",
+                "9",
+            ),
+            (
+                "chain_harmonics=0",
+                r"chain_harmonics: 0 must be a finite number in \[1, 8\]$",
+                "9 held",
+            ),
+            ("batch_size=0", r"batch_size: 0 must be a finite number in \[1, 1e\+06\]$", "9 held"),
+            ("threads=-1", r"threads: -1 must be a finite number in \[0, 256\]$", "9"),
+            (
+                "position_layers=100000",
+                r"position_layers: \[100000\]: needs 1..8 layers of 1..1024 units$",
+                "9",
+            ),
+        )
+    ],
+    Case(
+        "fit w1=0 w2=0",
+        "9",
+        lambda e: [
+            "fit",
+            str(e.dataset),
+            "-o",
+            str(e.tmp / "m"),
+            "--epochs",
+            "1",
+            "--no-progress",
+            "--set",
+            "w1=0",
+            "--set",
+            "w2=0",
+        ],
+        r"^kinlearn fit: error: settings: w1 and w2 are both 0 for augnet: the loss has no data",
+    ),
+    Case(
+        "fit --epochs 0",
+        "9 held",
+        lambda e: ["fit", str(e.dataset), "-o", str(e.tmp / "m"), "--epochs", "0"],
+        r"settings: epochs: 0 must be a finite number in \[1, 1e\+06\]$",
+    ),
+    Case(
+        "fit --seeds 100000",
+        "9",
+        lambda e: ["fit", str(e.dataset), "-o", str(e.tmp / "m"), "--seeds", "100000"],
+        r"--seeds: 100000: must be 1..1000$",
+    ),
     # -- item 7: a YAML file that is not UTF-8 (robot config, path file, calibration) -------
     Case(
         "robot config not UTF-8",

@@ -19,6 +19,8 @@ from kinlearn.errors import ConfigError, ModelError
 
 log = logging.getLogger(__name__)
 
+MAX_SEEDS = 1000
+
 
 def register(sub) -> None:
     p = sub.add_parser("fit", help="train AugNet (or the FFNet baseline) on a dataset")
@@ -94,8 +96,8 @@ def run_fit(args) -> int:
     overrides = parse_overrides(args.set)
     if args.epochs is not None:
         overrides["epochs"] = str(args.epochs)
-    if args.seeds < 1:
-        raise ConfigError("must be >= 1", field="--seeds")
+    if not 1 <= args.seeds <= MAX_SEEDS:  # seeds train side by side: bounded like the settings
+        raise ConfigError(f"{args.seeds}: must be 1..{MAX_SEEDS}", field="--seeds")
     out = args.output
     if out.is_dir() and any(out.iterdir()) and not args.force:
         if (out / METADATA).exists() or (out / "summary.json").exists():

@@ -35,6 +35,10 @@ Rows with |pitch| > 75° (ZYX) drop the angle cells' rate term (``rate_pitch_lim
 near gimbal lock the roll/yaw increments reach radians per sample (median 0.036 rad on
 the iiwa14 data) and would dominate the squared rate loss; ``paper`` keeps every row.
 
+Every numeric setting is finite and inside its range (:data:`RANGES`, checked when a
+``TrainSettings`` is made, so also for ``--set``): a value outside is a ``ConfigError``
+naming the setting (exit 2) before anything trains.
+
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
 """
@@ -52,6 +56,74 @@ from kinlearn.model.cells.spec import ACTIVATIONS
 
 METHODS = ("augnet", "ffnet")
 METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
+
+#: The range of every numeric setting: (low, high, low included, high included). A value
+#: outside (NaN and ±inf included) is refused by name before anything trains (issue #15
+#: item 9: ``lr=nan`` crashed in Adam, ``chain_rank=100000`` tried to allocate 840 GB).
+#: The chain's bounds are the robot config's ``model_hints`` bounds (kinlearn.hal.config).
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "chain_rank": (1, 128, True, True),
+    "chain_columns": (1, 64, True, True),
+    "chain_harmonics": (1, 8, True, True),
+    "w1": (0, 1e6, True, True),
+    "w2": (0, 1e6, True, True),
+    "w3": (0, 1e6, True, True),
+    "rate_gain": (0, 1e6, False, True),
+    "rate_pitch_limit_deg": (0, 90, False, True),
+    "epochs": (1, 1_000_000, True, True),
+    "batch_size": (1, 1_000_000, True, True),
+    "eval_every": (1, 1_000_000, True, True),
+    "lr": (0, 1, False, True),
+    "lr_final": (0, 1, True, True),
+    "warmup": (0, 1, True, False),
+    "test_fraction": (0, 1, False, False),
+    "val_fraction": (0, 1, True, False),
+    "calib_fraction": (0, 1, True, False),
+    "threads": (0, 256, True, True),
+}
+WHOLE_NUMBERS = frozenset(
+    (
+        "chain_rank",
+        "chain_columns",
+        "chain_harmonics",
+        "epochs",
+        "batch_size",
+        "eval_every",
+        "threads",
+    )
+)
+OPTIONAL = frozenset(("w1", "w2", "rate_pitch_limit_deg"))  # None: by method / every row
+MAX_LAYER_WIDTH = 1024  # per layer of an MLP cell
+MAX_LAYERS = 8  # hidden layers of an MLP cell
+
+
+def _interval(low: float, high: float, low_in: bool, high_in: bool) -> str:
+    return f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+
+
+def _range_problems(s: TrainSettings):
+    """One message per numeric setting out of :data:`RANGES` (``None`` where allowed)."""
+    for key, (low, high, low_in, high_in) in RANGES.items():
+        v = getattr(s, key)
+        if v is None and key in OPTIONAL:
+            continue
+        whole = key in WHOLE_NUMBERS
+        if isinstance(v, bool) or not isinstance(v, int if whole else int | float):
+            yield f"{key}: {v!r} is not {'a whole number' if whole else 'a number'}"
+            continue
+        inside = (
+            math.isfinite(v)
+            and (low <= v if low_in else low < v)
+            and (v <= high if high_in else v < high)
+        )
+        if not inside:
+            yield f"{key}: {v!r} must be a finite number in {_interval(low, high, low_in, high_in)}"
+    for key in ("position_layers", "angle_layers"):
+        v = getattr(s, key)
+        if v is None:
+            continue
+        if not 1 <= len(v) <= MAX_LAYERS or not all(1 <= w <= MAX_LAYER_WIDTH for w in v):
+            yield f"{key}: {list(v)}: needs 1..{MAX_LAYERS} layers of 1..{MAX_LAYER_WIDTH} units"
 
 
 @dataclass(frozen=True)
@@ -101,16 +173,11 @@ class TrainSettings:
     threads: int = 2
 
     def __post_init__(self):
-        problems = []
+        problems = [p for p in _range_problems(self) if p]
         if self.activation not in ACTIVATIONS:
             problems.append(f"activation: {self.activation!r} not in {ACTIVATIONS}")
         if self.architecture not in kinds.names():  # the registry of model kinds
             problems.append(f"architecture: {self.architecture!r} not in {kinds.names()}")
-        for key in ("chain_rank", "chain_columns", "chain_harmonics"):
-            if getattr(self, key) < 1:
-                problems.append(f"{key}: must be >= 1")
-        if not 0 <= self.warmup < 1:
-            problems.append("warmup: must be in [0, 1)")
         if self.schedule not in ("cosine", "constant"):
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
         if self.rate_mode not in ("tangent", "jvp"):
@@ -121,25 +188,10 @@ class TrainSettings:
             problems.append(f"val_split: {self.val_split!r} not in ('samples', 'motion')")
         if self.split not in ("motion", "random"):
             problems.append(f"split: {self.split!r} not in ('motion', 'random')")
-        for key in ("epochs", "batch_size", "eval_every"):
-            if getattr(self, key) < 1:
-                problems.append(f"{key}: must be >= 1")
-        if self.lr <= 0 or self.lr_final < 0:
-            problems.append("lr: must be > 0 (lr_final >= 0)")
-        if not 0 < self.test_fraction < 1 or not 0 <= self.val_fraction < 1:
-            problems.append("test_fraction must be in (0, 1) and val_fraction in [0, 1)")
-        if not 0 <= self.calib_fraction < 1:
-            problems.append("calib_fraction must be in [0, 1)")
-        if self.test_fraction + self.val_fraction + self.calib_fraction >= 0.9:
+        if not problems and self.lr_final > self.lr:
+            problems.append(f"lr_final: {self.lr_final:g} is above lr ({self.lr:g})")
+        if not problems and self.test_fraction + self.val_fraction + self.calib_fraction >= 0.9:
             problems.append("test, val and calib fractions must leave training data")
-        if self.rate_gain <= 0:
-            problems.append("rate_gain: must be > 0")
-        if self.rate_pitch_limit_deg is not None and not 0 < self.rate_pitch_limit_deg <= 90:
-            problems.append("rate_pitch_limit_deg: must be in (0, 90] or None")
-        for key in ("position_layers", "angle_layers"):
-            v = getattr(self, key)
-            if v is not None and (len(v) == 0 or min(v) < 1):
-                problems.append(f"{key}: needs at least one positive layer size")
         if problems:
             raise ConfigError("; ".join(problems), field="settings")
 
@@ -147,11 +199,14 @@ class TrainSettings:
         if method not in METHODS:
             raise ConfigError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
         w1, w2 = METHOD_WEIGHTS[method]
-        return (
-            w1 if self.w1 is None else self.w1,
-            w2 if self.w2 is None else self.w2,
-            self.w3,
-        )
+        w1 = w1 if self.w1 is None else self.w1
+        w2 = w2 if self.w2 is None else self.w2
+        if w1 == 0 and w2 == 0:
+            raise ConfigError(
+                f"w1 and w2 are both 0 for {method}: the loss has no data term",
+                field="settings",
+            )
+        return w1, w2, self.w3
 
     def lr_schedule(self, total: int) -> Callable[[int], float]:
         """``lr(step)`` over ``total`` steps: a linear warm-up, then constant or cosine.

@@ -133,9 +133,9 @@ def test_the_stack_raises_on_a_never_finite_validation_loss(monkeypatch):
 @pytest.mark.parametrize("architecture", ["cells", "chain"])
 def test_every_kind_raises_on_a_diverged_training_loss(architecture):
     # an absurd learning rate without a validation set (the paper's recipe): the weights
-    # blow up and the loss leaves the floats; never a silent NaN model
-    settings = TrainSettings(
-        architecture=architecture, lr=1e30, val_fraction=0.0, split="random", **QUICK
-    )
+    # blow up and the loss leaves the floats; never a silent NaN model. TrainSettings refuses
+    # lr > 1 (#15 item 9), so it is set past that check: the loop's own check is tested.
+    settings = TrainSettings(architecture=architecture, val_fraction=0.0, split="random", **QUICK)
+    object.__setattr__(settings, "lr", 1e30)
     with pytest.raises(TrainingDiverged, match="training loss"):
         fit(TS, settings=settings, seed=0)

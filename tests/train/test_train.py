@@ -77,6 +77,43 @@ def test_presets_and_overrides():
     assert TrainSettings.from_dict(s.to_dict()) == s
 
 
+def test_every_numeric_setting_is_finite_and_in_its_range():
+    """Issue #15 item 9: NaN, ±inf and values outside each setting's range are refused by
+    name (lr=nan crashed in Adam, chain_rank=100000 tried to allocate 840 GB, w3=-1 and
+    lr_final above lr were accepted); each range's ends are accepted where included."""
+    import math
+
+    from kinlearn.train.settings import MAX_LAYER_WIDTH, MAX_LAYERS, RANGES, WHOLE_NUMBERS
+
+    base = TrainSettings(lr=1.0)  # so that lr_final may reach its upper end
+    for key, (low, high, low_in, high_in) in RANGES.items():
+        step = 1 if key in WHOLE_NUMBERS else 1e-9
+        bad = [math.nan, math.inf, -math.inf, low - step if low_in else low]
+        bad.append(high + step if high_in else high)
+        for value in bad:
+            with pytest.raises(ConfigError, match=rf"settings: .*\b{key}: "):
+                dataclasses.replace(base, **{key: value})
+        for value, included in ((low, low_in), (high, high_in)):
+            if included:
+                assert getattr(dataclasses.replace(base, **{key: value}), key) == value
+    with pytest.raises(ConfigError, match="epochs: 2.0 is not a whole number"):
+        dataclasses.replace(base, epochs=2.0)
+    with pytest.raises(ConfigError, match="lr: '1' is not a number"):
+        dataclasses.replace(base, lr="1")
+    with pytest.raises(ConfigError, match=r"lr_final: 0.5 is above lr \(0.1\)"):
+        TrainSettings(lr=0.1, lr_final=0.5)
+    for layers in ((), (MAX_LAYER_WIDTH + 1,), (4,) * (MAX_LAYERS + 1), (0,)):
+        with pytest.raises(ConfigError, match="position_layers: .* needs 1..8 layers"):
+            TrainSettings(position_layers=layers)
+    TrainSettings(position_layers=(MAX_LAYER_WIDTH,) * MAX_LAYERS)
+    with pytest.raises(ConfigError, match="w1 and w2 are both 0 for ffnet"):
+        TrainSettings(w1=0.0).loss_weights("ffnet")
+    assert TrainSettings(w2=0.0).loss_weights("augnet") == (0.1, 0.0, 1e-2)
+    # the presets are inside every range
+    for name in PRESETS:
+        assert TrainSettings.from_dict(PRESETS[name].to_dict()) == PRESETS[name]
+
+
 def _tiny():
     # The paper's cells with the default recipe (the chain has its own tests).
     return with_overrides(
