@@ -115,9 +115,10 @@ def run_fit(args) -> int:
 
 
 def _fit(args, dataset, overrides) -> int:
+    from kinlearn.cli.outputs import DeferSignals, save_with_rescue
     from kinlearn.cli.progress import Progress
     from kinlearn.hal.registry import shipped_ground_truth
-    from kinlearn.train.fitting import fit_dataset
+    from kinlearn.train.fitting import save_fits, train_dataset
 
     out = args.output
     if dataset.incomplete_note:
@@ -144,9 +145,8 @@ def _fit(args, dataset, overrides) -> int:
     # The report is against the simulator's ground truth when the dataset's robot is a
     # shipped simulated one (training never sees it); each model is saved once, with it.
     with shipped_ground_truth(dataset.robot_identity) as gt:
-        saved = fit_dataset(
+        results = train_dataset(
             args.dataset,
-            out,
             method=args.method,
             preset=args.preset,
             seeds=args.seeds,
@@ -154,12 +154,27 @@ def _fit(args, dataset, overrides) -> int:
             progress=progress,
             ground_truth=gt,
         )
+    # A finished training is never thrown away: if the model folder cannot be written now
+    # (disk full, the folder removed), the models go to a rescue folder, named on stderr.
+    written: list = []
+    with DeferSignals():
+        folder, failed = save_with_rescue(out, lambda f: written.append(save_fits(f, results)))
+    saved = written[-1]
+    if failed:
+        remove_if_empty(out)
+        print(
+            f"kinlearn fit: error: {out}: --output: cannot save the model folder ({failed}); "
+            f"the trained model{'s are' if len(saved) > 1 else ' is'} kept in the rescue "
+            f"folder {folder}",
+            file=sys.stderr,
+        )
     reports = [
         (s, s.result.meta["metrics"].get("test_ground_truth", s.result.test_metrics)) for s in saved
     ]
+    code = 1 if failed else 0
     if args.json:
         print(json.dumps({str(s.folder): rep for s, rep in reports}, indent=2))
-        return 0
+        return code
     for s, rep in reports:
         r = s.result
         print(
@@ -168,8 +183,8 @@ def _fit(args, dataset, overrides) -> int:
         )
         print(format_report(rep, title="  test set"))
     if len(saved) > 1:
-        print(f"summary: {out / 'summary.json'}")
-    return 0
+        print(f"summary: {folder / 'summary.json'}")
+    return code
 
 
 def run_eval(args) -> int:

@@ -379,10 +379,36 @@ def fit_dataset(
     (``stack_size`` seeds at most per stack). With ``ground_truth`` (the dataset's robot's
     exact model) each model's test rows are also scored against it
     (``metrics.test_ground_truth``), after training and before saving.
-    ``progress(seed, epoch, epochs, train, val)``.
+    ``progress(seed, epoch, epochs, train, val)``. The same as :func:`train_dataset`
+    followed by :func:`save_fits` (which ``kinlearn fit`` calls apart, to keep a finished
+    training when its folder cannot be written).
     """
+    results = train_dataset(
+        dataset_path,
+        method=method,
+        preset=preset,
+        seeds=seeds,
+        overrides=overrides,
+        progress=progress,
+        stack_size=stack_size,
+        ground_truth=ground_truth,
+    )
+    return save_fits(out_dir, results)
+
+
+def train_dataset(
+    dataset_path: str | Path,
+    *,
+    method: str = "augnet",
+    preset: str = "default",
+    seeds: int = 1,
+    overrides: dict | None = None,
+    progress: SeedProgress | None = None,
+    stack_size: int | None = None,
+    ground_truth: PoseModel | None = None,
+) -> list[FitResult]:
+    """:func:`fit_dataset`'s training: the results, their metadata complete, not saved."""
     from kinlearn.data.dataset import Dataset
-    from kinlearn.model.folder import save_model
 
     if seeds < 1:
         raise DatasetError("seeds must be >= 1", field="--seeds")
@@ -393,7 +419,6 @@ def fit_dataset(
     ts = dataset.training_set(smoothed=True)
     if not ts.checksum:
         ts = replace(ts, checksum=str(getattr(dataset, "checksum", "")))
-    out_dir = Path(out_dir)
     results = fit_seeds(
         ts,
         method=method,
@@ -402,19 +427,29 @@ def fit_dataset(
         progress=progress,
         stack_size=stack_size,
     )
-    saved = []
-    for k, result in enumerate(results):
+    for result in results:
         if ground_truth is not None:
             test = ts.subset(result.split["test"])
             report = evaluate(result.model, test, ground_truth=ground_truth)
             result.meta["metrics"]["test_ground_truth"] = report
         result.meta["preset"] = preset
         result.meta["dataset_path"] = str(Path(dataset_path))
-        folder = out_dir if seeds == 1 else out_dir / f"seed_{k}"
+    return results
+
+
+def save_fits(out_dir: str | Path, results: list[FitResult]) -> list[SavedFit]:
+    """Save :func:`train_dataset`'s results: one model in ``out_dir`` for one result,
+    otherwise ``out_dir/seed_<k>`` and ``out_dir/summary.json``."""
+    from kinlearn.model.folder import save_model
+
+    out_dir = Path(out_dir)
+    saved = []
+    for k, result in enumerate(results):
+        folder = out_dir if len(results) == 1 else out_dir / f"seed_{k}"
         save_model(folder, result.model, meta=result.meta)
         saved.append(SavedFit(folder, result))
         log.info("seed %d: saved %s", k, folder)
-    if seeds > 1:
+    if len(results) > 1:
         write_summary(out_dir, saved)
     return saved
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -159,3 +161,46 @@ def test_fit_on_an_incomplete_dataset_warns(tmp_path, capsys):
         "finished (`kinlearn collect ... --resume` continues it)"
     ]
     assert (out / "model.json").is_file()
+
+
+def test_a_finished_training_is_kept_when_its_folder_cannot_be_written(
+    dataset, tmp_path, monkeypatch, capsys
+):
+    """Issue #15 item 1: a model folder that fails after training (disk full, removed)
+    no longer throws the training away: the models go to a rescue folder, named on one
+    stderr line, exit 1."""
+    import errno
+    import re
+
+    import kinlearn.model.folder as folder
+
+    out = tmp_path / "full"
+    save = folder.save_model
+
+    def disk_full(path, model, *, meta):
+        if out in (path, *path.parents):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return save(path, model, meta=meta)
+
+    monkeypatch.setattr(folder, "save_model", disk_full)
+    args = ["fit", str(dataset), "-o", str(out), "--seeds", "2", "--epochs", "1"]
+    assert main([*args, "--no-progress", *FAST]) == 1
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
+    found = re.fullmatch(
+        rf"kinlearn fit: error: {re.escape(str(out))}: --output: cannot save the model folder "
+        r"\(No space left on device \(.*\)\); the trained models are kept in the rescue "
+        r"folder (.*kinlearn-rescue-full-.*)",
+        lines[0],
+    )
+    assert found, lines[0]
+    rescue = Path(found.group(1))
+    try:
+        assert [load_model(rescue / f"seed_{k}").meta["seed"] for k in (0, 1)] == [0, 1]
+        summary = json.loads((rescue / "summary.json").read_text())
+        assert [r["seed"] for r in summary["seeds"]] == [0, 1]
+        assert f"summary: {rescue / 'summary.json'}" in captured.out
+        assert not out.exists()  # created for the fit, left empty: removed
+    finally:
+        shutil.rmtree(rescue, ignore_errors=True)
