@@ -5,6 +5,11 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.kinlearn-installed
 DEMO_DIR ?= runs/demo
 export MUJOCO_GL ?= egl
+# Every editable install of a project with a package-dir mapping (kinlearn.robots = robots/,
+# ...) ends in setuptools' note "Editable installation. Please be careful with folders in
+# your working directory ..." (InformationOnly, not a problem: the data is declared, see
+# pyproject). It is the only text `make setup` would print; hidden by its exact message.
+EDITABLE_ENV := PYTHONWARNINGS="ignore:Editable installation"
 
 .PHONY: setup system-deps demo test lint format bench clean
 
@@ -13,7 +18,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip "setuptools>=77" wheel
 	# torch pinned here: a looser requirement with no torch installed pulls a multi-GB CUDA build.
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(EDITABLE_ENV) $(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -49,6 +49,28 @@ def test_build_declares_its_data_no_setuptools_warning(built):
     assert "absent from the `packages` configuration" not in built[1], built[1]
 
 
+def test_editable_install_prints_nothing(tmp_path):
+    """Issue #15 item 17: `make setup` (an editable install) printed setuptools warnings;
+    the data-folder ones are gone (above), and the Makefile's EDITABLE_ENV hides the one
+    note every editable install with a package-dir mapping prints."""
+    import re
+    import shlex
+
+    makefile = (REPO / "Makefile").read_text()
+    (line,) = re.findall(r"^EDITABLE_ENV := (.*)$", makefile, flags=re.M)
+    assert "$(EDITABLE_ENV) $(BIN)/pip install --quiet -e" in makefile
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    env.update(dict(item.split("=", 1) for item in shlex.split(line)))
+    build = f"from setuptools import build_meta as b; b.build_editable({str(tmp_path)!r})"
+    run = subprocess.run(
+        [sys.executable, "-c", build], cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert run.returncode == 0, run.stderr
+    assert list(tmp_path.glob("kinlearn-*.whl"))
+    warnings = [ln for ln in run.stderr.splitlines() if "Warning" in ln or "!!" in ln]
+    assert warnings == [], run.stderr
+
+
 def test_every_subpackage_is_in_the_wheel(wheel: Path):
     names = set(zipfile.ZipFile(wheel).namelist())
     for init in sorted((REPO / "kinlearn").rglob("__init__.py")):
