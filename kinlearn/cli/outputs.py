@@ -17,7 +17,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from kinlearn.errors import ConfigError, InputError, Terminated
+from kinlearn.errors import ConfigError, InputError, RuntimeFailure, Terminated
 
 
 def writable_folder(
@@ -68,10 +68,11 @@ def save_with_rescue(
     try:
         write(rescue)
     except OSError as err:
-        raise ConfigError(
-            f"cannot save ({reason}), nor in the rescue folder {rescue}: {_reason(err)}",
-            file=out,
-            field=option,
+        remove_if_empty(rescue)
+        # a failure while running (exit 1), not bad input: the result is lost, say why
+        raise RuntimeFailure(
+            f"{out}: {option}: cannot save ({reason}), nor in the rescue folder {rescue}: "
+            f"{_reason(err)}"
         ) from None
     return rescue, reason
 

@@ -73,3 +73,47 @@ def test_output_into_a_closed_pipe_no_traceback():
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 141
     assert err == "", err
+
+
+def test_a_result_that_cannot_be_saved_anywhere_is_a_runtime_failure(tmp_path, monkeypatch):
+    """Rescue folder (#15 items 1, 14): the result goes there when its folder fails; when
+    the rescue folder fails too, a failure while running (exit 1, not 2: the input was
+    fine), naming both, and no empty rescue folder is left behind."""
+    import errno
+    import re
+    import tempfile
+    from pathlib import Path
+
+    from kinlearn.cli.outputs import save_with_rescue
+    from kinlearn.errors import RuntimeFailure
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))  # rescue folders: here
+    (tmp_path / "tmp").mkdir()
+    out = tmp_path / "run"
+    written = []
+
+    def fails_in_out(folder: Path):
+        if folder == out:
+            raise OSError(errno.ENOSPC, "No space left on device", str(folder))
+        (folder / "metrics.json").write_text("{}")
+        written.append(folder)
+
+    rescue, reason = save_with_rescue(out, fails_in_out)
+    assert written == [rescue] and rescue.name.startswith("kinlearn-rescue-run-")
+    assert rescue.parent == tmp_path / "tmp"
+    assert reason == f"No space left on device ({out})"
+    (rescue / "metrics.json").unlink()
+    rescue.rmdir()
+
+    def disk_full(folder: Path):
+        raise OSError(errno.ENOSPC, "No space left on device", str(folder))
+
+    with pytest.raises(RuntimeFailure) as caught:
+        save_with_rescue(out, disk_full)
+    assert caught.value.exit_code == 1
+    assert re.fullmatch(
+        rf"{re.escape(str(out))}: --output: cannot save \(No space left on device \(.*\)\), "
+        r"nor in the rescue folder .*kinlearn-rescue-run-\w+: No space left on device .*",
+        str(caught.value),
+    ), str(caught.value)
+    assert list((tmp_path / "tmp").iterdir()) == []  # no empty rescue folder left

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -171,9 +170,11 @@ def test_a_finished_training_is_kept_when_its_folder_cannot_be_written(
     stderr line, exit 1."""
     import errno
     import re
+    import tempfile
 
     import kinlearn.model.folder as folder
 
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # the rescue folder: in tmp_path
     out = tmp_path / "full"
     save = folder.save_model
 
@@ -196,11 +197,9 @@ def test_a_finished_training_is_kept_when_its_folder_cannot_be_written(
     )
     assert found, lines[0]
     rescue = Path(found.group(1))
-    try:
-        assert [load_model(rescue / f"seed_{k}").meta["seed"] for k in (0, 1)] == [0, 1]
-        summary = json.loads((rescue / "summary.json").read_text())
-        assert [r["seed"] for r in summary["seeds"]] == [0, 1]
-        assert f"summary: {rescue / 'summary.json'}" in captured.out
-        assert not out.exists()  # created for the fit, left empty: removed
-    finally:
-        shutil.rmtree(rescue, ignore_errors=True)
+    assert rescue.parent == tmp_path
+    assert [load_model(rescue / f"seed_{k}").meta["seed"] for k in (0, 1)] == [0, 1]
+    summary = json.loads((rescue / "summary.json").read_text())
+    assert [r["seed"] for r in summary["seeds"]] == [0, 1]
+    assert f"summary: {rescue / 'summary.json'}" in captured.out
+    assert not out.exists()  # created for the fit, left empty: removed

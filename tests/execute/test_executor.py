@@ -547,8 +547,11 @@ def test_bad_output_is_refused_before_anything_moves(
 def test_failed_save_after_the_motion_keeps_the_run_in_a_rescue_folder(
     gt_model, tmp_path, monkeypatch, capsys
 ):
+    import tempfile
+
     import kinlearn.cli.execute as cli
 
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # the rescue folder: in tmp_path
     real = cli.write_run_folder
     out = tmp_path / "run"
 
@@ -564,6 +567,7 @@ def test_failed_save_after_the_motion_keeps_the_run_in_a_rescue_folder(
     (line,) = [e for e in err if "rescue" in e]
     assert "cannot save the run (No space left on device" in line
     rescue = Path(line.rsplit("rescue folder ", 1)[1])
+    assert rescue.parent == tmp_path and rescue.name.startswith("kinlearn-rescue-run-")
     m = json.loads((rescue / "metrics.json").read_text())
     assert m["run"]["status"] == "completed" and m["evaluation"]["samples_reached"] == 60
 
