@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 BACKENDS: dict[str, str] = {
     "mujoco": "kinlearn.robots.mujoco_arm:MujocoArm",
+    "mujoco_lab": "kinlearn.robots.lab_arm:LabArm",
     "constant_curvature": "kinlearn.robots.soft_robot:SoftRobot",
     "zenoh": "kinlearn.drivers.zenoh_robot:ZenohRobot",
     "can": "kinlearn.drivers.can_robot:CanRobot",
@@ -55,6 +56,7 @@ POSE_SENSORS: dict[str, str] = {
 
 BACKEND_SUMMARY: dict[str, str] = {
     "mujoco": "MuJoCo-simulated serial arm (kinematic position servo), in process",
+    "mujoco_lab": "MuJoCo lab arm: dynamics, elastic joints, servos, kinematic errors, mocap",
     "constant_curvature": "closed-form constant-curvature soft robot, in process",
     "zenoh": "a robot behind a kinlearn Zenoh driver (another process or machine)",
     "can": "per-joint motor controllers on a CAN bus (python-can)",
