@@ -7,7 +7,7 @@
 #    rotor inertia, motor friction, position servos (15 Hz) with torque limits;
 #  - the encoders read the motor side; the tracker sees a marker on the flange, in its frame.
 name: iiwa14-lab
-summary: KUKA LBR iiwa 14 R820 as a lab arm (MuJoCo dynamics, elastic joints, servos, kinematic errors) with a motion-capture tracker
+summary: KUKA LBR iiwa 14 R820 as a lab arm (MuJoCo dynamics, elastic joints, servos, kinematic errors) + motion capture
 backend: mujoco_lab
 controls: [joint1, joint2, joint3, joint4, joint5, joint6, joint7]
 units: rad
