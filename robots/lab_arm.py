@@ -49,16 +49,16 @@ import math
 
 import mujoco
 import numpy as np
+from pydantic import Field
+
+from kinlearn.errors import ConfigError, LifecycleError
+from kinlearn.hal.config import RobotConfig, StrictModel, validate_model
+from kinlearn.hal.ground_truth import GroundTruth
+from kinlearn.hal.robot import LifecycleState
 from kinlearn.robots.lockstep_robot import LockstepRobot
 from kinlearn.robots.measurement_noise import POSE_STREAM
 from kinlearn.robots.mocap_tracker import MocapGeometry, MocapOptions, MocapTracker, TrackerClock
 from kinlearn.robots.mujoco_kinematics import load_mjcf
-from pydantic import Field
-
-from kinlearn.config import RobotConfig, StrictModel, validate_model
-from kinlearn.errors import ConfigError, LifecycleError
-from kinlearn.hal.ground_truth import GroundTruth
-from kinlearn.hal.robot import LifecycleState
 
 
 class KinematicErrors(StrictModel):

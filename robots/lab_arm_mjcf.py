@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from kinlearn.robots.mjcf_generator import IIWA14, ArmSpec, DHRow, _fmt, _remainder
 
 

@@ -34,7 +34,7 @@ from typing import Protocol
 import numpy as np
 from pydantic import Field, model_validator
 
-from kinlearn.config import NoiseConfig, StrictModel
+from kinlearn.hal.config import NoiseConfig, StrictModel
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.samples import PoseSample
 
@@ -99,7 +99,7 @@ class TrackerClock:
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A uniformly random rotation (a normalised Gaussian quaternion)."""
-    from kinlearn.quaternions import matrix_from_quat
+    from kinlearn.geometry.quaternions import matrix_from_quat
 
     q = rng.standard_normal(4)
     return matrix_from_quat(q / np.linalg.norm(q))

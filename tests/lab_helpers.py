@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from kinlearn.config import NoiseConfig
-from kinlearn.registry import load_robot_config, open_robot
+from kinlearn.hal.config import NoiseConfig
+from kinlearn.hal.registry import load_robot_config, open_robot
 
 QUIET = NoiseConfig(theta_sigma=0.0, position_sigma=0.0, orientation_sigma=0.0, seed=0)
 

@@ -22,9 +22,9 @@ import time
 
 import numpy as np
 
-from kinlearn.contact_checker import ContactChecker
-from kinlearn.excitation import Excitation, ExcitationSettings
-from kinlearn.registry import load_robot_config, open_robot
+from kinlearn.collect.contact_checker import ContactChecker
+from kinlearn.collect.excitation import Excitation, ExcitationSettings
+from kinlearn.hal.registry import load_robot_config, open_robot
 
 
 def percentiles(x: np.ndarray) -> str:

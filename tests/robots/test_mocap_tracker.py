@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from kinlearn.robots.mocap_tracker import BLOCK, MocapOptions
 from lab_helpers import QUIET, lab_config
 
-from kinlearn.config import NoiseConfig
-from kinlearn.registry import open_robot
-from kinlearn.rotations import geodesic_angle
+from kinlearn.geometry.rotations import geodesic_angle
+from kinlearn.hal.config import NoiseConfig
+from kinlearn.hal.registry import open_robot
+from kinlearn.robots.mocap_tracker import BLOCK, MocapOptions
 
 IDEAL = {
     "latency_jitter": 0.0,

@@ -7,16 +7,16 @@ import math
 import mujoco
 import numpy as np
 import pytest
+from lab_helpers import lab_config, lab_robot
+
+from kinlearn.errors import ConfigError, LimitError
+from kinlearn.hal.registry import open_robot, robots_dir
 from kinlearn.robots.lab_arm_mjcf import (
     IIWA14_LAB,
     MENAGERIE_IIWA14,
     _rigid_xml,
     lab_mjcf,
 )
-from lab_helpers import lab_config, lab_robot
-
-from kinlearn.errors import ConfigError, LimitError
-from kinlearn.registry import open_robot, robots_dir
 
 
 def stretched() -> np.ndarray:

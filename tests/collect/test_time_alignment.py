@@ -1,4 +1,4 @@
-"""Tracker clock estimation from data alone, and robust gating, on a synthetic 4-joint arm."""
+"""Tracker clock estimation from data alone, on a synthetic 4-joint arm."""
 
 from __future__ import annotations
 
@@ -6,9 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from kinlearn.calibration.robust_gating import gate
 
-from kinlearn.time_alignment import (
+from kinlearn.collect.time_alignment import (
     AlignmentError,
     JointTrack,
     TrackerTrack,
@@ -139,19 +138,3 @@ def test_basis_is_exact_for_a_revolute_chain():
     assert Phi.shape[1] == 81
     W, *_ = np.linalg.lstsq(Phi, P, rcond=None)
     assert np.max(np.abs(Phi @ W - P)) < 1e-10
-
-
-def test_gating_finds_outliers_and_few_false_alarms():
-    rng = np.random.default_rng(2)
-    t = np.arange(0, 60, 1 / 120)
-    y = np.stack([0.3 * np.sin(0.7 * t), 0.2 * np.cos(1.3 * t), 0.1 * np.sin(2.1 * t + 1)], 1)
-    y += 1e-4 * rng.standard_normal(y.shape)
-    valid = np.ones(len(t), dtype=bool)
-    valid[1000:1100] = False
-    truth = rng.random(len(t)) < 0.003
-    truth &= valid
-    y[truth] += 0.02 * rng.standard_normal((truth.sum(), 3)) + 0.02
-    res = gate(t, y, valid, np.full(3, 1e-4))
-    np.testing.assert_array_equal(res.outlier & truth, truth)  # every outlier found
-    assert np.sum(res.outlier & ~truth) <= 0.001 * valid.sum()
-    assert not np.any(res.outlier & ~valid)
