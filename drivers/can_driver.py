@@ -248,6 +248,9 @@ class CanDriver:
         if self._tracker is not None and cycle.pose is not None:
             p = cycle.pose
             self._pose_pub.put(codec.pose(self._cycle, p.t, p.position, p.rotation, valid=p.valid))
+        if self._tracker is not None:
+            for f in cycle.frames:  # a motion-capture tracker: its own stamps and numbers
+                self._pose_pub.put(codec.pose(f.seq, f.t, f.position, f.rotation, valid=f.valid))
         frames = [self.proto.encode_sync(self._cycle, joints.t)]
         # Plain ints: IntFlag arithmetic costs µs a call, 7 nodes a cycle.
         common = _FAULT if cycle.fault else 0

@@ -93,11 +93,14 @@ class Cycle:
     """What one cycle produced, for the transport to publish."""
 
     joints: JointSample
-    pose: PoseSample | None
+    pose: PoseSample | None  # a robot-clock tracker's pose of this cycle
     owner: np.ndarray  # per joint, 0 = none
     watchdog: np.ndarray  # per joint, tripped since its last activation
     fault: bool
     ack: int  # transport-defined id of the last command applied
+    #: an own-clock tracker's (motion capture) frames that arrived since the last cycle,
+    #: with their own stamps and frame numbers
+    frames: tuple[PoseSample, ...] = ()
 
 
 class JointServer:
@@ -112,6 +115,7 @@ class JointServer:
     ) -> None:
         self.robot = robot
         self.sensor = sensor
+        self._frame_seen = 0  # newest frame number forwarded (own-clock trackers)
         if robot.state is LifecycleState.UNCONFIGURED:
             robot.configure()
         if sensor is not None:
@@ -256,16 +260,22 @@ class JointServer:
             self.robot.write(command)
             self._sent = command
             joints = self.robot.read()
-            pose = self.sensor.read() if self.sensor is not None else None
+            pose, frames = None, ()
+            if self.sensor is not None and self.sensor.own_clock:
+                frames = tuple(self.sensor.read_since(self._frame_seen))
+                if frames:
+                    self._frame_seen = frames[-1].seq
+            elif self.sensor is not None:
+                pose = self.sensor.read()
             fault = False
         except Exception:  # the driver never dies of its robot: it holds and reports
             log.exception("robot step failed; holding")
             self.stats.faults += 1
             joints = JointSample(t=now, theta=self._sent, valid=False)
-            pose = None
+            pose, frames = None, ()
             fault = True
         self.stats.cycles += 1
-        return Cycle(joints, pose, self._owner.copy(), self._watchdog.copy(), fault, ack)
+        return Cycle(joints, pose, self._owner.copy(), self._watchdog.copy(), fault, ack, frames)
 
     def run(self, publish: Callable[[Cycle], None], *, duration: float | None = None) -> None:
         """Step once a control period on a real-time clock until :meth:`stop` or ``duration`` s.

@@ -7,7 +7,9 @@ Key expressions (``<robot>`` is the description's name, see ``zenoh_config.keys`
     kinlearn/<robot>/control      queryable: activate (key exchange) / deactivate (signed)
     kinlearn/<robot>/description  queryable: the robot description + driver settings (JSON)
     kinlearn/<robot>/stats        queryable: the counters of ``ServerStats`` (JSON)
-    kinlearn/<robot>/pose         published every control period: the simulated tip tracker
+    kinlearn/<robot>/pose         the tracker: per control period (a robot-clock tracker, stamped
+                                  with the cycle), or each frame as it arrives with its own
+                                  stamp and frame number (an own-clock motion-capture system)
 
 Sessions (``session_keys``): an activation brings the client's ephemeral public key; if
 the robot is free the driver answers with its own, and from then on accepts only
@@ -274,6 +276,17 @@ class ZenohDriver:
                 key=session.keys.driver_to_client if session is not None else None,
             )
             self._pose_pub.put(pose)
+        for f in cycle.frames:  # a motion-capture tracker: its own stamps and frame numbers
+            frame = codec.pose(
+                f.seq,
+                f.t,
+                f.position,
+                f.rotation,
+                valid=f.valid,
+                tag=session.tag if session is not None else 0,
+                key=session.keys.driver_to_client if session is not None else None,
+            )
+            self._pose_pub.put(frame)
         # The round trip starts when the state is handed to zenoh (after the pose put).
         times = self.server.publish_times
         times[self._seq] = time.monotonic()

@@ -1,9 +1,12 @@
 """``ZenohPoseSensor``: a tip tracker whose samples arrive on ``kinlearn/<robot>/pose``.
 
-The kinlearn drivers publish their simulated tracker there, once per control period,
-*before* the cycle's state, stamped with the same cycle ``seq`` and time as the
-joints: a ``read()`` right after a robot ``read()`` returns the pose of the same
-cycle. ``read_seq(seq)`` returns a given cycle's pose exactly, from a short history.
+The kinlearn drivers publish their simulated tracker there. A robot-clock tracker
+(``own_clock: false``, the default): once per control period, *before* the cycle's
+state, stamped with the same cycle ``seq`` and time as the joints, so a ``read()`` right
+after a robot ``read()`` returns the pose of the same cycle and ``read_seq(seq)`` a given
+cycle's pose. A motion-capture system (``own_clock: true``, e.g. ``iiwa14-lab``'s): each
+frame as it arrives, with its own stamp (the tracker's clock) and frame number;
+``read_since`` returns them all. ``frame`` names the frame the poses are in.
 ``read()`` raises ``LinkLostError`` when no pose arrived for ``timeout`` s.
 
 Made by ``ZenohRobot.pose_sensor()``, it follows the robot's session: while the robot
@@ -37,6 +40,12 @@ class ZenohPoseSensor(PoseSensor):
         timeout: float = Field(0.25, gt=0, description="s without a pose before LinkLostError")
         connect_timeout: float = Field(5.0, gt=0)
         history: int = Field(64, ge=1, description="poses kept for read_seq(), read_since()")
+        frame: str = Field("base", min_length=1, description="frame id of the poses")
+        own_clock: bool = Field(
+            False,
+            description="the driver forwards a motion-capture tracker's frames (own stamps, "
+            "frame numbers) rather than a pose per control cycle",
+        )
 
     def __init__(self, config: RobotConfig, options: Options | None = None) -> None:
         super().__init__()
@@ -52,6 +61,11 @@ class ZenohPoseSensor(PoseSensor):
             period=config.control_period,
             history=self.options.history,
         )
+        self.own_clock = self.options.own_clock
+
+    @property
+    def frame(self) -> str:
+        return self.options.frame
 
     @classmethod
     def from_config(cls, config: RobotConfig, options: Options) -> ZenohPoseSensor:
@@ -68,11 +82,15 @@ class ZenohPoseSensor(PoseSensor):
                 f"no tracker publishes {self.key} at {self.options.endpoint}"
             ) from None
 
-    @staticmethod
-    def _sample(msg: codec.Message) -> PoseSample:
+    def _sample(self, msg: codec.Message) -> PoseSample:
         position, rotation = codec.pose_parts(msg)
         return PoseSample(
-            t=msg.t, position=position, rotation=rotation, valid=msg.has(Flag.VALID), seq=msg.seq
+            t=msg.t,
+            position=position,
+            rotation=rotation,
+            valid=msg.has(Flag.VALID),
+            seq=msg.seq,
+            frame=self.options.frame,
         )
 
     def trust(self, tag: int, key: bytes) -> None:

@@ -21,7 +21,8 @@ Every number a frame draws depends only on ``(noise.seed, frame number)``: draws
 made per block of :data:`BLOCK` frames from ``SeedSequence([seed, stream, block])``, so
 what is read does not depend on when it is read, and a collector that reopens the robot
 per motion with a per-motion noise seed and a running clock gets the same frames on a
-resume. ``PoseSample.t`` is the stamp on the tracker's clock; ``seq`` is the frame number.
+resume. ``PoseSample.t`` is the stamp on the tracker's clock, ``seq`` the frame number and
+``frame`` the tracker's frame id (``MocapOptions.frame``); ``own_clock`` is True.
 """
 
 from __future__ import annotations
@@ -181,6 +182,7 @@ class MocapTracker(PoseSensor):
 
     #: frames kept for ``read_since`` (about 8 s at 120 Hz)
     HISTORY = 1024
+    own_clock = True
 
     def __init__(
         self, source: MarkerSource, options: MocapOptions, noise: NoiseConfig, *, stream: int
@@ -304,6 +306,7 @@ class MocapTracker(PoseSensor):
                     rotation=nan_r if gap else R[j],
                     valid=not gap,
                     seq=int(k[j]),
+                    frame=self.options.frame,
                 )
             )
         self._next = int(k[-1]) + 1

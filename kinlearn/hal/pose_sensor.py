@@ -4,6 +4,17 @@ On real hardware the joints (over CAN, say) and the tip tracker (an optical or
 electromagnetic tracker, over Zenoh, say) are different devices, so the HAL
 keeps them apart. Lifecycle: ``configure()`` → ``read()`` … → ``close()``; a
 sensor never moves anything, so it has no activation.
+
+Two kinds, told apart by :attr:`PoseSensor.own_clock`:
+
+- ``own_clock = False``: the pose is read with the robot's state, stamped on the robot's
+  clock at the reading's instant (the simulated ideal trackers, a driver's cycle pose);
+- ``own_clock = True``: a motion-capture system with its own rate and clock; its samples
+  carry their stamp on that clock (latency included) and their frame number as ``seq``,
+  and :meth:`read_since` returns every frame since the last one seen. Its clock against
+  the robot's is estimated from the data by ``kinlearn collect``.
+
+:attr:`frame` is the id of the frame the poses are in (``"base"``: the robot base).
 """
 
 from __future__ import annotations
@@ -15,6 +26,14 @@ from kinlearn.hal.samples import PoseSample
 
 
 class PoseSensor(ABC):
+    #: True for a tracker with its own clock and rate (see the module docstring).
+    own_clock: bool = False
+
+    @property
+    def frame(self) -> str:
+        """Id of the frame the poses are in (``"base"``: the robot's base frame)."""
+        return "base"
+
     def __init__(self) -> None:
         self._configured = False
         self._closed = False

@@ -1,8 +1,12 @@
 """Typed, timestamped samples that cross the HAL.
 
-Times are seconds on the robot's clock (simulated time for simulated backends,
-the driver's monotonic clock for real ones). Control values are in the units of
-the robot's description (rad for revolute joints, see ``RobotDescription.units``).
+``JointSample`` times are seconds on the robot's clock (simulated time for simulated
+backends, the driver's monotonic clock for real ones). ``PoseSample`` times are seconds
+on the *pose sensor's* clock: the robot's for a tracker read with the robot's state
+(the simulated ideal trackers), its own for a motion-capture system
+(``PoseSensor.own_clock``), whose offset, drift and latency ``kinlearn collect``
+estimates. Control values are in the units of the robot's description (rad for
+revolute joints, see ``RobotDescription.units``).
 """
 
 from __future__ import annotations
@@ -39,9 +43,13 @@ class JointSample:
 
 @dataclass(frozen=True, slots=True)
 class PoseSample:
-    """What ``PoseSensor.read()`` returns: the measured tip pose at time ``t``.
+    """What ``PoseSensor.read()`` returns: the measured pose at time ``t``.
 
-    ``position`` in metres (3,), ``rotation`` a 3x3 rotation matrix, base frame.
+    ``t`` on the sensor's own clock (see the module docstring); ``position`` in metres
+    (3,) and ``rotation`` a 3x3 rotation matrix of the tracked body in ``frame``, the id of
+    the sensor's frame: ``"base"`` for the robot's base frame, or the tracker's own world
+    frame (e.g. ``"tracker"``), which a model then learns in. ``seq`` counts the sensor's
+    samples (a motion-capture system's frame number).
     """
 
     t: float
@@ -49,6 +57,7 @@ class PoseSample:
     rotation: np.ndarray
     valid: bool = True
     seq: int = 0
+    frame: str = "base"
 
     def __post_init__(self):
         object.__setattr__(self, "position", _frozen_array(self.position, (3,)))

@@ -59,7 +59,8 @@ def test_rate_clock_and_latency_of_the_stamps():
         t, sensor.clock.to_tracker(truth["t_capture"]) + truth["latency"], atol=1e-9
     )
     assert t[0] == pytest.approx(o.clock_offset, abs=0.05)  # the robot clock starts at 0
-    assert sensor.frame == "tracker"
+    assert sensor.frame == "tracker" and sensor.own_clock
+    assert all(f.frame == "tracker" for f in frames)
 
 
 def test_a_frame_is_the_true_marker_pose_at_its_capture_instant():
