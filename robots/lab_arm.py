@@ -221,18 +221,52 @@ class LabArmModel:
         mujoco.mj_rne(m, d, 0, self._bias)
         return self._bias.copy()
 
-    def settle(self, motor: np.ndarray, *, tol: float = 1e-13, max_iter: int = 50) -> np.ndarray:
-        """Deflections ``δ`` with ``K δ = −c_δ(θ_m, δ)`` (the arm at rest, motors held)."""
+    def settle(
+        self, motor: np.ndarray, *, start: np.ndarray | None = None, tol: float = 1e-11
+    ) -> np.ndarray:
+        """Deflections ``δ`` with ``K δ = −c_δ(θ_m + δ)`` (the arm at rest, motors held).
+
+        Fixed-point iteration ``δ ← −K⁻¹ c_δ``: it contracts by about ``‖∂c/∂q‖ / K``
+        (≈ 0.01 here) per step; ``start`` (a nearby solution) saves most of the steps.
+        """
         qpos = np.zeros(self.model.nq)
         qpos[self.motor] = motor
-        delta = np.zeros(self.dof)
-        for _ in range(max_iter):
+        delta = np.zeros(self.dof) if start is None else np.array(start, dtype=np.float64)
+        for _ in range(60):
             qpos[self.spring] = delta
             new = -self.gravity(qpos)[self.spring] / self.stiffness
             if np.max(np.abs(new - delta)) < tol:
                 return new
             delta = new
         return delta
+
+    def settle_jacobian(self, motor: np.ndarray, delta: np.ndarray, *, step: float = 1e-7):
+        """``dL/dθ_m`` of the settled link angles ``L = θ_m + δ``: differentiating
+        ``K δ + c_δ(L) = 0`` gives ``dL/dθ = (I + K⁻¹ ∂c_δ/∂L)⁻¹`` (∂c/∂L by differences)."""
+        qpos = np.zeros(self.model.nq)
+        qpos[self.motor] = motor
+        qpos[self.spring] = delta
+        c0 = self.gravity(qpos)[self.spring]
+        dc = np.empty((self.dof, self.dof))
+        for j in range(self.dof):
+            qpos[self.spring[j]] += step
+            dc[:, j] = (self.gravity(qpos)[self.spring] - c0) / step
+            qpos[self.spring[j]] -= step
+        return np.linalg.inv(np.eye(self.dof) + dc / self.stiffness[:, None])
+
+    def flange_jacobian(self, link: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Flange position (3,), rotation (3, 3) and geometric Jacobian ``(6, dof)`` (linear
+        then angular, base frame) with respect to the link angles."""
+        m, d = self.model, self.data
+        d.qpos[:] = 0.0
+        d.qpos[self.motor] = link
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jacp, jacr, self.flange)
+        dofs = m.jnt_dofadr[[m.joint(f"motor{i + 1}").id for i in range(self.dof)]]
+        J = np.concatenate([jacp[:, dofs], jacr[:, dofs]], axis=0)
+        return d.site_xpos[self.flange].copy(), d.site_xmat[self.flange].reshape(3, 3).copy(), J
 
     def flange_pose(self, link: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(N, dof)`` link angles (motor + deflection) → flange ``(N, 3)``, ``(N, 3, 3)``."""
@@ -284,7 +318,14 @@ class LabArmTruth(GroundTruth):
     def settled_link_angles(self, theta: np.ndarray) -> np.ndarray:
         """``(N, dof)`` motor angles → link angles at rest (motor + gravity deflection)."""
         theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
-        return np.array([q + self._model.settle(q) for q in theta])
+        out = np.empty_like(theta)
+        delta = None
+        for k, q in enumerate(theta):
+            # warm start from the previous row when it is near (consecutive samples)
+            near = delta is not None and np.max(np.abs(q - theta[k - 1])) < 0.2
+            delta = self._model.settle(q, start=delta if near else None)
+            out[k] = q + delta
+        return out
 
     def flange_fk(self, link: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True (kinematic errors included) flange pose of link angles, base frame."""
@@ -294,22 +335,25 @@ class LabArmTruth(GroundTruth):
         P, R = self._model.flange_pose(self.settled_link_angles(theta))
         return self.geometry.marker_in_tracker(P, R)
 
-    def geometric_jacobian(self, theta: np.ndarray, *, step: float = 1e-6):
+    def geometric_jacobian(self, theta: np.ndarray):
+        """Marker ``J_p``, ``J_ω`` (tracker frame) of the settled pose with respect to the
+        motor angles: the flange Jacobian at the settled link angles, moved to the marker
+        (``J_p − [R o]× J_ω``), times ``dL/dθ``."""
         theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
         N, n = theta.shape
+        lab = self._model
+        Rb = self.geometry.base[:3, :3]
+        o = self.geometry.marker[:3, 3]
+        link = self.settled_link_angles(theta)
         Jp = np.empty((N, 3, n))
         Jw = np.empty((N, 3, n))
-        for j in range(n):
-            dq = np.zeros(n)
-            dq[j] = step
-            Pp, Rp = self.fk(theta + dq)
-            Pm, Rm = self.fk(theta - dq)
-            Jp[:, :, j] = (Pp - Pm) / (2 * step)
-            D = Rp @ np.swapaxes(Rm, -1, -2)
-            w = 0.5 * np.stack(
-                [D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], 1
-            )
-            Jw[:, :, j] = w / (2 * step)
+        for k in range(N):
+            dL = lab.settle_jacobian(theta[k], link[k] - theta[k])
+            _, R, J = lab.flange_jacobian(link[k])
+            r = R @ o
+            skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+            Jp[k] = Rb @ (J[:3] - skew @ J[3:]) @ dL
+            Jw[k] = Rb @ J[3:] @ dL
         return Jp, Jw
 
     def pose_at(self, t) -> tuple[np.ndarray, np.ndarray]:
