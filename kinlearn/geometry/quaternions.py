@@ -119,3 +119,25 @@ def rpy_and_rates(q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray, np.ndarr
         omega = angular_velocity(q[ok], qdot[ok])
         rates[ok] = np.linalg.solve(rpy_rate_matrix(rpy[ok]), omega[..., None])[..., 0]
     return rpy, rates
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Spherical linear interpolation of unit quaternions ``(..., 4)`` at fractions ``u``.
+
+    ``q(u) = sin((1−u)Ω)/sin Ω · q0 + sin(uΩ)/sin Ω · q1`` with ``cos Ω = |q0·q1|`` (the
+    shorter arc: ``q1`` is flipped when the dot product is negative); a normalised linear
+    blend where ``Ω`` is tiny.
+    """
+    q0 = np.asarray(q0, dtype=np.float64)
+    q1 = np.asarray(q1, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot)
+    omega = np.arccos(np.clip(dot, -1.0, 1.0))
+    small = omega < 1e-6
+    s = np.sin(np.where(small, 1.0, omega))
+    a = np.where(small, 1.0 - u, np.sin((1.0 - u) * omega) / s)
+    b = np.where(small, u, np.sin(u * omega) / s)
+    q = a * q0 + b * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
