@@ -3,8 +3,15 @@
 A path file names the robot it was written for, which pose components are
 controlled, and either a **path** (tracked over time) or a **regulation** task
 (target poses reached one by one from home). Poses are ``[x, y, z, roll, pitch,
-yaw]`` in the robot's base frame (m, rad; RPY in the ZYX convention of
-:mod:`kinlearn.geometry.rotations`)::
+yaw]`` (m, rad; RPY in the ZYX convention of :mod:`kinlearn.geometry.rotations`) of the
+tracked body in the frame the model learned in (``frame: tracker``, the default: the
+tracker's frame, which is the robot's base for a tracker that reports there), or in the
+robot's base (``frame: base``: the model must carry a base registration, see
+:mod:`kinlearn.calibration.hand_eye`). ``tool: [x, y, z]`` makes the path that of a
+point fixed in the tracked body (m, in its frame); ``relative_to: home`` reads every pose
+relative to the model's pose at the robot's home (``P = P_home + R_home p``,
+``R = R_home R``), so a path is placed where the robot is (see
+:mod:`kinlearn.execute.task_frame`)::
 
     robot: iiwa14
     controlled: [x, y, z, roll, pitch, yaw]   # default: all six; e.g. [x, y] for soft3cc
@@ -188,6 +195,13 @@ class PathFile(StrictModel):
 
     robot: str = Field(min_length=1)
     description: str = ""
+    frame: Literal["tracker", "base"] = Field(
+        "tracker", description="the model's frame (the tracker's), or the robot base"
+    )
+    tool: Vec3 | None = Field(None, description="m, a tool point in the tracked body's frame")
+    relative_to: Literal["origin", "home"] = Field(
+        "origin", description="home: poses relative to the model's pose at the robot's home"
+    )
     controlled: list[Literal["x", "y", "z", "roll", "pitch", "yaw"]] = list(COMPONENTS)
     tolerance: Tolerance = Tolerance()
     path: PathSection | None = None
@@ -243,6 +257,9 @@ class PathSpec:
     task: DesiredPath | RegulationTask
     source: Path | None
     content: dict
+    frame: str = "tracker"
+    tool: tuple[float, float, float] | None = None
+    relative_to: str = "origin"
 
     @property
     def mask(self) -> np.ndarray:
@@ -486,6 +503,9 @@ def parse_path(data: Any, *, file: str | Path | None = None) -> PathSpec:
         task=task,
         source=Path(file) if file is not None else None,
         content=spec.model_dump(mode="json", exclude_none=True),
+        frame=spec.frame,
+        tool=None if spec.tool is None else tuple(spec.tool),
+        relative_to=spec.relative_to,
     )
 
 
