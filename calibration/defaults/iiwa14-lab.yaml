@@ -32,5 +32,5 @@ rotation_sigma:
 - 0.0010041150049694306
 samples: 400
 drop_fraction: 0.015208333333333268
-method: "stationary hold at the activation pose, robust \u03C3 (1.4826 MAD) of every\
-  \ tracker frame (own-clock tracker)"
+method: stationary hold at the activation pose, robust sigma (1.4826 MAD) of every
+  tracker frame (own-clock tracker)
