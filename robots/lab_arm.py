@@ -52,7 +52,7 @@ import numpy as np
 from pydantic import Field
 
 from kinlearn.errors import ConfigError, LifecycleError
-from kinlearn.hal.config import RobotConfig, StrictModel, validate_model
+from kinlearn.hal.config import RobotConfig, StrictModel
 from kinlearn.hal.ground_truth import GroundTruth
 from kinlearn.hal.robot import LifecycleState
 from kinlearn.robots.lockstep_robot import LockstepRobot
@@ -96,6 +96,9 @@ class LabArmOptions(StrictModel):
     kinematic_errors: KinematicErrors = KinematicErrors()
     payload: Payload = Payload()
     servo: ServoOptions = ServoOptions()
+    compliance: bool = Field(
+        True, description="elastic transmissions (false: rigid, no sag, no deflection)"
+    )
     tracker: MocapOptions = MocapOptions()
     clock_start: float = Field(0.0, ge=0, description="s, the robot clock when opened")
     history: float = Field(
@@ -169,6 +172,7 @@ class LabArmModel:
                 file=file,
                 field="backend_options.model",
             )
+        self.compliance = options.compliance
         self.errors = self._apply_errors(options.kinematic_errors)
         self._apply_payload(options.payload)
         self.data = mujoco.MjData(model)
@@ -229,6 +233,8 @@ class LabArmModel:
         Fixed-point iteration ``δ ← −K⁻¹ c_δ``: it contracts by about ``‖∂c/∂q‖ / K``
         (≈ 0.01 here) per step; ``start`` (a nearby solution) saves most of the steps.
         """
+        if not self.compliance:
+            return np.zeros(self.dof)
         qpos = np.zeros(self.model.nq)
         qpos[self.motor] = motor
         delta = np.zeros(self.dof) if start is None else np.array(start, dtype=np.float64)
@@ -243,6 +249,8 @@ class LabArmModel:
     def settle_jacobian(self, motor: np.ndarray, delta: np.ndarray, *, step: float = 1e-7):
         """``dL/dθ_m`` of the settled link angles ``L = θ_m + δ``: differentiating
         ``K δ + c_δ(L) = 0`` gives ``dL/dθ = (I + K⁻¹ ∂c_δ/∂L)⁻¹`` (∂c/∂L by differences)."""
+        if not self.compliance:
+            return np.eye(self.dof)
         qpos = np.zeros(self.model.nq)
         qpos[self.motor] = motor
         qpos[self.spring] = delta
@@ -441,10 +449,8 @@ class LabArm(LockstepRobot):
         self._place(self._theta)
 
     @classmethod
-    def from_config(cls, config: RobotConfig) -> LabArm:
-        options = validate_model(
-            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
-        )
+    def from_config(cls, config: RobotConfig, options: LabArmOptions) -> LabArm:
+        """``options``: ``backend_options`` as the registry validated them."""
         model = load_mjcf(
             config.resolve(options.model), file=config.source, field="backend_options.model"
         )
@@ -498,8 +504,12 @@ class LabArm(LockstepRobot):
         self._target = target
         self._ctrl[self._act] = target + self._integral / self._kp
         m, d = self.model, self._data
+        spring = None if self.lab.compliance else self.lab.spring
         for _ in range(self._substeps):
             mujoco.mj_step(m, d)
+            if spring is not None:  # rigid transmissions: the deflection stays zero
+                self._qpos[spring] = 0.0
+                self._qvel[spring] = 0.0
             self._steps += 1
             self._record()
         if not math.isfinite(float(self._qpos.sum())):
@@ -516,6 +526,14 @@ class LabArm(LockstepRobot):
         if self.state is LifecycleState.ACTIVE:
             raise LifecycleError("reset() refused while active: deactivate() first")
         super().reset(theta)
+
+    def set_clock(self, t: float) -> None:
+        """Simulator only: restart the robot clock at ``t`` s while not active; the arm stays
+        at rest where it is, the recorded history and the tracker's frames start anew."""
+        super().set_clock(t)
+        self._place(self._theta.copy())
+        if self._tracker is not None:
+            self._tracker.restart()
 
     def _tip_pose(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The true marker pose now (tracker frame), as the ideal sensors read it."""

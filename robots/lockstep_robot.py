@@ -90,6 +90,13 @@ class LockstepRobot(Robot, SimulatedRobot):
             raise ValueError("reset(): configuration outside the position limits")
         self._set_theta(theta)
 
+    def set_clock(self, t: float) -> None:
+        """Simulator only: set the robot clock to ``t`` s while not active (a collector that
+        opens the robot per motion sets it so the clock runs on across motions)."""
+        if self.state is LifecycleState.ACTIVE:
+            raise LifecycleError("set_clock() refused while active: deactivate() first")
+        self._t = float(t)
+
     def true_tip(self) -> tuple[float, np.ndarray, np.ndarray]:
         """``(t, position, rotation)`` of the simulated tip now, without noise."""
         if self._tip_dirty:

@@ -58,7 +58,9 @@ class MocapOptions(StrictModel):
     latency_jitter: float = Field(0.002, ge=0, description="s, half-width of a uniform jitter")
     seed: int = Field(0, description="the set-up: tracker placement and marker mounting")
     base_distance: list[float] = _range(1.5, 3.0, what="m, tracker origin from the robot base")
+    base_rotation: bool = Field(True, description="the tracker's frame is rotated (any way)")
     marker_offset: list[float] = _range(0.03, 0.08, what="m, marker from the flange")
+    marker_rotation: bool = Field(True, description="the marker is rotated on the flange")
     outlier_rate: float = Field(0.003, ge=0, le=0.5, description="fraction of frames")
     outlier_distance: list[float] = _range(0.02, 0.05, what="m, an outlier's position error")
     outlier_angle: list[float] = _range(0.035, 0.17, what="rad, an outlier's rotation error")
@@ -137,10 +139,12 @@ class MocapGeometry:
     def draw(cls, options: MocapOptions) -> MocapGeometry:
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([options.seed, 7])))
         base = np.eye(4)
-        base[:3, :3] = random_rotation(rng)
+        rot = random_rotation(rng)  # drawn either way: switching one off keeps the others
+        base[:3, :3] = rot if options.base_rotation else np.eye(3)
         base[:3, 3] = _unit(rng) * rng.uniform(*options.base_distance)
         marker = np.eye(4)
-        marker[:3, :3] = random_rotation(rng)
+        rot = random_rotation(rng)
+        marker[:3, :3] = rot if options.marker_rotation else np.eye(3)
         marker[:3, 3] = _unit(rng) * rng.uniform(*options.marker_offset)
         return cls(base, marker)
 
@@ -201,6 +205,11 @@ class MocapTracker(PoseSensor):
     def frame(self) -> str:
         """Frame id of the poses (``MocapOptions.frame``)."""
         return self.options.frame
+
+    def restart(self) -> None:
+        """Forget the frames made so far (the simulation's clock was set anew)."""
+        self._frames.clear()
+        self._next = None
 
     # -- random draws, per block of frame numbers ---------------------------------------------
     def _gaps(self, b: int, rng: np.random.Generator | None = None) -> np.ndarray:

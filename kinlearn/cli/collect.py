@@ -55,6 +55,21 @@ def register(sub) -> None:
         "random waypoints (default: kinlearn.collect.excitation's default)",
     )
     p.add_argument(
+        "--tracker-clock",
+        nargs=2,
+        type=float,
+        default=None,
+        metavar=("SHIFT", "DRIFT"),
+        help="own-clock tracker: its clock given instead of estimated: tracker time = robot "
+        "time + SHIFT (s: clock offset + latency) + DRIFT x robot time",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="motions recorded side by side (a lockstep simulator with an own-clock tracker)",
+    )
+    p.add_argument(
         "--no-progress",
         action="store_true",
         help="no progress (default: a bar on a terminal, a line per motion elsewhere)",
@@ -77,7 +92,8 @@ def register(sub) -> None:
 def run_collect(args) -> int:
     from kinlearn.calibration.rts_smoother import SmootherSettings
     from kinlearn.cli.progress import Progress
-    from kinlearn.collect.collector import CollectProgress, collect
+    from kinlearn.collect.collector import collect
+    from kinlearn.collect.progress import CollectProgress
     from kinlearn.hal.registry import load_robot_config
 
     config = load_robot_config(args.robot)
@@ -122,6 +138,8 @@ def run_collect(args) -> int:
             progress=progress,
             smoother=SmootherSettings(engine=args.smoother_engine),
             excitation=args.excitation,
+            tracker_clock=None if args.tracker_clock is None else tuple(args.tracker_clock),
+            workers=args.workers,
         )
     finally:
         bar.close()
@@ -157,6 +175,7 @@ def summary_text(dataset, *, elapsed: float | None = None) -> str:
         + ", ".join(f"{n} {c:.0%}" for n, c in zip(dataset.control_names, cov, strict=True)),
         f"alignment:   max |reading time - sample instant| = "
         f"{(max(aligns) if aligns else 0) * 1000:.3g} ms",
+        *_clock_lines(meta),
         f"smoother:    KF+RTS {meta['smoother']['model']}, Q by {meta['smoother']['q_method']},"
         f" R from {meta['calibration_file']}",
         f"checksum:    {dataset.checksum[:16]}",
@@ -168,6 +187,18 @@ def summary_text(dataset, *, elapsed: float | None = None) -> str:
             f"({n_samples / max(elapsed, 1e-9):.0f} samples/s)"
         )
     return "\n".join(lines)
+
+
+def _clock_lines(meta: dict) -> list[str]:
+    """The own-clock tracker's clock model, if the dataset has one."""
+    ta = meta.get("time_alignment")
+    if not ta:
+        return []
+    return [
+        f"tracker:     clock {ta['method']}: shift {ta['shift_at_t_ref'] * 1e3:.3f} ms "
+        f"(1σ {ta['sigma_shift_at_t_ref'] * 1e3:.3f} ms) at t = {ta['t_ref']:.1f} s, drift "
+        f"{ta['d'] * 1e6:.2f} ppm (1σ {ta['sigma_d'] * 1e6:.2f})"
+    ]
 
 
 def plot_motions(dataset, png: Path, *, count: int = 3) -> None:

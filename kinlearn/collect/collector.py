@@ -35,24 +35,32 @@ finished motion in place; ``resume=True`` continues from there.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from kinlearn.calibration.noise_calibration import NoiseCalibration, default_calibration_path
+from kinlearn.calibration.robust_gating import GatingSettings
 from kinlearn.calibration.rts_smoother import RtsSmoother, SmootherSettings
+from kinlearn.collect import own_clock
 from kinlearn.collect.contact_checker import ContactChecker
 from kinlearn.collect.excitation import Excitation, ExcitationMotion, ExcitationSettings
+from kinlearn.collect.progress import CollectProgress, ProgressCallback
 from kinlearn.collect.sample_merger import SampleMerger
+from kinlearn.collect.time_alignment import (
+    AlignmentSettings,
+    estimate_clock,
+    fixed_clock,
+    frame_times,
+)
 from kinlearn.data.dataset import Dataset
 from kinlearn.data.meta import DATASET_FORMAT, SCHEMA_VERSION
 from kinlearn.data.motion_record import MotionRecord
 from kinlearn.data.writer import DatasetWriter
-from kinlearn.errors import ConfigError
+from kinlearn.errors import ConfigError, DatasetError
 from kinlearn.geometry.quaternions import make_continuous, quat_from_matrix, rpy_and_rates
 from kinlearn.geometry.rotations import RPY_CONVENTION
 from kinlearn.hal.config import RobotConfig
@@ -60,22 +68,6 @@ from kinlearn.hal.description import check_identity
 from kinlearn.hal.registry import load_robot_config, open_robot
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class CollectProgress:
-    """What the progress callback gets: ``event`` is start, sample, done, skipped or
-    set_aside (a damaged motion file moved to ``damaged/``; ``note`` says which and why)."""
-
-    event: str
-    motion: int
-    motions_total: int
-    samples_done: int
-    samples_per_motion: int
-    note: str = ""
-
-
-ProgressCallback = Callable[[CollectProgress], None]
 
 
 def noise_seed(config: RobotConfig, seed: int, motion: int) -> int:
@@ -123,6 +115,11 @@ class Collector:
         smoother: SmootherSettings | None = None,
         max_readings_per_sample: int = 10,
         excitation: str | None = None,
+        tracker_clock: tuple[float, float] | None = None,
+        alignment: AlignmentSettings | None = None,
+        observer=None,
+        workers: int = 2,
+        processing: own_clock.TrackerProcessing | None = None,
     ) -> None:
         if motions < 1:
             raise ConfigError("must be at least 1", field="motions")
@@ -156,6 +153,20 @@ class Collector:
         self.smoother = RtsSmoother(
             config.sample_period / self.readings_per_sample, self.smoother_settings
         )
+        # The tracker: one that reads with the robot's state (merged by time stamp), or one
+        # with its own clock (motion capture: recorded raw, aligned, then smoothed).
+        with open_robot(config) as probe:  # built, not connected
+            self.own_clock = bool(probe.sensor.own_clock)
+            self.pose_frame = probe.sensor.frame
+            probe_realtime = bool(probe.robot.realtime)
+        self.tracker_clock = tracker_clock  # (shift s, drift) given instead of estimated
+        self.alignment = alignment or AlignmentSettings()
+        self.gating = GatingSettings()
+        self.processing = processing or own_clock.TrackerProcessing()
+        self.observer = observer  # own-clock recording: observer(index, robot, raw), benches
+        self.lockstep = not probe_realtime
+        # motions recorded side by side: lockstep simulators only (a real robot is one)
+        self.workers = 1 if (not self.lockstep or observer is not None) else max(1, workers)
 
     # -- meta -------------------------------------------------------------------------
     def settings(self) -> dict:
@@ -175,6 +186,7 @@ class Collector:
             "sample_period": self.config.sample_period,
             "control_period": self.config.control_period,
             "rpy_convention": RPY_CONVENTION,
+            "pose_frame": self.pose_frame,
             "seed": self.seed,
             "calibration_file": self.calibration_source,
             "motions_planned": self.motions,
@@ -189,11 +201,7 @@ class Collector:
                 "workspace_box": self.config.workspace_box,
                 "home": d.home.tolist(),
             },
-            "merge": {
-                "method": "nearest reading to each sample instant, within the tolerance",
-                "tolerance": 0.5 * self.config.control_period,
-                "reads": "at the sample instants (lockstep), after every command (real time)",
-            },
+            "merge": self._merge_settings(),
             "smoother": {
                 **self.smoother_settings.to_dict(),
                 "rate": "smoothed velocity x sample_period, same sample for every channel",
@@ -209,7 +217,42 @@ class Collector:
             },
         }
 
+    def _merge_settings(self) -> dict:
+        joints = {
+            "method": "nearest reading to each sample instant, within the tolerance",
+            "tolerance": 0.5 * self.config.control_period,
+            "reads": "at the sample instants (lockstep), after every command (real time)",
+        }
+        if not self.own_clock:
+            return joints
+        given = self.tracker_clock
+        return {
+            **joints,
+            "tracker": {
+                "own_clock": True,
+                "frame": self.pose_frame,
+                "recording": "every frame from the motion's first command, raw/ kept; the "
+                f"last command held {own_clock.TAIL} s; a simulator's clock set to "
+                "index x slot",
+                "clock": "estimated over the collection (kinlearn.collect.time_alignment)"
+                if given is None
+                else {"given_shift": given[0], "given_drift": given[1]},
+                "alignment": self.alignment.to_dict(),
+                "gating": self.gating.to_dict(),
+                "poses": "frames to robot time by the clock model, onto the joint readings' "
+                "instants",
+                "processing": self.processing.to_dict(),
+            },
+        }
+
     # -- one motion --------------------------------------------------------------------
+    def motion_config(self, index: int) -> RobotConfig:
+        """The config motion ``index`` opens the robot with: its own noise seed."""
+        noise = self.config.noise.model_copy(
+            update={"seed": noise_seed(self.config, self.seed, index)}
+        )
+        return self.config.model_copy(update={"noise": noise})
+
     def _stream(self, robot, commands: np.ndarray, on_tick=None) -> None:
         period = self.config.control_period
         next_time = time.monotonic()
@@ -228,13 +271,7 @@ class Collector:
     ) -> tuple[MotionRecord, dict]:
         """Drive motion ``index`` and return its record and its meta summary."""
         motion = self.excitation.motion(index)
-        cfg = self.config.model_copy(
-            update={
-                "noise": self.config.noise.model_copy(
-                    update={"seed": noise_seed(self.config, self.seed, index)}
-                )
-            }
-        )
+        cfg = self.motion_config(index)
         N, r, m = self.samples_per_motion, self.ticks_per_sample, self.readings_per_sample
         stride = r // m
         with open_robot(cfg) as handle:
@@ -404,6 +441,8 @@ class Collector:
             reported = len(writer.set_aside)
 
         report_set_aside()
+        if self.own_clock:
+            return self._run_own_clock(writer, Path(out_dir), force=force, progress=progress)
         done = writer.finished
         for i in range(self.motions):
             if i in done:
@@ -426,6 +465,68 @@ class Collector:
                 )
         return Dataset.open(out_dir)
 
+    def _run_own_clock(self, writer, out_dir: Path, *, force: bool, progress=None) -> Dataset:
+        """Record raw (kept in raw/), align once, smooth: see :mod:`kinlearn.collect.own_clock`."""
+        from kinlearn.data.raw_record import RAW_DIR, RawMotion, raw_file_name
+        from kinlearn.data.writer import write_atomic
+
+        raw_dir = out_dir / RAW_DIR
+        if force and raw_dir.is_dir():
+            for f in raw_dir.glob("motion_*.safetensors"):
+                f.unlink()
+        raw_dir.mkdir(exist_ok=True)
+        recording = self.settings()
+        raws: dict[int, RawMotion] = {}
+        missing = []
+        for i in range(self.motions):
+            path = out_dir / raw_file_name(i)
+            if path.is_file():
+                try:
+                    raw, meta = RawMotion.from_bytes(path.read_bytes(), file=path)
+                    if meta.get("recording") != json.loads(json.dumps(recording)):
+                        raise DatasetError("recorded with other settings", file=path)
+                    raws[i] = raw
+                    if progress is not None:
+                        n = self.samples_per_motion
+                        progress(CollectProgress("skipped", i, self.motions, 0, n))
+                    continue
+                except DatasetError as err:
+                    log.warning("%s: recording motion %d again", err, i)
+            missing.append(i)
+        for raw in own_clock.record_many(self, missing, progress=progress):
+            write_atomic(out_dir / raw_file_name(raw.index), raw.to_bytes(recording=recording))
+            raws[raw.index] = raw
+        raws = [raws[i] for i in range(self.motions)]
+        joints, trackers = own_clock.tracks(raws)
+        if self.alignment.frame_numbers:
+            taus, period, jitter = frame_times(trackers)
+        else:
+            taus, period, jitter = [tr.stamp for tr in trackers], None, float("nan")
+        d = self.description
+        if self.tracker_clock is None:
+            clock = estimate_clock(
+                joints,
+                trackers,
+                revolute=d.revolute,
+                lower=d.lower,
+                upper=d.upper,
+                settings=self.alignment,
+            )
+        else:
+            clock = fixed_clock(*self.tracker_clock)
+        writer.meta["time_alignment"] = {
+            **clock.to_dict(),
+            "frame_period": period,
+            "frame_jitter": jitter,
+        }
+        for raw, tau in zip(raws, taus, strict=True):
+            record, summary = own_clock.process(self, raw, clock, tau)
+            writer.write_motion(record, summary)
+            if progress is not None:
+                n = self.samples_per_motion
+                progress(CollectProgress("done", raw.index, self.motions, n, n))
+        return Dataset.open(out_dir)
+
 
 def collect(
     robot_config: RobotConfig | str | Path,
@@ -441,6 +542,10 @@ def collect(
     progress: ProgressCallback | None = None,
     smoother: SmootherSettings | None = None,
     excitation: str | None = None,
+    tracker_clock: tuple[float, float] | None = None,
+    alignment: AlignmentSettings | None = None,
+    workers: int = 2,
+    processing: own_clock.TrackerProcessing | None = None,
 ) -> Dataset:
     """Record a dataset (see the module docstring); returns it opened and validated.
 
@@ -451,6 +556,9 @@ def collect(
     An existing dataset in ``out_dir`` is a ``DatasetError`` unless ``resume`` or ``force``;
     ``rerecord_damaged`` (with ``resume``) records a damaged motion again, its file kept in
     ``out_dir/damaged/`` (:class:`kinlearn.data.writer.DatasetWriter`).
+    With an own-clock tracker: ``tracker_clock = (shift, drift)`` gives its clock instead
+    of estimating it (``alignment``: the estimator's settings); ``workers`` motions are
+    recorded side by side on a lockstep simulator with an own-clock tracker.
     """
     config = robot_config
     if not isinstance(config, RobotConfig):
@@ -469,6 +577,10 @@ def collect(
         calibration_source=source,
         smoother=smoother,
         excitation=excitation,
+        tracker_clock=tracker_clock,
+        alignment=alignment,
+        workers=workers,
+        processing=processing,
     )
     return collector.run(
         out_dir, resume=resume, force=force, rerecord_damaged=rerecord_damaged, progress=progress

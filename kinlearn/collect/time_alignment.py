@@ -90,6 +90,7 @@ class AlignmentSettings:
     min_correlation: float = 0.3  # coarse peak below this: the streams do not match
     max_scatter: float = 1e-3  # s, rms of the motions about the line above this: no trust
     max_sigma: float = 0.5e-3  # s, 1σ of the shift at any sample above this: no trust
+    frame_numbers: bool = True  # regular frame times from the frame numbers (else stamps)
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -295,11 +296,13 @@ def basis_size(n: int, interaction: int) -> int:
     return sum(math.comb(n, k) * 2**k for k in range(min(interaction, n) + 1))
 
 
-def _interaction(n: int, s: AlignmentSettings) -> int:
+def _interaction(n: int, rows: int, s: AlignmentSettings) -> int:
+    """The products' order: as given, else the largest whose basis fits ``max_basis`` and
+    leaves at least four readings a term (all ``n`` on a paper-size collection)."""
     if s.interaction is not None:
         return min(s.interaction, n)
     k = n
-    while k > 1 and basis_size(n, k) > s.max_basis:
+    while k > 1 and basis_size(n, k) > min(s.max_basis, rows / 4):
         k -= 1
     return k
 
@@ -370,6 +373,16 @@ def _shift_regression(Phi, chol, P, Pd, owner, use, D) -> tuple[np.ndarray, np.n
     return c, sigma2 * np.linalg.inv(M)
 
 
+def _factor(G: np.ndarray):
+    try:
+        return cho_factor(G)
+    except np.linalg.LinAlgError:
+        raise AlignmentError(
+            "the joint fit's normal equations are singular: the motions do not excite every "
+            "basis term (record more varied motions, or give the shift)"
+        ) from None
+
+
 def estimate_clock(
     joints: list[JointTrack],
     trackers: list[TrackerTrack],
@@ -384,7 +397,10 @@ def estimate_clock(
     D = len(joints)
     if D == 0 or len(trackers) != D:
         raise AlignmentError("need the joint readings and the tracker frames of every motion")
-    taus, period, jitter = frame_times(trackers)
+    if s.frame_numbers:
+        taus, period, jitter = frame_times(trackers)
+    else:
+        taus, period, jitter = [tr.stamp.astype(np.float64) for tr in trackers], None, float("nan")
     # -- coarse, per motion, then one line
     coarse, peaks, mids = np.zeros(D), np.zeros(D), np.zeros(D)
     for m, (js, tr, tau) in enumerate(zip(joints, trackers, taus, strict=True)):
@@ -407,7 +423,7 @@ def estimate_clock(
     TH = np.concatenate([js.theta[r] for js, r in zip(joints, rows, strict=True)])
     t_rows = np.concatenate([js.t[r] for js, r in zip(joints, rows, strict=True)])
     owner = np.concatenate([np.full(len(r), m) for m, r in enumerate(rows)])
-    Phi = basis(TH, revolute, lower, upper, _interaction(TH.shape[1], s))
+    Phi = basis(TH, revolute, lower, upper, _interaction(TH.shape[1], len(TH), s))
     F = Phi.shape[1]
     if len(TH) < 3 * F:
         raise AlignmentError(
@@ -420,7 +436,7 @@ def estimate_clock(
         p = np.where((tr.valid & ~g.outlier)[:, None], tr.position, np.nan)
         gated.append(p)
         rates.append(frame_rates(tau, p))
-    chol = first_use = None
+    chol = first_use = previous = None
     resid = np.zeros(D)
     converged = False
     it = 0
@@ -433,17 +449,22 @@ def estimate_clock(
             P[sel] = _hermite(taus[m], gated[m], tau_q)
             Pd[sel] = _hermite(taus[m], rates[m], tau_q) * (1 + d)  # per robot second
         use = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(Pd), axis=1)
+        if first_use is not None:
+            use &= first_use  # G is of the first rows: a row that comes in later stays out
+        if use.sum() < 3 * F:
+            raise AlignmentError(
+                f"{int(use.sum())} joint readings have tracker frames around them, too few "
+                f"for the joint fit's {F} basis terms (does each motion's tracker recording "
+                "overlap its joint readings?)"
+            )
         if first_use is None:
             first_use = use.copy()
             G = Phi[use].T @ Phi[use]
             G[np.diag_indices(F)] += 1e-9 * np.trace(G) / F
-            chol = cho_factor(G)
-        use &= first_use  # G is of the first rows: a row that comes into use later stays out
+            chol = _factor(G)
         dropped = first_use & ~use
         if dropped.any():
-            chol = cho_factor(G - Phi[dropped].T @ Phi[dropped])
-        if use.sum() < 3 * F:
-            raise AlignmentError("too few joint readings have tracker frames around them")
+            chol = _factor(G - Phi[dropped].T @ Phi[dropped])
         c, cov_delta = _shift_regression(Phi, chol, P, Pd, owner, use, D)
         delta = -c  # the shift is short by δ_m at motion m
         if D > 1 and np.ptp(mids) > 0:
@@ -452,10 +473,23 @@ def estimate_clock(
             icpt, slope = float(np.mean(delta)), 0.0
         resid = delta - (icpt + slope * (mids - t_ref))
         log.debug("clock fit %d: shift %+.3g s at t_ref, drift %+.3g", it, icpt, slope)
-        shift_ref = a + d * t_ref + icpt
-        d += slope
+        # Noise in ṗ shrinks each update by a steady factor (regressor noise): once two
+        # updates agree on it, take the rest of the geometric series at once.
+        step = np.array([icpt, slope])
+        applied = step.copy()
+        if previous is not None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = step / previous
+            fast = (ratio > 0.2) & (ratio < 0.95)
+            applied[fast] = step[fast] / (1.0 - ratio[fast])
+        previous = step
+        shift_ref = a + d * t_ref + applied[0]
+        d += applied[1]
         a = shift_ref - d * t_ref
-        if abs(icpt) + abs(slope) * 0.5 * np.ptp(mids) < s.tolerance:
+        # converged: the update is below the tolerance, or well inside the estimate's own
+        # noise (1σ of the motions' mean shift from the fit's residuals)
+        noise = float(np.sqrt(np.sum(cov_delta)) / D)
+        if abs(icpt) + abs(slope) * 0.5 * np.ptp(mids) < max(s.tolerance, 0.05 * noise):
             converged = True
             break
     if not converged:
@@ -501,11 +535,23 @@ def estimate_clock(
             f"{resid[worst] * 1e3:+.2f} ms off): a clock that jumps, or a tracker not "
             "watching this robot"
         )
-    t_all = np.concatenate([js.t for js in joints])
-    worst_sigma = float(np.max(est.shift_sigma(t_all)))
-    if worst_sigma > s.max_sigma:
+    if D == 2:
         raise AlignmentError(
-            f"the tracker's time shift is uncertain by {worst_sigma * 1e3:.2f} ms (1σ) at "
-            f"some samples, above {s.max_sigma * 1e3:.2f} ms: record more motions"
+            "2 motions fit any clock line exactly and cannot check it: record at least 3 "
+            "(or give the shift)"
+        )
+    t_all = np.concatenate([js.t for js in joints])
+    # the scatter of D motions about a line has D − 2 degrees of freedom: a few motions
+    # vouch for little (3 motions: one), so the trust test widens σ by the Student-t
+    # quantile over the normal one (95 %: ×6.5 for 3 motions, ×1.05 for 30)
+    from scipy.stats import t as student_t  # here: scipy.stats is slow to import
+
+    widen = float(student_t.ppf(0.975, D - 2) / student_t.ppf(0.975, np.inf)) if D > 2 else 1.0
+    worst_sigma = float(np.max(est.shift_sigma(t_all)))
+    if widen * worst_sigma > s.max_sigma:
+        raise AlignmentError(
+            f"the tracker's time shift is uncertain by {worst_sigma * 1e3:.2f} ms (1σ; "
+            f"{widen * worst_sigma * 1e3:.2f} ms allowing for {D} motions' scatter) at some "
+            f"samples, above {s.max_sigma * 1e3:.2f} ms: record more motions"
         )
     return est
