@@ -61,6 +61,7 @@ from kinlearn.data.meta import DATASET_FORMAT, SCHEMA_VERSION
 from kinlearn.data.motion_record import MotionRecord
 from kinlearn.data.writer import DatasetWriter
 from kinlearn.errors import ConfigError, DatasetError
+from kinlearn.fileio import to_jsonable
 from kinlearn.geometry.quaternions import make_continuous, quat_from_matrix, rpy_and_rates
 from kinlearn.geometry.rotations import RPY_CONVENTION
 from kinlearn.hal.config import RobotConfig
@@ -442,7 +443,7 @@ class Collector:
 
         report_set_aside()
         if self.own_clock:
-            return self._run_own_clock(writer, Path(out_dir), force=force, progress=progress)
+            return self._run_own_clock(writer, Path(out_dir), progress=progress)
         done = writer.finished
         for i in range(self.motions):
             if i in done:
@@ -465,36 +466,34 @@ class Collector:
                 )
         return Dataset.open(out_dir)
 
-    def _run_own_clock(self, writer, out_dir: Path, *, force: bool, progress=None) -> Dataset:
+    def _run_own_clock(self, writer, out_dir: Path, *, progress=None) -> Dataset:
         """Record raw (kept in raw/), align once, smooth: see :mod:`kinlearn.collect.own_clock`."""
-        from kinlearn.data.raw_record import RAW_DIR, RawMotion, raw_file_name
-        from kinlearn.data.writer import write_atomic
+        from kinlearn.data.raw_record import RawMotion, raw_file_name
 
-        raw_dir = out_dir / RAW_DIR
-        if force and raw_dir.is_dir():
-            for f in raw_dir.glob("motion_*.safetensors"):
-                f.unlink()
-        raw_dir.mkdir(exist_ok=True)
         recording = self.settings()
         raws: dict[int, RawMotion] = {}
         missing = []
         for i in range(self.motions):
             path = out_dir / raw_file_name(i)
-            if path.is_file():
-                try:
-                    raw, meta = RawMotion.from_bytes(path.read_bytes(), file=path)
-                    if meta.get("recording") != json.loads(json.dumps(recording)):
-                        raise DatasetError("recorded with other settings", file=path)
-                    raws[i] = raw
-                    if progress is not None:
-                        n = self.samples_per_motion
-                        progress(CollectProgress("skipped", i, self.motions, 0, n))
-                    continue
-                except DatasetError as err:
-                    log.warning("%s: recording motion %d again", err, i)
-            missing.append(i)
+            if not path.is_file():
+                missing.append(i)
+                continue
+            try:  # kept from an interrupted collection (resume): used if it is ours
+                data = path.read_bytes()
+                raw, meta = RawMotion.from_bytes(data, file=path)
+                if meta.get("recording") != json.loads(json.dumps(recording)):
+                    raise DatasetError("recorded with other settings", file=path)
+            except DatasetError as err:
+                log.warning("%s: recording motion %d again", err, i)
+                missing.append(i)
+                continue
+            writer.write_raw(i, data, readings=len(raw.t), frames=raw.num_frames)
+            raws[i] = raw
+            if progress is not None:
+                progress(CollectProgress("skipped", i, self.motions, 0, self.samples_per_motion))
         for raw in own_clock.record_many(self, missing, progress=progress):
-            write_atomic(out_dir / raw_file_name(raw.index), raw.to_bytes(recording=recording))
+            data = raw.to_bytes(recording=recording)
+            writer.write_raw(raw.index, data, readings=len(raw.t), frames=raw.num_frames)
             raws[raw.index] = raw
         raws = [raws[i] for i in range(self.motions)]
         joints, trackers = own_clock.tracks(raws)
@@ -514,11 +513,10 @@ class Collector:
             )
         else:
             clock = fixed_clock(*self.tracker_clock)
-        writer.meta["time_alignment"] = {
-            **clock.to_dict(),
-            "frame_period": period,
-            "frame_jitter": jitter,
-        }
+        # as JSON has it (NaN, ±inf: null), so the meta validates before it is written
+        writer.meta["time_alignment"] = to_jsonable(
+            {**clock.to_dict(), "frame_period": period, "frame_jitter": jitter}
+        )
         for raw, tau in zip(raws, taus, strict=True):
             record, summary = own_clock.process(self, raw, clock, tau)
             writer.write_motion(record, summary)

@@ -110,7 +110,7 @@ def check_motion_file(
     recording = header.get("recording")
     if recording is None:
         return DatasetError(
-            "a schema 1 motion file (no recording settings) in a schema 2 dataset", file=file
+            "a schema 1 motion file (no recording settings) in a schema 2+ dataset", file=file
         )
     try:
         theirs = validate_recording(recording, file=file, what="recording").model_dump(mode="json")
@@ -160,7 +160,7 @@ class Dataset:
                 if not allow_damaged:
                     raise problem
                 damaged[int(entry["index"])] = problem
-        if meta["schema_version"] < SCHEMA_VERSION and path.resolve() not in _warned_old:
+        if meta["schema_version"] < 2 and path.resolve() not in _warned_old:
             _warned_old.add(path.resolve())
             log.warning(
                 "%s: dataset schema %d (read-only: its motion files carry no recording "
@@ -224,6 +224,27 @@ class Dataset:
         return dataset_checksum(self._meta)
 
     # -- data -----------------------------------------------------------------------------
+    def raw_motion(self, index: int):
+        """Motion ``index``'s raw recording (own-clock tracker: ``raw/``), checksum verified:
+        a :class:`~kinlearn.data.raw_record.RawMotion`."""
+        from kinlearn.data.raw_record import RawMotion
+
+        entries = {int(r["index"]): r for r in self._meta.get("raw") or []}
+        if int(index) not in entries:
+            raise DatasetError(f"no raw recording of motion {index} is listed", file=self.path)
+        entry = entries[int(index)]
+        file = self.path / entry["file"]
+        try:
+            data = file.read_bytes()
+        except OSError as err:
+            raise DatasetError(f"cannot read: {err.strerror}", file=file) from None
+        if sha256_bytes(data) != entry["sha256"]:
+            raise DatasetError("checksum mismatch: the file was truncated or edited", file=file)
+        raw, _ = RawMotion.from_bytes(data, file=file)
+        if raw.index != int(index):
+            raise DatasetError(f"holds motion {raw.index}, meta.json says {index}", file=file)
+        return raw
+
     def motion(self, index: int) -> MotionRecord:
         """The record of motion ``index`` (a motion index as listed in the meta)."""
         index = int(index)

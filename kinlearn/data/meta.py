@@ -32,8 +32,17 @@ optional sub-model. Each such change bumps :data:`SCHEMA_VERSION` once and exten
 version is dropped from the tuple and it is refused by name.
 
 Schema history: 1 — meta.json only checked by its motion checksums (read: yes, without
-the motion cross-check; resume: no). 2 — this schema: validated, the recording settings
-in every motion file.
+the motion cross-check; resume: no). 2 — validated, the recording settings in every
+motion file (read: yes, as schema 3 with poses in the base frame; resume: no).
+3 — this schema: a tracker with its own clock (motion capture). Recording settings gain
+``pose_frame`` (the frame the poses are in: ``base``, or the tracker's own frame id) and
+``merge.tracker`` (:class:`TrackerRecording`: how it was recorded, aligned, gated and
+resampled), a motion entry ``tracker`` (:class:`MotionTracker`: its frame counts); the
+meta gains ``time_alignment`` (:class:`TimeAlignment`: the one linear
+clock model over the collection, its uncertainty and how it was found) and ``raw`` (one
+:class:`RawEntry` per motion: the kept raw joint readings and tracker frames in ``raw/``,
+which the dataset checksum covers through their SHA-256). Both are present exactly when
+``merge.tracker`` is.
 """
 
 from __future__ import annotations
@@ -51,14 +60,20 @@ from kinlearn.hal.config import RobotConfig, format_validation_error
 log = logging.getLogger(__name__)
 
 DATASET_FORMAT = "kinlearn-dataset"
-SCHEMA_VERSION = 2
-#: schema versions this kinlearn opens (1: read-only, without the motion cross-check)
-READABLE_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3
+#: schema versions this kinlearn opens (1: without the motion cross-check; 1, 2: read-only)
+READABLE_VERSIONS = (1, 2, 3)
 META_FILE = "meta.json"
+RAW_DIR = "raw"
 
 
 def motion_file_name(index: int) -> str:
     return f"motion_{index:04d}.safetensors"
+
+
+def raw_file_name(index: int) -> str:
+    """A motion's raw recording, relative to the dataset folder."""
+    return f"{RAW_DIR}/motion_{index:04d}.safetensors"
 
 
 class _Strict(BaseModel):
@@ -104,6 +119,28 @@ class SmootherSection(_Section):
     calibration: CalibrationSection
 
 
+class GivenClock(_Strict):
+    given_shift: float = Field(description="s, tracker time − robot time at robot time 0")
+    given_drift: float = Field(description="tracker s per robot s, minus 1")
+
+
+class TrackerRecording(_Section):
+    """``merge.tracker``: a tracker with its own clock (schema 3)."""
+
+    own_clock: Literal[True]
+    frame: str = Field(min_length=1, description="the tracker's frame id (PoseSample.frame)")
+    clock: str | GivenClock = Field(description="estimated (how), or given")
+    alignment: dict[str, Any]
+    gating: dict[str, Any]
+    processing: dict[str, Any]
+
+
+class MergeSection(_Section):
+    method: str
+    tolerance: float = Field(ge=0, description="s, joint reading to sample instant")
+    tracker: TrackerRecording | None = None
+
+
 class RecordingSettings(_Strict):
     """Group 1: fixed before the first motion; every motion file carries a copy.
 
@@ -116,18 +153,39 @@ class RecordingSettings(_Strict):
     sample_period: float = Field(gt=0, description="s between samples")
     control_period: float = Field(gt=0, description="s between commands")
     rpy_convention: Literal["ZYX"]
+    pose_frame: str = Field("base", min_length=1, description="frame id of the poses")
     seed: int
     motions_planned: int = Field(ge=1)
     samples_per_motion: int = Field(ge=8)
     noise: dict[str, Any]
     excitation: ExcitationSection
-    merge: dict[str, Any]
+    merge: MergeSection
     smoother: SmootherSection
 
 
 class AlignError(_Strict):
     theta: float | None = Field(ge=0)
     pose: float | None = Field(ge=0)
+
+
+class MotionTracker(_Strict):
+    """An own-clock tracker's frames in one motion (schema 3): how many were occluded or
+    gated as outliers, and how many samples got a pose and a training label."""
+
+    frames: int = Field(ge=0)
+    occluded: int = Field(ge=0)
+    outliers: int = Field(ge=0)
+    samples_with_pose: int = Field(ge=0)
+    labels: int = Field(ge=0)
+    of: int = Field(ge=1, description="samples")
+
+    @model_validator(mode="after")
+    def _counts(self) -> MotionTracker:
+        if not self.labels <= self.samples_with_pose <= self.of:
+            raise ValueError("needs labels <= samples_with_pose <= of")
+        if self.occluded + self.outliers > self.frames:
+            raise ValueError("more occluded and outlier frames than frames")
+        return self
 
 
 class MotionEntry(_Strict):
@@ -143,6 +201,7 @@ class MotionEntry(_Strict):
     waypoints: int = Field(ge=0)
     coverage: list[float]
     max_align_error: AlignError
+    tracker: MotionTracker | None = None
 
     @model_validator(mode="after")
     def _file_and_counts(self) -> MotionEntry:
@@ -152,6 +211,62 @@ class MotionEntry(_Strict):
             )
         if max(self.valid, self.theta_valid, self.pose_valid) > self.samples:
             raise ValueError("more valid samples than samples")
+        return self
+
+
+_Sigma = float | None  # None: not observed (infinite), as JSON writes ±inf
+
+
+class TimeAlignment(_Strict):
+    """The tracker's clock against the robot's: ``τ = a + (1 + d) t``; ``shift(t) = a + d t``
+    is the clock offset plus the mean latency (the data cannot tell them apart)."""
+
+    model: str
+    method: str = Field(min_length=1, description="given, or estimated: how")
+    a: float = Field(description="s")
+    d: float = Field(description="drift, tracker s per robot s minus 1")
+    t_ref: float = Field(description="robot-clock s at which the shift is least uncertain")
+    shift_at_t_ref: float
+    sigma_shift_at_t_ref: _Sigma = Field(ge=0)
+    sigma_d: _Sigma = Field(ge=0)
+    cov: list[list[_Sigma]] = Field(description="of (shift at t_ref, d)")
+    frame_period: float | None = Field(gt=0, description="tracker s per frame number")
+    frame_jitter: float | None = Field(ge=0, description="s, stamps about the frame line")
+    scatter: float | None = Field(ge=0, description="s, rms of the motions about the line")
+    iterations: int = Field(ge=0)
+    rows: int = Field(ge=0)
+    basis_size: int = Field(ge=0)
+    motion_shift: list[float]
+    motion_t: list[float]
+    coarse: list[float]
+    correlation: list[float]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> TimeAlignment:
+        if len(self.cov) != 2 or any(len(row) != 2 for row in self.cov):
+            raise ValueError("cov must be 2 x 2")
+        want = self.a + self.d * self.t_ref
+        if abs(self.shift_at_t_ref - want) > 1e-12 * max(1.0, abs(want)):
+            raise ValueError("shift_at_t_ref must be a + d t_ref")
+        n = len(self.motion_t)
+        if any(len(x) != n for x in (self.motion_shift, self.coarse, self.correlation)):
+            raise ValueError("motion_shift, motion_t, coarse, correlation: one per motion")
+        return self
+
+
+class RawEntry(_Strict):
+    """One motion's raw recording in ``raw/`` (joint readings and tracker frames as read)."""
+
+    index: int = Field(ge=0)
+    file: str
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    readings: int = Field(ge=0)
+    frames: int = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _file(self) -> RawEntry:
+        if self.file != raw_file_name(self.index):
+            raise ValueError(f"file must be {raw_file_name(self.index)!r} for index {self.index}")
         return self
 
 
@@ -165,6 +280,8 @@ class DatasetMeta(RecordingSettings):
     motions: list[MotionEntry]
     motions_finished: int = Field(ge=0)
     complete: bool
+    time_alignment: TimeAlignment | None = None
+    raw: list[RawEntry] | None = None
 
 
 RECORDING_KEYS = tuple(RecordingSettings.model_fields)
@@ -201,7 +318,11 @@ def validate_meta(meta: Any, *, file: str | Path) -> DatasetMeta:
         readable = ", ".join(str(v) for v in READABLE_VERSIONS)
         raise DatasetError(
             f"schema version {version!r}: this kinlearn reads versions {readable}"
-            + (" (a newer kinlearn wrote it)" if type(version) is int and version > 2 else ""),
+            + (
+                " (a newer kinlearn wrote it)"
+                if type(version) is int and version > SCHEMA_VERSION
+                else ""
+            ),
             file=file,
             field="schema_version",
         )
@@ -255,8 +376,16 @@ def check_consistency(meta: RecordingSettings, *, file: str | Path) -> None:
                 file=file,
                 field=field,
             )
+    tracker = meta.merge.tracker
+    if tracker is not None and meta.pose_frame != tracker.frame:
+        raise DatasetError(
+            f"{meta.pose_frame!r}, but the tracker reports in {tracker.frame!r}",
+            file=file,
+            field="pose_frame",
+        )
     if not isinstance(meta, DatasetMeta):
         return
+    _check_own_clock(meta, file=file)
     indices = [m.index for m in meta.motions]
     if len(set(indices)) != len(indices):
         raise DatasetError("a motion index is listed twice", file=file, field="motions")
@@ -284,6 +413,39 @@ def check_consistency(meta: RecordingSettings, *, file: str | Path) -> None:
                 f"{entry.samples}, but samples_per_motion is {meta.samples_per_motion}",
                 file=file,
                 field=f"motions.{i}.samples",
+            )
+
+
+def _check_own_clock(meta: DatasetMeta, *, file) -> None:
+    """``time_alignment`` and ``raw`` exactly with an own-clock tracker, raw for every motion."""
+    own = meta.merge.tracker is not None
+    if own and meta.schema_version < 3:
+        raise DatasetError("an own-clock tracker needs schema 3", file=file, field="merge.tracker")
+    for name in ("time_alignment", "raw"):
+        present = getattr(meta, name) is not None
+        if own and meta.motions and not present:
+            raise DatasetError(
+                "missing: the dataset's tracker has its own clock", file=file, field=name
+            )
+        if present and not own:
+            raise DatasetError(
+                "only for a tracker with its own clock (merge.tracker)", file=file, field=name
+            )
+    for i, entry in enumerate(meta.motions):
+        if (entry.tracker is not None) != own:
+            raise DatasetError(
+                "needed exactly with a tracker with its own clock (merge.tracker)",
+                file=file,
+                field=f"motions.{i}.tracker",
+            )
+    if own and meta.raw is not None:
+        raw = {r.index for r in meta.raw}
+        if len(raw) != len(meta.raw):
+            raise DatasetError("a motion index is listed twice", file=file, field="raw")
+        missing = sorted({m.index for m in meta.motions} - raw)
+        if missing:
+            raise DatasetError(
+                f"no raw recording listed for motion {missing[0]}", file=file, field="raw"
             )
 
 

@@ -34,10 +34,10 @@ import numpy as np
 import safetensors.numpy
 from safetensors import SafetensorError
 
+from kinlearn.data.meta import RAW_DIR, raw_file_name
 from kinlearn.errors import DatasetError
 
 RAW_FORMAT = "kinlearn-raw-motion/1"
-RAW_DIR = "raw"
 
 _FLOAT = ("t", "theta", "align_theta", "frame_stamp", "frame_position", "frame_quaternion")
 _FLOAT += ("theta_cmd", "dtheta_cmd")
@@ -45,8 +45,7 @@ _BOOL = ("theta_valid", "frame_valid")
 _INT = ("frame_seq",)
 
 
-def raw_file_name(index: int) -> str:
-    return f"{RAW_DIR}/motion_{index:04d}.safetensors"
+__all__ = ["RAW_DIR", "RAW_FORMAT", "RawMotion", "raw_file_name"]
 
 
 @dataclass(frozen=True)

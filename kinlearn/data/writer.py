@@ -25,8 +25,10 @@ from pathlib import Path
 from kinlearn import __version__
 from kinlearn.data.dataset import META_FILE, MOTION_GLOB, Dataset, motion_file_name
 from kinlearn.data.meta import (
+    RAW_DIR,
     SCHEMA_VERSION,
     first_difference,
+    raw_file_name,
     recording_json,
     recording_of,
     validate_meta,
@@ -105,7 +107,7 @@ class DatasetWriter:
         for tmp in [*path.glob(".*.tmp-*"), *path.glob(".write-test-*")]:  # a killed writer's
             tmp.unlink(missing_ok=True)
         if force:
-            for f in [*motion_files, meta_path]:
+            for f in [*motion_files, meta_path, *(path / RAW_DIR).glob(MOTION_GLOB)]:
                 f.unlink(missing_ok=True)
             if motion_files or meta_path.exists():
                 log.info("--force: removed the previous dataset in %s", path)
@@ -203,16 +205,38 @@ class DatasetWriter:
         self._write_meta()
         return digest
 
+    def write_raw(self, index: int, data: bytes, *, readings: int, frames: int) -> str:
+        """Write one motion's raw recording to ``raw/`` (a file there with other bytes is
+        set aside first) and list it; the meta is written with the next motion. Bytes
+        already there are listed without writing. Returns the SHA-256."""
+        target = self.path / raw_file_name(index)
+        target.parent.mkdir(exist_ok=True)
+        if not (target.is_file() and target.read_bytes() == data):
+            if target.exists():
+                self._set_aside(index, "a raw recording with other content", source=target)
+            write_atomic(target, data)
+        digest = sha256_bytes(data)
+        entry = {
+            "index": index,
+            "file": raw_file_name(index),
+            "sha256": digest,
+            "readings": readings,
+            "frames": frames,
+        }
+        raw = [r for r in self.meta.get("raw") or [] if r["index"] != index]
+        self.meta["raw"] = sorted([*raw, entry], key=lambda r: r["index"])
+        return digest
+
     def _update_progress(self) -> None:
         self.meta["motions_finished"] = len(self.meta["motions"])
         self.meta["complete"] = len(self.meta["motions"]) >= self.meta["motions_planned"]
 
-    def _set_aside(self, index: int, reason: str) -> None:
-        source = self.path / motion_file_name(index)
+    def _set_aside(self, index: int, reason: str, *, source: Path | None = None) -> None:
+        source = self.path / motion_file_name(index) if source is None else source
         kept = None
         if source.exists():
-            folder = self.path / DAMAGED_DIR
-            folder.mkdir(exist_ok=True)
+            folder = self.path / DAMAGED_DIR / source.parent.relative_to(self.path)
+            folder.mkdir(parents=True, exist_ok=True)
             kept = folder / source.name
             k = 1
             while kept.exists():

@@ -3,6 +3,9 @@ of gaps and outliers and on the truth, forked workers byte-identical, the CLI's 
 
 from __future__ import annotations
 
+import json
+import shutil
+
 import numpy as np
 import pytest
 from lab_helpers import lab_config
@@ -10,7 +13,9 @@ from lab_helpers import lab_config
 from kinlearn.collect.collector import Collector, resolve_calibration
 from kinlearn.collect.own_clock import tracks
 from kinlearn.collect.time_alignment import AlignmentError, AlignmentSettings, estimate_clock
-from kinlearn.data.raw_record import RAW_DIR, RawMotion
+from kinlearn.data.dataset import Dataset
+from kinlearn.data.raw_record import RAW_DIR
+from kinlearn.errors import DatasetError
 from kinlearn.geometry.rotations import geodesic_angle, matrix_from_rpy
 
 MOTIONS, SAMPLES = 3, 100  # 10 s motions
@@ -55,14 +60,47 @@ def given(tmp_path_factory):
 
 def test_raw_kept_and_the_clock_recorded(given):
     config, ds, _ = given
-    raws = sorted((ds.path / RAW_DIR).glob("motion_*.safetensors"))
-    assert len(raws) == MOTIONS
-    raw, meta = RawMotion.from_bytes(raws[0].read_bytes(), file=raws[0])
-    assert raw.index == 0 and meta["recording"]["schema_version"] == ds.meta["schema_version"]
-    ta = ds.meta["time_alignment"]
+    meta = ds.meta
+    assert meta["schema_version"] == 3 and meta["pose_frame"] == "tracker"
+    assert meta["merge"]["tracker"]["own_clock"] and meta["merge"]["tracker"]["frame"] == "tracker"
+    files = [f"raw/motion_{i:04d}.safetensors" for i in range(MOTIONS)]
+    assert [r["file"] for r in meta["raw"]] == files
+    raw = ds.raw_motion(1)
+    assert raw.index == 1 and raw.num_frames == meta["raw"][1]["frames"] > 0
+    ta = meta["time_alignment"]
     assert ta["method"] == "given"
     assert ta["shift_at_t_ref"] == pytest.approx(float(true_shift(config, ta["t_ref"])))
-    assert ds.meta["pose_frame"] == "tracker"
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (lambda m: m.pop("time_alignment"), "time_alignment: missing"),
+        (lambda m: m.update(pose_frame="base"), "pose_frame: 'base', but the tracker reports"),
+        (lambda m: m["raw"].pop(2), "raw: no raw recording listed for motion 2"),
+        (lambda m: m["time_alignment"].update(cov=[[0.0]]), "time_alignment: .*2 x 2"),
+        (lambda m: m["merge"].pop("tracker"), "time_alignment: only for a tracker"),
+    ],
+)
+def test_schema3_own_clock_fields_are_checked(given, tmp_path, edit, field):
+    _, ds, _ = given
+    target = tmp_path / "copy"
+    shutil.copytree(ds.path, target)
+    meta = json.loads((target / "meta.json").read_text())
+    edit(meta)
+    (target / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=field):
+        Dataset.open(target)
+
+
+def test_an_edited_raw_recording_is_refused(given, tmp_path):
+    _, ds, _ = given
+    target = tmp_path / "copy"
+    shutil.copytree(ds.path, target)
+    raw = target / "raw" / "motion_0000.safetensors"
+    raw.write_bytes(raw.read_bytes()[:-8])
+    with pytest.raises(DatasetError, match="checksum mismatch"):
+        Dataset.open(target).raw_motion(0)
 
 
 def test_labels_are_on_the_truth_and_clear_of_gaps(given):
@@ -83,10 +121,7 @@ def test_labels_are_on_the_truth_and_clear_of_gaps(given):
 
 
 def recorded(ds):
-    return [
-        RawMotion.from_bytes(p.read_bytes(), file=p)[0]
-        for p in sorted((ds.path / RAW_DIR).glob("motion_*.safetensors"))
-    ]
+    return [ds.raw_motion(i) for i in ds.motion_indices]
 
 
 def test_clock_estimate_from_the_raw_recording(given):

@@ -36,7 +36,8 @@ def copy(dataset_dir, tmp_path):
 def test_meta_is_self_describing(dataset_dir):
     ds = Dataset.open(dataset_dir)
     meta = ds.meta
-    assert meta["schema_version"] == 2
+    assert meta["schema_version"] == 3 and meta["pose_frame"] == "base"
+    assert "time_alignment" not in meta and "raw" not in meta
     assert meta["rpy_convention"] == RPY_CONVENTION == "ZYX"
     assert ds.robot_identity["name"] == "iiwa14"
     assert meta["robot_config"]["name"] == "iiwa14"
