@@ -41,12 +41,13 @@ import logging
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
+from kinlearn.execute.task_frame import ToolPoint, relative_to
 from kinlearn.execute.tasks import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.execute.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
 from kinlearn.geometry import metrics
@@ -113,6 +114,7 @@ class Plan:
     warnings: list[str] = field(default_factory=list)
     extrapolation: dict = field(default_factory=dict)
     gain: float = 0.0
+    tool: tuple[float, float, float] | None = None  # the path's tool point (path.yaml tool)
 
     def model_errors(self) -> dict:
         """The plan's own error on the model (what the IK + smoother add, model space)."""
@@ -203,14 +205,37 @@ class Executor:
         return reported
 
     # -- 2. plan -------------------------------------------------------------------------
+    def task_model(self, spec: PathSpec):
+        """The model of what the path controls: the tracked body, or its ``tool`` point;
+        ``frame: base`` only where the model's frame is the base (a tracker that reports
+        there) — a base registration in the model is not implemented yet."""
+        frame = getattr(self.handle.sensor, "frame", "base")
+        if spec.frame == "base" and frame != "base":
+            raise ConfigError(
+                f"frame: base, but the model learned the pose in the tracker's frame "
+                f"({frame!r}) and carries no base registration: give the path in the "
+                "tracker frame (frame: tracker, e.g. with relative_to: home)",
+                file=spec.source,
+                field="frame",
+            )
+        return self.model if spec.tool is None else ToolPoint(self.model, spec.tool)
+
     def plan(self, spec: PathSpec) -> Plan:
         d = self.description or self.connect()
         check_robot(spec, d.name)
         s = self.settings
-        if isinstance(spec.task, DesiredPath):
-            plan = self._plan_path(spec, d)
-        else:
-            plan = self._plan_regulation(spec, d)
+        model = self.task_model(spec)
+        if spec.relative_to == "home":
+            spec = replace(spec, task=relative_to(spec.task, model.pose(d.home)))
+        learned, self.model = self.model, model  # the planning below sees the task's model
+        try:
+            if isinstance(spec.task, DesiredPath):
+                plan = self._plan_path(spec, d)
+            else:
+                plan = self._plan_regulation(spec, d)
+        finally:
+            self.model = learned
+        plan.tool = spec.tool
         self._check_before_motion(spec, plan)
         problem = check_commands(d, plan.stream.position)
         if problem:
@@ -549,13 +574,18 @@ class Executor:
         actual = np.full((plan.desired.shape[0], 6), np.nan)
         if gt is not None and record.true_theta is not None and idx.size:
             theta = _interp_rows(rows[idx], np.arange(len(record.t)), record.true_theta)
-            actual[idx] = gt.pose(theta)
+            truth = gt if plan.tool is None else ToolPoint(gt, plan.tool)
+            actual[idx] = truth.pose(theta)
             out["source"] = "ground truth (simulator's true state)"
+            if hasattr(gt, "pose_at"):  # a simulator with dynamics: the true pose in time
+                self._dynamic_parts(plan, record, gt, truth, rows, idx, actual, out)
         elif idx.size and record.sensor:
             for i in idx:
                 j = int(round(rows[i]))
                 if j in record.sensor:
                     pos, R = record.sensor[j]
+                    if plan.tool is not None:
+                        pos = pos + R @ np.asarray(plan.tool)
                     actual[i] = np.concatenate([pos, rpy_from_matrix(R)])
             out["source"] = "pose sensor"
         ok = np.all(np.isfinite(actual), axis=1)
@@ -564,6 +594,25 @@ class Executor:
         out["max_local_time_scale"] = plan.max_local_time_scale
         out["actual"] = actual
         return out
+
+    @staticmethod
+    def _dynamic_parts(plan, record, gt, truth, rows, idx, actual, out) -> None:
+        """Against the true pose at each desired sample's robot-clock time (``actual``
+        becomes it), with the parts apart: ``lag`` = settled pose at the commanded vs at
+        the true motor angles (the servos behind the command), ``dynamic`` = settled vs true
+        pose at the motor angles (deflection and vibration while moving)."""
+        t_k = np.interp(rows[idx], np.arange(len(record.t)), record.t)
+        P, R = gt.pose_at(t_k)
+        if plan.tool is not None:
+            P = P + R @ np.asarray(plan.tool)
+        true = np.concatenate([P, rpy_from_matrix(R)], axis=1)
+        settled = actual[idx].copy()
+        commanded = truth.pose(_interp_rows(rows[idx], np.arange(len(record.t)), record.commanded))
+        out["settled_at_motor"] = task_metrics(plan.desired[idx], settled, plan.mask)
+        out["lag"] = task_metrics(commanded, settled, plan.mask)
+        out["dynamic"] = task_metrics(settled, true, plan.mask)
+        out["source"] = "ground truth: the true pose at each desired sample's time"
+        actual[idx] = true
 
     def ground_truth_poses(self, theta: np.ndarray) -> np.ndarray | None:
         gt = ground_truth_of(self.handle.robot)
