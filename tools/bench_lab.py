@@ -1,8 +1,9 @@
 """Benchmarks of the lab arm pipeline (issue 16). Prints figures; asserts nothing.
 
     .venv/bin/python tools/bench_lab.py heldout [--dataset DIR] [--motions 30] [--keep DIR]
-    .venv/bin/python tools/bench_lab.py clock   [--seeds 5] [--motions 30]
+    .venv/bin/python tools/bench_lab.py clock   [--seeds 5] [--first 0] [--motions 30]
     .venv/bin/python tools/bench_lab.py collect [--motions 30] [--workers N]
+    .venv/bin/python tools/bench_lab.py openloop [--model DIR]
 
 ``heldout``: the paper-size ``iiwa14-lab`` set (collected unless ``--dataset``), the default
 fit, and on the held-out whole test motions, against the static truth (the settled marker
@@ -17,6 +18,12 @@ marker drawn anew), the estimated shift against the true one at every sample ins
 the tracker noise from the true marker pose at their instant (target: 0).
 
 ``collect``: wall time of the paper-size collection (target ≤ 60 s on 2 cores).
+
+``openloop``: the shipped ``iiwa14-lab`` paths (infinity, regulation; relative to home) with
+a model folder and with the exact static truth, servo-lag compensation off and on: ε_P
+against the true pose at each desired sample's time (targets: infinity mean ≤ 0.5 mm,
+regulation ≤ 1 mm), the lag part (settled pose at the planned commands vs at the true
+motor angles) and the dynamic part (settled vs true pose at the motor angles) apart.
 """
 
 from __future__ import annotations
@@ -157,7 +164,7 @@ def cmd_clock(args) -> None:
     base = load_robot_config(args.robot)
     sigma_p = base.noise.position_sigma
     sigma_r = base.noise.orientation_sigma
-    for seed in range(args.seeds):
+    for seed in range(args.first, args.first + args.seeds):
         rng = np.random.default_rng(1000 + seed)
         tracker = {"seed": seed}
         if seed > 0:
@@ -204,6 +211,41 @@ def cmd_clock(args) -> None:
             )
 
 
+def cmd_openloop(args) -> None:
+    """The shipped iiwa14-lab paths open loop, lag compensation off and on."""
+    from kinlearn.execute.executor import ExecuteSettings, Executor
+    from kinlearn.execute.tasks import load_path
+    from kinlearn.hal.registry import shipped_paths
+    from kinlearn.model.folder import load_model
+
+    print(load())
+    paths = shipped_paths()
+    models = {"exact static truth": None}
+    if args.model:
+        models = {"learned " + Path(args.model).name: load_model(args.model), **models}
+    for label, model in models.items():
+        for task in ("infinity", "regulation"):
+            spec = load_path(paths[f"{args.robot}/{task}"])
+            for compensate in (False, True):
+                with open_robot(args.robot) as h:
+                    m = model if model is not None else h.robot.ground_truth()
+                    ex = Executor(h, m, settings=ExecuteSettings(compensate_lag=compensate))
+                    ex.connect()
+                    plan = ex.plan(spec)
+                    rec = ex.run(plan)
+                    ev = ex.evaluate(plan, rec)
+                lag = ev.get("servo_lag", {}).get("delay_s")
+                print(
+                    f"{label:22s} {task:10s} lag comp. {'on ' if compensate else 'off'}"
+                    f"{'' if lag is None else f' ({lag * 1e3:.1f} ms)':10s} | ε_P vs true pose "
+                    f"mean {ev['eps_p_mm']['mean']:.3f} max {ev['eps_p_mm']['max']:.3f} mm | "
+                    f"lag part mean {ev['lag']['eps_p_mm']['mean']:.3f} mm | dynamic part "
+                    f"mean {ev['dynamic']['eps_p_mm']['mean']:.3f} mm | settled "
+                    f"{ev['settled_at_motor']['eps_p_mm']['mean']:.3f} mm | {rec.status}"
+                )
+    print(load())
+
+
 def cmd_collect(args) -> None:
     config = load_robot_config(args.robot)
     print(load())
@@ -223,12 +265,17 @@ def main() -> None:
     h.add_argument("--threads", type=int, default=1, help="torch threads of the fit")
     c = sub.add_parser("clock")
     c.add_argument("--seeds", type=int, default=5)
+    c.add_argument("--first", type=int, default=0, help="first seed (split a run in parts)")
     k = sub.add_parser("collect")
-    for p in (h, c, k):
+    o = sub.add_parser("openloop")
+    o.add_argument("--model", default=None, help="a model folder (and the exact static truth)")
+    for p in (h, c, k, o):
         p.add_argument("--robot", default="iiwa14-lab")
         p.add_argument("--motions", type=int, default=30)
     args = ap.parse_args()
-    {"heldout": cmd_heldout, "clock": cmd_clock, "collect": cmd_collect}[args.cmd](args)
+    commands = {"heldout": cmd_heldout, "clock": cmd_clock, "collect": cmd_collect}
+    commands["openloop"] = cmd_openloop
+    commands[args.cmd](args)
 
 
 if __name__ == "__main__":

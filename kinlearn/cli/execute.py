@@ -63,6 +63,12 @@ def register(sub) -> None:
         help="joint range the IK searches: the model's training range within the limits "
         "(default) or the whole limits (then --allow-extrapolation may be needed)",
     )
+    p.add_argument(
+        "--compensate-lag",
+        action="store_true",
+        help="identify the servos' lag on a small excursion after activation and stream the "
+        "path that much early (the lag is reported in metrics.json)",
+    )
     p.add_argument("--plot", action="store_true", help="write path.png and error.png")
     p.add_argument("--render", action="store_true", help="write a few MuJoCo frames")
     p.add_argument("-o", "--output", help="run folder (default runs/<path>-<UTC time>)")
@@ -108,6 +114,7 @@ def run(args) -> int:
         ik=dataclasses.replace(IKSettings(), gain=args.gain),
         allow_extrapolation=args.allow_extrapolation or args.dry_run,
         ik_range=args.ik_range,
+        compensate_lag=args.compensate_lag,
     )
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.output or f"runs/{Path(args.path).stem}-{stamp}")

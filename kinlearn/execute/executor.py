@@ -47,6 +47,7 @@ import numpy as np
 
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
+from kinlearn.execute.servo_lag import advance, excursion, identify
 from kinlearn.execute.task_frame import ToolPoint, relative_to
 from kinlearn.execute.tasks import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.execute.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
@@ -76,6 +77,9 @@ class ExecuteSettings:
     # "trained": the IK's box is the model's training range ∩ the limits; "limits": the limits
     ik_range: str = "trained"
     lost_link_reads: int = 20  # this many invalid reads in a row = link lost
+    # identify the servos' lag on a small excursion after activation and stream the plan
+    # that much early (kinlearn.execute.servo_lag)
+    compensate_lag: bool = False
 
     def __post_init__(self) -> None:
         if self.ik_range not in ("trained", "limits"):
@@ -152,6 +156,7 @@ class RunRecord:
     true_theta: np.ndarray | None  # (M, n) simulated robots only (evaluation)
     approach_rows: int  # rows before the plan's stream starts
     sensor: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    servo_lag: dict | None = None  # identified and compensated (compensate_lag)
 
     @property
     def exit_code(self) -> int:
@@ -457,6 +462,7 @@ class Executor:
         true_fn = getattr(robot, "true_theta", None)
         status, message = "completed", ""
         approach_rows = 0
+        servo = None
 
         def record(sample, command, phase):
             rec_t.append(sample.t)
@@ -475,14 +481,23 @@ class Executor:
             first = robot.activate()
             hold = np.clip(first.theta, d.lower, d.upper)
             record(first, hold, "activate")
-            approach = smoother.move_to(hold, plan.start)
-            stream = _concat([approach, _drop_first(plan.stream)], d.control_period)
+            body, lag_rows = plan.stream, 0
+            if s.compensate_lag:
+                lag, lag_rows = self._identify_lag(robot, hold, record)
+                if lag is not None:
+                    body = _advanced(plan.stream, lag.delay, d.control_period)
+                    servo = lag.to_dict()
+                else:
+                    servo = {"delay_s": None, "method": "too little motion to identify"}
+                hold = np.clip(robot.last_command, d.lower, d.upper)
+            approach = smoother.move_to(hold, body.position[0])
+            stream = _concat([approach, _drop_first(body)], d.control_period)
             phases = ["approach"] * (len(approach) - 1) + _phase_names(plan)
-            approach_rows = len(approach) - 1
+            approach_rows = lag_rows + len(approach) - 1
             problem = check_commands(d, stream.position[1:], previous=robot.last_command)
             if problem:
                 raise IKError(f"commands break a limit: {problem}")
-            sample_at = {int(round(r)) + approach_rows for r in plan.sample_rows}
+            sample_at = {int(round(r)) + len(approach) - 1 for r in plan.sample_rows}
             bad_reads = 0
             t0 = time.monotonic()
             for j in range(1, len(stream)):
@@ -511,7 +526,7 @@ class Executor:
                     try:
                         ps = self.handle.sensor.read()
                         if ps.valid:
-                            sensor[j] = (ps.position.copy(), ps.rotation.copy())
+                            sensor[lag_rows + j] = (ps.position.copy(), ps.rotation.copy())
                     except LinkLostError:
                         pass  # the tracker is only for evaluation
         except RuntimeFailure as err:
@@ -538,7 +553,37 @@ class Executor:
             true_theta=np.array(rec_true).reshape(-1, n) if rec_true else None,
             approach_rows=approach_rows,
             sensor=sensor,
+            servo_lag=servo,
         )
+
+    def _identify_lag(self, robot, hold: np.ndarray, record):
+        """A small excursion from ``hold`` and back; the servos' delay from it (or None)."""
+        d = self.description
+        cmds = excursion(
+            hold,
+            lower=np.asarray(d.lower),
+            upper=np.asarray(d.upper),
+            velocity=np.asarray(d.velocity),
+            dt=d.control_period,
+        )
+        problem = check_commands(d, cmds[1:], previous=robot.last_command)
+        if problem:
+            raise IKError(f"the servo-lag excursion breaks a limit: {problem}")
+        t, meas, ok = [], [], []
+        for q in cmds[1:]:
+            if self._stop.is_set():
+                break
+            robot.write(q)
+            sample = robot.read()
+            record(sample, q, "servo_lag")
+            t.append(sample.t)
+            meas.append(sample.theta if sample.valid else np.full(d.dof, np.nan))
+            ok.append(bool(sample.valid))
+        if len(t) < 10:
+            return None, len(t)
+        lag = identify(np.array(t), cmds[1 : len(t) + 1], np.array(meas), np.array(ok))
+        log.info("servo lag: %s", "not identified" if lag is None else f"{lag.delay * 1e3:.1f} ms")
+        return lag, len(t)
 
     def _controlled_stop(self, smoother, stream: JointTrajectory, j: int, record) -> None:
         """Brake from the state of command ``j`` to rest, within the limits."""
@@ -590,6 +635,8 @@ class Executor:
             out["source"] = "pose sensor"
         ok = np.all(np.isfinite(actual), axis=1)
         out.update(task_metrics(plan.desired[ok], actual[ok], plan.mask))
+        if record.servo_lag is not None:
+            out["servo_lag"] = record.servo_lag
         out["time_scale"] = plan.time_scale
         out["max_local_time_scale"] = plan.max_local_time_scale
         out["actual"] = actual
@@ -598,8 +645,8 @@ class Executor:
     @staticmethod
     def _dynamic_parts(plan, record, gt, truth, rows, idx, actual, out) -> None:
         """Against the true pose at each desired sample's robot-clock time (``actual``
-        becomes it), with the parts apart: ``lag`` = settled pose at the commanded vs at
-        the true motor angles (the servos behind the command), ``dynamic`` = settled vs true
+        becomes it), with the parts apart: ``lag`` = settled pose at the planned commands vs
+        at the true motor angles (the servos behind the plan), ``dynamic`` = settled vs true
         pose at the motor angles (deflection and vibration while moving)."""
         t_k = np.interp(rows[idx], np.arange(len(record.t)), record.t)
         P, R = gt.pose_at(t_k)
@@ -607,7 +654,10 @@ class Executor:
             P = P + R @ np.asarray(plan.tool)
         true = np.concatenate([P, rpy_from_matrix(R)], axis=1)
         settled = actual[idx].copy()
-        commanded = truth.pose(_interp_rows(rows[idx], np.arange(len(record.t)), record.commanded))
+        planned = _interp_rows(
+            plan.sample_rows[idx], np.arange(len(plan.stream)), plan.stream.position
+        )  # the plan's commands at the samples (before any lag compensation advanced them)
+        commanded = truth.pose(planned)
         out["settled_at_motor"] = task_metrics(plan.desired[idx], settled, plan.mask)
         out["lag"] = task_metrics(commanded, settled, plan.mask)
         out["dynamic"] = task_metrics(settled, true, plan.mask)
@@ -676,6 +726,13 @@ def _check_errors(e, mask, tol, file, field, times, *, unit: str, hint: str = ""
 def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     x = np.clip(np.asarray(x, dtype=float), xp[0], xp[-1])
     return np.stack([np.interp(x, xp, fp[:, i]) for i in range(fp.shape[1])], axis=1)
+
+
+def _advanced(t: JointTrajectory, delay: float, dt: float) -> JointTrajectory:
+    """The same trajectory ``delay`` s early (:func:`kinlearn.execute.servo_lag.advance`)."""
+    return JointTrajectory(
+        t.times, *(advance(x, delay, dt) for x in (t.position, t.velocity, t.acceleration))
+    )
 
 
 def _drop_first(t: JointTrajectory) -> JointTrajectory:

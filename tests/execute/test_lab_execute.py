@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kinlearn.errors import ConfigError
-from kinlearn.execute.executor import Executor
+from kinlearn.execute.executor import ExecuteSettings, Executor
 from kinlearn.execute.task_frame import ToolPoint, compose
 from kinlearn.execute.tasks import load_path, parse_path
 from kinlearn.hal.registry import open_robot, shipped_paths
@@ -57,3 +57,27 @@ def test_frame_base_needs_a_registration_the_model_does_not_have():
         with pytest.raises(ConfigError, match="frame: base, but the model learned") as err:
             ex.plan(regulation(frame="base"))
     assert err.value.field == "frame"
+
+
+def test_servo_lag_is_identified_and_compensated_on_a_path():
+    spec = load_path(PATHS["iiwa14-lab/infinity"])
+    content = dict(spec.content)
+    content["path"] = {**content["path"], "duration": 4.0, "samples": 40}
+    spec = parse_path(content)
+    ev = {}
+    for compensate in (False, True):
+        with open_robot("iiwa14-lab") as h:
+            ex = Executor(
+                h, h.robot.ground_truth(), settings=ExecuteSettings(compensate_lag=compensate)
+            )
+            ex.connect()
+            plan = ex.plan(spec)
+            rec = ex.run(plan)
+            assert rec.status == "completed"
+            ev[compensate] = ex.evaluate(plan, rec)
+    lag = ev[True]["servo_lag"]
+    assert 0.008 < lag["delay_s"] < 0.03
+    assert "servo_lag" not in ev[False]
+    plain, comp = (ev[c]["lag"]["eps_p_mm"]["mean"] for c in (False, True))
+    assert comp < 0.3 * plain
+    assert ev[True]["eps_p_mm"]["mean"] < ev[False]["eps_p_mm"]["mean"]
