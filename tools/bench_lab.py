@@ -4,6 +4,7 @@
     .venv/bin/python tools/bench_lab.py clock   [--seeds 5] [--first 0] [--motions 30]
     .venv/bin/python tools/bench_lab.py collect [--motions 30] [--workers N]
     .venv/bin/python tools/bench_lab.py openloop [--model DIR]
+    .venv/bin/python tools/bench_lab.py labels --dataset DIR
 
 ``heldout``: the paper-size ``iiwa14-lab`` set (collected unless ``--dataset``), the default
 fit, and on the held-out whole test motions, against the static truth (the settled marker
@@ -19,6 +20,9 @@ the tracker noise from the true marker pose at their instant (target: 0).
 
 ``collect``: wall time of the paper-size collection (target ≤ 60 s on 2 cores).
 
+``labels``: on a collected dataset, the samples an oracle that knows the true gaps and
+outliers would label but the pipeline did not (target ≤ 1 % of the samples).
+
 ``openloop``: the shipped ``iiwa14-lab`` paths (infinity, regulation; relative to home) with
 a model folder and with the exact static truth, servo-lag compensation off and on: ε_P
 against the true pose at each desired sample's time (targets: infinity mean ≤ 0.5 mm,
@@ -29,6 +33,7 @@ motor angles) and the dynamic part (settled vs true pose at the motor angles) ap
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import tempfile
 import time
@@ -246,6 +251,45 @@ def cmd_openloop(args) -> None:
     print(load())
 
 
+def cmd_labels(args) -> None:
+    """Labels lost beyond the true gaps and outliers, on a collected dataset folder."""
+    from kinlearn.collect.collector import noise_seed
+    from kinlearn.collect.pose_resampling import frames_clear
+    from kinlearn.data.motion_record import MotionRecord
+    from kinlearn.data.raw_record import RawMotion, raw_file_name
+
+    folder = Path(args.dataset)
+    meta = json.loads((folder / "meta.json").read_text())
+    config = load_robot_config(args.robot)
+    margin_frames = meta["merge"]["tracker"]["processing"]["label_margin_frames"]
+    total = extra = joint_ok = true_out = found_out = 0
+    for entry in meta["motions"]:
+        i = entry["index"]
+        raw, _ = RawMotion.from_bytes((folder / raw_file_name(i)).read_bytes(), file=i)
+        rec = MotionRecord.from_bytes((folder / entry["file"]).read_bytes(), file=i)
+        noise = config.noise.model_copy(update={"seed": noise_seed(config, meta["seed"], i)})
+        with open_robot(config.model_copy(update={"noise": noise})) as h:
+            tracker = h.robot.pose_sensor()
+            truth = tracker.truth_of(raw.frame_seq)
+            t_true = tracker.capture_time(raw.frame_seq)
+        usable = raw.frame_valid & ~truth["outlier"]
+        period = 1.0 / tracker.options.rate
+        oracle = frames_clear(t_true, usable, raw.t, margin_frames * period)
+        m = (len(raw.t) - 1) // (rec.num_samples - 1)
+        at = oracle[::m][: rec.num_samples] & rec.theta_valid
+        total += rec.num_samples
+        joint_ok += int(at.sum())
+        extra += int(np.sum(at & ~rec.pose_valid))
+        true_out += int(np.sum(truth["outlier"] & raw.frame_valid))
+        found_out += int(entry["tracker"]["outliers"])
+    print(
+        f"{len(meta['motions'])} motions, {total} samples: {joint_ok} labelled by an oracle "
+        f"that knows the true gaps and outliers (same {margin_frames} frame margin); the "
+        f"pipeline lost {extra} of them ({100 * extra / total:.3f} % of the samples; "
+        f"target ≤ 1 %) | frames gated as outliers {found_out}, true outliers {true_out}"
+    )
+
+
 def cmd_collect(args) -> None:
     config = load_robot_config(args.robot)
     print(load())
@@ -269,12 +313,15 @@ def main() -> None:
     k = sub.add_parser("collect")
     o = sub.add_parser("openloop")
     o.add_argument("--model", default=None, help="a model folder (and the exact static truth)")
-    for p in (h, c, k, o):
+    la = sub.add_parser("labels")
+    la.add_argument("--dataset", required=True, help="a collected iiwa14-lab dataset folder")
+    for p in (h, c, k, o, la):
         p.add_argument("--robot", default="iiwa14-lab")
         p.add_argument("--motions", type=int, default=30)
     args = ap.parse_args()
     commands = {"heldout": cmd_heldout, "clock": cmd_clock, "collect": cmd_collect}
     commands["openloop"] = cmd_openloop
+    commands["labels"] = cmd_labels
     commands[args.cmd](args)
 
 
