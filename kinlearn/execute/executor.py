@@ -41,12 +41,14 @@ import logging
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
+from kinlearn.execute.servo_lag import advance, excursion, identify
+from kinlearn.execute.task_frame import ToolPoint, relative_to
 from kinlearn.execute.tasks import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.execute.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
 from kinlearn.geometry import metrics
@@ -75,6 +77,9 @@ class ExecuteSettings:
     # "trained": the IK's box is the model's training range ∩ the limits; "limits": the limits
     ik_range: str = "trained"
     lost_link_reads: int = 20  # this many invalid reads in a row = link lost
+    # identify the servos' lag on a small excursion after activation and stream the plan
+    # that much early (kinlearn.execute.servo_lag)
+    compensate_lag: bool = False
 
     def __post_init__(self) -> None:
         if self.ik_range not in ("trained", "limits"):
@@ -113,6 +118,7 @@ class Plan:
     warnings: list[str] = field(default_factory=list)
     extrapolation: dict = field(default_factory=dict)
     gain: float = 0.0
+    tool: tuple[float, float, float] | None = None  # the path's tool point (path.yaml tool)
 
     def model_errors(self) -> dict:
         """The plan's own error on the model (what the IK + smoother add, model space)."""
@@ -150,6 +156,7 @@ class RunRecord:
     true_theta: np.ndarray | None  # (M, n) simulated robots only (evaluation)
     approach_rows: int  # rows before the plan's stream starts
     sensor: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    servo_lag: dict | None = None  # identified and compensated (compensate_lag)
 
     @property
     def exit_code(self) -> int:
@@ -203,14 +210,37 @@ class Executor:
         return reported
 
     # -- 2. plan -------------------------------------------------------------------------
+    def task_model(self, spec: PathSpec):
+        """The model of what the path controls: the tracked body, or its ``tool`` point;
+        ``frame: base`` only where the model's frame is the base (a tracker that reports
+        there) — a base registration in the model is not implemented yet."""
+        frame = getattr(self.handle.sensor, "frame", "base")
+        if spec.frame == "base" and frame != "base":
+            raise ConfigError(
+                f"frame: base, but the model learned the pose in the tracker's frame "
+                f"({frame!r}) and carries no base registration: give the path in the "
+                "tracker frame (frame: tracker, e.g. with relative_to: home)",
+                file=spec.source,
+                field="frame",
+            )
+        return self.model if spec.tool is None else ToolPoint(self.model, spec.tool)
+
     def plan(self, spec: PathSpec) -> Plan:
         d = self.description or self.connect()
         check_robot(spec, d.name)
         s = self.settings
-        if isinstance(spec.task, DesiredPath):
-            plan = self._plan_path(spec, d)
-        else:
-            plan = self._plan_regulation(spec, d)
+        model = self.task_model(spec)
+        if spec.relative_to == "home":
+            spec = replace(spec, task=relative_to(spec.task, model.pose(d.home)))
+        learned, self.model = self.model, model  # the planning below sees the task's model
+        try:
+            if isinstance(spec.task, DesiredPath):
+                plan = self._plan_path(spec, d)
+            else:
+                plan = self._plan_regulation(spec, d)
+        finally:
+            self.model = learned
+        plan.tool = spec.tool
         self._check_before_motion(spec, plan)
         problem = check_commands(d, plan.stream.position)
         if problem:
@@ -432,6 +462,7 @@ class Executor:
         true_fn = getattr(robot, "true_theta", None)
         status, message = "completed", ""
         approach_rows = 0
+        servo = None
 
         def record(sample, command, phase):
             rec_t.append(sample.t)
@@ -450,14 +481,23 @@ class Executor:
             first = robot.activate()
             hold = np.clip(first.theta, d.lower, d.upper)
             record(first, hold, "activate")
-            approach = smoother.move_to(hold, plan.start)
-            stream = _concat([approach, _drop_first(plan.stream)], d.control_period)
+            body, lag_rows = plan.stream, 0
+            if s.compensate_lag:
+                lag, lag_rows = self._identify_lag(robot, hold, record)
+                if lag is not None:
+                    body = _advanced(plan.stream, lag.delay, d.control_period)
+                    servo = lag.to_dict()
+                else:
+                    servo = {"delay_s": None, "method": "too little motion to identify"}
+                hold = np.clip(robot.last_command, d.lower, d.upper)
+            approach = smoother.move_to(hold, body.position[0])
+            stream = _concat([approach, _drop_first(body)], d.control_period)
             phases = ["approach"] * (len(approach) - 1) + _phase_names(plan)
-            approach_rows = len(approach) - 1
+            approach_rows = lag_rows + len(approach) - 1
             problem = check_commands(d, stream.position[1:], previous=robot.last_command)
             if problem:
                 raise IKError(f"commands break a limit: {problem}")
-            sample_at = {int(round(r)) + approach_rows for r in plan.sample_rows}
+            sample_at = {int(round(r)) + len(approach) - 1 for r in plan.sample_rows}
             bad_reads = 0
             t0 = time.monotonic()
             for j in range(1, len(stream)):
@@ -486,7 +526,7 @@ class Executor:
                     try:
                         ps = self.handle.sensor.read()
                         if ps.valid:
-                            sensor[j] = (ps.position.copy(), ps.rotation.copy())
+                            sensor[lag_rows + j] = (ps.position.copy(), ps.rotation.copy())
                     except LinkLostError:
                         pass  # the tracker is only for evaluation
         except RuntimeFailure as err:
@@ -513,7 +553,37 @@ class Executor:
             true_theta=np.array(rec_true).reshape(-1, n) if rec_true else None,
             approach_rows=approach_rows,
             sensor=sensor,
+            servo_lag=servo,
         )
+
+    def _identify_lag(self, robot, hold: np.ndarray, record):
+        """A small excursion from ``hold`` and back; the servos' delay from it (or None)."""
+        d = self.description
+        cmds = excursion(
+            hold,
+            lower=np.asarray(d.lower),
+            upper=np.asarray(d.upper),
+            velocity=np.asarray(d.velocity),
+            dt=d.control_period,
+        )
+        problem = check_commands(d, cmds[1:], previous=robot.last_command)
+        if problem:
+            raise IKError(f"the servo-lag excursion breaks a limit: {problem}")
+        t, meas, ok = [], [], []
+        for q in cmds[1:]:
+            if self._stop.is_set():
+                break
+            robot.write(q)
+            sample = robot.read()
+            record(sample, q, "servo_lag")
+            t.append(sample.t)
+            meas.append(sample.theta if sample.valid else np.full(d.dof, np.nan))
+            ok.append(bool(sample.valid))
+        if len(t) < 10:
+            return None, len(t)
+        lag = identify(np.array(t), cmds[1 : len(t) + 1], np.array(meas), np.array(ok))
+        log.info("servo lag: %s", "not identified" if lag is None else f"{lag.delay * 1e3:.1f} ms")
+        return lag, len(t)
 
     def _controlled_stop(self, smoother, stream: JointTrajectory, j: int, record) -> None:
         """Brake from the state of command ``j`` to rest, within the limits."""
@@ -549,21 +619,50 @@ class Executor:
         actual = np.full((plan.desired.shape[0], 6), np.nan)
         if gt is not None and record.true_theta is not None and idx.size:
             theta = _interp_rows(rows[idx], np.arange(len(record.t)), record.true_theta)
-            actual[idx] = gt.pose(theta)
+            truth = gt if plan.tool is None else ToolPoint(gt, plan.tool)
+            actual[idx] = truth.pose(theta)
             out["source"] = "ground truth (simulator's true state)"
+            if hasattr(gt, "pose_at"):  # a simulator with dynamics: the true pose in time
+                self._dynamic_parts(plan, record, gt, truth, rows, idx, actual, out)
         elif idx.size and record.sensor:
             for i in idx:
                 j = int(round(rows[i]))
                 if j in record.sensor:
                     pos, R = record.sensor[j]
+                    if plan.tool is not None:
+                        pos = pos + R @ np.asarray(plan.tool)
                     actual[i] = np.concatenate([pos, rpy_from_matrix(R)])
             out["source"] = "pose sensor"
         ok = np.all(np.isfinite(actual), axis=1)
         out.update(task_metrics(plan.desired[ok], actual[ok], plan.mask))
+        if record.servo_lag is not None:
+            out["servo_lag"] = record.servo_lag
         out["time_scale"] = plan.time_scale
         out["max_local_time_scale"] = plan.max_local_time_scale
         out["actual"] = actual
         return out
+
+    @staticmethod
+    def _dynamic_parts(plan, record, gt, truth, rows, idx, actual, out) -> None:
+        """Against the true pose at each desired sample's robot-clock time (``actual``
+        becomes it), with the parts apart: ``lag`` = settled pose at the planned commands vs
+        at the true motor angles (the servos behind the plan), ``dynamic`` = settled vs true
+        pose at the motor angles (deflection and vibration while moving)."""
+        t_k = np.interp(rows[idx], np.arange(len(record.t)), record.t)
+        P, R = gt.pose_at(t_k)
+        if plan.tool is not None:
+            P = P + R @ np.asarray(plan.tool)
+        true = np.concatenate([P, rpy_from_matrix(R)], axis=1)
+        settled = actual[idx].copy()
+        planned = _interp_rows(
+            plan.sample_rows[idx], np.arange(len(plan.stream)), plan.stream.position
+        )  # the plan's commands at the samples (before any lag compensation advanced them)
+        commanded = truth.pose(planned)
+        out["settled_at_motor"] = task_metrics(plan.desired[idx], settled, plan.mask)
+        out["lag"] = task_metrics(commanded, settled, plan.mask)
+        out["dynamic"] = task_metrics(settled, true, plan.mask)
+        out["source"] = "ground truth: the true pose at each desired sample's time"
+        actual[idx] = true
 
     def ground_truth_poses(self, theta: np.ndarray) -> np.ndarray | None:
         gt = ground_truth_of(self.handle.robot)
@@ -627,6 +726,13 @@ def _check_errors(e, mask, tol, file, field, times, *, unit: str, hint: str = ""
 def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     x = np.clip(np.asarray(x, dtype=float), xp[0], xp[-1])
     return np.stack([np.interp(x, xp, fp[:, i]) for i in range(fp.shape[1])], axis=1)
+
+
+def _advanced(t: JointTrajectory, delay: float, dt: float) -> JointTrajectory:
+    """The same trajectory ``delay`` s early (:func:`kinlearn.execute.servo_lag.advance`)."""
+    return JointTrajectory(
+        t.times, *(advance(x, delay, dt) for x in (t.position, t.velocity, t.acceleration))
+    )
 
 
 def _drop_first(t: JointTrajectory) -> JointTrajectory:
