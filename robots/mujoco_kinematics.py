@@ -110,6 +110,27 @@ class MujocoKinematics(GroundTruth):
             Jw[k] = self._jacr
         return Jp, Jw
 
+    def frame_and_jacobian(self, theta: np.ndarray):
+        """``fk`` and ``geometric_jacobian`` from one kinematics pass per configuration."""
+        theta = np.asarray(theta, dtype=np.float64)
+        th = self._batch(theta)
+        m, d, s = self.model, self.data, self.site_id
+        N = th.shape[0]
+        P, R = np.empty((N, 3)), np.empty((N, 3, 3))
+        Jp, Jw = np.empty((N, 3, self.dof)), np.empty((N, 3, self.dof))
+        for k, q in enumerate(th):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_jacSite(m, d, self._jacp, self._jacr, s)
+            P[k] = d.site_xpos[s]
+            R[k] = d.site_xmat[s].reshape(3, 3)
+            Jp[k] = self._jacp
+            Jw[k] = self._jacr
+        if theta.ndim == 1:
+            return P[0], R[0], Jp[0], Jw[0]
+        return P, R, Jp, Jw
+
     def in_collision(self, theta: np.ndarray, *, clearance: float = 0.0) -> np.ndarray:
         """``(N, n)`` → ``(N,)`` bool: any self- or floor contact closer than ``clearance`` (m)."""
         theta = self._batch(theta)

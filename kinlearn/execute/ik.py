@@ -327,6 +327,7 @@ def solve_within(
     settings: IKSettings | None = None,
     restarts: int = 8,
     seed: int = 0,
+    regulator: type | None = None,
 ) -> RegulationResult:
     """Regulation inside ``box`` (e.g. the model's training range), a sub-box of ``limits``.
 
@@ -336,14 +337,16 @@ def solve_within(
     arm's inverse. The targets it leaves unreached are solved again from more starts, all
     at once: the solution within the limits clipped into the box, and ``restarts`` seeded
     random points of the box. Per target the best is kept (converged first, then the
-    smaller residual).
+    smaller residual). ``regulator``: the class that solves a batch (default
+    :class:`Regulator`; :class:`kinlearn.ik_qp.QPRegulator` has the same interface).
     """
-    inner = Regulator(model, lower=box[0], upper=box[1], settings=settings)
+    regulator = regulator or Regulator
+    inner = regulator(model, lower=box[0], upper=box[1], settings=settings)
     first = inner.solve(targets, mask, theta0)
     miss = np.flatnonzero(~first.converged)
     if miss.size == 0 or all(np.array_equal(a, b) for a, b in zip(box, limits, strict=True)):
         return first
-    outer = Regulator(model, lower=limits[0], upper=limits[1], settings=settings)
+    outer = regulator(model, lower=limits[0], upper=limits[1], settings=settings)
     wide = outer.solve(targets[miss], mask, theta0)
     rng = np.random.default_rng(seed)
     lo, hi = inner.lower, inner.upper

@@ -34,6 +34,17 @@ class GroundTruth(ABC):
     def geometric_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(N, n)`` → ``J_p (N, 3, n)`` and ``J_ω (N, 3, n)`` in the base frame."""
 
+    def frame_and_jacobian(self, theta: np.ndarray):
+        """``(p, R, J_p, J_ω)`` (base frame) for ``(n,)`` or ``(N, n)``: the IK's frame, with
+        no RPY on the way (:mod:`kinlearn.ik_qp`)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        th = np.atleast_2d(theta)
+        P, R = self.fk(th)
+        Jp, Jw = self.geometric_jacobian(th)
+        if theta.ndim == 1:
+            return P[0], R[0], Jp[0], Jw[0]
+        return P, R, Jp, Jw
+
     # -- PoseModel --------------------------------------------------------------
     def pose(self, theta: np.ndarray) -> np.ndarray:
         theta = np.asarray(theta, dtype=np.float64)

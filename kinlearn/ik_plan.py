@@ -1,0 +1,247 @@
+"""Planning the redundancy over a whole path: which IK solution of the first pose to start from.
+
+A redundant robot reaches the first pose of a path in many ways (the branches of its
+inverse: elbow up or down, wrist flipped, and a self-motion within each). Step-by-step
+tracking only uses the redundancy locally; which joint ranges a path will need is decided
+at the start. So:
+
+1. **Start solutions** (:func:`start_solutions`): the first pose is solved by the QP
+   regulation (:class:`~kinlearn.ik_qp.QPRegulator`) from home and from ``seeds`` seeded
+   random points of the IK's box, all as one batch. Of the converged solutions,
+   ``starts`` distinct ones are picked by farthest-point selection in the normalised joint
+   coordinates ``u = (θ − mid)/half`` (max-norm; the first is the one with the largest limit
+   margin, each next one the farthest from those picked, if at least ``distinct`` away), so
+   different branches are taken before two points of one self-motion. More seeds are drawn
+   (up to ``rounds``) while fewer than ``starts`` distinct solutions are found.
+2. **Track the whole path on the model from each** (:class:`~kinlearn.ik_qp.QPTracker`).
+3. **If no track stayed within the tolerance**, the tracks of the ``retry_starts`` starts that
+   got furthest are repaired (:meth:`~kinlearn.ik_qp.QPTracker.repair`): from ``back`` s
+   before each left the tolerance, tracked again with a few constant self-motion rates
+   (``drifts``, fractions of the velocity limits along a null-space direction carried through
+   the path), the furthest kept and repaired in turn. Near the velocity limits only some
+   self-motions fit the rest of the path, and the minimum-norm step does not look ahead.
+4. **Pick**: the track whose largest model-space error is within the tolerance
+   (``position``, ``angle``), else the smallest (normalised) error; among those within, the
+   largest limit margin (the smallest distance of any joint to its position limit along the
+   path, as a fraction of its range). The starts are tracked in step; once one is still
+   within the tolerance, a track that has left it is stopped there (it cannot be chosen).
+
+The model alone is used (no simulator): the plan is open loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinlearn.ik_qp import JointLimits, QPRegulator, QPSettings, QPTrack, QPTracker
+from kinlearn.pose_model import PoseModel
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """The start search (all have working defaults)."""
+
+    starts: int = 8  # distinct start solutions tracked
+    seeds: int = 32  # random regulation seeds per round (plus home)
+    rounds: int = 3  # rounds of seeds while fewer than ``starts`` distinct solutions
+    distinct: float = 0.05  # least max-norm distance of two starts in u = (θ − mid)/half
+    position: float = 2e-5  # m: a track within this (and ``angle``) counts as exact
+    angle: float = 2e-4  # rad
+    retry_starts: int = 4  # if no start is within: the starts that got furthest are repaired
+    drifts: tuple[float, ...] = (-0.15, 0.15, -0.3, 0.3)  # with these self-motions ...
+    back: float = 1.0  # s: ... from this long before where each left the tolerance
+    seed: int = 0
+
+
+@dataclass
+class StartCandidate:
+    """One start of the path and how its whole track went (model space)."""
+
+    theta: np.ndarray
+    track: QPTrack
+    drifts: list  # (from t, self-motion rate) changes made by the repair, if any
+    max_position_error: float  # m
+    max_angle_error: float  # rad
+    min_margin: float  # fraction of the range, worst joint along the path
+    within: bool  # errors within the plan's tolerance
+    progress: float  # s: path time until the errors first left the tolerance
+
+    def summary(self) -> dict:
+        return {
+            "start": [float(v) for v in self.theta],
+            "self_motion": [{"from_s": t, "rate": c} for t, c in self.drifts],
+            "max_position_error_mm": self.max_position_error * 1e3,
+            "max_angle_error_deg": float(np.degrees(self.max_angle_error)),
+            "min_limit_margin": self.min_margin,
+            "within_tolerance": self.within,
+            "bound_active_steps": int(self.track.solver_steps),
+            "tracked_until_s": float(self.track.times[-1]),
+        }
+
+
+@dataclass
+class PathPlan:
+    """The chosen track and the alternatives it was chosen from."""
+
+    track: QPTrack
+    chosen: int
+    candidates: list[StartCandidate]
+    solutions_found: int  # distinct converged solutions of the first pose
+    seconds: dict = field(default_factory=dict)
+
+    @property
+    def start(self) -> np.ndarray:
+        return self.candidates[self.chosen].theta
+
+    def summary(self, limits: JointLimits | None = None, names=None) -> dict:
+        """The ``metrics.json`` block: the chosen start, its margins, every candidate."""
+        best = self.candidates[self.chosen]
+        out = {
+            "chosen": self.chosen,
+            "start": [float(v) for v in best.theta],
+            "distinct_start_solutions": self.solutions_found,
+            "candidates": [c.summary() for c in self.candidates],
+            "min_limit_margin": best.min_margin,
+            "seconds": dict(self.seconds),
+        }
+        if limits is not None:
+            th = self.track.theta
+            room = np.minimum(th - limits.lower, limits.upper - th).min(axis=0)
+            keys = names or [f"control{i}" for i in range(th.shape[1])]
+            out["limit_distance_rad"] = {k: float(v) for k, v in zip(keys, room, strict=True)}
+        return out
+
+
+def start_solutions(
+    model: PoseModel,
+    pose: np.ndarray,
+    mask: np.ndarray,
+    *,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    home: np.ndarray,
+    settings: QPSettings | None = None,
+    plan: PlanSettings | None = None,
+) -> tuple[np.ndarray, int]:
+    """Up to ``plan.starts`` distinct solutions of ``pose`` (rows; see the module docstring)
+    and the number of distinct converged solutions found. Empty if none converged."""
+    plan = plan or PlanSettings()
+    reg = QPRegulator(model, lower=lower, upper=upper, settings=settings)
+    lim = reg.limits
+    rng = np.random.default_rng(plan.seed)
+    found: list[np.ndarray] = []
+    for r in range(max(1, plan.rounds)):
+        seeds = rng.uniform(lim.lower, lim.upper, (plan.seeds, lim.lower.size))
+        if r == 0:
+            seeds = np.vstack([np.clip(home, lim.lower, lim.upper), seeds])
+        sol = reg.solve(np.tile(pose, (len(seeds), 1)), mask, seeds)
+        found.extend(sol.theta[sol.converged])
+        picked = _farthest(np.array(found), lim, plan.starts, plan.distinct) if found else []
+        if len(picked) >= plan.starts:
+            break
+    if not found:
+        return np.zeros((0, lim.lower.size)), 0
+    allp = np.array(found)
+    count = len(_farthest(allp, lim, len(allp), plan.distinct))
+    return allp[_farthest(allp, lim, plan.starts, plan.distinct)], count
+
+
+def _farthest(theta: np.ndarray, lim: JointLimits, k: int, distinct: float) -> list[int]:
+    """Farthest-point selection in ``u = (θ − mid)/half`` (max-norm), from the largest margin."""
+    u = (theta - lim.mid) / lim.half
+    first = int(np.argmax(lim.margin(theta).min(axis=1)))
+    picked = [first]
+    dist = np.max(np.abs(u - u[first]), axis=1)
+    while len(picked) < k:
+        i = int(np.argmax(dist))
+        if dist[i] < distinct:
+            break
+        picked.append(i)
+        dist = np.minimum(dist, np.max(np.abs(u - u[i]), axis=1))
+    return picked
+
+
+def plan_path(
+    model: PoseModel,
+    path,
+    *,
+    limits: JointLimits,
+    home: np.ndarray,
+    dt: float,
+    settings: QPSettings | None = None,
+    plan: PlanSettings | None = None,
+    starts: np.ndarray | None = None,
+) -> PathPlan:
+    """Track ``path`` (a :class:`~kinlearn.paths.DesiredPath`) from distinct solutions of its
+    first pose and keep the best (module docstring). ``limits``: the IK's box and the rate
+    limits; ``starts``: start solutions to use instead of the search. If no solution of the
+    first pose converges, the path is tracked from ``home`` (its errors then say so)."""
+    settings = settings or QPSettings()
+    plan = plan or PlanSettings()
+    t0 = time.perf_counter()
+    found = 0
+    if starts is None:
+        starts, found = start_solutions(
+            model, path.poses[0], path.mask, lower=limits.lower, upper=limits.upper,
+            home=home, settings=settings, plan=plan,
+        )  # fmt: skip
+        if len(starts) == 0:
+            starts = np.asarray(home, dtype=float)[None]
+    else:
+        starts = np.atleast_2d(np.asarray(starts, dtype=float))
+        found = len(starts)
+    t1 = time.perf_counter()
+    tracker = QPTracker(model, limits=limits, settings=settings)
+    prune = (plan.position, plan.angle)
+    cands = _candidates(tracker.track_many(path, starts, dt=dt, prune=prune), starts, [], plan)
+    if not any(c.within for c in cands) and plan.drifts:
+        # none tracked the path: repair the starts that got furthest with self-motions
+        order = sorted(range(len(cands)), key=lambda i: -cands[i].progress)[: plan.retry_starts]
+        for i in order:
+            tr, changes = tracker.repair(
+                path, cands[i].track, dt=dt, tolerance=prune, drifts=plan.drifts, back=plan.back
+            )
+            if changes:
+                cands += _candidates([tr], starts[i][None], changes, plan)
+            if cands[-1].within:
+                break
+    t2 = time.perf_counter()
+
+    def key(c: StartCandidate):
+        err = c.max_position_error / plan.position + c.max_angle_error / plan.angle
+        return (not c.track.complete, 0.0 if c.within else err, -c.min_margin)
+
+    chosen = min(range(len(cands)), key=lambda i: key(cands[i]))
+    seconds = {"start_search": t1 - t0, "tracking": t2 - t1}
+    log.info(
+        "plan: %d starts (%d distinct solutions), chose %d: %.3g mm, %.3g deg, margin %.3f",
+        len(cands), found, chosen, cands[chosen].max_position_error * 1e3,
+        np.degrees(cands[chosen].max_angle_error), cands[chosen].min_margin,
+    )  # fmt: skip
+    return PathPlan(cands[chosen].track, chosen, cands, found, seconds)
+
+
+def _candidates(tracks, starts, drifts: list, plan: PlanSettings) -> list[StartCandidate]:
+    out = []
+    for th0, tr in zip(starts, tracks, strict=True):
+        pe, ae = float(np.max(tr.position_error)), float(np.max(tr.angle_error))
+        bad = (tr.position_error > plan.position) | (tr.angle_error > plan.angle)
+        out.append(
+            StartCandidate(
+                theta=th0,
+                track=tr,
+                drifts=list(drifts),
+                max_position_error=pe,
+                max_angle_error=ae,
+                min_margin=float(np.min(tr.margin)),
+                within=tr.complete and not bad.any(),
+                progress=float(tr.times[int(np.argmax(bad))] if bad.any() else tr.times[-1]),
+            )
+        )
+    return out
