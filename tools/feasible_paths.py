@@ -46,10 +46,10 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from kinlearn import so3
-from kinlearn.paths import COMPONENTS, DesiredPath, Tolerance
-from kinlearn.registry import load_robot_config, open_robot
-from kinlearn.rotations import matrix_from_rpy, rpy_from_matrix
+from kinlearn.execute.tasks import COMPONENTS, DesiredPath, Tolerance
+from kinlearn.geometry import so3
+from kinlearn.geometry.rotations import matrix_from_rpy, rpy_from_matrix
+from kinlearn.hal.registry import load_robot_config, open_robot
 
 FRACTION = 0.9  # of every limit the witness may use
 FAMILIES_ARM = ("sines", "spline", "sweep", "circle_down", "rise_down", "turn_down",

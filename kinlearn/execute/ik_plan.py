@@ -6,16 +6,16 @@ tracking only uses the redundancy locally; which joint ranges a path will need i
 at the start. So:
 
 1. **Start solutions** (:func:`start_solutions`): the first pose is solved by the QP
-   regulation (:class:`~kinlearn.ik_qp.QPRegulator`) from home and from ``seeds`` seeded
+   regulation (:class:`~kinlearn.execute.ik_qp.QPRegulator`) from home and from ``seeds`` seeded
    random points of the IK's box, all as one batch. Of the converged solutions,
    ``starts`` distinct ones are picked by farthest-point selection in the normalised joint
    coordinates ``u = (θ − mid)/half`` (max-norm; the first is the one with the largest limit
    margin, each next one the farthest from those picked, if at least ``distinct`` away), so
    different branches are taken before two points of one self-motion. More seeds are drawn
    (up to ``rounds``) while fewer than ``starts`` distinct solutions are found.
-2. **Track the whole path on the model from each** (:class:`~kinlearn.ik_qp.QPTracker`).
+2. **Track the whole path on the model from each** (:class:`~kinlearn.execute.ik_qp.QPTracker`).
 3. **If no track stayed within the tolerance**, the tracks of the ``retry_starts`` starts that
-   got furthest are repaired (:meth:`~kinlearn.ik_qp.QPTracker.repair`): from ``back`` s
+   got furthest are repaired (:meth:`~kinlearn.execute.ik_qp.QPTracker.repair`): from ``back`` s
    before each left the tolerance, tracked again with a few constant self-motion rates
    (``drifts``, fractions of the velocity limits along a null-space direction carried through
    the path), the furthest kept and repaired in turn. Near the velocity limits only some
@@ -37,8 +37,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinlearn.ik_qp import JointLimits, QPRegulator, QPSettings, QPTrack, QPTracker
-from kinlearn.pose_model import PoseModel
+from kinlearn.execute.ik_qp import JointLimits, QPRegulator, QPSettings, QPTrack, QPTracker
+from kinlearn.model.pose_model import PoseModel
 
 log = logging.getLogger(__name__)
 
@@ -178,10 +178,11 @@ def plan_path(
     plan: PlanSettings | None = None,
     starts: np.ndarray | None = None,
 ) -> PathPlan:
-    """Track ``path`` (a :class:`~kinlearn.paths.DesiredPath`) from distinct solutions of its
-    first pose and keep the best (module docstring). ``limits``: the IK's box and the rate
-    limits; ``starts``: start solutions to use instead of the search. If no solution of the
-    first pose converges, the path is tracked from ``home`` (its errors then say so)."""
+    """Track ``path`` (a :class:`~kinlearn.execute.tasks.DesiredPath`) from distinct
+    solutions of its first pose and keep the best (module docstring). ``limits``: the IK's
+    box and the rate limits; ``starts``: start solutions to use instead of the search. If no
+    solution of the first pose converges, the path is tracked from ``home`` (its errors then
+    say so)."""
     settings = settings or QPSettings()
     plan = plan or PlanSettings()
     t0 = time.perf_counter()

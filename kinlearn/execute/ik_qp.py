@@ -1,10 +1,10 @@
-"""Differential IK as one small QP per step, on a :class:`~kinlearn.pose_model.PoseModel`.
+"""Differential IK as one small QP per step, on a :class:`~kinlearn.model.pose_model.PoseModel`.
 
 The IK sees only the model's pose and Jacobian; it never touches a simulator.
 
 **The frame.** From the model's pose ``[p̂, rpy]`` and Jacobian rows ``[J_p; J_rpy]``:
 ``R̂ = R(rpy)`` and the base-frame angular Jacobian ``J_ω = E(rpy)·J_rpy``
-(:mod:`kinlearn.rotations`). A model with ``frame_and_jacobian(θ) → (p, R, J_p, J_ω)``
+(:mod:`kinlearn.geometry.rotations`). A model with ``frame_and_jacobian(θ) → (p, R, J_p, J_ω)``
 gives them directly, with no RPY on the way.
 
 **The task** of step ``k`` (IK step ``h``, feedback gain ``K``, ``κ = min(K·h, 1)``)::
@@ -12,7 +12,7 @@ gives them directly, with no RPY on the way.
     A = W [J_p ; C J_ω]
     b = W [Δp_d + κ (p_d − p̂) ;  C (log(R*_{k+1} R*_kᵀ) + κ log(R*_k R̂ᵀ))]
 
-with rotation errors on SO(3) (:mod:`kinlearn.so3`), ``W`` the row weights (1 for metres,
+with rotation errors on SO(3) (:mod:`kinlearn.geometry.so3`), ``W`` the row weights (1 for metres,
 ``angle_weight·ℓ`` for radians, ℓ the model's length scale) and only the controlled
 components. **Orientation masks** (a subset of roll, pitch, yaw; ZYX, ``R = Rz(γ)Ry(β)Rx(α)``):
 a free angle is a free rotation, about the tool's x axis (roll), the axis ``Rz(γ)·y``
@@ -29,7 +29,7 @@ gimbal lock; the error of a partial mask is ``|C log(R* R̂ᵀ)|``.
     minimise ½‖A x − b‖² + ½λ²‖x − c·g‖²      s.t.  l ≤ x ≤ u
 
 - ``λ² = λ0² + λ1²·clip(1 − σ²_min/ε², 0, 1)`` (σ of ``A``, all scaled by ℓ), as
-  :mod:`kinlearn.ik`: damped least squares, bounded at singularities.
+  :mod:`kinlearn.execute.ik`: damped least squares, bounded at singularities.
 - The redundancy: unconstrained, the minimiser is ``x = A⁺_λ b + c·P_N g`` exactly, with
   ``A⁺_λ = Aᵀ(AAᵀ + λ²I)⁻¹`` and ``P_N = I − A⁺_λ A`` (since ``λ²(AᵀA + λ²I)⁻¹ = P_N``):
   the posture ``g`` acts in the task's null space only. ``g = h·θ̇_p`` with, per joint,
@@ -50,7 +50,7 @@ wrapper costs about 5× more per solve). Like an active-set solver's first itera
 unconstrained minimiser is computed first: when it is inside the bounds it *is* the QP's
 solution; otherwise DAQP solves the QP (``solver_steps`` counts those steps).
 
-**The paper's scheme** (``θ̇ = Ĵ⁺Ṗ_d``, ``K = 0``) stays :class:`kinlearn.ik.PathTracker`.
+**The paper's scheme** (``θ̇ = Ĵ⁺Ṗ_d``, ``K = 0``) stays :class:`kinlearn.execute.ik.PathTracker`.
 
 **Regulation** (:class:`QPRegulator`): the same rows with ``κ = 1`` and no feed-forward,
 Levenberg–Marquardt damping ``λ²`` per target (÷3 when a step lowers the model's error,
@@ -67,11 +67,22 @@ from dataclasses import dataclass, field
 import daqp
 import numpy as np
 
-from kinlearn import so3
 from kinlearn.errors import IKError
-from kinlearn.ik import IKSettings, RegulationResult, TrackingResult, gimbal_lock, length_scale
-from kinlearn.pose_model import PoseModel
-from kinlearn.rotations import matrix_from_rpy, rpy_from_matrix, rpy_rate_matrix, wrap_angle
+from kinlearn.execute.ik import (
+    IKSettings,
+    RegulationResult,
+    TrackingResult,
+    gimbal_lock,
+    length_scale,
+)
+from kinlearn.geometry import so3
+from kinlearn.geometry.rotations import (
+    matrix_from_rpy,
+    rpy_from_matrix,
+    rpy_rate_matrix,
+    wrap_angle,
+)
+from kinlearn.model.pose_model import PoseModel
 
 try:  # LAPACK without numpy.linalg's per-call overhead (the one-configuration step)
     from scipy.linalg.lapack import dposv, dpotrf
@@ -83,7 +94,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class QPSettings(IKSettings):
-    """:class:`~kinlearn.ik.IKSettings` plus what the QP adds (all have working defaults)."""
+    """:class:`~kinlearn.execute.ik.IKSettings` plus what the QP adds (working defaults)."""
 
     limit_fraction: float = 0.95  # of the velocity / acceleration limits a step may use
     curvature: bool = True  # feed the last step's second-order residual forward
@@ -510,7 +521,7 @@ class _Rows:
 
 
 def _rpy_one(R: list[float]) -> tuple[float, float, float]:
-    """ZYX angles of nine floats (as :func:`kinlearn.rotations.rpy_from_matrix`)."""
+    """ZYX angles of nine floats (as :func:`kinlearn.geometry.rotations.rpy_from_matrix`)."""
     return (
         math.atan2(R[7], R[8]),
         math.atan2(-R[6], math.hypot(R[0], R[3])),
@@ -632,7 +643,7 @@ class QPTracker:
         return _Stepper(self, np.asarray(mask, dtype=bool), h, scale, drift)
 
     def track(self, path, theta0: np.ndarray, *, dt: float) -> QPTrack:
-        """Track ``path`` (a :class:`~kinlearn.paths.DesiredPath`) from ``θ0`` at step ``dt``."""
+        """Track ``path`` (a :class:`~kinlearn.execute.tasks.DesiredPath`) from ``θ0``."""
         return self.track_many(path, np.asarray(theta0, dtype=float)[None], dt=dt)[0]
 
     def track_many(
@@ -649,7 +660,7 @@ class QPTracker:
 
         ``prune = (position, angle)``: once some track is still within these errors, a track
         that has left them stops there (``complete = False``): it can no longer be chosen by
-        :func:`kinlearn.ik_plan.plan_path`, whatever its margins.
+        :func:`kinlearn.execute.ik_plan.plan_path`, whatever its margins.
         """
         data = _PathData(path, dt)
         starts = np.atleast_2d(np.asarray(starts, dtype=float))
@@ -983,7 +994,8 @@ class _Run:
 
 class QPRegulator:
     """Batched regulation with the step QP (module docstring). It has the interface of
-    :class:`kinlearn.ik.Regulator`, so :func:`kinlearn.ik.solve_within` runs it too."""
+    :class:`kinlearn.execute.ik.Regulator`, so :func:`kinlearn.execute.ik.solve_within` runs
+    it too."""
 
     def __init__(
         self,

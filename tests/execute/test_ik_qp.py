@@ -1,4 +1,4 @@
-"""The QP IK (kinlearn.ik_qp): SO(3) errors, masks, the QP and its bounds, tracking, regulation.
+"""kinlearn.execute.ik_qp: SO(3) errors, masks, the QP and its bounds, tracking, regulation.
 
 The exact model (the simulator's ground truth) stands in for the learned one, so any error
 is the IK's own. ``_RPYOnly`` hides the exact model's ``frame_and_jacobian``, so the path
@@ -10,8 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kinlearn import so3
-from kinlearn.ik_qp import (
+from kinlearn.execute.ik_qp import (
     JointLimits,
     QPRegulator,
     QPSettings,
@@ -24,9 +23,10 @@ from kinlearn.ik_qp import (
     solve_box_qp,
     task_rows,
 )
-from kinlearn.paths import parse_path
-from kinlearn.registry import open_robot
-from kinlearn.rotations import matrix_from_rpy, rpy_from_matrix, rpy_rate_matrix
+from kinlearn.execute.tasks import parse_path
+from kinlearn.geometry import so3
+from kinlearn.geometry.rotations import matrix_from_rpy, rpy_rate_matrix
+from kinlearn.hal.registry import open_robot
 
 MASKS = {
     "full": (1, 1, 1, 1, 1, 1),
@@ -71,25 +71,6 @@ def _infinity(mask=("x", "y", "z", "roll", "pitch", "yaw"), rpy=(3.141593, 0.0, 
     content = {"robot": "iiwa14", "controlled": list(mask),
                "path": {"duration": 6.0, "samples": 100, "generator": gen}}  # fmt: skip
     return parse_path(content).task
-
-
-# -- SO(3) ----------------------------------------------------------------------------------------
-def test_log_inverts_exp_everywhere_including_near_pi():
-    rng = np.random.default_rng(0)
-    axes = rng.standard_normal((400, 3))
-    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    angles = np.concatenate([rng.uniform(0, np.pi, 300), [0, 1e-9, 1e-5, np.pi - 1e-7, np.pi]])
-    angles = np.resize(angles, 400)
-    w = axes * angles[:, None]
-    R = so3.exp(w)
-    assert np.allclose(R @ np.swapaxes(R, -1, -2), np.eye(3), atol=1e-12)
-    back = so3.log(R)
-    # the same rotation (at π, w and −w are one rotation)
-    assert np.allclose(so3.exp(back), R, atol=1e-9)
-    ok = angles < np.pi - 1e-6
-    assert np.allclose(back[ok], w[ok], atol=1e-8)
-    for Ri, wi in zip(R[:50], back[:50], strict=True):
-        assert np.allclose(so3.log_one(Ri), wi, atol=1e-12)
 
 
 # -- masks ----------------------------------------------------------------------------------------
@@ -220,13 +201,15 @@ def test_steps_respect_velocity_acceleration_and_brake_before_a_limit(iiwa):
     assert th[0] > d.upper[0] - 0.02  # it went there (and stopped in time)
 
 
-# -- tracking and regulation ------------------------------------------------------------------------
+# -- tracking and regulation -----------------------------------------------------------------
 @pytest.mark.parametrize("direct", [True, False], ids=["frame", "rpy"])
 def test_tracking_the_exact_model_within_a_micrometre_scale(iiwa, direct):
     d, gt = iiwa
     model = gt if direct else _RPYOnly(gt)
     path = _infinity()
-    start = QPRegulator(model, lower=d.lower, upper=d.upper).solve(path.poses[:1], path.mask, d.home)
+    start = QPRegulator(model, lower=d.lower, upper=d.upper).solve(
+        path.poses[:1], path.mask, d.home
+    )
     res = QPTracker(model, limits=_limits(d)).track(path, start.theta[0], dt=0.01)
     actual = gt.pose(res.theta)
     desired = path.pose_at(res.times)

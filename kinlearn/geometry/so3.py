@@ -2,7 +2,7 @@
 
 A rotation error inside the IK is the rotation vector ``log(R_d R̂ᵀ)`` in the base
 frame, so it is defined everywhere (no RPY gimbal lock); RPY appears only in files and
-reports (:mod:`kinlearn.rotations`). For ``R = exp([ω]×)`` with ``φ = ‖ω‖``::
+reports (:mod:`kinlearn.geometry.rotations`). For ``R = exp([ω]×)`` with ``φ = ‖ω‖``::
 
     R = I + sin φ [a]× + (1 − cos φ) [a]×²,   a = ω/φ
     φ = atan2(‖s‖, (tr R − 1)/2),   s = vee(R − Rᵀ)/2 = sin φ · a
