@@ -53,7 +53,7 @@ from kinlearn.hal.registry import load_robot_config, open_robot
 
 FRACTION = 0.9  # of every limit the witness may use
 FAMILIES_ARM = ("sines", "spline", "sweep", "circle_down", "rise_down", "turn_down",
-                "circle_down_tilt", "turn_down_tilt")  # fmt: skip
+                "circle_down_tilt", "rise_down_tilt")  # fmt: skip
 FAMILIES_JOINT = ("sines", "spline", "sweep")
 GRID = 600  # samples of σ the witness is built and checked on
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool z along −z of the base (yaw 0)

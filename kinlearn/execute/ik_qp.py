@@ -4,46 +4,59 @@ The IK sees only the model's pose and Jacobian; it never touches a simulator.
 
 **The frame.** From the model's pose ``[p̂, rpy]`` and Jacobian rows ``[J_p; J_rpy]``:
 ``R̂ = R(rpy)`` and the base-frame angular Jacobian ``J_ω = E(rpy)·J_rpy``
-(:mod:`kinlearn.geometry.rotations`). A model with ``frame_and_jacobian(θ) → (p, R, J_p, J_ω)``
-gives them directly, with no RPY on the way.
+(:mod:`kinlearn.geometry.rotations`). A model with ``frame_and_jacobian(θ) → (p, R, J_p,
+J_ω)`` gives them directly, with no RPY on the way.
 
 **The task** of step ``k`` (IK step ``h``, feedback gain ``K``, ``κ = min(K·h, 1)``)::
 
     A = W [J_p ; C J_ω]
-    b = W [Δp_d + κ (p_d − p̂) ;  C (log(R*_{k+1} R*_kᵀ) + κ log(R*_k R̂ᵀ))]
+    b = W [Δp_d + κ (p_d − p̂) ;  C (log(R*_{k+1} R*_kᵀ) + κ log(R*_k R̂ᵀ))] − s_{k−1}
 
-with rotation errors on SO(3) (:mod:`kinlearn.geometry.so3`), ``W`` the row weights (1 for metres,
-``angle_weight·ℓ`` for radians, ℓ the model's length scale) and only the controlled
-components. **Orientation masks** (a subset of roll, pitch, yaw; ZYX, ``R = Rz(γ)Ry(β)Rx(α)``):
-a free angle is a free rotation, about the tool's x axis (roll), the axis ``Rz(γ)·y``
-(pitch) or the base z axis (yaw) — the columns of ``E``. ``R*`` is the desired rotation
-with the free angles taken from ``R̂``, and ``C`` an orthonormal basis of the angular
-velocities orthogonal to the free axes: all three controlled, ``C = I``; one free axis,
-the plane orthogonal to it; one controlled angle, its row of ``E⁻¹`` normalised (roll
-``[cγ, sγ, 0]``, pitch ``[−sγ, cγ, 0]``, yaw ``[sβcγ, sβsγ, cβ]``). Nothing divides by
-``cos β``: yaw-free tilt tasks, pointing tasks (roll free) and full poses have no
-gimbal lock; the error of a partial mask is ``|C log(R* R̂ᵀ)|``.
+with rotation errors on SO(3) (:mod:`kinlearn.geometry.so3`), ``W`` the row weights (1 for
+metres, ``angle_weight·ℓ`` for radians, ℓ the model's length scale) and only the controlled
+components. ``s_{k−1}`` (``curvature``) is the last step's second-order residual, the
+error the linear model predicted after it minus the error found: fed forward once more,
+it cancels the ``½ xᵀ∇²P x`` a first-order step leaves (on the exact iiwa14, the infinity
+path's largest error drops from 5 µm to 0.05 µm).
+
+**Orientation masks** (a subset of roll, pitch, yaw; ZYX, ``R = Rz(γ)Ry(β)Rx(α)``): a free
+angle is a free rotation, about the tool's x axis (roll), the axis ``Rz(γ)·y`` (pitch) or
+the base z axis (yaw) — the columns of ``E``. ``R*`` is the desired rotation with the free
+angles taken from ``R̂``, and ``C`` an orthonormal basis of the angular velocities
+orthogonal to the free axes: all three controlled, ``C = I``; one free axis, the plane
+orthogonal to it; one controlled angle, its row of ``E⁻¹`` normalised (roll ``[cγ, sγ,
+0]``, pitch ``[−sγ, cγ, 0]``, yaw ``[sβcγ, sβsγ, cβ]``). Nothing divides by ``cos β``:
+yaw-free tilt tasks, pointing tasks (roll free) and full poses have no gimbal lock. The
+error of a partial mask, ``|C log(R* R̂ᵀ)|``, is the rotation to the nearest orientation
+with the desired controlled angles (yaw free: a roll error δ counts ``δ·cos β``).
 
 **The QP** in the step ``x = Δθ``::
 
-    minimise ½‖A x − b‖² + ½λ²‖x − c·g‖²      s.t.  l ≤ x ≤ u
+    minimise ½‖A x − b‖² + ½λ²‖x − g‖²      s.t.  l ≤ x ≤ u
 
 - ``λ² = λ0² + λ1²·clip(1 − σ²_min/ε², 0, 1)`` (σ of ``A``, all scaled by ℓ), as
   :mod:`kinlearn.execute.ik`: damped least squares, bounded at singularities.
-- The redundancy: unconstrained, the minimiser is ``x = A⁺_λ b + c·P_N g`` exactly, with
+- The redundancy: unconstrained, the minimiser is ``x = A⁺_λ b + P_N g`` exactly, with
   ``A⁺_λ = Aᵀ(AAᵀ + λ²I)⁻¹`` and ``P_N = I − A⁺_λ A`` (since ``λ²(AᵀA + λ²I)⁻¹ = P_N``):
-  the posture ``g`` acts in the task's null space only. ``g = h·θ̇_p`` with, per joint,
-  ``u = (θ − mid)/half`` over the IK's box and ``θ̇_p = −k_p·half·u/(1 − u²)`` (the gradient
-  flow of ``−½Σ log(1 − u²)``: away from the position limits), plus optionally
-  ``k_s·∇ log det(AAᵀ/ℓ² + δ²I)`` (away from the task's singularities; finite
-  differences, refreshed every ``singularity_every`` steps). ``c ≤ 1`` keeps the
-  null-space motion ``c·P_N g`` within ``posture_speed`` of the velocity limits.
-- Bounds, per joint (``f`` = ``limit_fraction``; ``v``, ``a`` the velocity and acceleration
-  limits): position ``lo − θ ≤ x ≤ hi − θ``; braking room ``x ≤ −f a h² + √((f a h²)² +
-  2 f a h² (hi − θ))`` and its mirror (the next state can still stop before the limit,
-  Flacco et al. 2015); velocity ``|x| ≤ f·v·h``; acceleration ``|x − x_prev| ≤ f·a·h²``
-  clipped into the others (a start outside the box returns at the velocity limit; the
-  acceleration bound yields first).
+  the posture ``g`` moves the joints in the task's null space only. ``g = h·θ̇_p``: per
+  joint, with ``u = (θ − mid)/half`` over the IK's box, ``θ̇_p = −k_p·half·sign(u)·
+  s²/(1 − |u|)``, ``s = max(0, (|u| − u₀)/(1 − u₀))`` (``u₀ = posture_start``): nothing
+  near the middle — the minimum-norm step keeps the joint speeds lowest, which matters near
+  the velocity limits — and a pull growing without bound towards a limit; optionally
+  ``k_s·∇ log det(AAᵀ/ℓ² + δ²I)`` away from the task's singularities (finite differences,
+  every ``singularity_every`` steps; off by default: it did not help on the paths that
+  failed). ``‖g‖`` stays within ``posture_speed`` × the smallest velocity limit × ``h``.
+  A planner may add a constant self-motion ``drift``: ``drift × h`` along a null-space
+  direction carried from step to step (each step's ``P_N`` of the last one).
+- Bounds, per joint (``f`` = ``limit_fraction``; ``v``, ``a``, ``j`` the velocity,
+  acceleration and jerk limits; ``x₁``, ``x₂`` the last two steps): position ``lo − θ ≤ x
+  ≤ hi − θ``; braking room ``x ≤ −f a h² + √((f a h²)² + 2 f a h² (hi − θ))`` and its
+  mirror (the next state can still stop before the limit, Flacco et al. 2015); velocity
+  ``|x| ≤ f v h``, less ``A²/2J`` while accelerating (``A = x₁ − x₂``, ``J = f j h³``: what
+  ramping the acceleration down at the jerk limit still adds); acceleration ``|x − x₁| ≤ f
+  a h²``; jerk ``|x − 2x₁ + x₂| ≤ J``. Each later bound is clipped into the earlier ones
+  (position first), so the box is never empty: a start outside the limits comes back at
+  the velocity limit, and the jerk bound yields first.
 
 The QP is solved by DAQP (dual active set), through its direct API (the ``qpsolvers``
 wrapper costs about 5× more per solve). Like an active-set solver's first iterate, the
@@ -54,8 +67,9 @@ solution; otherwise DAQP solves the QP (``solver_steps`` counts those steps).
 
 **Regulation** (:class:`QPRegulator`): the same rows with ``κ = 1`` and no feed-forward,
 Levenberg–Marquardt damping ``λ²`` per target (÷3 when a step lowers the model's error,
-×4 when not), the position limits and a per-iteration step bound as QP bounds, and the
-posture projected into the null space (with ``λ0``); a whole batch of targets at once.
+×4 when not), the position limits and a per-iteration step bound as QP bounds (and, if
+``regulation_posture > 0``, the posture projected into the null space with ``λ0``); a
+whole batch of targets at once.
 """
 
 from __future__ import annotations
@@ -96,15 +110,21 @@ log = logging.getLogger(__name__)
 class QPSettings(IKSettings):
     """:class:`~kinlearn.execute.ik.IKSettings` plus what the QP adds (working defaults)."""
 
-    limit_fraction: float = 0.95  # of the velocity / acceleration limits a step may use
+    limit_fraction: float = 0.94  # of the rate limits a step may use (inside the smoother's 0.95)
     curvature: bool = True  # feed the last step's second-order residual forward
     posture_gain: float = 0.5  # k_p, 1/s: null-space pull away from the position limits
-    posture_start: float = 0.5  # |u| (fraction of the half range from the middle) where it starts
+    posture_start: float = 0.7  # |u| (fraction of the half range from the middle) where it starts
     posture_speed: float = 0.3  # largest null-space motion, fraction of the velocity limit
     singularity_gain: float = 0.0  # k_s, rad²/s: null-space push away from singularities
     singularity_every: int = 20  # IK steps between refreshes of its gradient
     singularity_floor: float = 1e-3  # δ in log det(AAᵀ/ℓ² + δ²I)
     regulation_posture: float = 0.0  # regulation: fraction of the posture flow per iteration
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.posture_start < 1.0:
+            raise ValueError(f"posture_start: in [0, 1), not {self.posture_start!r}")
+        if not 0.0 < self.limit_fraction <= 1.0:
+            raise ValueError(f"limit_fraction: in (0, 1], not {self.limit_fraction!r}")
 
 
 # -- frames, task rows, bounds -----------------------------------------------------------------
@@ -252,9 +272,10 @@ class JointLimits:
     upper: np.ndarray
     velocity: np.ndarray | None = None
     acceleration: np.ndarray | None = None
+    jerk: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for key in ("lower", "upper", "velocity", "acceleration"):
+        for key in ("lower", "upper", "velocity", "acceleration", "jerk"):  # copies
             v = getattr(self, key)
             if v is not None:
                 object.__setattr__(self, key, np.array(v, dtype=np.float64))
@@ -267,38 +288,8 @@ class JointLimits:
 
     def inset(self, margin: float) -> JointLimits:
         return JointLimits(
-            self.lower + margin, self.upper - margin, self.velocity, self.acceleration
+            self.lower + margin, self.upper - margin, self.velocity, self.acceleration, self.jerk
         )
-
-
-class StepBounds:
-    """``(l, u)`` of the step ``x = Δθ`` at IK step ``h`` (module docstring); broadcasts
-    over rows of ``theta``."""
-
-    def __init__(self, limits: JointLimits, h: float, fraction: float) -> None:
-        self.lower, self.upper = limits.lower, limits.upper
-        self.ah2 = None if limits.acceleration is None else fraction * limits.acceleration * h * h
-        self.vh = None if limits.velocity is None else fraction * h * limits.velocity
-        if self.ah2 is not None:
-            self.q, self.two_ah2 = self.ah2 * self.ah2, 2.0 * self.ah2
-
-    def __call__(self, theta: np.ndarray, previous: np.ndarray | None = None):
-        mx, mn = np.maximum, np.minimum
-        lo = self.lower - theta
-        hi = self.upper - theta
-        ah2 = self.ah2
-        if ah2 is not None:
-            hi = mn(hi, np.sqrt(self.q + self.two_ah2 * mx(hi, 0.0)) - ah2)
-            lo = mx(lo, ah2 - np.sqrt(self.q - self.two_ah2 * mn(lo, 0.0)))
-        vh = self.vh
-        if vh is not None:
-            lo = mn(mx(lo, -vh), vh)
-            hi = mn(mx(hi, -vh), vh)
-        lo = mn(lo, hi)
-        if previous is not None and ah2 is not None:
-            a, b = previous - ah2, previous + ah2
-            return mn(mx(a, lo), hi), mn(mx(b, lo), hi)
-        return lo, hi
 
 
 def posture_flow(theta: np.ndarray, limits: JointLimits, gain: float, start: float) -> np.ndarray:
@@ -433,17 +424,28 @@ class _Rows:
         self.A = np.empty((self.m, n))
         self.direct = getattr(model, "frame_and_jacobian", None)
 
-    def build(self, theta, desired, desired_next, kappa, Rd=None, ff_rot=None):
-        """``(A, b, pose, position error, angle error)``; ``desired``/``desired_next`` as
-        lists; ``Rd`` (nine floats) and ``ff_rot`` (three) precomputed for a full mask."""
+    def frames(self, theta: np.ndarray) -> list:
+        """The model's frame of each row of ``theta (B, n)``, one batched call, as
+        :meth:`build` takes it."""
+        if self.direct is not None:
+            p, R, Jp, Jw = self.direct(theta)
+            return list(zip(p, R, Jp, Jw, strict=True))
+        P, J = self.model.pose_and_jacobian(theta)
+        return list(zip(P, J, strict=True))
+
+    def build(self, theta, desired, desired_next, kappa, Rd=None, ff_rot=None, frame=None):
+        """``(A, b, pose, position error, angle error)``, ``b`` and ``pose`` as lists (and the
+        weighted error rows in ``self.ew``); ``desired``/``desired_next`` as lists; ``Rd``
+        (nine floats) and ``ff_rot`` (three) precomputed for a full mask; ``frame``: the
+        model's output at ``theta`` if already evaluated (:meth:`frames`)."""
         A, np_, na = self.A, self.np_, self.na
         E = None
         if self.direct is not None:
-            p, R, Jp, Jw = self.direct(theta)
+            p, R, Jp, Jw = self.direct(theta) if frame is None else frame
             Rf = R.ravel().tolist()
             pose = [*p.tolist(), *_rpy_one(Rf)]
         else:
-            P, J = self.model.pose_and_jacobian(theta)
+            P, J = self.model.pose_and_jacobian(theta) if frame is None else frame
             pose = P.tolist()
             Jp, Jr = J[:3], J[3:]
             if na:
@@ -517,7 +519,7 @@ class _Rows:
             else:
                 np.dot(np.array(rows), Jw, out=A[np_:])
         self.ew = ew
-        return A, np.array(b), pose, pos_err, ang_err
+        return A, b, pose, pos_err, ang_err
 
 
 def _rpy_one(R: list[float]) -> tuple[float, float, float]:
@@ -542,6 +544,7 @@ class _StepSolver:
         self.lam0_I = self.lam0 * np.eye(m)
         self.m, self.n = m, n
         self.ramped = False  # the last step needed the damping ramp
+        self.always_daqp = False  # benchmarks: solve every step's QP by DAQP
 
     def damping(self, M: np.ndarray) -> float:
         """``λ²`` from ``M = AAᵀ``: one Cholesky of ``M − ε²I`` decides whether
@@ -582,7 +585,7 @@ class _StepSolver:
             x = Aty[:, 0] + g - Aty[:, 1]  # A⁺b + P_N g
             Nt = None if transport is None else transport - Aty[:, 2]
         xs = x.tolist()
-        if all(a <= v <= c for a, v, c in zip(lo, xs, hi, strict=True)):
+        if not self.always_daqp and all(a <= v <= c for a, v, c in zip(lo, xs, hi, strict=True)):
             return x, False, Nt
         H = np.dot(A.T, A)
         H.flat[:: self.n + 1] += lam2
@@ -632,8 +635,8 @@ class QPTracker:
         self.settings = settings or QPSettings()
         as_array = lambda a: None if a is None else np.asarray(a, dtype=float)  # noqa: E731
         self.limits = JointLimits(
-            as_array(limits.lower), as_array(limits.upper),
-            as_array(limits.velocity), as_array(limits.acceleration),
+            as_array(limits.lower), as_array(limits.upper), as_array(limits.velocity),
+            as_array(limits.acceleration), as_array(limits.jerk),
         ).inset(self.settings.limit_margin)  # fmt: skip
         self.n = self.limits.lower.size
 
@@ -670,9 +673,15 @@ class QPTracker:
             for th0, c in zip(starts, drifts, strict=True)
         ]
         alive = list(range(len(runs)))
+        rows = runs[0].stepper.rows if runs else None
         for k in range(data.steps):
-            for i in alive:
-                runs[i].advance(k)
+            if len(alive) > 1:  # the model once for every track (its batched evaluation)
+                frames = rows.frames(np.stack([runs[i].theta[k] for i in alive]))
+                for i, fr in zip(alive, frames, strict=True):
+                    runs[i].advance(k, fr)
+            else:
+                for i in alive:
+                    runs[i].advance(k)
             if prune is not None and len(alive) > 1:
                 within = [i for i in alive if runs[i].within(*prune)]
                 if within and len(within) < len(alive):
@@ -802,6 +811,7 @@ class _Stepper:
         self.ah2 = (
             None if lim.acceleration is None else [f * h * h * a for a in lim.acceleration.tolist()]
         )
+        self.jh3 = None if lim.jerk is None else [f * h**3 * j for j in lim.jerk.tolist()]
         # the null-space motion stays within posture_speed of the smallest velocity limit
         self.cap = None if self.vh is None else s.posture_speed / f * min(self.vh)
         # beyond this distance to a limit the braking room exceeds the velocity bound
@@ -836,15 +846,16 @@ class _Stepper:
                     )[0]
                 ).tolist()  # fmt: skip
             g = [a + b for a, b in zip(g, self.sing, strict=True)]
-        if self.cap is not None:
-            norm = math.sqrt(sum(v * v for v in g))
-            if norm > self.cap:
-                g = [v * (self.cap / norm) for v in g]
+        norm = math.sqrt(sum(v * v for v in g))
+        if norm == 0.0:
+            return None  # no joint near a limit: the minimum-norm step
+        if self.cap is not None and norm > self.cap:
+            g = [v * (self.cap / norm) for v in g]
         return np.array(g)
 
-    def _bounds(self, th: list[float], prev: list[float] | None):
+    def _bounds(self, th: list[float], prev: list[float] | None, prev2: list[float] | None):
         lo, hi = [], []
-        vh_all, ah2_all = self.vh, self.ah2
+        vh_all, ah2_all, jh3_all = self.vh, self.ah2, self.jh3
         for j, t in enumerate(th):
             l, u = self.lower[j] - t, self.upper[j] - t
             if ah2_all is not None:
@@ -855,8 +866,17 @@ class _Stepper:
                     l = max(l, ah2 - math.sqrt(ah2 * ah2 - 2.0 * ah2 * l))
             if vh_all is not None:
                 vh = vh_all[j]
-                l = -vh if l < -vh else vh if l > vh else l
-                u = -vh if u < -vh else vh if u > vh else u
+                vu, vl = vh, -vh
+                if prev2 is not None and jh3_all is not None:
+                    # ramping the acceleration A to 0 at the jerk limit J still adds A²/2J
+                    acc = prev[j] - prev2[j]
+                    room = acc * acc / (2.0 * jh3_all[j])
+                    if acc > 0.0:
+                        vu = max(vh - room, 0.0)
+                    else:
+                        vl = min(room - vh, 0.0)
+                l = vl if l < vl else vu if l > vu else l
+                u = vl if u < vl else vu if u > vu else u
             if l > u:
                 l = u
             if prev is not None and ah2_all is not None:
@@ -864,38 +884,50 @@ class _Stepper:
                 a = l if a < l else u if a > u else a
                 b = l if b < l else u if b > u else b
                 l, u = a, b
+                if prev2 is not None and jh3_all is not None:
+                    c = 2.0 * prev[j] - prev2[j]
+                    a, b = c - jh3_all[j], c + jh3_all[j]
+                    a = l if a < l else u if a > u else a
+                    b = l if b < l else u if b > u else b
+                    l, u = a, b
             lo.append(l)
             hi.append(u)
         return lo, hi
 
-    def step(self, theta, desired, desired_next, previous=None, Rd=None, ff_rot=None):
+    def step(
+        self, theta, desired, desired_next, previous=None, Rd=None, ff_rot=None, previous2=None,
+        frame=None,
+    ):  # fmt: skip
         """``(Δθ, pose, position error, angle error, DAQP used)`` of one IK step;
-        ``desired``, ``desired_next`` and ``previous`` (the last step) as lists."""
-        A, b, pose, pe, ae = self.rows.build(theta, desired, desired_next, self.kappa, Rd, ff_rot)
+        ``desired``, ``desired_next``, ``previous`` and ``previous2`` (the last two steps) as
+        lists."""
+        A, b, pose, pe, ae = self.rows.build(
+            theta, desired, desired_next, self.kappa, Rd, ff_rot, frame
+        )
         th = theta.tolist()
-        ew = self.rows.ew
         if self.curvature:
+            ew = self.rows.ew
             b_lin = b
             if self.pred is not None:  # the last step's second-order residual, once more
-                b = b - (self.pred - np.array(ew))
+                b = [bi - (pi - ei) for bi, pi, ei in zip(b, self.pred, ew, strict=True)]
+        b = np.array(b)
         g = self._posture_step(theta, th) if self.posture else None
         self.k += 1
-        lo, hi = self._bounds(th, previous)
+        lo, hi = self._bounds(th, previous, previous2)
         if self.drift:
             t = self._drift_direction(theta) if self.ndir is None else self.ndir
             g = self.drift_step * t if g is None else g + self.drift_step * t
             x, used, Nt = self.solver.solve(A, b, g, lo, hi, transport=t)
-            big = (
-                float(np.max(np.abs(Nt) / self.v))
-                if self.v is not None
-                else float(np.max(np.abs(Nt)))
-            )
+            den = np.abs(Nt) / self.v if self.v is not None else np.abs(Nt)
+            big = float(np.max(den))
             if big > 0.0:
                 self.ndir = Nt / big
         else:
             x, used, _ = self.solver.solve(A, b, g, lo, hi)
         if self.curvature:  # the error the linear model predicts after this step
-            self.pred = b_lin + (1.0 - self.kappa) * np.array(ew) - np.dot(A, x)
+            q = 1.0 - self.kappa
+            ax = np.dot(A, x).tolist()
+            self.pred = [bl + q * e - a for bl, e, a in zip(b_lin, ew, ax, strict=True)]
         return x, pose, pe, ae, used
 
     def _drift_direction(self, theta: np.ndarray) -> np.ndarray:
@@ -919,7 +951,7 @@ class _Run:
         self.theta[0] = theta0
         self.dl, self.Rl, self.fl = data.dl, data.Rl, data.fl
         self.used = 0
-        self.prev = None
+        self.prev = self.prev2 = None
         self.k = 0  # steps done
         self.worst = (0.0, 0.0)
 
@@ -934,21 +966,24 @@ class _Run:
             track.angle_error[:k],
         )
         r.prev = (track.theta[k] - track.theta[k - 1]).tolist() if k > 0 else None
+        r.prev2 = (track.theta[k - 1] - track.theta[k - 2]).tolist() if k > 1 else None
         r.k = k
         if k > 0:
             r.worst = (float(np.max(r.pe[:k])), float(np.max(r.ae[:k])))
         r.used = track.solver_steps  # an upper bound: the steps of the part repeated and after
         return r
 
-    def advance(self, k: int) -> None:
+    def advance(self, k: int, frame=None) -> None:
         th = self.theta
         x, self.pose[k], pe, ae, u = self.stepper.step(
             th[k], self.dl[k], self.dl[k + 1], self.prev,
             None if self.Rl is None else self.Rl[k], None if self.fl is None else self.fl[k],
+            self.prev2, frame,
         )  # fmt: skip
         self.pe[k], self.ae[k] = pe, ae
         np.add(th[k], x, out=th[k + 1])
         self.used += u
+        self.prev2 = self.prev
         self.prev = x.tolist()
         self.k = k + 1
         if pe > self.worst[0] or ae > self.worst[1]:

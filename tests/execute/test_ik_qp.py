@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from kinlearn.execute.ik_plan import PlanSettings, plan_path
 from kinlearn.execute.ik_qp import (
     JointLimits,
     QPRegulator,
@@ -62,7 +63,7 @@ def iiwa():
 
 
 def _limits(d) -> JointLimits:
-    return JointLimits(d.lower, d.upper, d.velocity, d.acceleration)
+    return JointLimits(d.lower, d.upper, d.velocity, d.acceleration, d.jerk)
 
 
 def _infinity(mask=("x", "y", "z", "roll", "pitch", "yaw"), rpy=(3.141593, 0.0, 3.141593), **g):
@@ -142,6 +143,7 @@ def test_unconstrained_step_is_the_qp_minimiser_and_posture_stays_in_the_null_sp
         th = rng.uniform(d.lower, d.upper) * 0.7
         des = gt.pose(th + rng.normal(0, 1e-3, 7)).tolist()
         A, b, *_ = st.rows.build(th, des, des, 0.5)
+        b = np.array(b)
         if np.linalg.svd(A, compute_uv=False)[-1] ** 2 < st.solver.eps2:
             continue  # near a singularity the damped null space leaks into the task
         done += 1
@@ -169,14 +171,16 @@ def test_posture_flow_pulls_only_near_the_limits(iiwa):
     d, _ = iiwa
     lim = _limits(d)
     th = np.array([0.0, 0.5 * d.upper[1], -0.9 * d.upper[2], 0.99 * d.upper[3], 0, 0, 0])
-    f = posture_flow(th, lim, 1.0, 0.5)
-    assert f[0] == 0 and f[1] == 0  # within half the range: nothing
+    u0 = QPSettings().posture_start
+    f = posture_flow(th, lim, 1.0, u0)
+    assert f[0] == 0 and f[1] == 0  # within posture_start of the middle: nothing
     assert f[2] > 0 and f[3] < 0 and abs(f[3]) > abs(f[2])  # towards the middle, stronger nearer
     # the one-configuration step computes the same flow
     tracker = QPTracker(iiwa[1], limits=lim, settings=QPSettings(posture_speed=1e6))
     st = tracker.prepare(np.ones(6, bool), 0.005, 0.45)
     g = st._posture_step(th, th.tolist())
-    np.testing.assert_allclose(g, 0.005 * 0.5 * posture_flow(th, tracker.limits, 1.0, 0.5))
+    k = QPSettings().posture_gain
+    np.testing.assert_allclose(g, 0.005 * k * posture_flow(th, tracker.limits, 1.0, u0))
 
 
 def test_steps_respect_velocity_acceleration_and_brake_before_a_limit(iiwa):
@@ -225,10 +229,9 @@ def test_full_orientation_through_pitch_90_degrees_has_no_gimbal_lock(iiwa):
     """The old IK damps its RPY rows there; the SO(3) error does not see the RPY map."""
     d, gt = iiwa
     path = _infinity(rpy=(0.3, np.radians(89.99), -0.4), centre=[0.6, 0.0, 0.6], size=[0.1, 0.05])
-    reg = QPRegulator(gt, lower=d.lower, upper=d.upper)
-    start = reg.solve(path.poses[:1], path.mask, d.home)
-    assert start.converged[0]
-    res = QPTracker(gt, limits=_limits(d)).track(path, start.theta[0], dt=0.01)
+    plan = plan_path(gt, path, limits=_limits(d), home=d.home, dt=0.01,
+                     plan=PlanSettings(starts=4, seeds=8))  # fmt: skip
+    res = plan.track
     R_d = matrix_from_rpy(path.pose_at(res.times)[:, 3:])
     _, R = gt.fk(res.theta)
     angle = np.linalg.norm(so3.log(R_d @ np.swapaxes(R, -1, -2)), axis=1)
