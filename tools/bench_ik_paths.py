@@ -2,7 +2,7 @@
 
     python tools/bench_ik_paths.py [--count 200] [--robots iiwa14,paper7dof]
         [--model iiwa14=DIR --model paper7dof=DIR] [--jobs 1] [--out FILE.json]
-        [--parts paths,learned,step,plan,regulation,solvers]
+        [--parts paths,variants,learned,step,plan,regulation,solvers]
 
 - ``paths``: ``--count`` feasible paths per robot (``tools/feasible_paths.py``, seed
   ``--seed``), each planned on the **exact** model (the simulator's ground truth) with the
@@ -15,6 +15,10 @@
   executor's time warp would slow it (:meth:`TrajectorySmoother.time_warp`, margin 0.95, 20 ms
   grid; the share of path time it slows). *Tracked* = every sample within 0.1 mm and 0.1°,
   no time warp, no limit broken.
+  Soft robots (``soft3cc``) are redundant in a position-only task: their paths control x, y, z.
+- ``variants``: the QP IK with other settings (posture everywhere, none, the singularity
+  gradient on, no curvature feed-forward) on the first ``--variants-first`` paths: why the
+  defaults are what they are.
 - ``learned``: the same paths planned on a learned model (``--model``; the IK's box is the
   training range within the limits, as the executor's), executed open loop = evaluated on
   ground truth; mean ε_P against 2 × the model's held-out median tip error (model.json).
@@ -51,6 +55,7 @@ from kinlearn.execute.ik_plan import plan_path  # noqa: E402
 from kinlearn.execute.ik_qp import (  # noqa: E402
     JointLimits,
     QPRegulator,
+    QPSettings,
     masked_angle_error,
     position_error,
 )
@@ -110,13 +115,22 @@ def evaluate(gt, d, path, times, theta) -> dict:
     return out
 
 
+CONTROLLED = {"soft3cc": ("x", "y", "z")}  # soft robots: redundant in a position-only task
+
+
+def _paths(robot, count, seed):
+    controlled = CONTROLLED.get(robot, feasible_paths.COMPONENTS)
+    return feasible_paths.generate(robot, count, seed=seed, controlled=controlled)
+
+
 def _job(args) -> list[dict]:
-    """One chunk of paths of one robot: the QP IK and today's, and the learned model's."""
-    robot, indices, count, seed, model_dir = args
+    """One chunk of paths of one robot: the QP IK and today's, and the learned model's (or,
+    with ``variant``, the QP IK with other settings)."""
+    robot, indices, count, seed, model_dir, variant = args
     import torch  # noqa: F401  (only to pin its threads when a model loads it)
 
     torch.set_num_threads(1)
-    paths, _ = feasible_paths.generate(robot, count, seed=seed)
+    paths, _ = _paths(robot, count, seed)
     rows = []
     with open_robot(robot) as h:
         d = h.robot.configure()
@@ -135,7 +149,13 @@ def _job(args) -> list[dict]:
         p = paths[i]
         task = p.task()
         row = {"name": p.name, "family": p.family, "duration": p.duration, "robot": robot}
-        if model_dir is None:
+        if variant is not None:
+            plan = plan_path(
+                gt, task, limits=limits, home=d.home, dt=d.control_period,
+                settings=QPSettings(**variant),
+            )  # fmt: skip
+            row["variant"] = evaluate(gt, d, p, plan.track.times, plan.track.theta)
+        elif model_dir is None:
             t0, c0 = time.perf_counter(), time.process_time()
             plan = plan_path(gt, task, limits=limits, home=d.home, dt=d.control_period)
             row["qp_seconds"] = time.perf_counter() - t0
@@ -162,9 +182,10 @@ def _job(args) -> list[dict]:
     return rows
 
 
-def _run_paths(robot, count, seed, jobs, model_dir=None) -> list[dict]:
-    chunks = [list(range(i, count, jobs)) for i in range(jobs)]
-    args = [(robot, c, count, seed, model_dir) for c in chunks if c]
+def _run_paths(robot, count, seed, jobs, model_dir=None, variant=None, first=None) -> list[dict]:
+    todo = list(range(count if first is None else min(first, count)))
+    chunks = [todo[i::jobs] for i in range(jobs)]
+    args = [(robot, c, count, seed, model_dir, variant) for c in chunks if c]
     if jobs == 1:
         return _job(args[0])
     with ProcessPoolExecutor(jobs) as pool:
@@ -220,6 +241,24 @@ def bench_paths(robots, count, seed, jobs, out: dict) -> None:
                 f"      not tracked: {r['name']} {r['family']} {q['max_mm']:.4f} mm "
                 f"{q['max_deg']:.4f} deg broken={q['broken']} time scale {q['time_scale']:.3f}"
             )
+
+
+VARIANTS = {
+    "posture everywhere (posture_start 0)": {"posture_start": 0.0},
+    "no posture (minimum norm)": {"posture_gain": 0.0},
+    "singularity gradient on (k_s 0.05)": {"singularity_gain": 0.05},
+    "no curvature feed-forward": {"curvature": False},
+}
+
+
+def bench_variants(robots, count, seed, jobs, first, out: dict) -> None:
+    """The defaults against alternatives, on the first ``first`` paths of each robot."""
+    print(f"[variants] the QP IK's settings, first {first} paths, exact model ({_load()})")
+    for robot in robots:
+        for name, kw in VARIANTS.items():
+            rows = _run_paths(robot, count, seed, jobs, variant=kw, first=first)
+            out.setdefault("variants", {}).setdefault(robot, {})[name] = rows
+            print(f"  {robot} {name:38s}: {_summary(rows, 'variant')}")
 
 
 def _held_out_median_mm(model_dir: str) -> float:
@@ -291,25 +330,39 @@ def bench_step(models) -> None:
     th0 = start.theta[0]
     print(f"[step] IK step, learned iiwa14 model, one thread ({_load()}):")
     print(_us("model pose + Jacobian", _timeit(lambda: model.pose_and_jacobian(th0), 3000)))
-    times = np.arange(0.0, path.duration + 1e-12, d.control_period)
-    desired = path.pose_at(times).tolist()
+    from kinlearn.execute.ik_qp import _PathData
+
+    data = _PathData(path, d.control_period)  # what a track precomputes once per path
     for forced in (False, True):
-        st = tracker.prepare(path.mask, d.control_period, length_scale(model, th0))
+        st = tracker.prepare(path.mask, data.h, length_scale(model, th0))
         st.solver.always_daqp = forced  # every step's QP through DAQP
         th = th0.copy()
-        prev = None
-        wall, cpu = np.empty(len(times) - 1), np.empty(len(times) - 1)
+        prev = prev2 = None
+        wall, cpu = np.empty(data.steps), np.empty(data.steps)
         used = 0
-        for k in range(len(times) - 1):
+        for k in range(data.steps):
             t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-            x, _, _, _, u = st.step(th, desired[k], desired[k + 1], prev)
+            x, _, _, _, u = st.step(
+                th, data.dl[k], data.dl[k + 1], prev, data.Rl[k], data.fl[k], prev2
+            )
             c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
             th = th + x
-            prev = x.tolist()
+            prev2, prev = prev, x.tolist()
             used += u
             wall[k], cpu[k] = (t1 - t0) * 1e-9, (c1 - c0) * 1e-9
         what = "every QP by DAQP" if forced else f"as run (DAQP on {used} of {len(wall)})"
         print(_us(f"step along the path, {what}", (wall, cpu), "  (target <= 50 us)"))
+    old = PathTracker(model, lower=d.lower, upper=d.upper)
+    scale = length_scale(model, th0)
+    D = np.asarray(data.desired)
+    th = th0.copy()
+    wall, cpu = np.empty(data.steps), np.empty(data.steps)
+    for k in range(data.steps):
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        th = old.step(th, D[k], D[k + 1], path.mask, data.h, scale=scale)[0]
+        c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+        wall[k], cpu[k] = (t1 - t0) * 1e-9, (c1 - c0) * 1e-9
+    print(_us("today's step (DLS + clamping)", (wall, cpu)))
 
 
 def bench_plan(models, count, seed) -> None:
@@ -323,7 +376,7 @@ def bench_plan(models, count, seed) -> None:
         np.maximum(d.lower, lo), np.minimum(d.upper, hi), d.velocity, d.acceleration, d.jerk
     )
     tasks = [("shipped infinity", load_path(shipped_paths()["iiwa14/infinity"]).task)]
-    paths, _ = feasible_paths.generate("iiwa14", min(count, 8), seed=seed)
+    paths, _ = _paths("iiwa14", min(count, 8), seed)
     tasks += [(f"{p.name} {p.family} {p.duration:.1f} s", p.task()) for p in paths]
     print(f"[plan] 100-sample paths with the start search, learned iiwa14 model ({_load()}):")
     for name, task in tasks:
@@ -399,6 +452,7 @@ def main() -> None:
     ap.add_argument("--robots", default="iiwa14,paper7dof")
     ap.add_argument("--model", action="append", default=[], help="ROBOT=MODEL_DIR")
     ap.add_argument("--parts", default="paths,learned,step,plan,regulation,solvers")
+    ap.add_argument("--variants-first", type=int, default=48, help="paths per robot (variants)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", help="write every path's figures here (JSON)")
     args = ap.parse_args()
@@ -408,6 +462,8 @@ def main() -> None:
     out: dict = {"load": os.getloadavg(), "count": args.count, "seed": args.seed}
     if "paths" in parts:
         bench_paths(robots, args.count, args.seed, args.jobs, out)
+    if "variants" in parts:
+        bench_variants(robots, args.count, args.seed, args.jobs, args.variants_first, out)
     if "learned" in parts and models:
         bench_learned(models, args.count, args.seed, args.jobs, out)
     if "step" in parts and models:

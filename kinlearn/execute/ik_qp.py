@@ -49,14 +49,16 @@ with the desired controlled angles (yaw free: a roll error δ counts ``δ·cos �
   A planner may add a constant self-motion ``drift``: ``drift × h`` along a null-space
   direction carried from step to step (each step's ``P_N`` of the last one).
 - Bounds, per joint (``f`` = ``limit_fraction``; ``v``, ``a``, ``j`` the velocity,
-  acceleration and jerk limits; ``x₁``, ``x₂`` the last two steps): position ``lo − θ ≤ x
-  ≤ hi − θ``; braking room ``x ≤ −f a h² + √((f a h²)² + 2 f a h² (hi − θ))`` and its
-  mirror (the next state can still stop before the limit, Flacco et al. 2015); velocity
-  ``|x| ≤ f v h``, less ``A²/2J`` while accelerating (``A = x₁ − x₂``, ``J = f j h³``: what
-  ramping the acceleration down at the jerk limit still adds); acceleration ``|x − x₁| ≤ f
-  a h²``; jerk ``|x − 2x₁ + x₂| ≤ J``. Each later bound is clipped into the earlier ones
-  (position first), so the box is never empty: a start outside the limits comes back at
-  the velocity limit, and the jerk bound yields first.
+  acceleration and jerk limits; ``x₁``, ``x₂`` the last two steps), each clipped into the
+  ones before it so the box is never empty (a start outside the limits comes back at the
+  velocity limit; the jerk bounds yield first): position ``lo − θ ≤ x ≤ hi − θ``; braking
+  room ``x ≤ −f a h² + √((f a h²)² + 2 f a h² (hi − θ))`` and its mirror (the next state
+  can still stop before the limit, Flacco et al. 2015); velocity ``|x| ≤ f v h``;
+  acceleration ``|x − x₁| ≤ f a h²``; while accelerating, ``x ≤ f v h − A²/2J``
+  (``A = x₁ − x₂``, ``J = f j h³``: what ramping the acceleration down at the jerk limit
+  still adds); jerk on average over ``W`` steps (``jerk_window``, the time warp's grid,
+  where the smoother measures it; a one-step jerk bound made multi-joint tracking
+  infeasible): ``|(x − x₁) − (x_W − x_{W+1})| ≤ W·J``.
 
 The QP is solved by DAQP (dual active set), through its direct API (the ``qpsolvers``
 wrapper costs about 5× more per solve). Like an active-set solver's first iterate, the
@@ -76,6 +78,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import daqp
@@ -112,6 +115,7 @@ class QPSettings(IKSettings):
 
     limit_fraction: float = 0.94  # of the rate limits a step may use (inside the smoother's 0.95)
     curvature: bool = True  # feed the last step's second-order residual forward
+    jerk_window: float = 0.02  # s: the jerk bound holds on average over this (the warp's grid)
     posture_gain: float = 0.5  # k_p, 1/s: null-space pull away from the position limits
     posture_start: float = 0.7  # |u| (fraction of the half range from the middle) where it starts
     posture_speed: float = 0.3  # largest null-space motion, fraction of the velocity limit
@@ -423,6 +427,47 @@ class _Rows:
         self.m = self.np_ + self.na
         self.A = np.empty((self.m, n))
         self.direct = getattr(model, "frame_and_jacobian", None)
+        # the common case of a learned model: all six components, RPY pose and Jacobian
+        self.full_rpy = self.direct is None and self.m == 6
+
+    def _full_rpy(self, theta, d, dn, kappa, Rd, ff, frame):
+        """:meth:`build` for all six components of an RPY model: ``A = blkdiag(I, w E) J``."""
+        P, J = self.model.pose_and_jacobian(theta) if frame is None else frame
+        pose = P.tolist()
+        x, y, z, r, pc, yw = pose
+        cr, sr, cp, sp = math.cos(r), math.sin(r), math.cos(pc), math.sin(pc)
+        cy, sy = math.cos(yw), math.sin(yw)
+        wa = self.wa
+        A = np.dot(
+            np.array([
+                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.0, wa * cy * cp, -wa * sy, 0.0],
+                [0.0, 0.0, 0.0, wa * sy * cp, wa * cy, 0.0], [0.0, 0.0, 0.0, -wa * sp, 0.0, wa],
+            ]),
+            J,
+        )  # fmt: skip
+        Rf = [
+            cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
+            sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
+            -sp, cp * sr, cp * cr,
+        ]  # fmt: skip
+        ex, ey, ez = d[0] - x, d[1] - y, d[2] - z
+        Rt = Rd if Rd is not None else _rot_one(*d[3:])
+        e0, e1, e2 = _log_rel(Rt, Rf)
+        if dn is None:
+            f0 = f1 = f2 = g0 = g1 = g2 = 0.0
+        else:
+            f0, f1, f2 = dn[0] - d[0], dn[1] - d[1], dn[2] - d[2]
+            g0, g1, g2 = ff if ff is not None else _log_rel(_rot_one(*dn[3:]), Rt)
+        ka = wa * kappa
+        b = [
+            kappa * ex + f0, kappa * ey + f1, kappa * ez + f2,
+            ka * e0 + wa * g0, ka * e1 + wa * g1, ka * e2 + wa * g2,
+        ]  # fmt: skip
+        self.ew = [ex, ey, ez, wa * e0, wa * e1, wa * e2]
+        pos_err = math.sqrt(ex * ex + ey * ey + ez * ez)
+        return A, b, pose, pos_err, math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
 
     def frames(self, theta: np.ndarray) -> list:
         """The model's frame of each row of ``theta (B, n)``, one batched call, as
@@ -438,6 +483,8 @@ class _Rows:
         weighted error rows in ``self.ew``); ``desired``/``desired_next`` as lists; ``Rd``
         (nine floats) and ``ff_rot`` (three) precomputed for a full mask; ``frame``: the
         model's output at ``theta`` if already evaluated (:meth:`frames`)."""
+        if self.full_rpy:
+            return self._full_rpy(theta, desired, desired_next, kappa, Rd, ff_rot, frame)
         A, np_, na = self.A, self.np_, self.na
         E = None
         if self.direct is not None:
@@ -592,7 +639,7 @@ class _StepSolver:
         f = -np.dot(A.T, b)
         if g is not None:
             f -= lam2 * g
-        return solve_box_qp(H, f, np.array(lo), np.array(hi)), True, Nt
+        return solve_box_qp(H, f, np.array(lo, dtype=float), np.array(hi, dtype=float)), True, Nt
 
 
 # -- path tracking ---------------------------------------------------------------------------------
@@ -805,6 +852,8 @@ class _Stepper:
         self.lower, self.upper = lim.lower.tolist(), lim.upper.tolist()
         self.mid, self.half = lim.mid.tolist(), lim.half.tolist()
         self.pk = [-s.posture_gain * h * v for v in self.half]  # posture: g = pk·φ'(u)
+        self.quiet_lo = [m - s.posture_start * v for m, v in zip(self.mid, self.half, strict=True)]
+        self.quiet_hi = [m + s.posture_start * v for m, v in zip(self.mid, self.half, strict=True)]
         self.u0 = s.posture_start
         f = s.limit_fraction
         self.vh = None if lim.velocity is None else [f * h * v for v in lim.velocity.tolist()]
@@ -812,6 +861,7 @@ class _Stepper:
             None if lim.acceleration is None else [f * h * h * a for a in lim.acceleration.tolist()]
         )
         self.jh3 = None if lim.jerk is None else [f * h**3 * j for j in lim.jerk.tolist()]
+        self.window = max(1, int(round(s.jerk_window / h)))  # W: IK steps of the jerk window
         # the null-space motion stays within posture_speed of the smallest velocity limit
         self.cap = None if self.vh is None else s.posture_speed / f * min(self.vh)
         # beyond this distance to a limit the braking room exceeds the velocity bound
@@ -819,9 +869,22 @@ class _Stepper:
         self.far = [math.inf] * n
         if self.ah2 is not None and self.vh is not None:
             self.far = [v * v / (2.0 * a) + v for v, a in zip(self.vh, self.ah2, strict=True)]
+        self.per_joint = None  # every limit known: the constants of the fast bounds
+        if self.vh is not None and self.ah2 is not None and self.jh3 is not None:
+            W = self.window
+            self.per_joint = [
+                (lw, up, vh, ah2, ah2 * ah2, 2.0 * ah2, jh3, 1.0 / (2.0 * jh3), far, W * jh3)
+                for lw, up, vh, ah2, jh3, far in zip(
+                    self.lower, self.upper, self.vh, self.ah2, self.jh3, self.far, strict=True
+                )
+            ]
 
     def _posture_step(self, theta: np.ndarray, th: list[float]):
         s = self.settings
+        if s.singularity_gain == 0 and all(
+            a < t < c for a, t, c in zip(self.quiet_lo, th, self.quiet_hi, strict=True)
+        ):
+            return None  # no joint beyond posture_start: the minimum-norm step
         if s.posture_gain > 0:
             g = []
             u0 = self.u0
@@ -853,7 +916,45 @@ class _Stepper:
             g = [v * (self.cap / norm) for v in g]
         return np.array(g)
 
-    def _bounds(self, th: list[float], prev: list[float] | None, prev2: list[float] | None):
+    def _bounds(self, th: list[float], prev, prev2, accw=None):
+        """``(l, u)`` per joint (module docstring), as lists; ``prev``, ``prev2``: the last two
+        steps, ``accw``: the step-to-step change ``W`` steps back (the jerk window)."""
+        if prev2 is None or accw is None or self.per_joint is None:
+            return self._bounds_any(th, prev, prev2, accw)
+        lo, hi = [], []
+        sqrt = math.sqrt
+        for t, (lw, up, vh, ah2, q, two, _, inv2j, far, jw), p1, p2, aw in zip(
+            th, self.per_joint, prev, prev2, accw, strict=True
+        ):
+            l, u = lw - t, up - t
+            if 0.0 < u < far:
+                v = sqrt(q + two * u) - ah2
+                u = v if v < u else u
+            if -far < l < 0.0:
+                v = ah2 - sqrt(q - two * l)
+                l = v if v > l else l
+            l = -vh if l < -vh else vh if l > vh else l
+            u = -vh if u < -vh else vh if u > vh else u
+            if l > u:
+                l = u
+            a, b = p1 - ah2, p1 + ah2
+            l, u = (l if a < l else u if a > u else a), (l if b < l else u if b > u else b)
+            acc = p1 - p2  # accelerating: the jerk-limited ramp-down still adds A²/2J
+            if acc > 0.0:
+                c = vh - acc * acc * inv2j
+                u = l if c < l else u if c > u else c
+            else:
+                c = acc * acc * inv2j - vh
+                l = l if c < l else u if c > u else c
+            c = p1 + aw
+            a, b = c - jw, c + jw
+            l, u = (l if a < l else u if a > u else a), (l if b < l else u if b > u else b)
+            lo.append(l)
+            hi.append(u)
+        return lo, hi
+
+    def _bounds_any(self, th: list[float], prev, prev2, accw=None):
+        """:meth:`_bounds` when a rate limit or the last steps are missing."""
         lo, hi = [], []
         vh_all, ah2_all, jh3_all = self.vh, self.ah2, self.jh3
         for j, t in enumerate(th):
@@ -866,17 +967,8 @@ class _Stepper:
                     l = max(l, ah2 - math.sqrt(ah2 * ah2 - 2.0 * ah2 * l))
             if vh_all is not None:
                 vh = vh_all[j]
-                vu, vl = vh, -vh
-                if prev2 is not None and jh3_all is not None:
-                    # ramping the acceleration A to 0 at the jerk limit J still adds A²/2J
-                    acc = prev[j] - prev2[j]
-                    room = acc * acc / (2.0 * jh3_all[j])
-                    if acc > 0.0:
-                        vu = max(vh - room, 0.0)
-                    else:
-                        vl = min(room - vh, 0.0)
-                l = vl if l < vl else vu if l > vu else l
-                u = vl if u < vl else vu if u > vu else u
+                l = -vh if l < -vh else vh if l > vh else l
+                u = -vh if u < -vh else vh if u > vh else u
             if l > u:
                 l = u
             if prev is not None and ah2_all is not None:
@@ -884,9 +976,19 @@ class _Stepper:
                 a = l if a < l else u if a > u else a
                 b = l if b < l else u if b > u else b
                 l, u = a, b
-                if prev2 is not None and jh3_all is not None:
-                    c = 2.0 * prev[j] - prev2[j]
-                    a, b = c - jh3_all[j], c + jh3_all[j]
+                if prev2 is not None and jh3_all is not None and vh_all is not None:
+                    # ramping the acceleration A to 0 at the jerk limit J still adds A²/2J
+                    acc = prev[j] - prev2[j]
+                    room = acc * acc / (2.0 * jh3_all[j])
+                    if acc > 0.0:
+                        c = vh_all[j] - room
+                        u = l if c < l else u if c > u else c
+                    else:
+                        c = room - vh_all[j]
+                        l = l if c < l else u if c > u else c
+                if accw is not None and jh3_all is not None:
+                    c = prev[j] + accw[j]
+                    a, b = c - self.window * jh3_all[j], c + self.window * jh3_all[j]
                     a = l if a < l else u if a > u else a
                     b = l if b < l else u if b > u else b
                     l, u = a, b
@@ -896,11 +998,11 @@ class _Stepper:
 
     def step(
         self, theta, desired, desired_next, previous=None, Rd=None, ff_rot=None, previous2=None,
-        frame=None,
+        frame=None, accw=None,
     ):  # fmt: skip
         """``(Δθ, pose, position error, angle error, DAQP used)`` of one IK step;
-        ``desired``, ``desired_next``, ``previous`` and ``previous2`` (the last two steps) as
-        lists."""
+        ``desired``, ``desired_next``, ``previous`` and ``previous2`` (the last two steps) and
+        ``accw`` (the change between the steps ``W`` and ``W + 1`` back) as lists."""
         A, b, pose, pe, ae = self.rows.build(
             theta, desired, desired_next, self.kappa, Rd, ff_rot, frame
         )
@@ -913,7 +1015,7 @@ class _Stepper:
         b = np.array(b)
         g = self._posture_step(theta, th) if self.posture else None
         self.k += 1
-        lo, hi = self._bounds(th, previous, previous2)
+        lo, hi = self._bounds(th, previous, previous2, accw)
         if self.drift:
             t = self._drift_direction(theta) if self.ndir is None else self.ndir
             g = self.drift_step * t if g is None else g + self.drift_step * t
@@ -952,6 +1054,7 @@ class _Run:
         self.dl, self.Rl, self.fl = data.dl, data.Rl, data.fl
         self.used = 0
         self.prev = self.prev2 = None
+        self.hist: deque = deque(maxlen=stepper.window + 1)  # the last W + 1 steps
         self.k = 0  # steps done
         self.worst = (0.0, 0.0)
 
@@ -967,6 +1070,8 @@ class _Run:
         )
         r.prev = (track.theta[k] - track.theta[k - 1]).tolist() if k > 0 else None
         r.prev2 = (track.theta[k - 1] - track.theta[k - 2]).tolist() if k > 1 else None
+        steps = np.diff(track.theta[max(0, k - r.hist.maxlen) : k + 1], axis=0)
+        r.hist.extend(steps.tolist())
         r.k = k
         if k > 0:
             r.worst = (float(np.max(r.pe[:k])), float(np.max(r.ae[:k])))
@@ -975,16 +1080,21 @@ class _Run:
 
     def advance(self, k: int, frame=None) -> None:
         th = self.theta
+        hist = self.hist
+        accw = None
+        if len(hist) == hist.maxlen:
+            accw = [a - b for a, b in zip(hist[1], hist[0], strict=True)]
         x, self.pose[k], pe, ae, u = self.stepper.step(
             th[k], self.dl[k], self.dl[k + 1], self.prev,
             None if self.Rl is None else self.Rl[k], None if self.fl is None else self.fl[k],
-            self.prev2, frame,
+            self.prev2, frame, accw,
         )  # fmt: skip
         self.pe[k], self.ae[k] = pe, ae
         np.add(th[k], x, out=th[k + 1])
         self.used += u
         self.prev2 = self.prev
         self.prev = x.tolist()
+        hist.append(self.prev)
         self.k = k + 1
         if pe > self.worst[0] or ae > self.worst[1]:
             self.worst = (max(pe, self.worst[0]), max(ae, self.worst[1]))

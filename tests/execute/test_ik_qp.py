@@ -287,3 +287,20 @@ def test_soft_robot_position_task_uses_the_redundancy():
     err = np.linalg.norm(path.pose_at(res.times)[:, :3] - gt.pose(res.theta)[:, :3], axis=1)
     assert err.max() < 1e-5
     assert np.all(res.theta >= d.lower) and np.all(res.theta <= d.upper)
+
+
+def test_fast_bounds_equal_the_general_ones(iiwa):
+    d, gt = iiwa
+    st = QPTracker(gt, limits=_limits(d)).prepare(np.ones(6, bool), 0.005, 0.45)
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        th = rng.uniform(d.lower - 0.05, d.upper + 0.05)
+        near = rng.random(7) < 0.5  # many joints close to a limit: the braking room binds
+        th = np.where(near, d.upper - rng.uniform(0, 0.05, 7), th)
+        p1 = rng.uniform(-1, 1, 7) * d.velocity * 0.005
+        p2 = p1 + rng.normal(0, 1e-4, 7)
+        aw = rng.normal(0, 1e-4, 7).tolist()
+        fast = st._bounds(th.tolist(), p1.tolist(), p2.tolist(), aw)
+        ref = st._bounds_any(th.tolist(), p1.tolist(), p2.tolist(), aw)
+        np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-15)
+        assert np.all(np.array(fast[0]) <= np.array(fast[1]))
