@@ -135,6 +135,7 @@ def bench_regulation(model, label: str, repeat: int = 5) -> None:
 def _run(model, robot: str, file: Path, gain: float, ik_period=None, ik_range="trained") -> dict:
     settings = ExecuteSettings(
         ik=dataclasses.replace(IKSettings(), gain=gain),
+        ik_scheme="dls",  # this bench measures the DLS IK; bench_ik_paths.py compares the QP
         allow_extrapolation=True,
         ik_period=ik_period,
         ik_range=ik_range,

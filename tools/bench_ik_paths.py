@@ -2,7 +2,7 @@
 
     python tools/bench_ik_paths.py [--count 200] [--robots iiwa14,paper7dof]
         [--model iiwa14=DIR --model paper7dof=DIR] [--jobs 1] [--out FILE.json]
-        [--parts paths,variants,learned,step,plan,regulation,solvers]
+        [--parts paths,executor,variants,learned,step,plan,regulation,solvers]
 
 - ``paths``: ``--count`` feasible paths per robot (``tools/feasible_paths.py``, seed
   ``--seed``), each planned on the **exact** model (the simulator's ground truth) with the
@@ -16,6 +16,12 @@
   grid; the share of path time it slows). *Tracked* = every sample within 0.1 mm and 0.1°,
   no time warp, no limit broken.
   Soft robots (``soft3cc``) are redundant in a position-only task: their paths control x, y, z.
+- ``executor``: the same paths through the executor's whole plan on the exact model
+  (:meth:`Executor.plan`: IK, time warp, Ruckig smoothing, the limit check), with
+  ``ik_scheme`` "qp" (default) and "dls" (today's), in the same run: the planned commands'
+  error at the samples (the exact model is the ground truth), the time warp and the planning
+  time. *Tracked* as above, on the smoothed commands; a refused path (unreachable on the
+  model) is not tracked.
 - ``variants``: the QP IK with other settings (posture everywhere, none, the singularity
   gradient on, no curvature feed-forward) on the first ``--variants-first`` paths: why the
   defaults are what they are.
@@ -149,7 +155,10 @@ def _job(args) -> list[dict]:
         p = paths[i]
         task = p.task()
         row = {"name": p.name, "family": p.family, "duration": p.duration, "robot": robot}
-        if variant is not None:
+        if variant == "executor":
+            for scheme in ("qp", "dls"):
+                row[f"exec_{scheme}"] = _executor_plan(robot, gt, task, scheme)
+        elif variant is not None:
             plan = plan_path(
                 gt, task, limits=limits, home=d.home, dt=d.control_period,
                 settings=QPSettings(**variant),
@@ -180,6 +189,77 @@ def _job(args) -> list[dict]:
             row["learned"]["model_max_mm"] = float(np.max(plan.track.position_error) * 1e3)
         rows.append(row)
     return rows
+
+
+def _executor_plan(robot, gt, task, scheme: str) -> dict:
+    """The executor's plan of one path on the exact model: errors of its commands."""
+    from kinlearn.errors import ConfigError
+    from kinlearn.execute.executor import ExecuteSettings, Executor
+    from kinlearn.execute.tasks import PathSpec
+
+    spec = PathSpec(robot, task, None, {})
+    t0, c0 = time.perf_counter(), time.process_time()
+    with open_robot(robot) as h:
+        ex = Executor(h, gt, settings=ExecuteSettings(ik_scheme=scheme, allow_extrapolation=True))
+        ex.connect()
+        try:
+            plan = ex.plan(spec)
+        except ConfigError as err:
+            return {"refused": err.message, "tracked": False, "seconds": time.perf_counter() - t0}
+    e = plan.model_errors()
+    ang = e.get("geodesic_deg", e.get("eps_rpy"))
+    out = {
+        "max_mm": e["eps_p_mm"]["max"] if "eps_p_mm" in e else 0.0,
+        "mean_mm": e["eps_p_mm"]["mean"] if "eps_p_mm" in e else 0.0,
+        "max_deg": ang["max"] if "geodesic_deg" in e else None,
+        "mean_deg": ang["mean"] if "geodesic_deg" in e else None,
+        "time_scale": plan.time_scale,
+        "warped_share": plan.time_warp_share,
+        "max_smoothing_deviation": plan.max_deviation,
+        "seconds": time.perf_counter() - t0,
+        "cpu": time.process_time() - c0,
+        "ik_plan": None if plan.ik_plan is None else {
+            k: plan.ik_plan.get(k) for k in ("rate_limits_in_ik", "repaired", "velocity_need")
+        },
+    }  # fmt: skip
+    out["tracked"] = (
+        out["max_mm"] <= TRACKED_MM
+        and (out["max_deg"] is None or out["max_deg"] <= TRACKED_DEG)
+        and out["time_scale"] <= 1 + 1e-9
+    )
+    return out
+
+
+def bench_executor(robots, count, seed, jobs, out: dict) -> None:
+    print(f"[executor] {count} feasible paths per robot, exact model, Executor.plan qp vs dls "
+          f"({_load()})")  # fmt: skip
+    for robot in robots:
+        t0 = time.perf_counter()
+        rows = _run_paths(robot, count, seed, jobs, variant="executor")
+        out.setdefault("executor", {})[robot] = rows
+        print(f"  {robot} ({time.perf_counter() - t0:.0f} s, {_load()}):")
+        for scheme in ("qp", "dls"):
+            rs = [r[f"exec_{scheme}"] for r in rows]
+            ok = [r for r in rs if "refused" not in r]
+            n = len(rs)
+            tracked = sum(r["tracked"] for r in rs)
+            print(
+                f"    {scheme:3s}: tracked {tracked}/{n} ({100 * tracked / n:.1f} %), refused "
+                f"{n - len(ok)}, mean eps_P {np.mean([r['mean_mm'] for r in ok]):.4f} mm "
+                f"(of the planned), time warp on {sum(r['time_scale'] > 1 + 1e-9 for r in ok)}, "
+                f"smoothing deviation > 1e-3 rad on "
+                f"{sum(r['max_smoothing_deviation'] > 1e-3 for r in ok)}, planning median "
+                f"{np.median([r['seconds'] for r in rs]):.2f} s wall"
+            )
+        for r in rows:
+            q, o = r["exec_qp"], r["exec_dls"]
+            if not q["tracked"]:
+                what = q.get("refused") or (
+                    f"max {q['max_mm']:.4f} mm, {q['max_deg']} deg, scale {q['time_scale']:.3f}, "
+                    f"smoothing {q['max_smoothing_deviation']:.2g} rad, {q['ik_plan']}"
+                )
+                print(f"      qp not tracked: {r['name']} ({r['family']}): {what}; "
+                      f"dls tracked {o['tracked']}")  # fmt: skip
 
 
 def _run_paths(robot, count, seed, jobs, model_dir=None, variant=None, first=None) -> list[dict]:
@@ -462,6 +542,8 @@ def main() -> None:
     out: dict = {"load": os.getloadavg(), "count": args.count, "seed": args.seed}
     if "paths" in parts:
         bench_paths(robots, args.count, args.seed, args.jobs, out)
+    if "executor" in parts:
+        bench_executor(robots, args.count, args.seed, args.jobs, out)
     if "variants" in parts:
         bench_variants(robots, args.count, args.seed, args.jobs, args.variants_first, out)
     if "learned" in parts and models:

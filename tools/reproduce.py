@@ -434,7 +434,8 @@ def execute_worker(job: dict) -> dict:
     ik = dataclasses.replace(IKSettings(), gain=float(job["gain"]))
     if job["limit_margin"] is not None:
         ik = dataclasses.replace(ik, limit_margin=float(job["limit_margin"]))
-    settings = ExecuteSettings(ik=ik, allow_extrapolation=True)
+    # "dls": the paper's scheme (PathTracker from the regulation's start), not the QP planner
+    settings = ExecuteSettings(ik=ik, ik_scheme="dls", allow_extrapolation=True)
     record: dict = {k: job[k] for k in ("condition", "method", "seed", "task", "robot", "gain")}
     with open_robot(config) as handle:
         if job["model_dir"] is None:

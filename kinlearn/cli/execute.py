@@ -29,6 +29,7 @@ from kinlearn.cli.outputs import DeferSignals, remove_if_empty, save_with_rescue
 from kinlearn.errors import ConfigError, RuntimeFailure
 from kinlearn.execute.executor import ExecuteSettings, Executor
 from kinlearn.execute.ik import IKSettings
+from kinlearn.execute.ik_qp import QPSettings
 from kinlearn.execute.plots import plot_run, render_frames
 from kinlearn.execute.run_folder import write_run_folder
 from kinlearn.execute.tasks import check_robot, load_path
@@ -62,6 +63,15 @@ def register(sub) -> None:
         default=ExecuteSettings.ik_range,
         help="joint range the IK searches: the model's training range within the limits "
         "(default) or the whole limits (then --allow-extrapolation may be needed)",
+    )
+    p.add_argument(
+        "--ik-scheme",
+        choices=("qp", "dls"),
+        default=ExecuteSettings.ik_scheme,
+        help="path IK: 'qp' plans the arm's redundancy over the whole path from distinct "
+        "start solutions, one QP per step within every joint limit (default); 'dls' is "
+        "damped least squares from the regulation's start, clamped at the limits (with "
+        "--gain 0 the paper's scheme)",
     )
     p.add_argument("--plot", action="store_true", help="write path.png and error.png")
     p.add_argument("--render", action="store_true", help="write a few MuJoCo frames")
@@ -105,7 +115,10 @@ def run(args) -> int:
     config = _resolve_robot(args, model)
     check_robot(spec, config.name)
     settings = ExecuteSettings(
-        ik=dataclasses.replace(IKSettings(), gain=args.gain),
+        ik=dataclasses.replace(
+            QPSettings() if args.ik_scheme == "qp" else IKSettings(), gain=args.gain
+        ),  # fmt: skip
+        ik_scheme=args.ik_scheme,
         allow_extrapolation=args.allow_extrapolation or args.dry_run,
         ik_range=args.ik_range,
     )
@@ -124,6 +137,8 @@ def run(args) -> int:
             "dry_run": args.dry_run,
             "allow_extrapolation": args.allow_extrapolation,
             "ik_range": args.ik_range,
+            "ik_scheme": args.ik_scheme,
+            "ik_plan": dataclasses.asdict(settings.ik_plan) if args.ik_scheme == "qp" else None,
         },
     }
     created = prepare_output(out, force=args.force)

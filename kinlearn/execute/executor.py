@@ -16,6 +16,13 @@ Order of work (nothing moves before step 4):
    limits) unless ``ik_range="limits"``: a redundant robot has many solutions, and
    the one the IK drifts to need not lie where the model was trained (on the soft
    robot, regulation targets solved at the limits were off by up to 12 mm).
+   Two IK schemes (``ik_scheme``): ``"qp"`` (default) plans the redundancy over the
+   whole path (:func:`kinlearn.execute.ik_plan.plan_path`: distinct start solutions, one
+   QP per IK step with the position, velocity, acceleration and jerk limits,
+   :mod:`kinlearn.execute.ik_qp`) and regulates with the QP, the LM as fallback;
+   ``"dls"`` is the damped least-squares tracker from the regulation's start with
+   clamping at the limits (:class:`kinlearn.execute.ik.PathTracker`; ``gain = 0`` is the
+   paper's scheme, and ``tools/reproduce.py`` uses it).
 3. **Warnings before motion**: gimbal lock on the desired or planned path, and
    joint values outside the model's training range (refused unless
    ``allow_extrapolation``: the model has never seen them, so its commands there
@@ -41,12 +48,15 @@ import logging
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
+from kinlearn.execute.ik_plan import PlanSettings, plan_staged
+from kinlearn.execute.ik_plan import regulate as regulate_qp
+from kinlearn.execute.ik_qp import JointLimits, QPSettings
 from kinlearn.execute.tasks import COMPONENTS, DesiredPath, PathSpec, RegulationTask, check_robot
 from kinlearn.execute.trajectory_smoother import JointTrajectory, TrajectorySmoother, check_commands
 from kinlearn.geometry import metrics
@@ -56,10 +66,15 @@ from kinlearn.hal.ground_truth import ground_truth_of
 
 log = logging.getLogger(__name__)
 
+IK_SCHEMES = ("qp", "dls")
+
 
 @dataclass(frozen=True)
 class ExecuteSettings:
-    ik: IKSettings = IKSettings()
+    ik: IKSettings = QPSettings()  # an IKSettings is widened to QPSettings for "qp"
+    # "qp": whole-path redundancy planning + the QP step; "dls": today's PathTracker (paper)
+    ik_scheme: str = "qp"
+    ik_plan: PlanSettings = PlanSettings()  # "qp": the start search and repair
     smoother_margin: float = 0.95  # fraction of each limit the smoother plans to
     # s: the time warp differences accelerations and jerks on this grid (real time): fine
     # enough to see a burst of a few IK steps (the path's 0.1 s samples hid a 0.2 rad step
@@ -79,6 +94,19 @@ class ExecuteSettings:
     def __post_init__(self) -> None:
         if self.ik_range not in ("trained", "limits"):
             raise ValueError(f"ik_range: 'trained' or 'limits', not {self.ik_range!r}")
+        if self.ik_scheme not in IK_SCHEMES:
+            raise ValueError(f"ik_scheme: one of {IK_SCHEMES}, not {self.ik_scheme!r}")
+        if not isinstance(self.ik, IKSettings):
+            raise TypeError(f"ik: an IKSettings, not {type(self.ik).__name__}")
+        if not isinstance(self.ik_plan, PlanSettings):
+            raise TypeError(f"ik_plan: a PlanSettings, not {type(self.ik_plan).__name__}")
+
+    @property
+    def qp(self) -> QPSettings:
+        """``ik`` as :class:`~kinlearn.execute.ik_qp.QPSettings` (the QP's defaults added)."""
+        if isinstance(self.ik, QPSettings):
+            return self.ik
+        return QPSettings(**{f.name: getattr(self.ik, f.name) for f in fields(IKSettings)})
 
     def ik_period_for(self, control_period: float, duration: float) -> float:
         """The IK step: ``ik_period`` rounded to control periods, or the control period
@@ -113,6 +141,10 @@ class Plan:
     warnings: list[str] = field(default_factory=list)
     extrapolation: dict = field(default_factory=dict)
     gain: float = 0.0
+    ik_scheme: str = "dls"
+    ik_plan: dict | None = None  # "qp" paths: PathPlan.summary (chosen start, margins, ...)
+    ik_regulation: dict | None = None  # "qp" regulation: what the QP and the LM solved
+    time_warp_share: float = 0.0  # share of the path's time the time warp slowed
 
     def model_errors(self) -> dict:
         """The plan's own error on the model (what the IK + smoother add, model space)."""
@@ -133,6 +165,10 @@ class Plan:
             "model_space_errors": self.model_errors(),
             "warnings": list(self.warnings),
             "extrapolation": self.extrapolation,
+            "ik_scheme": self.ik_scheme,
+            "ik_plan": self.ik_plan,
+            "ik_regulation": self.ik_regulation,
+            "time_warp_share": self.time_warp_share,
         }
 
 
@@ -249,9 +285,36 @@ class Executor:
         """Targets from home inside :meth:`ik_box` (:func:`kinlearn.execute.ik.solve_within`)."""
         box = self.ik_box(d)
         limits = (np.asarray(d.lower, dtype=float), np.asarray(d.upper, dtype=float))
-        return solve_within(
-            self.model, targets, mask, d.home, box=box, limits=limits, settings=self.settings.ik
-        )
+        s = self.settings
+        if s.ik_scheme == "qp":  # the QP, then the LM where it did not converge
+            solve, settings = regulate_qp, s.qp
+        else:
+            solve, settings = solve_within, s.ik
+        return solve(self.model, targets, mask, d.home, box=box, limits=limits, settings=settings)
+
+    def _track_qp(self, spec: PathSpec, d: RobotDescription, dt_ik: float):
+        """The "qp" path IK: the redundancy planned over the whole path
+        (:func:`kinlearn.execute.ik_plan.plan_path`). Returns ``(track, start, ik_plan)``."""
+        path: DesiredPath = spec.task
+        s = self.settings
+        lower, upper = self.ik_box(d)
+        limits = JointLimits(lower, upper, d.velocity, d.acceleration, d.jerk)
+        args = dict(limits=limits, home=d.home, dt=dt_ik, settings=s.qp, plan=s.ik_plan)
+        pp, info = plan_staged(self.model, path, **args)
+        if pp.solutions_found == 0:  # no start from the search: the regulation's, or refuse
+            start = self.regulate(path.poses[:1], path.mask, d)
+            _check_reached(
+                start,
+                path.tolerance,
+                file=spec.source,
+                field="path",
+                what="the path's first pose",
+                hint=self._unreachable_hint(),
+            )
+            pp, info = plan_staged(self.model, path, starts=start.theta[:1], **args)
+        summary = pp.summary(JointLimits(lower, upper), names=list(d.control_names))
+        summary.update(info)
+        return pp.track, pp.start, summary
 
     def _unreachable_hint(self) -> str:
         if self._kept_range() is None:
@@ -267,13 +330,18 @@ class Executor:
         tol = path.tolerance
         lower, upper = self.ik_box(d)
         hint = self._unreachable_hint()
-        start = self.regulate(path.poses[:1], path.mask, d)
-        _check_reached(
-            start, tol, file=spec.source, field="path", what="the path's first pose", hint=hint
-        )
-        tracker = PathTracker(self.model, lower=lower, upper=upper, settings=s.ik)
         dt_ik = self._ik_period(d, path.duration)
-        track = tracker.track(path, start.theta[0], dt=dt_ik)
+        ik_plan = None
+        if s.ik_scheme == "qp":
+            track, theta0, ik_plan = self._track_qp(spec, d, dt_ik)
+        else:
+            start = self.regulate(path.poses[:1], path.mask, d)
+            _check_reached(
+                start, tol, file=spec.source, field="path", what="the path's first pose", hint=hint
+            )
+            tracker = PathTracker(self.model, lower=lower, upper=upper, settings=s.ik)
+            track = tracker.track(path, start.theta[0], dt=dt_ik)
+            theta0 = start.theta[0]
         if not np.all(np.isfinite(track.theta)):
             raise IKError("path tracking diverged (non-finite joint values)")
         # Model-space tracking error at the desired samples: far off = unreachable.
@@ -286,14 +354,17 @@ class Executor:
         smoother = TrajectorySmoother(d, margin=s.smoother_margin)
         warped = smoother.time_warp(track.times, track.theta, coarse_period=s.warp_grid)
         lam = float(warped[-1] / track.times[-1]) if track.times[-1] > 0 else 1.0
-        local = float(np.max(np.diff(warped) / np.diff(track.times), initial=1.0))
+        stretch = np.diff(warped) / np.diff(track.times)
+        local = float(np.max(stretch, initial=1.0))
+        slowed = float(np.sum(np.diff(track.times)[stretch > 1.0 + 1e-6]))
+        warp_share = slowed / track.times[-1] if track.times[-1] > 0 else 0.0
         stream, report = smoother.follow(warped, track.theta)
         rows = np.interp(path.times, track.times, warped) / d.control_period
         commanded_k = _interp_rows(rows, np.arange(len(stream)), stream.position)
         plan = Plan(
             kind="path",
             description=d,
-            start=start.theta[0],
+            start=theta0,
             stream=stream,
             phases=[("path", 0, len(stream) - 1)],
             desired=path.poses,
@@ -306,6 +377,9 @@ class Executor:
             max_deviation=report.max_deviation,
             ik_period=dt_ik,
             gain=min(s.ik.gain, 1.0 / dt_ik),
+            ik_scheme=s.ik_scheme,
+            ik_plan=ik_plan,
+            time_warp_share=warp_share,
         )
         if lam > 1.0 + 1e-9:
             plan.warnings.append(
@@ -318,7 +392,12 @@ class Executor:
                 f"smoothing: commands deviate up to {report.max_deviation:.3g} rad from the IK "
                 "solution where it exceeds the acceleration/jerk limits (e.g. corners)"
             )
-        if track.limit_steps:
+        if ik_plan is not None:
+            if ik_plan["min_limit_margin"] <= 1e-6:
+                plan.warnings.append(
+                    "joint limits: the planned path reaches a joint's limit margin"
+                )
+        elif track.limit_steps:
             plan.warnings.append(
                 f"joint limits: {track.limit_steps} IK steps held a joint on its limit margin"
             )
@@ -384,6 +463,8 @@ class Executor:
             mask=mask,
             predicted=sol.predicted,
             ik_period=0.0,
+            ik_scheme=s.ik_scheme,
+            ik_regulation=sol.solver or None,
         )
         plan.warnings.extend(unreached)
         if mask[3:].any():

@@ -239,6 +239,7 @@ class RegulationResult:
     angle_error: np.ndarray  # (N,) rad, largest controlled angle error (model space)
     iterations: int
     converged: np.ndarray  # (N,) bool: weighted error below tolerance
+    solver: dict = field(default_factory=dict)  # how it was solved (metrics; may be empty)
 
 
 class Regulator:

@@ -27,16 +27,29 @@ at the start. So:
    within the tolerance, a track that has left it is stopped there (it cannot be chosen).
 
 The model alone is used (no simulator): the plan is open loop.
+
+**Staged** (:func:`plan_staged`, the executor's): the rate-limited plan without repair;
+if no start tracks the path, the same starts within the position limits only; if those
+need less than ``repair_below`` × the velocity limits, the rate-limited plan with the
+repair; the rate-limited plan is kept if within the tolerance, else the more accurate (a
+position-only track leaves the rate limits to the time warp: the last resort).
+
+**Regulation** (:func:`regulate`): the QP regulation with the multi-start of
+:func:`~kinlearn.execute.ik.solve_within`; the targets it leaves unconverged are solved
+again by the Levenberg–Marquardt regulation (:class:`~kinlearn.execute.ik.Regulator`),
+from the QP's result (a polish) and as a whole ``solve_within`` from the start, and per
+target the better is kept: never worse than the LM alone.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from kinlearn.execute.ik import RegulationResult, Regulator, solve_within
 from kinlearn.execute.ik_qp import JointLimits, QPRegulator, QPSettings, QPTrack, QPTracker
 from kinlearn.model.pose_model import PoseModel
 
@@ -56,6 +69,9 @@ class PlanSettings:
     retry_starts: int = 4  # if no start is within: the starts that got furthest are repaired
     drifts: tuple[float, ...] = (-0.15, 0.15, -0.3, 0.3)  # with these self-motions ...
     back: float = 1.0  # s: ... from this long before where each left the tolerance
+    # plan_staged: repair only if the position-only tracks need less than this × the
+    # velocity limits (a path too fast for the limits is not fixed by a self-motion)
+    repair_below: float = 1.5
     seed: int = 0
 
 
@@ -246,3 +262,108 @@ def _candidates(tracks, starts, drifts: list, plan: PlanSettings) -> list[StartC
             )
         )
     return out
+
+
+def _worst(c: StartCandidate, plan: PlanSettings) -> float:
+    return max(c.max_position_error / plan.position, c.max_angle_error / plan.angle)
+
+
+def plan_staged(
+    model: PoseModel,
+    path,
+    *,
+    limits: JointLimits,
+    home: np.ndarray,
+    dt: float,
+    settings: QPSettings | None = None,
+    plan: PlanSettings | None = None,
+    starts: np.ndarray | None = None,
+) -> tuple[PathPlan, dict]:
+    """:func:`plan_path` in stages (module docstring). Returns the plan and what was done
+    (``rate_limits_in_ik``, ``repaired``, ``velocity_need``: the position-only tracks'
+    least peak joint speed over the velocity limits, if they were tracked)."""
+    plan = plan or PlanSettings()
+    args = dict(home=home, dt=dt, settings=settings)
+    t0 = time.perf_counter()
+    pp = plan_path(model, path, limits=limits, plan=replace(plan, drifts=()), starts=starts, **args)
+    info: dict = {"rate_limits_in_ik": True, "repaired": False, "velocity_need": None}
+    search = pp.seconds.get("start_search", 0.0)
+    if pp.candidates[pp.chosen].within or limits.velocity is None:
+        pp.seconds["total"] = time.perf_counter() - t0
+        return pp, info
+    found = pp.solutions_found
+    starts = np.array([c.theta for c in pp.candidates])
+    free = plan_path(model, path, limits=limits.positions(), plan=replace(plan, drifts=()),
+                     starts=starts, **args)  # fmt: skip
+    need = min(
+        float(np.max(np.abs(np.diff(c.track.theta, axis=0)) / np.diff(c.track.times)[:, None]
+                     / limits.velocity))
+        for c in free.candidates
+    )  # fmt: skip
+    info["velocity_need"] = need
+    if need < plan.repair_below and plan.drifts:
+        pp = plan_path(model, path, limits=limits, plan=plan, starts=starts, **args)
+        info["repaired"] = True
+    other = free.candidates[free.chosen]
+    if not pp.candidates[pp.chosen].within and (
+        other.within or _worst(other, plan) < _worst(pp.candidates[pp.chosen], plan)
+    ):
+        pp, info["rate_limits_in_ik"] = free, False
+    pp.solutions_found = found
+    total = time.perf_counter() - t0
+    pp.seconds = {"start_search": search, "tracking": total - search, "total": total}
+    return pp, info
+
+
+def regulate(
+    model: PoseModel,
+    targets: np.ndarray,
+    mask: np.ndarray,
+    theta0: np.ndarray,
+    *,
+    box: tuple[np.ndarray, np.ndarray],
+    limits: tuple[np.ndarray, np.ndarray],
+    settings: QPSettings | None = None,
+) -> RegulationResult:
+    """Regulation of ``targets`` inside ``box`` by the QP, with the LM as fallback (module
+    docstring); ``result.solver`` counts what each solved."""
+    settings = settings or QPSettings()
+    targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
+    t0 = time.perf_counter()
+    sol = solve_within(
+        model, targets, mask, theta0, box=box, limits=limits, settings=settings,
+        regulator=QPRegulator,
+    )  # fmt: skip
+    qp_ok = int(sol.converged.sum())
+    miss = np.flatnonzero(~sol.converged)
+    improved = np.zeros(miss.size, dtype=bool)
+    if miss.size:
+        polish = Regulator(model, lower=box[0], upper=box[1], settings=settings).solve(
+            targets[miss], mask, sol.theta[miss]
+        )
+        lm = solve_within(
+            model, targets[miss], mask, theta0, box=box, limits=limits, settings=settings
+        )
+        for alt in (polish, lm):
+            better = (alt.converged & ~sol.converged[miss]) | (
+                (alt.converged == sol.converged[miss])
+                & (
+                    alt.position_error + alt.angle_error
+                    < sol.position_error[miss] + sol.angle_error[miss]
+                )
+            )
+            k = miss[better]
+            improved |= better
+            for name in ("theta", "predicted", "position_error", "angle_error", "converged"):
+                getattr(sol, name)[k] = getattr(alt, name)[better]
+            sol.iterations += alt.iterations
+    sol.solver = {
+        "scheme": "qp",
+        "targets": int(targets.shape[0]),
+        "qp_converged": qp_ok,
+        "lm_fallback_targets": int(miss.size),
+        "lm_improved": int(improved.sum()),
+        "converged": int(sol.converged.sum()),
+        "seconds": time.perf_counter() - t0,
+    }
+    return sol

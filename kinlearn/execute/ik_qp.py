@@ -123,6 +123,15 @@ class QPSettings(IKSettings):
     singularity_every: int = 20  # IK steps between refreshes of its gradient
     singularity_floor: float = 1e-3  # δ in log det(AAᵀ/ℓ² + δ²I)
     regulation_posture: float = 0.0  # regulation: fraction of the posture flow per iteration
+    # the track starts at rest, as the robot does after the approach: the first steps are
+    # bounded by the acceleration and jerk limits from zero velocity (the smoother follows
+    # the track from rest; a jump in velocity there is rounded off, off the path)
+    from_rest: bool = True
+    # s: from rest, the posture term is faded in over this, and a repair's self-motion from
+    # where it begins (a quintic ramp: the self-motion starts with bounded acceleration and
+    # jerk instead of a bang-bang ramp at the limits, which the smoother's spline cannot
+    # follow exactly); 0: at once
+    posture_ramp: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.posture_start < 1.0:
@@ -289,6 +298,10 @@ class JointLimits:
     def margin(self, theta: np.ndarray) -> np.ndarray:
         """Distance to the nearer position limit as a fraction of each range, ``(…, n)``."""
         return np.minimum(theta - self.lower, self.upper - theta) / (2.0 * self.half)
+
+    def positions(self) -> JointLimits:
+        """The position box alone (no rate limits)."""
+        return JointLimits(self.lower, self.upper)
 
     def inset(self, margin: float) -> JointLimits:
         return JointLimits(
@@ -832,6 +845,7 @@ class _Stepper:
         self.drift = float(drift)
         self.v = None if lim.velocity is None else lim.velocity
         self.drift_step = self.drift * h
+        self.drift_k0: int | None = None  # the step the drift began (it fades in from there)
         self.ndir = None
         self.curvature = s.curvature
         self.pred = None
@@ -914,6 +928,9 @@ class _Stepper:
             return None  # no joint near a limit: the minimum-norm step
         if self.cap is not None and norm > self.cap:
             g = [v * (self.cap / norm) for v in g]
+        if s.from_rest and self.k * self.h < s.posture_ramp:
+            f = _fade(self.k * self.h, s)
+            g = [v * f for v in g]
         return np.array(g)
 
     def _bounds(self, th: list[float], prev, prev2, accw=None):
@@ -1018,7 +1035,10 @@ class _Stepper:
         lo, hi = self._bounds(th, previous, previous2, accw)
         if self.drift:
             t = self._drift_direction(theta) if self.ndir is None else self.ndir
-            g = self.drift_step * t if g is None else g + self.drift_step * t
+            if self.drift_k0 is None:
+                self.drift_k0 = self.k - 1
+            c = self.drift_step * _fade((self.k - 1 - self.drift_k0) * self.h, self.settings)
+            g = c * t if g is None else g + c * t
             x, used, Nt = self.solver.solve(A, b, g, lo, hi, transport=t)
             den = np.abs(Nt) / self.v if self.v is not None else np.abs(Nt)
             big = float(np.max(den))
@@ -1039,6 +1059,14 @@ class _Stepper:
         return u if float(np.max(np.abs(u))) > 1e-6 else np.ones_like(theta)
 
 
+def _fade(t: float, s: QPSettings) -> float:
+    """The quintic fade-in ``10r³ − 15r⁴ + 6r⁵`` of ``r = t/posture_ramp`` (1 beyond it)."""
+    if s.posture_ramp <= 0 or t >= s.posture_ramp:
+        return 1.0
+    r = t / s.posture_ramp
+    return r * r * r * (10.0 + r * (6.0 * r - 15.0))
+
+
 class _Run:
     """One track in progress: its arrays and the state carried from step to step."""
 
@@ -1055,6 +1083,9 @@ class _Run:
         self.used = 0
         self.prev = self.prev2 = None
         self.hist: deque = deque(maxlen=stepper.window + 1)  # the last W + 1 steps
+        if stepper.settings.from_rest:  # the acceleration and jerk bounds from the first step
+            self.prev, self.prev2 = [0.0] * n, [0.0] * n
+            self.hist.extend([[0.0] * n] * self.hist.maxlen)
         self.k = 0  # steps done
         self.worst = (0.0, 0.0)
 
@@ -1073,6 +1104,7 @@ class _Run:
         steps = np.diff(track.theta[max(0, k - r.hist.maxlen) : k + 1], axis=0)
         r.hist.extend(steps.tolist())
         r.k = k
+        stepper.k = k  # the posture's fade-in from rest is over (as in the track resumed)
         if k > 0:
             r.worst = (float(np.max(r.pe[:k])), float(np.max(r.ae[:k])))
         r.used = track.solver_steps  # an upper bound: the steps of the part repeated and after
@@ -1154,6 +1186,14 @@ class QPRegulator:
         s = settings or QPSettings()
         self.settings = s if isinstance(s, QPSettings) else QPSettings(**s.__dict__)
         self.limits = JointLimits(*self.settings.limit_box(lower, upper))
+
+    @property
+    def lower(self) -> np.ndarray:  # the box less the margin, as Regulator's
+        return self.limits.lower
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.limits.upper
 
     def solve(self, targets: np.ndarray, mask: np.ndarray, theta0: np.ndarray) -> RegulationResult:
         """All ``targets (N, 6)`` from ``theta0`` (one start for all, or one row each)."""

@@ -308,7 +308,7 @@ def test_link_lost_from_the_cli_saves_the_partial_run(gt_model, tmp_path, monkey
 
     def failing(config):
         h = real(config)
-        _dying(h, after=200, mode="raise")
+        _dying(h, after=400, mode="raise")  # past the approach to the planned start
         return h
 
     monkeypatch.setattr(registry, "open_robot", failing)

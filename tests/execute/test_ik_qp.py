@@ -176,11 +176,14 @@ def test_posture_flow_pulls_only_near_the_limits(iiwa):
     assert f[0] == 0 and f[1] == 0  # within posture_start of the middle: nothing
     assert f[2] > 0 and f[3] < 0 and abs(f[3]) > abs(f[2])  # towards the middle, stronger nearer
     # the one-configuration step computes the same flow
-    tracker = QPTracker(iiwa[1], limits=lim, settings=QPSettings(posture_speed=1e6))
-    st = tracker.prepare(np.ones(6, bool), 0.005, 0.45)
-    g = st._posture_step(th, th.tolist())
-    k = QPSettings().posture_gain
-    np.testing.assert_allclose(g, 0.005 * k * posture_flow(th, tracker.limits, 1.0, u0))
+    for ramp in (0.0, 0.5):
+        s = QPSettings(posture_speed=1e6, posture_ramp=ramp)
+        tracker = QPTracker(iiwa[1], limits=lim, settings=s)
+        st = tracker.prepare(np.ones(6, bool), 0.005, 0.45)
+        full = 0.005 * s.posture_gain * posture_flow(th, tracker.limits, 1.0, u0)
+        for k, fade in ((0, 0.0 if ramp else 1.0), (50, 0.5 if ramp else 1.0), (100, 1.0)):
+            st.k = k  # from rest the flow fades in over posture_ramp (quintic, half at half)
+            np.testing.assert_allclose(st._posture_step(th, th.tolist()), fade * full, atol=1e-15)
 
 
 def test_steps_respect_velocity_acceleration_and_brake_before_a_limit(iiwa):
