@@ -57,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import feasible_paths  # noqa: E402
 
 from kinlearn.execute.ik import IKSettings, PathTracker, solve_within  # noqa: E402
-from kinlearn.execute.ik_plan import plan_path  # noqa: E402
+from kinlearn.execute.ik_plan import plan_path, regulate  # noqa: E402
 from kinlearn.execute.ik_qp import (  # noqa: E402
     JointLimits,
     QPRegulator,
@@ -484,19 +484,30 @@ def bench_regulation(models) -> None:
         cases.insert(0, ("learned model", _iiwa_learned(models)))
     print(f"[regulation] {task.targets.shape[0]} poses as one batch ({_load()}):")
     for label, model in cases:
-        for name, reg in (("QP + multi-start", QPRegulator), ("today's", Regulator)):
+        for name, reg in (
+            ("QP + multi-start", QPRegulator),
+            ("QP, LM fallback", "executor"),  # the executor's (ik_scheme "qp")
+            ("today's", Regulator),
+        ):
             times = []
             for _ in range(3):
                 t0 = time.perf_counter()
-                sol = solve_within(
-                    model, task.targets, task.mask, d.home, box=(d.lower, d.upper),
-                    limits=(d.lower, d.upper), regulator=reg,
-                )  # fmt: skip
+                if reg == "executor":
+                    sol = regulate(
+                        model, task.targets, task.mask, d.home, box=(d.lower, d.upper),
+                        limits=(d.lower, d.upper),
+                    )  # fmt: skip
+                else:
+                    sol = solve_within(
+                        model, task.targets, task.mask, d.home, box=(d.lower, d.upper),
+                        limits=(d.lower, d.upper), regulator=reg,
+                    )  # fmt: skip
                 times.append(time.perf_counter() - t0)
             print(
                 f"    {label:14s} {name:17s} median {np.median(times):.3f} s (target <= 1 s), "
                 f"{int(sol.converged.sum())} converged, residual median "
                 f"{np.median(sol.position_error) * 1e3:.2e} mm"
+                + (f", {sol.solver}" if sol.solver else "")
             )
 
 

@@ -75,6 +75,10 @@ class ExecuteSettings:
     # "qp": whole-path redundancy planning + the QP step; "dls": today's PathTracker (paper)
     ik_scheme: str = "qp"
     ik_plan: PlanSettings = PlanSettings()  # "qp": the start search and repair
+    # "qp": if the smoother deviates more than this (rad) from the IK's joint path, the path
+    # is slowed uniformly by the first of follow_scales that brings it within
+    follow_tolerance: float = 1e-4
+    follow_scales: tuple[float, ...] = (1.1, 1.25, 1.5, 2.0)
     smoother_margin: float = 0.95  # fraction of each limit the smoother plans to
     # s: the time warp differences accelerations and jerks on this grid (real time): fine
     # enough to see a burst of a few IK steps (the path's 0.1 s samples hid a 0.2 rad step
@@ -98,6 +102,12 @@ class ExecuteSettings:
             raise ValueError(f"ik_scheme: one of {IK_SCHEMES}, not {self.ik_scheme!r}")
         if not isinstance(self.ik, IKSettings):
             raise TypeError(f"ik: an IKSettings, not {type(self.ik).__name__}")
+        if not self.follow_tolerance > 0:
+            raise ValueError(f"follow_tolerance: > 0, not {self.follow_tolerance!r}")
+        if any(
+            not b > a for a, b in zip((1.0, *self.follow_scales), self.follow_scales, strict=False)
+        ):
+            raise ValueError(f"follow_scales: increasing, > 1, not {self.follow_scales!r}")
         if not isinstance(self.ik_plan, PlanSettings):
             raise TypeError(f"ik_plan: a PlanSettings, not {type(self.ik_plan).__name__}")
 
@@ -316,6 +326,22 @@ class Executor:
         summary.update(info)
         return pp.track, pp.start, summary
 
+    def _follow_scale(self, smoother: TrajectorySmoother, warped, theta) -> float:
+        """ "qp": the least uniform slow-down (of ``follow_scales``) at which the smoother
+        follows the track within ``follow_tolerance`` rad. Ruckig's online following can fall
+        behind a reference well within the limits (a joint braking before a limit later than
+        the follower's own estimate: 0.21 rad behind on a tool-down circle within 79 % of the
+        velocity limits, 5e-6 rad at 1.1x); the time scaling is then the last resort."""
+        s = self.settings
+        best, dev = 1.0, smoother.follow(warped, theta)[1].max_deviation
+        for scale in s.follow_scales:
+            if dev <= s.follow_tolerance:
+                break
+            d = smoother.follow(warped, theta, scale=scale)[1].max_deviation
+            if d < dev:
+                best, dev = scale, d
+        return best
+
     def _unreachable_hint(self) -> str:
         if self._kept_range() is None:
             return ""
@@ -353,6 +379,8 @@ class Executor:
         )
         smoother = TrajectorySmoother(d, margin=s.smoother_margin)
         warped = smoother.time_warp(track.times, track.theta, coarse_period=s.warp_grid)
+        if s.ik_scheme == "qp":
+            warped = self._follow_scale(smoother, warped, track.theta) * warped
         lam = float(warped[-1] / track.times[-1]) if track.times[-1] > 0 else 1.0
         stretch = np.diff(warped) / np.diff(track.times)
         local = float(np.max(stretch, initial=1.0))

@@ -42,6 +42,8 @@ def test_settings_validate_the_scheme():
         ExecuteSettings(ik_scheme="pinv")
     with pytest.raises(TypeError, match="ik"):
         ExecuteSettings(ik={"gain": 3.0})
+    with pytest.raises(ValueError, match="follow_scales"):
+        ExecuteSettings(follow_scales=(1.5, 1.2))
     widened = ExecuteSettings(ik=IKSettings(gain=3.0, limit_margin=0.02)).qp
     assert isinstance(widened, QPSettings) and (widened.gain, widened.limit_margin) == (3.0, 0.02)
 
