@@ -9,11 +9,14 @@ cannot be written after the motion (disk full, folder removed), the run is saved
 rescue folder under the system's temporary folder instead and its name printed (exit 1);
 a signal that arrives while saving waits until the run is saved.
 
-The IK searches the model's training range (within the limits); with
-``--ik-range limits`` it may use the whole joint range, and joint solutions
-outside the training range are then listed before anything moves and refused
-(exit 2) unless ``--allow-extrapolation`` is given; with ``--dry-run`` they are
-listed and nothing is refused or moved.
+Before anything moves, the guard (:mod:`kinlearn.execute.guard`) asks whether the model
+knows the plan: with an ensemble model it predicts its own error along the whole command
+stream (95 % bounds, tip mm and rotation deg) against the path file's ``guard`` limits, and
+for every model it checks the joints stay in the model's training range (the IK searches
+only that range unless ``--ik-range limits``). Flagged samples refuse the plan (exit 2,
+naming the first ones and their predicted error) unless ``--allow-extrapolation`` is given:
+one flag for "run although the model does not know this". ``--dry-run`` reports the same
+and moves nothing.
 """
 
 from __future__ import annotations
@@ -24,10 +27,13 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from kinlearn import __version__
 from kinlearn.cli.outputs import DeferSignals, remove_if_empty, save_with_rescue, writable_folder
 from kinlearn.errors import ConfigError, RuntimeFailure
 from kinlearn.execute.executor import ExecuteSettings, Executor
+from kinlearn.execute.guard import describe
 from kinlearn.execute.ik import IKSettings
 from kinlearn.execute.plots import plot_run, render_frames
 from kinlearn.execute.run_folder import write_run_folder
@@ -54,7 +60,8 @@ def register(sub) -> None:
     p.add_argument(
         "--allow-extrapolation",
         action="store_true",
-        help="run even if the joint solution leaves the model's training range",
+        help="run even where the guard flags the plan: the model's predicted error above the "
+        "path's guard limits, or joints outside its training range",
     )
     p.add_argument(
         "--ik-range",
@@ -224,6 +231,20 @@ def _print_plan(plan) -> None:
         print()
     for w in s["warnings"]:
         print(f"  warning: {w}")
+    g = plan.guard
+    if g and g.get("uncertainty"):
+        lim = g["limits_95"]
+        tip_max = np.nanmax(g["predicted_tip_mm_95"])
+        print(
+            f"  predicted model error (95 % bound): tip max {tip_max:.3g}"
+            f" mm, angle max {np.nanmax(g['predicted_angle_deg_95']):.3g} deg (limits "
+            f"{lim['tip_mm']:.3g} mm, {lim['angle_deg']:.3g} deg"
+            + ("" if g.get("calibrated") else ", uncalibrated")
+            + ")"
+        )
+    line = describe(plan)
+    if line:
+        print(f"  guard: {line}")
 
 
 def _print_metrics(ev: dict) -> None:
@@ -238,3 +259,13 @@ def _print_metrics(ev: dict) -> None:
     if "geodesic_deg" in ev:
         parts.append(f"mean geodesic {ev['geodesic_deg']['mean']:.3f} deg")
     print("result: " + ", ".join(parts))
+    u = ev.get("uncertainty")
+    if u:
+        m = u["median"]
+        print(
+            f"model error: measured median {m['measured_tip_mm']:.3g} mm / "
+            f"{m['measured_angle_deg']:.3g} deg, predicted 95 % bound median "
+            f"{m['predicted_tip_mm_95']:.3g} mm / {m['predicted_angle_deg_95']:.3g} deg; "
+            f"within the bound: {100 * u['within_predicted_95']['tip']:.0f} % / "
+            f"{100 * u['within_predicted_95']['angle']:.0f} %"
+        )

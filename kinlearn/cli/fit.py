@@ -4,7 +4,12 @@
   [--epochs N] [--set key=value ...]``: trains, saves one model folder per seed (plus
   ``summary.json`` for several seeds) and prints the test-set report, against the
   simulator's ground truth when the dataset's robot is a shipped simulated one.
-- ``eval MODEL DATASET [--json]``: the same report for any model on any dataset.
+- ``eval MODEL DATASET [--json]``: the same report for any model on any dataset; for an
+  ensemble also its calibration on the dataset's measured values (predicted against
+  observed error, coverage of the 68 % and 95 % intervals) and the drift check: the
+  statistic ``D = median(error / σ) / 1.538`` (1 where the model's calibration holds),
+  the dataset flagged as no longer matching the model (a changed tool, a moved tracker, a
+  payload) when ``D > 2`` (:mod:`kinlearn.train.calibrate`).
 """
 
 from __future__ import annotations
@@ -187,18 +192,63 @@ def _fit(args, dataset, overrides) -> int:
     return code
 
 
+def format_uncertainty(report: dict) -> str:
+    """The calibration table and the drift verdict of an ensemble on a dataset."""
+    lines = [
+        f"uncertainty ({report['samples']} samples, against the {report['reference']} values"
+        + ("" if report["calibrated"] else "; the model is UNCALIBRATED")
+        + "):"
+    ]
+    for name, label in (("tip", "tip error"), ("angle", "rotation error")):
+        r = report[name]
+        u = r["unit"]
+        c = r["coverage"]
+        lines.append(
+            f"  {label}: inside the predicted 68 % interval {100 * c['68']:.1f} %, 95 % interval "
+            f"{100 * c['95']:.1f} %; rank correlation predicted/observed "
+            f"{r['rank_correlation']:.2f}; drift statistic {r['drift_statistic']:.2f}"
+        )
+        lines.append(
+            f"    {'samples':>8} {'σ ' + u:>12} {'pred p95':>10} {'obs p95':>10} "
+            f"{'obs med':>10} {'in 68%':>7} {'in 95%':>7}"
+        )
+        for row in r["table"]:
+            lines.append(
+                f"    {row['samples']:>8} {row[f'predicted_sigma_{u}']:>12.4g} "
+                f"{row[f'predicted_p95_{u}']:>10.4g} {row[f'observed_p95_{u}']:>10.4g} "
+                f"{row[f'observed_median_{u}']:>10.4g} {100 * row['coverage']['68']:>6.1f}% "
+                f"{100 * row['coverage']['95']:>6.1f}%"
+            )
+    d = report["drift"]
+    verdict = (
+        "DRIFT: this dataset no longer matches the model (a changed tool, tracker or payload?); "
+        "recalibrate or refit before trusting it"
+        if d["drifted"]
+        else "no drift: the data match the model's calibration"
+    )
+    lines.append(f"  drift: D = {d['statistic']:.2f} (threshold {d['threshold']:g}): {verdict}")
+    return "\n".join(lines)
+
+
 def run_eval(args) -> int:
     from kinlearn.data.dataset import Dataset
     from kinlearn.hal.registry import shipped_ground_truth
+    from kinlearn.model.ensemble import has_uncertainty
     from kinlearn.model.folder import load_model
+    from kinlearn.train.calibrate import uncertainty_report
     from kinlearn.train.evaluate import evaluate
 
     model = load_model(args.model)
     dataset = Dataset.open(args.dataset)
     with shipped_ground_truth(dataset.robot_identity) as gt:
         report = evaluate(model, dataset, ground_truth=gt)
+    if has_uncertainty(model):
+        # against the measured values: drift is the data no longer matching the model
+        report["uncertainty"] = uncertainty_report(model, dataset.training_set(smoothed=True))
     if args.json:
         print(json.dumps(report, indent=2))
     else:
         print(format_report(report, title=f"{args.model} on {args.dataset}"))
+        if "uncertainty" in report:
+            print(format_uncertainty(report["uncertainty"]))
     return 0

@@ -1,7 +1,9 @@
 """Inspection sub-commands: ``kinlearn robots``, ``kinlearn pose``, ``kinlearn render``.
 
-``pose`` and ``render`` need a simulated backend: they read the simulator's ground
-truth (``kinlearn.hal.ground_truth_of``), never a learned model.
+``pose --robot`` and ``render`` need a simulated backend: they read the simulator's ground
+truth (``kinlearn.hal.ground_truth_of``). ``pose --model DIR`` prints a learned model's pose
+instead, with its predicted uncertainty (an ensemble: σ and the 95 % bound of the tip and
+rotation error) and whether the configuration lies in the model's training range.
 """
 
 from __future__ import annotations
@@ -32,8 +34,11 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_robots)
 
-    p = sub.add_parser("pose", help="ground-truth tip pose of a simulated robot")
-    p.add_argument("--robot", required=True, help="shipped robot name or robot config .yaml")
+    p = sub.add_parser(
+        "pose", help="tip pose of a simulated robot (ground truth) or of a learned model"
+    )
+    p.add_argument("--robot", help="shipped robot name or robot config .yaml")
+    p.add_argument("--model", help="model folder: its pose and predicted uncertainty")
     p.add_argument(
         "--q",
         default="home",
@@ -127,10 +132,81 @@ def parse_controls(text: str, description, *, option: str) -> np.ndarray:
     return q
 
 
+def cmd_model_pose(args) -> int:
+    from kinlearn.geometry.rotations import RPY_CONVENTION
+    from kinlearn.hal.registry import load_robot_config
+    from kinlearn.model.ensemble import K95, has_uncertainty
+    from kinlearn.model.folder import load_model
+
+    model = load_model(args.model)
+    config = load_robot_config(args.robot or model.robot_identity["name"])
+    description = config.robot_description()
+    q = parse_controls(args.q, description, option="--q")
+    pose = model.pose(q)
+    lo, hi = model.training_range
+    outside = [
+        n
+        for n, v, a, b in zip(description.control_names, q, lo, hi, strict=True)
+        if not a <= v <= b
+    ]
+    out = {
+        "model": str(args.model),
+        "controls": dict(zip(description.control_names, q.tolist(), strict=True)),
+        "position": pose[:3].tolist(),
+        "position_units": "m",
+        "rpy": pose[3:].tolist(),
+        "rpy_units": "rad",
+        "rpy_convention": f"{RPY_CONVENTION}: R = Rz(yaw) Ry(pitch) Rx(roll)",
+        "outside_training_range": outside,
+    }
+    if has_uncertainty(model):
+        u = model.uncertainty(q)
+        out["uncertainty"] = {
+            "tip_sigma_mm": float(u.tip[0] * 1e3),
+            "angle_sigma_deg": float(math.degrees(u.angle[0])),
+            "tip_bound_95_mm": float(u.tip_bound_mm[0]),
+            "angle_bound_95_deg": float(u.angle_bound_deg[0]),
+            "calibrated": u.calibrated,
+            "meaning": f"Maxwell scale sigma per axis: |error| <= {K95:.3f} sigma with 95 %",
+        }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    kind = f"ensemble of {model.size}" if has_uncertainty(model) else "single model"
+    print(f"model     {args.model} ({kind}, robot {config.name})")
+    print("q         " + ", ".join(f"{v:.6g}" for v in q))
+    print("position  " + "  ".join(f"{v: .6f}" for v in pose[:3]) + "   m")
+    print(
+        "rpy       "
+        + "  ".join(f"{v: .6f}" for v in pose[3:])
+        + "   rad  ("
+        + ", ".join(f"{math.degrees(v):.3f}" for v in pose[3:])
+        + " deg)"
+    )
+    if "uncertainty" in out:
+        u = out["uncertainty"]
+        print(
+            f"σ         tip {u['tip_sigma_mm']:.4g} mm, angle {u['angle_sigma_deg']:.4g} deg per "
+            f"axis; 95 % bound {u['tip_bound_95_mm']:.4g} mm, {u['angle_bound_95_deg']:.4g} deg"
+            + ("" if u["calibrated"] else " (uncalibrated)")
+        )
+    else:
+        print("σ         none (not an ensemble: refit with the default settings)")
+    if outside:
+        print("warning   outside the training range: " + ", ".join(outside))
+    return 0
+
+
 def cmd_pose(args) -> int:
     from kinlearn.geometry.rotations import RPY_CONVENTION, rpy_from_matrix
     from kinlearn.hal.ground_truth import ground_truth_of
 
+    if args.model:
+        return cmd_model_pose(args)
+    if not args.robot:
+        raise InputError(
+            "give --robot (ground truth) or --model (a learned model)", field="--robot"
+        )
     config, robot = _open_simulated(args.robot)
     description = config.robot_description()
     q = parse_controls(args.q, description, option="--q")

@@ -16,10 +16,11 @@ Order of work (nothing moves before step 4):
    limits) unless ``ik_range="limits"``: a redundant robot has many solutions, and
    the one the IK drifts to need not lie where the model was trained (on the soft
    robot, regulation targets solved at the limits were off by up to 12 mm).
-3. **Warnings before motion**: gimbal lock on the desired or planned path, and
-   joint values outside the model's training range (refused unless
-   ``allow_extrapolation``: the model has never seen them, so its commands there
-   are guesses).
+3. **Warnings and the guard before motion**: gimbal lock on the desired or planned
+   path; the guard (:mod:`kinlearn.execute.guard`): samples where the model's predicted
+   error exceeds the path's limits or a joint leaves the model's training range are
+   refused unless ``allow_extrapolation`` (the model does not know them, so its commands
+   there are guesses).
 4. **Run** (:meth:`Executor.run`): activate, a single-target move from the
    measured state to the plan's start, the planned stream with ``write()``,
    ``read()`` after each command, deactivate. Ctrl-C (SIGINT), SIGTERM or a lost link
@@ -46,6 +47,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
+from kinlearn.execute import guard
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
 from kinlearn.execute.servo_lag import advance, excursion, identify
 from kinlearn.execute.task_frame import ToolPoint, relative_to
@@ -119,6 +121,7 @@ class Plan:
     extrapolation: dict = field(default_factory=dict)
     gain: float = 0.0
     tool: tuple[float, float, float] | None = None  # the path's tool point (path.yaml tool)
+    guard: dict = field(default_factory=dict)  # kinlearn.execute.guard.assess
 
     def model_errors(self) -> dict:
         """The plan's own error on the model (what the IK + smoother add, model space)."""
@@ -139,6 +142,7 @@ class Plan:
             "model_space_errors": self.model_errors(),
             "warnings": list(self.warnings),
             "extrapolation": self.extrapolation,
+            "guard": guard.summary(self.guard),
         }
 
 
@@ -245,18 +249,9 @@ class Executor:
         problem = check_commands(d, plan.stream.position)
         if problem:
             raise IKError(f"planned commands break a limit: {problem}")
-        if plan.extrapolation and not s.allow_extrapolation:
-            worst = ", ".join(
-                f"{k} [{v['min']:.3f}, {v['max']:.3f}] vs trained [{v['trained'][0]:.3f}, "
-                f"{v['trained'][1]:.3f}]"
-                for k, v in plan.extrapolation.items()
-            )
-            raise ConfigError(
-                f"the joint solution leaves the model's training range ({worst}); "
-                "use --allow-extrapolation to run anyway",
-                file=spec.source,
-                field="path" if plan.kind == "path" else "regulation",
-            )
+        guard.assess(self.model, plan, spec.guard)
+        if not s.allow_extrapolation:
+            guard.refuse(plan, file=spec.source)
         return plan
 
     def _kept_range(self):
@@ -639,6 +634,9 @@ class Executor:
             out["servo_lag"] = record.servo_lag
         out["time_scale"] = plan.time_scale
         out["max_local_time_scale"] = plan.max_local_time_scale
+        predicted_vs_measured = guard.compare(plan, actual)
+        if predicted_vs_measured:
+            out["uncertainty"] = predicted_vs_measured
         out["actual"] = actual
         return out
 

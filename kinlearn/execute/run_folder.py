@@ -1,6 +1,7 @@
 """The run folder of ``kinlearn execute`` (DESIGN.md): ``config.yaml`` (the resolved
 config), ``desired_path.csv`` (desired, planned-on-the-model and, when evaluated, actual
-poses), ``planned.csv`` (the smoothed command stream), ``commanded.csv`` and
+poses; with an ensemble model its predicted 95 % error bounds and the guard's flags),
+``planned.csv`` (the smoothed command stream), ``commanded.csv`` and
 ``measured.csv`` (what was sent and read, with times) and ``metrics.json`` (plan summary,
 run status, evaluation; strict JSON, NaN as null).
 """
@@ -51,6 +52,12 @@ def write_run_folder(
     )
     header = ["t_path", "t_exec", *[f"desired_{c}" for c in COMPONENTS]]
     header += [f"model_{c}" for c in COMPONENTS]
+    g = plan.guard
+    if g and g.get("uncertainty"):
+        desired = np.column_stack(
+            [desired, g["predicted_tip_mm_95"], g["predicted_angle_deg_95"], g["flagged"]]
+        )
+        header += ["predicted_tip_mm_95", "predicted_angle_deg_95", "flagged"]
     if evaluation is not None and "actual" in evaluation:
         desired = np.column_stack([desired, evaluation["actual"]])
         header += [f"actual_{c}" for c in COMPONENTS]

@@ -16,6 +16,7 @@ relative to the model's pose at the robot's home (``P = P_home + R_home p``,
     robot: iiwa14
     controlled: [x, y, z, roll, pitch, yaw]   # default: all six; e.g. [x, y] for soft3cc
     tolerance: {position: 0.005, angle_deg: 2.0}
+    guard: {position_mm: 1.0, angle_deg: 0.5, relative: 5.0}   # the defaults
     path:
       duration: 10.0          # s, before any time scaling the robot's limits need
       samples: 100            # evaluation samples, t_k = k·duration/(samples − 1)
@@ -57,6 +58,11 @@ Orientation: ``rpy`` is the base orientation; ``rpy_amplitude`` adds
 ``rpy_amplitude: [0, 0, A]``); ``line`` may give ``rpy_end`` to turn linearly.
 Angles are needed only when one is controlled.
 
+``guard`` limits the model's predicted error along the plan (an ensemble's 95 % bounds,
+:mod:`kinlearn.execute.guard`): a configuration is flagged where the tip bound exceeds
+``max(position_mm, relative × the model's median bound on its calibration motions)`` (the
+same for ``angle_deg``); ``relative: null`` leaves the absolute limits alone.
+
 Every problem is a :class:`~kinlearn.errors.ConfigError` naming the file and the
 field; targets the model cannot reach are reported by the IK as well.
 """
@@ -92,6 +98,16 @@ class Tolerance(StrictModel):
 
     position: float = Field(0.005, gt=0, description="m")
     angle_deg: float = Field(2.0, gt=0, description="deg, per controlled angle")
+
+
+class GuardLimits(StrictModel):
+    """Where the model's predicted error refuses a plan (see the module docstring)."""
+
+    position_mm: float = Field(1.0, gt=0, description="95 % bound of the tip error, mm")
+    angle_deg: float = Field(0.5, gt=0, description="95 % bound of the rotation error, deg")
+    relative: float | None = Field(
+        5.0, gt=0, description="x the model's median bound on its calibration motions"
+    )
 
 
 class _Orientation(StrictModel):
@@ -204,6 +220,7 @@ class PathFile(StrictModel):
     )
     controlled: list[Literal["x", "y", "z", "roll", "pitch", "yaw"]] = list(COMPONENTS)
     tolerance: Tolerance = Tolerance()
+    guard: GuardLimits = GuardLimits()
     path: PathSection | None = None
     regulation: RegulationSection | None = None
 
@@ -260,6 +277,7 @@ class PathSpec:
     frame: str = "tracker"
     tool: tuple[float, float, float] | None = None
     relative_to: str = "origin"
+    guard: GuardLimits = GuardLimits()
 
     @property
     def mask(self) -> np.ndarray:
@@ -506,6 +524,7 @@ def parse_path(data: Any, *, file: str | Path | None = None) -> PathSpec:
         frame=spec.frame,
         tool=None if spec.tool is None else tuple(spec.tool),
         relative_to=spec.relative_to,
+        guard=spec.guard,
     )
 
 

@@ -14,6 +14,12 @@ fsync of the folder), the weights first. :func:`load_model` checks all of it and
 Every kind is saved and loaded the same way, through its registry entry: the spec's
 ``to_dict``/``from_dict`` and ``tensor_shapes()``, the evaluator's ``weights()`` and
 ``from_weights``. Nothing here imports torch.
+
+Format 2 adds ensembles (:class:`~kinlearn.model.ensemble.EnsemblePoseModel`): one folder,
+the members' tensors under ``member<k>.<name>`` (one shared architecture and
+normalisation), and ``ensemble: {members, calibration, …}`` in model.json (the
+uncertainty calibration: the distribution assumed and, per output, the fitted scale and
+floor). A format-1 folder (one model, no ``ensemble``) still loads.
 """
 
 from __future__ import annotations
@@ -36,12 +42,14 @@ from kinlearn.fileio import (
 )
 from kinlearn.hal.description import check_identity
 from kinlearn.model import kinds
+from kinlearn.model.ensemble import EnsemblePoseModel, member_prefix
 from kinlearn.model.trained import TrainedPoseModel
 
 log = logging.getLogger(__name__)
 
 FORMAT = "kinlearn-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 WEIGHTS = "model.safetensors"
 METADATA = "model.json"
 _META_HASH_KEY = "kinlearn_model_json_sha256"
@@ -74,7 +82,8 @@ def save_model(folder: str | Path, model: TrainedPoseModel, *, meta: dict) -> Pa
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    kinds.kind_of(model)  # a registered kind, or TypeError
+    ensemble = isinstance(model, EnsemblePoseModel)
+    kinds.kind_of(model.members[0] if ensemble else model)  # a registered kind, or TypeError
     spec_d = model.spec.to_dict()
     tensors = {k: np.ascontiguousarray(v) for k, v in model.weights().items()}
     lo, hi = model.training_range
@@ -93,6 +102,12 @@ def save_model(folder: str | Path, model: TrainedPoseModel, *, meta: dict) -> Pa
         "tensors": {name: list(t.shape) for name, t in sorted(tensors.items())},
         "meta": meta,
     }
+    if ensemble:
+        doc["ensemble"] = {
+            "members": model.size,
+            "calibration": model.calibration,
+            "member_meta": meta.get("ensemble_members", []),
+        }
     doc = to_jsonable(doc)
     weights = save(tensors, metadata={_META_HASH_KEY: _canonical_hash(doc)})
     doc["weights_sha256"] = sha256_bytes(weights)
@@ -118,7 +133,7 @@ def read_model_json(folder: str | Path) -> dict:
     for key in _REQUIRED:
         if key not in doc:
             raise ModelError("missing", file=path, field=key)
-    if doc["format"] != FORMAT or doc["format_version"] != FORMAT_VERSION:
+    if doc["format"] != FORMAT or doc["format_version"] not in READABLE_VERSIONS:
         raise ModelError(
             f"unsupported format {doc['format']!r} v{doc['format_version']!r}",
             file=path,
@@ -165,6 +180,16 @@ def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> Tra
     except (TypeError, ValueError) as err:
         raise ModelError(f"bad architecture ({err})", file=jpath, field="architecture") from None
     expected = spec.tensor_shapes()
+    ens = doc.get("ensemble")
+    if ens is not None:
+        size = ens.get("members") if isinstance(ens, dict) else None
+        if not isinstance(size, int) or size < 2:
+            raise ModelError("needs members >= 2", file=jpath, field="ensemble.members")
+        expected = {
+            member_prefix(k) + name: shape
+            for k in range(size)
+            for name, shape in spec.tensor_shapes().items()
+        }
     got = {name: list(a.shape) for name, a in arrays.items()}
     if got != expected or doc["tensors"] != expected:
         raise ModelError("weights do not fit the architecture", file=wpath, field="tensors")
@@ -189,6 +214,26 @@ def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> Tra
         raise ModelError("bad shape or order", file=jpath, field="training_range")
     if doc["software_version"] != __version__:
         log.warning("model %s was saved by kinlearn %s", folder, doc["software_version"])
-    return kind.evaluator.from_weights(
-        spec, arrays, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
+    if ens is None:
+        return kind.evaluator.from_weights(
+            spec, arrays, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
+        )
+    members = []
+    for k in range(ens["members"]):
+        p = member_prefix(k)
+        mine = {name[len(p) :]: a for name, a in arrays.items() if name.startswith(p)}
+        members.append(
+            kind.evaluator.from_weights(
+                spec, mine, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
+            )
+        )
+    calibration = ens.get("calibration")
+    if calibration is not None and not isinstance(calibration, dict):
+        raise ModelError("not an object", file=jpath, field="ensemble.calibration")
+    return EnsemblePoseModel(
+        members,
+        robot_identity=identity,
+        training_range=(lo, hi),
+        calibration=calibration,
+        meta=doc["meta"],
     )

@@ -30,7 +30,10 @@ from kinlearn.errors import DatasetError
 from kinlearn.fileio import write_json
 from kinlearn.geometry.rotations import RPY_CONVENTION
 from kinlearn.model import kinds
+from kinlearn.model.ensemble import EnsemblePoseModel
 from kinlearn.model.pose_model import PoseModel
+from kinlearn.train.calibrate import fit_calibration, uncertainty_report
+from kinlearn.train.ensemble import MembersJob, bootstrap_rows, member_seed
 from kinlearn.train.evaluate import evaluate
 from kinlearn.train.job import SingleJob
 from kinlearn.train.loop import MemberRun, SeedProgress, run_training
@@ -85,7 +88,107 @@ def fit(
     """Train one seed of ``settings.architecture`` on ``training_set``: the model and its
     test metrics. :func:`fit_seeds` trains several."""
     cb = None if progress is None else (lambda _seed, *a: progress(*a))
+    if settings.ensemble_members > 1:
+        return fit_ensemble(training_set, method=method, settings=settings, seed=seed, progress=cb)
     return _fit_one(training_set, method=method, settings=settings, seed=seed, progress=cb)
+
+
+def fit_ensemble(
+    training_set: TrainingSet,
+    *,
+    method: str = "augnet",
+    settings: TrainSettings,
+    seed: int = 0,
+    progress: SeedProgress | None = None,
+) -> FitResult:
+    """An ensemble of ``settings.ensemble_members`` members (:mod:`kinlearn.train.ensemble`)
+    on one split (seeded by ``seed``), its uncertainty calibrated on the split's
+    calibration motions (:mod:`kinlearn.train.calibrate`). ``progress(member seed, …)``."""
+    kind, objective, weights = _prepare(training_set, method=method, settings=settings)
+    M = settings.ensemble_members
+    split = split_indices(training_set, settings, seed=seed)
+    train_ts = training_set.subset(split["train"])
+    spec = objective.make_spec(train_ts, settings)
+    boot = bootstrap_rows(training_set, split["train"], members=M, seed=seed)
+    seeds = [member_seed(seed, k) for k in range(M)]
+    rate = _rate_mode(settings, weights)
+    with torch_threads(settings.threads):
+        torch.manual_seed(seed)
+        val = None
+        if len(split["val"]):
+            val = objective.targets(training_set.subset(split["val"]), spec, settings)
+        jobs = []
+        for k in range(M):
+            gen = torch.Generator().manual_seed(seeds[k])
+            net = objective.make_net(spec, generator=gen)
+            rows = objective.targets(training_set.subset(boot[k][0]), spec, settings)
+            jobs.append(
+                SingleJob(
+                    objective,
+                    net,
+                    rows,
+                    val,
+                    seed=seeds[k],
+                    settings=settings,
+                    weights=weights,
+                    rate=rate,
+                    generator=gen,
+                )
+            )
+        runs, seconds = run_training(MembersJob(jobs), settings=settings, progress=progress)
+        tensors = [objective.weights(job.net) for job in jobs]
+    trange = training_range(train_ts)
+    members = [
+        kind.evaluator.from_weights(
+            spec, t, robot_identity=training_set.robot_identity, training_range=trange
+        )
+        for t in tensors
+    ]
+    meta = {
+        **fit_meta(
+            training_set,
+            method=method,
+            seed=seed,
+            settings=settings,
+            weights=weights,
+            split=split,
+            train_seconds=seconds,
+        ),
+        **objective.fit_meta(train_ts, spec, jobs[0].train, settings),
+        "best_val_loss": objective.best_val_loss(runs[0].best),
+        "ensemble_members": [
+            {
+                "seed": run.seed,
+                "bootstrap_motions": boot[k][1],
+                "best_val_loss": objective.best_val_loss(run.best),
+            }
+            for k, run in enumerate(runs)
+        ],
+    }
+    model = EnsemblePoseModel(
+        members, robot_identity=training_set.robot_identity, training_range=trange, meta=meta
+    )
+    if len(split["calib"]):
+        model.calibration = fit_calibration(model, training_set.subset(split["calib"]))
+    else:
+        log.warning("no calibration motions: the ensemble's uncertainty is uncalibrated")
+    test = training_set.subset(split["test"])
+    test_metrics = evaluate(model, test)
+    model.meta["metrics"] = {"test_measured": test_metrics}
+    if len(test):
+        model.meta["metrics"]["uncertainty_test_measured"] = uncertainty_report(model, test)
+    history = [dict(h, member=run.seed) for run in runs for h in run.history]
+    return FitResult(
+        model=model,
+        method=method,
+        seed=seed,
+        settings=settings,
+        history=history,
+        split=split,
+        test_metrics=test_metrics,
+        train_seconds=seconds,
+        meta=model.meta,
+    )
 
 
 def fit_seeds(
@@ -111,6 +214,11 @@ def fit_seeds(
         raise ValueError(f"repeated seeds in {seeds}")
     if stack_size is not None and stack_size < 1:
         raise ValueError("stack_size must be >= 1")
+    if settings.ensemble_members > 1:
+        return [
+            fit_ensemble(training_set, method=method, settings=settings, seed=k, progress=progress)
+            for k in seeds
+        ]
     objective = kinds.kind(settings.architecture).training_objective()
     if not objective.stacks:
         size = 1
@@ -432,6 +540,10 @@ def train_dataset(
             test = ts.subset(result.split["test"])
             report = evaluate(result.model, test, ground_truth=ground_truth)
             result.meta["metrics"]["test_ground_truth"] = report
+            if isinstance(result.model, EnsemblePoseModel) and len(test):
+                result.meta["metrics"]["uncertainty_test_ground_truth"] = uncertainty_report(
+                    result.model, test, reference=ground_truth
+                )
         result.meta["preset"] = preset
         result.meta["dataset_path"] = str(Path(dataset_path))
     return results

@@ -1,8 +1,19 @@
-"""One seed's training job: one network, torch's Adam, minibatches of its shuffled rows.
+"""One seed's training job: one network and its step rule.
 
 The model kind comes in as its training objective (``objective``: targets, loss,
 validation and checkpoint parts of one kind, :mod:`kinlearn.model.kinds`); the loop is
-:func:`kinlearn.train.loop.run_training`.
+:func:`kinlearn.train.loop.run_training` (checkpoints and divergence checks are its).
+
+Step rules (``settings.optimizer``):
+
+- ``"adam"``: torch's Adam on minibatches of the shuffled rows, the learning rate from
+  the loop's schedule;
+- ``"lbfgs"``: full-batch L-BFGS (torch's, ``history_size = settings.lbfgs_history``, a
+  strong-Wolfe line search, unit trial step): one epoch of the loop is
+  ``settings.lbfgs_iterations`` L-BFGS iterations over all rows (its memory carries over
+  from epoch to epoch); the schedule's learning rate is not used. A curvature model of a
+  small smooth least-squares problem (the chain: hundreds of parameters) can take far
+  fewer passes over the data than Adam's noisy steps.
 """
 
 from __future__ import annotations
@@ -35,15 +46,31 @@ class SingleJob:
         self.weights, self.rate, self.checkpoint_on = weights, rate, settings.checkpoint_on
         self.generator = generator
         params = list(net.parameters())
-        self.opt = torch.optim.Adam(params, lr=settings.lr, foreach=True)
         N = len(train)
-        self.bs = min(settings.batch_size, N)
+        self.rule = settings.optimizer
+        if self.rule == "lbfgs":
+            self.opt = torch.optim.LBFGS(
+                params,
+                lr=1.0,
+                max_iter=settings.lbfgs_iterations,
+                history_size=settings.lbfgs_history,
+                line_search_fn="strong_wolfe",
+                tolerance_grad=0.0,
+                tolerance_change=0.0,
+            )
+            self.bs = N
+        else:
+            self.opt = torch.optim.Adam(params, lr=settings.lr, foreach=True)
+            self.bs = min(settings.batch_size, N)
         self.n_rows = [N]
         self.steps_per_epoch = [math.ceil(N / self.bs)]
         self.checkpoints = Checkpoints(params, [objective.parts(net)])
         self._data = None
 
     def shuffle(self) -> None:
+        if self.rule == "lbfgs":  # full batch: the order does not matter
+            self._data = self.train
+            return
         self._data = self.train.rows(torch.randperm(self.n_rows[0], generator=self.generator))
 
     def step_rows(self, j: int) -> list[int]:
@@ -51,6 +78,8 @@ class SingleJob:
         return [max(0, min(self.bs, N - j * self.bs))]
 
     def step(self, j: int, lrs, active) -> list[float]:
+        if self.rule == "lbfgs":
+            return [self._lbfgs_step()]
         batch = self._data.rows(slice(j * self.bs, (j + 1) * self.bs))
         for group in self.opt.param_groups:
             group["lr"] = lrs[0]
@@ -59,6 +88,16 @@ class SingleJob:
         loss.backward()
         self.opt.step()
         return [float(loss.detach())]
+
+    def _lbfgs_step(self) -> float:
+        def closure():
+            self.opt.zero_grad(set_to_none=True)
+            loss = self.objective.loss(self.net, self._data, weights=self.weights, rate=self.rate)
+            loss.backward()
+            return loss
+
+        loss = self.opt.step(closure)  # the loss before the step
+        return float(loss.detach())
 
     def validate(self):
         if self.val is None:

@@ -151,7 +151,14 @@ class TrainSettings:
     # value term stays): near gimbal lock roll/yaw increments blow up (FACTS.md: a few huge
     # residuals ruin a squared derivative loss). None: every row, the paper exactly.
     rate_pitch_limit_deg: float | None = None
-    epochs: int = 2000
+    epochs: int = 2000  # with optimizer="lbfgs": lbfgs_iterations L-BFGS iterations each
+    # the step rule (kinlearn.train.job): "adam" (minibatches) or "lbfgs" (full batch)
+    optimizer: str = "adam"
+    lbfgs_history: int = 20
+    lbfgs_iterations: int = 10
+    # members of the ensemble a fit trains (bootstraps of whole training motions,
+    # kinlearn.train.ensemble); 1: one model, no uncertainty
+    ensemble_members: int = 1
     batch_size: int = 512
     lr: float = 3e-3
     lr_final: float = 0.0  # cosine schedule ends here
@@ -180,6 +187,10 @@ class TrainSettings:
             problems.append(f"architecture: {self.architecture!r} not in {kinds.names()}")
         if self.schedule not in ("cosine", "constant"):
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
+        if self.optimizer not in ("adam", "lbfgs"):
+            problems.append(f"optimizer: {self.optimizer!r} not in ('adam', 'lbfgs')")
+        if min(self.lbfgs_history, self.lbfgs_iterations, self.ensemble_members) < 1:
+            problems.append("lbfgs_history, lbfgs_iterations, ensemble_members: must be >= 1")
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
         if self.checkpoint_on not in ("value", "loss"):

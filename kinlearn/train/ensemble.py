@@ -1,0 +1,86 @@
+"""The members of an ensemble: bootstraps of whole training motions, trained as one job of
+the one loop (:func:`kinlearn.train.loop.run_training`).
+
+Member ``k`` trains on a bootstrap of the training motions: as many motions as there are,
+drawn with replacement (a motion drawn twice enters twice, one never drawn is left out),
+seeded by ``(seed, k)``; every member sees the same validation motions (its checkpoints)
+and none sees the calibration or test motions. Whole motions, not rows: neighbouring rows
+of one motion are nearly the same sample, and a bootstrap of rows would give every member
+almost the same data (too little spread where data are missing).
+
+The members train as :class:`MembersJob`: one :class:`~kinlearn.train.job.SingleJob` per
+member (its own step rule, Adam or L-BFGS), stepped in turn inside the one loop, which
+keeps each member's checkpoints and checks each for divergence. (The arithmetic is not
+batched across members: the chain, the default kind, does not stack.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from kinlearn.data.training_set import TrainingSet
+
+
+def member_seed(seed: int, k: int) -> int:
+    """The seed of member ``k`` of the ensemble of fit seed ``seed``."""
+    return 1000 * int(seed) + int(k)
+
+
+def bootstrap_rows(
+    ts: TrainingSet, train_rows: np.ndarray, *, members: int, seed: int
+) -> list[tuple[np.ndarray, list[int]]]:
+    """Per member: (its training rows into ``ts``, the motions drawn, with repeats)."""
+    rows = np.asarray(train_rows)
+    motions = np.unique(ts.motion[rows])
+    by_motion = {int(m): rows[ts.motion[rows] == m] for m in motions}
+    out = []
+    for k in range(members):
+        rng = np.random.default_rng([int(seed), int(k), 0xB007])
+        if members == 1:
+            drawn = [int(m) for m in motions]
+        else:
+            drawn = sorted(int(m) for m in rng.choice(motions, size=len(motions), replace=True))
+        out.append((np.concatenate([by_motion[m] for m in drawn]), drawn))
+    return out
+
+
+class _MemberCheckpoints:
+    """The loop's view of the members' own checkpoints (member ``s`` → its job's member 0)."""
+
+    def __init__(self, jobs) -> None:
+        self.jobs = jobs
+
+    def keep(self, member: int, part: str) -> None:
+        self.jobs[member].checkpoints.keep(0, part)
+
+    def restore(self, member: int) -> None:
+        self.jobs[member].checkpoints.restore(0)
+
+
+class MembersJob:
+    """:class:`~kinlearn.train.loop.TrainingJob` of several one-member jobs, stepped in turn."""
+
+    def __init__(self, jobs: Sequence) -> None:
+        self.jobs = list(jobs)
+        self.seeds = [job.seeds[0] for job in self.jobs]
+        self.n_rows = [job.n_rows[0] for job in self.jobs]
+        self.steps_per_epoch = [job.steps_per_epoch[0] for job in self.jobs]
+        self.checkpoints = _MemberCheckpoints(self.jobs)
+
+    def shuffle(self) -> None:
+        for job in self.jobs:
+            job.shuffle()
+
+    def step_rows(self, j: int) -> list[int]:
+        return [job.step_rows(j)[0] if j < job.steps_per_epoch[0] else 0 for job in self.jobs]
+
+    def step(self, j: int, lrs, active) -> list[float]:
+        return [
+            job.step(j, [lr], [True])[0] if on else 0.0
+            for job, lr, on in zip(self.jobs, lrs, active, strict=True)
+        ]
+
+    def validate(self):
+        return [job.validate()[0] for job in self.jobs]
