@@ -187,6 +187,22 @@ def _fit(args, dataset, overrides) -> int:
             f" -> {s.folder}"
         )
         print(format_report(rep, title="  test set"))
+        metrics = r.meta.get("metrics", {})
+        unc = metrics.get("uncertainty_test_ground_truth") or metrics.get(
+            "uncertainty_test_measured"
+        )
+        if unc:
+            n = len(r.meta.get("ensemble_members", []))
+            parts = [
+                f"{name} in 68 % / 95 %: {100 * unc[name]['coverage']['68']:.0f} / "
+                f"{100 * unc[name]['coverage']['95']:.0f} %"
+                for name in ("tip", "angle")
+            ]
+            print(
+                f"  uncertainty ({n} members, calibrated on "
+                f"{len(r.split['calib'])} rows of calibration motions; test vs "
+                f"{unc['reference']}): " + ", ".join(parts)
+            )
     if len(saved) > 1:
         print(f"summary: {folder / 'summary.json'}")
     return code

@@ -29,9 +29,12 @@ def member_seed(seed: int, k: int) -> int:
 
 
 def bootstrap_rows(
-    ts: TrainingSet, train_rows: np.ndarray, *, members: int, seed: int
+    ts: TrainingSet, train_rows: np.ndarray, *, members: int, seed: int, stride: int = 1
 ) -> list[tuple[np.ndarray, list[int]]]:
-    """Per member: (its training rows into ``ts``, the motions drawn, with repeats)."""
+    """Per member: (its training rows into ``ts``, the motions drawn, with repeats).
+
+    ``stride > 1``: member ``k`` keeps every ``stride``-th row of each motion drawn,
+    starting at row ``k mod stride``."""
     rows = np.asarray(train_rows)
     motions = np.unique(ts.motion[rows])
     by_motion = {int(m): rows[ts.motion[rows] == m] for m in motions}
@@ -42,7 +45,8 @@ def bootstrap_rows(
             drawn = [int(m) for m in motions]
         else:
             drawn = sorted(int(m) for m in rng.choice(motions, size=len(motions), replace=True))
-        out.append((np.concatenate([by_motion[m] for m in drawn]), drawn))
+        keep = [by_motion[m][k % stride :: stride] for m in drawn]
+        out.append((np.concatenate(keep), drawn))
     return out
 
 

@@ -109,7 +109,9 @@ def fit_ensemble(
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
     spec = objective.make_spec(train_ts, settings)
-    boot = bootstrap_rows(training_set, split["train"], members=M, seed=seed)
+    boot = bootstrap_rows(
+        training_set, split["train"], members=M, seed=seed, stride=settings.train_row_stride
+    )
     seeds = [member_seed(seed, k) for k in range(M)]
     rate = _rate_mode(settings, weights)
     with torch_threads(settings.threads):

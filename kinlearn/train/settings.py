@@ -159,6 +159,9 @@ class TrainSettings:
     # members of the ensemble a fit trains (bootstraps of whole training motions,
     # kinlearn.train.ensemble); 1: one model, no uncertainty
     ensemble_members: int = 1
+    # an ensemble member trains on every k-th row of its motions (member m starts at row
+    # m mod k: the members see different rows); rows 100 ms apart are nearly repeats
+    train_row_stride: int = 1
     batch_size: int = 512
     lr: float = 3e-3
     lr_final: float = 0.0  # cosine schedule ends here
@@ -189,8 +192,13 @@ class TrainSettings:
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
         if self.optimizer not in ("adam", "lbfgs"):
             problems.append(f"optimizer: {self.optimizer!r} not in ('adam', 'lbfgs')")
-        if min(self.lbfgs_history, self.lbfgs_iterations, self.ensemble_members) < 1:
-            problems.append("lbfgs_history, lbfgs_iterations, ensemble_members: must be >= 1")
+        if (
+            min(self.lbfgs_history, self.lbfgs_iterations, self.ensemble_members) < 1
+            or self.train_row_stride < 1
+        ):
+            problems.append(
+                "lbfgs_history, lbfgs_iterations, ensemble_members, train_row_stride: >= 1"
+            )
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
         if self.checkpoint_on not in ("value", "loss"):
