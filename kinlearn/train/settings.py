@@ -39,6 +39,12 @@ Every numeric setting is finite and inside its range (:data:`RANGES`, checked wh
 ``TrainSettings`` is made, so also for ``--set``): a value outside is a ``ConfigError``
 naming the setting (exit 2) before anything trains.
 
+``default`` trains an ensemble of 5 members (:mod:`kinlearn.train.ensemble`: bootstraps of
+whole training motions, each member on every 4th row of its motions, so the five cost
+about 5 × 1/4 of one model's steps), its uncertainty calibrated on the calibration motions
+(:mod:`kinlearn.train.calibrate`); ``--set ensemble_members=1`` fits one model as before.
+``--set optimizer=lbfgs`` swaps Adam for full-batch L-BFGS (:mod:`kinlearn.train.job`).
+
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
 """
@@ -80,6 +86,10 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "val_fraction": (0, 1, True, False),
     "calib_fraction": (0, 1, True, False),
     "threads": (0, 256, True, True),
+    "lbfgs_history": (1, 1000, True, True),
+    "lbfgs_iterations": (1, 10_000, True, True),
+    "ensemble_members": (1, 64, True, True),
+    "train_row_stride": (1, 1000, True, True),
 }
 WHOLE_NUMBERS = frozenset(
     (
@@ -90,6 +100,10 @@ WHOLE_NUMBERS = frozenset(
         "batch_size",
         "eval_every",
         "threads",
+        "lbfgs_history",
+        "lbfgs_iterations",
+        "ensemble_members",
+        "train_row_stride",
     )
 )
 OPTIONAL = frozenset(("w1", "w2", "rate_pitch_limit_deg"))  # None: by method / every row
@@ -286,6 +300,8 @@ PRESETS: dict[str, TrainSettings] = {
         calib_fraction=0.1,
         val_split="motion",
         rate_pitch_limit_deg=75.0,
+        ensemble_members=5,
+        train_row_stride=4,
     ),
     "paper": TrainSettings(
         position_layers=None,

@@ -52,9 +52,18 @@ def test_fit_writes_a_model_and_reports_against_ground_truth(model, dataset, cap
         "jacobian_rel_error",
     ):
         assert {"mean", "median", "p95"} <= set(rep[key])
+    # the default fit is an ensemble: eval adds its calibration and the drift check
+    assert doc["ensemble"]["members"] == 5 and doc["ensemble"]["calibration"]["tip"]["scale"] > 0
+    u = rep["uncertainty"]
+    assert u["reference"] == "measured" and u["drift"]["threshold"] == 2.0
+    assert set(u["tip"]["coverage"]) == {"68", "95"} and u["tip"]["table"]
     assert main(["eval", str(model), str(dataset)]) == 0
     text = capsys.readouterr().out
     assert "tip position error" in text and "Jacobian" in text
+    assert "inside the predicted 68 % interval" in text and "drift: D = " in text
+    assert main(["pose", "--model", str(model), "--q", "home"]) == 0
+    text = capsys.readouterr().out
+    assert "95 % bound" in text and "ensemble of 5" in text
 
 
 def test_fit_seeds_and_ffnet(dataset, tmp_path, capsys):

@@ -422,6 +422,8 @@ def test_learned_model_tracks_the_infinity_path(tmp_path, capsys):
         # validation rows (no calibration motions, no uncertainty here)
         calib_fraction=0.0,
         val_split="samples",
+        ensemble_members=1,
+        train_row_stride=1,
     )
     result = fit(ts, method="augnet", settings=settings, seed=0)
     folder = save_model(tmp_path / "model", result.model, meta=result.meta)

@@ -469,7 +469,8 @@ def test_small_default_fit_learns_against_ground_truth(tmp_path):
     assert preset("default").architecture == "chain"
     ts = dh_training_set(motions=16, samples=50, seed=7)
     settings = with_overrides(
-        preset("default"), {"epochs": 2000, "batch_size": 128, "eval_every": 10, "threads": 1}
+        preset("default"),
+        {"epochs": 2000, "batch_size": 128, "eval_every": 10, "threads": 1, "ensemble_members": 1},
     )
     r = fit(ts, method="augnet", settings=settings, seed=0)
     assert isinstance(r.model, ChainPoseModel) and r.model.spec.rank == 4

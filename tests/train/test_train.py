@@ -120,6 +120,7 @@ def _tiny():
         preset("default"),
         {
             "architecture": "cells",
+            "ensemble_members": 1,
             "epochs": 2,
             "position_layers": (8,),
             "angle_layers": (8,),
@@ -172,6 +173,7 @@ def test_small_cells_fit_learns_against_ground_truth():
         preset("default"),
         {
             "architecture": "cells",
+            "ensemble_members": 1,
             "epochs": 150,
             "position_layers": (32, 32),
             "angle_layers": (32, 32),
@@ -259,6 +261,7 @@ def test_stacked_seeds_train_exactly_like_separate_fits(kind):
     if kind == "default":  # the default recipe on the cells (the chain does not stack)
         over.update(architecture="cells", position_layers=(8, 8), angle_layers=(8, 8))
         over.update(val_split="samples")  # validation rows: the seeds' training sets differ
+        over.update(ensemble_members=1)  # seeds of single models (the stack)
     else:  # two cell groups (position differs from the angle cells), random split, no val
         over.update(position_layers=(8, 6), angle_layers=(5,))
     settings = with_overrides(preset(kind), over)
