@@ -226,6 +226,9 @@ def train_settings(cond: Condition, s: RunSettings, *, threads: int):
     epochs = s.epochs_paper if cond.preset == "paper" else s.epochs_default
     # the robot's model_hints, as `kinlearn fit` applies them (chain shape only)
     overrides: dict = {**load_robot_config(cond.robot).model_hints.settings(), "threads": threads}
+    # one model per training, as the paper's five trainings (the default fit's ensemble and
+    # its uncertainty are measured by tools/bench_uncertainty.py)
+    overrides["ensemble_members"] = 1
     if epochs is not None:
         overrides["epochs"] = int(epochs)
     if s.batch_size is not None:
