@@ -104,36 +104,51 @@ def bench_fit(args):
 
 
 def bench_ood(args):
-    ds, ts, gt = _data(args.dataset)
-    settings = _settings(ds, args.dataset, args.set)
-    print(f"{_load()} at start; {len(ts)} rows")
-    lo, hi = ts.theta.min(0), ts.theta.max(0)
+    if args.synthetic:
+        sys.path.insert(0, str(ROOT / "tests"))
+        from dh_arm import DHArm, dh_training_set
+
+        gt = DHArm()
+        pool_ts = dh_training_set(motions=30, samples=443, span=args.fraction, seed=0)
+        test = dh_training_set(motions=8, samples=443, span=0.95, seed=1)
+        settings = with_overrides(preset("default"), dict(kv.split("=", 1) for kv in args.set))
+        lo, hi = pool_ts.theta.min(0), pool_ts.theta.max(0)
+        print(f"{_load()} at start; synthetic DH iiwa14: 30 training motions within "
+              f"{args.fraction:.0%} of the limits, 8 test motions within 95 %")  # fmt: skip
+    else:
+        ds, ts, gt = _data(args.dataset)
+        settings = _settings(ds, args.dataset, args.set)
+        print(f"{_load()} at start; {len(ts)} rows")
+        lo, hi = ts.theta.min(0), ts.theta.max(0)
+        c, w = (lo + hi) / 2, (hi - lo)
+        lo, hi = c - args.fraction * w / 2, c + args.fraction * w / 2
+        # hold out whole test motions first (the same rule as the fit's split)
+        test_rows = split_indices(ts, settings, seed=99)["test"]
+        pool_ts = ts.subset(np.setdiff1d(np.arange(len(ts)), test_rows))
+        test = ts.subset(test_rows)
     c, w = (lo + hi) / 2, (hi - lo)
-    box_lo, box_hi = c - args.fraction * w / 2, c + args.fraction * w / 2
-    inside = np.all((ts.theta >= box_lo) & (ts.theta <= box_hi), axis=1)
-    hole = np.all(np.abs(ts.theta[:, :2] - c[:2]) <= 0.15 * w[:2], axis=1) & inside
-    # hold out whole test motions first (the same rule as the fit's split)
-    outer = split_indices(ts, settings, seed=99)
-    test_rows = outer["test"]
-    pool = np.setdiff1d(np.arange(len(ts)), test_rows)
-    train_rows = pool[inside[pool] & ~hole[pool]]
+
+    def classes_of(theta):
+        inside = np.all((theta >= lo) & (theta <= hi), axis=1)
+        hole = np.all(np.abs(theta[:, :2] - c[:2]) <= 0.15 * w[:2], axis=1) & inside
+        return inside, hole
+
+    inside, hole = classes_of(pool_ts.theta)
+    train_rows = np.flatnonzero(inside & ~hole)
     print(
         f"box: {args.fraction:.0%} of each joint range; hole: joints 1-2 within ±15 % of the "
-        f"range of the centre; {len(train_rows)} training-pool rows of {len(pool)}"
+        f"box's range of its centre; {len(train_rows)} training rows of {len(pool_ts)}"
     )
+    ts = pool_ts
     t0 = time.perf_counter()
     r = fit(ts.subset(train_rows), settings=settings, seed=0)
     print(f"fit {time.perf_counter() - t0:.1f} s; {_load()}")
     model = r.model
-    test = ts.subset(test_rows)
     e = errors(model, test, reference=gt)["tip"] * 1e3
     u = model.uncertainty(test.theta)
     bound = u.tip_bound_mm
-    classes = {
-        "in": inside[test_rows] & ~hole[test_rows],
-        "outside": ~inside[test_rows],
-        "hole": hole[test_rows],
-    }
+    t_inside, t_hole = classes_of(test.theta)
+    classes = {"in": t_inside & ~t_hole, "outside": ~t_inside, "hole": t_hole}
     med_in = float(np.median(e[classes["in"]]))
     cal_med = model.calibration["median_bound"]["tip_mm"]
     ang_med = model.calibration["median_bound"]["angle_deg"]
@@ -158,6 +173,9 @@ def bench_ood(args):
             f"{100 * rel[sel].mean():>7.1f}% {100 * floors[sel].mean():>11.1f}%"
         )
     lg = large
+    if not lg.any():
+        print("no sample has a true error above 5x the in-distribution median")
+        return
     print(
         f"all large ({int(lg.sum())}): {100 * rel[lg].mean():.1f} % flagged (relative rule), "
         f"{100 * floors[lg].mean():.1f} % (with the absolute floors); false alarms in "
@@ -208,7 +226,8 @@ def bench_drift(args):
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("what", choices=("fit", "ood", "drift"))
-    p.add_argument("--dataset", required=True)
+    p.add_argument("--dataset")
+    p.add_argument("--synthetic", action="store_true", help="ood: the analytic iiwa14 instead")
     p.add_argument("--model")
     p.add_argument("--save", help="fit: save the model folder here")
     p.add_argument("--fraction", type=float, default=0.7)
