@@ -167,6 +167,20 @@ def fit_ensemble(
             for k, run in enumerate(runs)
         ],
     }
+    scores = [objective.best_val_loss(run.best) for run in runs]
+    finite = [v for v in scores if v is not None]
+    if finite:
+        worst = [
+            run.seed
+            for run, v in zip(runs, scores, strict=True)
+            if v is not None and v > 10 * min(finite)
+        ]
+        if worst:
+            log.warning(
+                "ensemble members %s validate more than 10x worse than the best one (an "
+                "optimisation failure widens the predicted uncertainty); more epochs may help",
+                worst,
+            )
     model = EnsemblePoseModel(
         members, robot_identity=training_set.robot_identity, training_range=trange, meta=meta
     )
