@@ -5,9 +5,10 @@ One question, two kinds of evidence, one answer for the user:
 - **predicted error** (a model with an uncertainty, an ensemble): along the whole planned
   command stream the model predicts the 95 % bound of its own tip error (mm) and rotation
   error (deg) (:class:`~kinlearn.model.ensemble.EnsemblePoseModel`). A configuration is
-  flagged where a bound exceeds its limit, ``max(absolute, relative × the model's median
-  bound on its calibration motions)`` (path.yaml ``guard``; defaults 1 mm, 0.5 deg,
-  relative 5);
+  flagged where a bound exceeds either limit: the absolute one, or ``relative ×`` the
+  model's median bound on its calibration motions (path.yaml ``guard``; defaults 1 mm,
+  0.5 deg, relative 5). The first says "the model may be this far off here", the second
+  "far further off than on data like its training data" (out of distribution);
 - **training range** (every model): a configuration is flagged where a joint leaves the
   range the model was trained on (the uncertainty itself is an extrapolation there).
 
@@ -33,10 +34,12 @@ def _limits(model, spec_guard) -> dict:
     rel = spec_guard.relative
     tip = spec_guard.position_mm
     ang = spec_guard.angle_deg
+    # flagged above either limit: the absolute one (the task's tolerance of model error) or
+    # the relative one (far beyond what the model shows on data like its training data)
     if rel is not None and "tip_mm" in med:
-        tip = max(tip, rel * med["tip_mm"])
+        tip = min(tip, rel * med["tip_mm"])
     if rel is not None and "angle_deg" in med:
-        ang = max(ang, rel * med["angle_deg"])
+        ang = min(ang, rel * med["angle_deg"])
     return {"tip_mm": float(tip), "angle_deg": float(ang)}
 
 

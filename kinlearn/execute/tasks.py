@@ -60,8 +60,9 @@ Angles are needed only when one is controlled.
 
 ``guard`` limits the model's predicted error along the plan (an ensemble's 95 % bounds,
 :mod:`kinlearn.execute.guard`): a configuration is flagged where the tip bound exceeds
-``max(position_mm, relative × the model's median bound on its calibration motions)`` (the
-same for ``angle_deg``); ``relative: null`` leaves the absolute limits alone.
+``position_mm`` or ``relative ×`` the model's median bound on its calibration motions (the
+same for ``angle_deg``); ``relative: null`` keeps only the absolute limits (a robot whose
+model is less accurate, e.g. a soft one, may need a larger ``position_mm``).
 
 Every problem is a :class:`~kinlearn.errors.ConfigError` naming the file and the
 field; targets the model cannot reach are reported by the IK as well.

@@ -47,7 +47,7 @@ def iiwa_ensemble(scale=1e-5, calibration=None, limit=None) -> EnsemblePoseModel
     cal = calibration or {
         "tip": {"scale": 1.0, "floor": 0.0},
         "angle": {"scale": 1.0, "floor": 0.0},
-        "median_bound": {"tip_mm": 1e-3, "angle_deg": 1e-3},
+        "median_bound": {"tip_mm": 1.0, "angle_deg": 1.0},
     }
     return EnsemblePoseModel(members, robot_identity=identity, training_range=(lo, hi),
                              calibration=cal)  # fmt: skip
@@ -63,7 +63,7 @@ def _plan(model, path, **settings):
 
 def test_predicted_error_along_the_plan_refuses_or_passes():
     model = iiwa_ensemble()
-    plan = _plan(model, SHORT)  # default limits: 1 mm, 0.5 deg (relative 5 x 1e-3 is less)
+    plan = _plan(model, SHORT)  # default limits: 1 mm, 0.5 deg (relative 5 x 1 is more)
     g = plan.guard
     assert g["uncertainty"] and g["flagged_samples"] == 0
     assert np.all(np.isfinite(g["predicted_tip_mm_95"]))
@@ -76,9 +76,11 @@ def test_predicted_error_along_the_plan_refuses_or_passes():
     )
     with pytest.raises(ConfigError, match=expected):
         _plan(model, strict)
-    # the relative limit scales with the model's own calibration level
-    rel = dict(SHORT, guard={"position_mm": 1e-9, "angle_deg": 1e-9, "relative": 1e9})
-    assert _plan(model, rel).guard["flagged_samples"] == 0
+    # either limit flags: the relative one scales with the model's own calibration level
+    rel = dict(SHORT, guard={"position_mm": 1e9, "angle_deg": 1e9, "relative": 1e-9})
+    assert _plan(model, rel, allow_extrapolation=True).guard["flagged_samples"] == 40
+    loose = dict(SHORT, guard={"position_mm": 1e9, "angle_deg": 1e9, "relative": None})
+    assert _plan(model, loose).guard["flagged_samples"] == 0
     passed = _plan(model, strict, allow_extrapolation=True)
     assert passed.guard["flagged_samples"] == 40
 
