@@ -23,10 +23,11 @@ Order of work (nothing moves before step 4):
    ``"dls"`` is the damped least-squares tracker from the regulation's start with
    clamping at the limits (:class:`kinlearn.execute.ik.PathTracker`; ``gain = 0`` is the
    paper's scheme, and ``tools/reproduce.py`` uses it).
-3. **Warnings before motion**: gimbal lock on the desired or planned path, and
-   joint values outside the model's training range (refused unless
-   ``allow_extrapolation``: the model has never seen them, so its commands there
-   are guesses).
+3. **Warnings and the guard before motion**: gimbal lock on the desired or planned
+   path; the guard (:mod:`kinlearn.execute.guard`): samples where the model's predicted
+   error exceeds the path's limits or a joint leaves the model's training range are
+   refused unless ``allow_extrapolation`` (the model does not know them, so its commands
+   there are guesses).
 4. **Run** (:meth:`Executor.run`): activate, a single-target move from the
    measured state to the plan's start, the planned stream with ``write()``,
    ``read()`` after each command, deactivate. Ctrl-C (SIGINT), SIGTERM or a lost link
@@ -53,6 +54,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
+from kinlearn.execute import guard
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
 from kinlearn.execute.ik_plan import PlanSettings, plan_staged
 from kinlearn.execute.ik_plan import regulate as regulate_qp
@@ -161,6 +163,7 @@ class Plan:
     ik_plan: dict | None = None  # "qp" paths: PathPlan.summary (chosen start, margins, ...)
     ik_regulation: dict | None = None  # "qp" regulation: what the QP and the LM solved
     time_warp_share: float = 0.0  # share of the path's time the time warp slowed
+    guard: dict = field(default_factory=dict)  # kinlearn.execute.guard.assess
 
     def model_errors(self) -> dict:
         """The plan's own error on the model (what the IK + smoother add, model space)."""
@@ -185,6 +188,7 @@ class Plan:
             "ik_plan": self.ik_plan,
             "ik_regulation": self.ik_regulation,
             "time_warp_share": self.time_warp_share,
+            "guard": guard.summary(self.guard),
         }
 
 
@@ -291,18 +295,9 @@ class Executor:
         problem = check_commands(d, plan.stream.position)
         if problem:
             raise IKError(f"planned commands break a limit: {problem}")
-        if plan.extrapolation and not s.allow_extrapolation:
-            worst = ", ".join(
-                f"{k} [{v['min']:.3f}, {v['max']:.3f}] vs trained [{v['trained'][0]:.3f}, "
-                f"{v['trained'][1]:.3f}]"
-                for k, v in plan.extrapolation.items()
-            )
-            raise ConfigError(
-                f"the joint solution leaves the model's training range ({worst}); "
-                "use --allow-extrapolation to run anyway",
-                file=spec.source,
-                field="path" if plan.kind == "path" else "regulation",
-            )
+        guard.assess(self.model, plan, spec.guard)
+        if not s.allow_extrapolation:
+            guard.refuse(plan, file=spec.source)
         return plan
 
     def _kept_range(self):
@@ -748,6 +743,9 @@ class Executor:
             out["servo_lag"] = record.servo_lag
         out["time_scale"] = plan.time_scale
         out["max_local_time_scale"] = plan.max_local_time_scale
+        predicted_vs_measured = guard.compare(plan, actual)
+        if predicted_vs_measured:
+            out["uncertainty"] = predicted_vs_measured
         out["actual"] = actual
         return out
 

@@ -39,6 +39,14 @@ Every numeric setting is finite and inside its range (:data:`RANGES`, checked wh
 ``TrainSettings`` is made, so also for ``--set``): a value outside is a ``ConfigError``
 naming the setting (exit 2) before anything trains.
 
+``default`` trains an ensemble of 5 members (:mod:`kinlearn.train.ensemble`: bootstraps of
+whole training motions, each trained as one model is), its uncertainty calibrated on the
+calibration motions (:mod:`kinlearn.train.calibrate`): five times one model's steps.
+Cheaper members do not work here: on the iiwa14 (13,157 rows, 1 thread) members on every
+4th row (``train_row_stride=4``, 4,000 steps each) reached 3 to 131 mm held out (the
+ensemble 34 mm, against 0.03 mm for one full model), and full-batch L-BFGS
+(``optimizer=lbfgs``, 400 iterations) 8 mm. ``--set ensemble_members=1`` fits one model.
+
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
 """
@@ -80,6 +88,10 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "val_fraction": (0, 1, True, False),
     "calib_fraction": (0, 1, True, False),
     "threads": (0, 256, True, True),
+    "lbfgs_history": (1, 1000, True, True),
+    "lbfgs_iterations": (1, 10_000, True, True),
+    "ensemble_members": (1, 64, True, True),
+    "train_row_stride": (1, 1000, True, True),
 }
 WHOLE_NUMBERS = frozenset(
     (
@@ -90,6 +102,10 @@ WHOLE_NUMBERS = frozenset(
         "batch_size",
         "eval_every",
         "threads",
+        "lbfgs_history",
+        "lbfgs_iterations",
+        "ensemble_members",
+        "train_row_stride",
     )
 )
 OPTIONAL = frozenset(("w1", "w2", "rate_pitch_limit_deg"))  # None: by method / every row
@@ -151,7 +167,17 @@ class TrainSettings:
     # value term stays): near gimbal lock roll/yaw increments blow up (FACTS.md: a few huge
     # residuals ruin a squared derivative loss). None: every row, the paper exactly.
     rate_pitch_limit_deg: float | None = None
-    epochs: int = 2000
+    epochs: int = 2000  # with optimizer="lbfgs": lbfgs_iterations L-BFGS iterations each
+    # the step rule (kinlearn.train.job): "adam" (minibatches) or "lbfgs" (full batch)
+    optimizer: str = "adam"
+    lbfgs_history: int = 20
+    lbfgs_iterations: int = 10
+    # members of the ensemble a fit trains (bootstraps of whole training motions,
+    # kinlearn.train.ensemble); 1: one model, no uncertainty
+    ensemble_members: int = 1
+    # an ensemble member trains on every k-th row of its motions (member m starts at row
+    # m mod k: the members see different rows); rows 100 ms apart are nearly repeats
+    train_row_stride: int = 1
     batch_size: int = 512
     lr: float = 3e-3
     lr_final: float = 0.0  # cosine schedule ends here
@@ -180,6 +206,15 @@ class TrainSettings:
             problems.append(f"architecture: {self.architecture!r} not in {kinds.names()}")
         if self.schedule not in ("cosine", "constant"):
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
+        if self.optimizer not in ("adam", "lbfgs"):
+            problems.append(f"optimizer: {self.optimizer!r} not in ('adam', 'lbfgs')")
+        if (
+            min(self.lbfgs_history, self.lbfgs_iterations, self.ensemble_members) < 1
+            or self.train_row_stride < 1
+        ):
+            problems.append(
+                "lbfgs_history, lbfgs_iterations, ensemble_members, train_row_stride: >= 1"
+            )
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
         if self.checkpoint_on not in ("value", "loss"):
@@ -267,6 +302,7 @@ PRESETS: dict[str, TrainSettings] = {
         calib_fraction=0.1,
         val_split="motion",
         rate_pitch_limit_deg=75.0,
+        ensemble_members=5,
     ),
     "paper": TrainSettings(
         position_layers=None,
