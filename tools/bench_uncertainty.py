@@ -59,6 +59,11 @@ def _load():
     return "load avg {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
+#: the ensemble these benchmarks measure (the default fit is one model until the fit is fast
+#: enough; --set ensemble_members=N overrides)
+ENSEMBLE = {"ensemble_members": "5"}
+
+
 def _data(path):
     ds = Dataset.open(path)
     gt = _OPEN.enter_context(shipped_ground_truth(ds.robot_identity))
@@ -68,7 +73,7 @@ def _data(path):
 def _settings(ds, path, overrides):
     hints = model_hints(ds.meta, file=Path(path) / "meta.json")
     kv = dict(item.split("=", 1) for item in overrides)
-    return with_overrides(preset("default"), {**hints, **kv})
+    return with_overrides(preset("default"), {**ENSEMBLE, **hints, **kv})
 
 
 def bench_fit(args):
@@ -111,7 +116,8 @@ def bench_ood(args):
         gt = DHArm()
         pool_ts = dh_training_set(motions=30, samples=443, span=args.fraction, seed=0)
         test = dh_training_set(motions=8, samples=443, span=0.95, seed=1)
-        settings = with_overrides(preset("default"), dict(kv.split("=", 1) for kv in args.set))
+        kv = dict(kv.split("=", 1) for kv in args.set)
+        settings = with_overrides(preset("default"), {**ENSEMBLE, **kv})
         lo, hi = pool_ts.theta.min(0), pool_ts.theta.max(0)
         print(f"{_load()} at start; synthetic DH iiwa14: 30 training motions within "
               f"{args.fraction:.0%} of the limits, 8 test motions within 95 %")  # fmt: skip

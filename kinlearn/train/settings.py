@@ -39,13 +39,14 @@ Every numeric setting is finite and inside its range (:data:`RANGES`, checked wh
 ``TrainSettings`` is made, so also for ``--set``): a value outside is a ``ConfigError``
 naming the setting (exit 2) before anything trains.
 
-``default`` trains an ensemble of 5 members (:mod:`kinlearn.train.ensemble`: bootstraps of
-whole training motions, each trained as one model is), its uncertainty calibrated on the
-calibration motions (:mod:`kinlearn.train.calibrate`): five times one model's steps.
-Cheaper members do not work here: on the iiwa14 (13,157 rows, 1 thread) members on every
-4th row (``train_row_stride=4``, 4,000 steps each) reached 3 to 131 mm held out (the
-ensemble 34 mm, against 0.03 mm for one full model), and full-batch L-BFGS
-(``optimizer=lbfgs``, 400 iterations) 8 mm. ``--set ensemble_members=1`` fits one model.
+``--set ensemble_members=5`` trains an ensemble (:mod:`kinlearn.train.ensemble`: bootstraps
+of whole training motions, each trained as one model is), its uncertainty calibrated on the
+calibration motions (:mod:`kinlearn.train.calibrate`): five times one model's steps, so the
+default stays one model until the fit is fast enough for the ensemble to cost nothing extra
+(issue #19). Cheaper members do not work here: on the iiwa14 (13,157 rows, 1 thread)
+members on every 4th row (``train_row_stride=4``, 4,000 steps each) reached 3 to 131 mm
+held out (the ensemble 34 mm, against 0.03 mm for one full model), and full-batch L-BFGS
+(``optimizer=lbfgs``, 400 iterations) 8 mm.
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
@@ -302,7 +303,6 @@ PRESETS: dict[str, TrainSettings] = {
         calib_fraction=0.1,
         val_split="motion",
         rate_pitch_limit_deg=75.0,
-        ensemble_members=5,
     ),
     "paper": TrainSettings(
         position_layers=None,

@@ -27,7 +27,8 @@ def dataset(tmp_path_factory):
 @pytest.fixture(scope="module")
 def model(dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("models") / "m"
-    assert main(["fit", str(dataset), "-o", str(out), "--epochs", "3", "--no-progress", *FAST]) == 0
+    args = ["fit", str(dataset), "-o", str(out), "--epochs", "3", "--no-progress", *FAST]
+    assert main([*args, "--set", "ensemble_members=5"]) == 0
     return out
 
 
@@ -52,7 +53,7 @@ def test_fit_writes_a_model_and_reports_against_ground_truth(model, dataset, cap
         "jacobian_rel_error",
     ):
         assert {"mean", "median", "p95"} <= set(rep[key])
-    # the default fit is an ensemble: eval adds its calibration and the drift check
+    # an ensemble: eval adds its calibration and the drift check
     assert doc["ensemble"]["members"] == 5 and doc["ensemble"]["calibration"]["tip"]["scale"] > 0
     u = rep["uncertainty"]
     assert u["reference"] == "measured" and u["drift"]["threshold"] == 2.0
