@@ -48,10 +48,12 @@ BACKENDS: dict[str, str] = {
     "constant_curvature": "kinlearn.robots.soft_robot:SoftRobot",
     "zenoh": "kinlearn.drivers.zenoh_robot:ZenohRobot",
     "can": "kinlearn.drivers.can_robot:CanRobot",
+    "ros2": "kinlearn.drivers.ros2_robot:Ros2Robot",
 }
 
 POSE_SENSORS: dict[str, str] = {
     "zenoh": "kinlearn.drivers.zenoh_pose_sensor:ZenohPoseSensor",
+    "ros2": "kinlearn.drivers.ros2_pose_sensor:Ros2PoseSensor",
 }
 
 BACKEND_SUMMARY: dict[str, str] = {
@@ -60,6 +62,7 @@ BACKEND_SUMMARY: dict[str, str] = {
     "constant_curvature": "closed-form constant-curvature soft robot, in process",
     "zenoh": "a robot behind a kinlearn Zenoh driver (another process or machine)",
     "can": "per-joint motor controllers on a CAN bus (python-can)",
+    "ros2": "a ros2_control arm over rmw_zenoh (JointState in, Float64MultiArray out), no ROS",
 }
 
 
