@@ -60,6 +60,7 @@ class Ros2ArmDriver:
         controller: str = "forward_position_controller",
         joint_names: list[str] | None = None,
         controller_joints: list[str] | None = None,
+        joint_state_order: list[str] | None = None,
         tracker_topic: str | None = None,
         frame_id: str = "world",
         trace: Path | None = None,
@@ -70,8 +71,13 @@ class Ros2ArmDriver:
         self.controller_joints = list(controller_joints or self.joint_names)
         if sorted(self.controller_joints) != sorted(self.joint_names):
             raise ValueError("controller_joints must be a permutation of joint_names")
+        self.joint_state_order = list(joint_state_order or self.joint_names)
+        if sorted(self.joint_state_order) != sorted(self.joint_names):
+            raise ValueError("joint_state_order must be a permutation of joint_names")
         # theta (server order) from command values (controller order)
         self._to_server = np.array([self.controller_joints.index(n) for n in self.joint_names])
+        # JointState positions (in joint_state_order) from theta
+        self._to_state = np.array([self.joint_names.index(n) for n in self.joint_state_order])
         self.frame_id = frame_id
         self._epoch = time.time() - server.robot.read().t  # robot time 0 on the ROS clock
         self._session = Ros2Session(link)
@@ -144,7 +150,9 @@ class Ros2ArmDriver:
                 )
             )
         payload = encode_joint_state(
-            self._epoch + cycle.joints.t, self.joint_names, cycle.joints.theta
+            self._epoch + cycle.joints.t,
+            self.joint_state_order,
+            np.asarray(cycle.joints.theta)[self._to_state],
         )
         sent = time.monotonic()
         att = self._js_pub.put(payload)

@@ -42,6 +42,7 @@ from kinlearn.drivers.ros2_wire import (
     check_node_name,
     decode_attachment,
     entity_gid,
+    mangle,
     topic_key,
 )
 from kinlearn.drivers.zenoh_config import LinkOptions, session_config
@@ -298,6 +299,18 @@ class Ros2Session:
         )
         self.nodes.append(node)
         return node
+
+    def endpoints(self, kind: str, topic: str, *, timeout: float = 0.5) -> list[tuple[str, ...]]:
+        """``(node, dds type, type hash)`` of every ``kind`` (``MP``/``MS``) endpoint on ``topic``
+        that the graph announces (how rmw counts matched publishers and subscriptions)."""
+        d = self.link.domain_id
+        pattern = f"@ros2_lv/{d}/*/*/*/{kind}/*/*/*/{mangle(topic)}/*/*/*"
+        found = []
+        for reply in self.zenoh.liveliness().get(pattern, timeout=timeout):
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr).split("/")
+                found.append((parts[8], parts[10], parts[11]))
+        return found
 
     def graph(self, timeout: float = 1.0) -> list[str]:
         """Liveliness tokens of the domain's ROS graph (what ``ros2 node list`` reads)."""

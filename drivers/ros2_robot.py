@@ -52,9 +52,15 @@ from kinlearn.drivers.ros2_messages import (
     MessageError,
     decode_joint_state,
     encode_commands,
+    type_hash,
 )
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, TopicQos
-from kinlearn.drivers.ros2_wire import Attachment, check_node_name, check_topic_name
+from kinlearn.drivers.ros2_wire import (
+    Attachment,
+    check_node_name,
+    check_topic_name,
+    dds_type_name,
+)
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from kinlearn.config import RobotConfig, validate_model
@@ -380,8 +386,9 @@ class Ros2Robot(Robot):
                     file=self.config.source,
                     field="backend_options.joint_names",
                 ) from None
+            why = self._mismatch("MP", o.joint_states, JOINT_STATE)
             raise LinkLostError(
-                f"no JointState on {o.joint_states} (key {self._sub.key}) through the router "
+                f"no JointState on {o.joint_states}{why} (key {self._sub.key}) through the router "
                 f"at {o.endpoint} within {o.connect_timeout:g} s: is the robot running with "
                 "RMW_IMPLEMENTATION=rmw_zenoh_cpp, the same ROS_DOMAIN_ID and router?"
             ) from None
@@ -406,18 +413,37 @@ class Ros2Robot(Robot):
                 field="control_period",
             )
 
+    def _mismatch(self, kind: str, topic: str, msgtype: str) -> str:
+        """Why a topic is silent, if the graph shows its endpoints with another type."""
+        others = [
+            (node, t, h)
+            for node, t, h in self._session.endpoints(kind, topic)
+            if (t, h) != (dds_type_name(msgtype), type_hash(msgtype))
+        ]
+        if not others:
+            return ""
+        node, t, h = others[0]
+        return f" (node {node!r} has it as {t} {h}: another type or version, so no data flows)"
+
     def _wait_for_controller(self) -> None:
+        """The controller's subscription must be in the graph (rmw's matched subscriptions)."""
         o = self.options
+        topic = o.commands_topic
+        want = (dds_type_name(FLOAT64_MULTI_ARRAY), type_hash(FLOAT64_MULTI_ARRAY))
         deadline = time.monotonic() + o.connect_timeout
-        while not self._pub.matched():
+        while True:
+            subs = self._session.endpoints("MS", topic)
+            if any((t, h) == want for _, t, h in subs):
+                return
             if time.monotonic() > deadline:
+                why = self._mismatch("MS", topic, FLOAT64_MULTI_ARRAY)
                 raise ConfigError(
-                    f"nothing subscribes to {o.commands_topic} (std_msgs/msg/Float64MultiArray): "
-                    "is the forward_command_controller loaded under this name?",
+                    f"no forward_command_controller subscribes to {topic} "
+                    f"(std_msgs/msg/Float64MultiArray){why}: is it loaded under this name?",
                     file=self.config.source,
                     field="backend_options.controller",
                 )
-            time.sleep(0.01)
+            time.sleep(0.05)
 
     def _read(self) -> JointSample:
         timeout = self.options.timeout

@@ -1,0 +1,408 @@
+"""The ros2 backend end to end: a Zenoh router (started here), the simulated ros2_control arm
+(``kinlearn driver ros2``, another process) and kinlearn's HAL / CLI on top.
+
+The simulated arm publishes its JointState names in reverse order and its controller takes
+its joints in yet another order, so a backend that read or wrote by position would fail.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from driver_helpers import KINLEARN, client_config, driver_stats, free_port, start, stop
+from kinlearn.drivers import ros2_messages as msgs
+from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, open_ros2_session
+from kinlearn.drivers.ros2_wire import ATTACHMENT, GID_SIZE, Qos, topic_key
+
+from kinlearn.errors import ConfigError, LimitError, LinkLostError
+from kinlearn.registry import load_robot_config, open_robot
+
+pytestmark = pytest.mark.multiprocess
+
+CONTROLS = [f"joint{i}" for i in range(1, 8)]
+ROS_NAMES = [f"lbr_A{i}" for i in range(1, 8)]
+STATE_ORDER = ROS_NAMES[::-1]
+CONTROLLER_ORDER = ROS_NAMES[3:] + ROS_NAMES[:3]
+
+
+def _router():
+    port = free_port()
+    return port, open_ros2_session(Ros2Link(endpoint=f"tcp/127.0.0.1:{port}"), router=True)
+
+
+@pytest.fixture(scope="module")
+def router():
+    """The router the shared arm uses."""
+    port, session = _router()
+    yield port
+    session.close()
+
+
+@pytest.fixture
+def own_router():
+    """A router for one test's own arm (another arm on the shared one would answer too)."""
+    port, session = _router()
+    yield port
+    session.close()
+
+
+def _arm(port: int, *extra: str) -> subprocess.Popen:
+    return start(
+        ["driver", "ros2", "--robot", "iiwa14", "--router", f"tcp/127.0.0.1:{port}"]
+        + ["--joint-names", ",".join(ROS_NAMES), "--joint-state-order", ",".join(STATE_ORDER)]
+        + ["--controller-joints", ",".join(CONTROLLER_ORDER), *extra],
+        ready="kinlearn driver ros2:",
+    )
+
+
+@pytest.fixture(scope="module")
+def arm(router):
+    proc = _arm(router)
+    yield router
+    out = stop(proc)
+    assert "driver stats" in out, out
+
+
+def _config_file(tmp_path, port: int, name: str = "client", **options):
+    opts = {
+        "endpoint": f"tcp/127.0.0.1:{port}",
+        "joint_names": ROS_NAMES,
+        "controller_joints": CONTROLLER_ORDER,
+        **options,
+    }
+    return client_config(tmp_path, "ros2", name=name, backend_options=opts)
+
+
+def _config(tmp_path, port: int, name: str = "client", **options):
+    return load_robot_config(_config_file(tmp_path, port, name, **options))
+
+
+def test_hal_through_the_router(arm, tmp_path):
+    """Joints by name, commands in the controller's order, poses paired with their cycle."""
+    handle = open_robot(_config(tmp_path, arm))
+    robot, sensor = handle.robot, handle.sensor
+    with handle:
+        robot.configure()
+        sensor.configure()
+        first = robot.activate()
+        q = np.array(first.theta)
+        # a ramp on one joint at a time shows any permutation
+        for j in range(7):
+            for _ in range(8):
+                q[j] += 0.002
+                robot.write(q)
+        assert robot.commands_on_receive > 20  # most answers go out on the JointState's arrival
+        time.sleep(0.05)
+        js = [s for s in robot.read_since(0) if s.valid][-1]  # 0.5 % are simulated dropouts
+        assert np.max(np.abs(js.theta - q)) < 2e-3, js.theta - q  # encoder noise 1e-4
+        assert js.t > 1e9  # header.stamp on the ROS clock (UNIX epoch)
+        poses = sensor.read_since(0)
+        assert any(p.t == js.t for p in poses[-5:] + [sensor.read()])  # same cycle, same stamp
+        states = robot.read_since(js.seq - 5)
+        assert [s.seq for s in states][:5] == list(range(js.seq - 4, js.seq + 1))
+        # the tip pose is the iiwa14's: FK of the measured joints, to the tracker noise
+        truth = open_robot("iiwa14").robot.ground_truth()
+        pairs = {s.t: s for s in robot.read_since(0) if s.valid}
+        matched = [(pairs[p.t], p) for p in sensor.read_since(0) if p.t in pairs]
+        assert len(matched) > 10
+        P, _ = truth.fk(np.array([s.theta for s, _ in matched]))
+        err = np.linalg.norm(P - np.array([p.position for _, p in matched]), axis=1)
+        assert np.median(err) < 2e-3, err
+        with pytest.raises(LimitError):
+            robot.write(q + 1.0)  # the HAL refuses a jump; nothing is sent
+        sent = robot.commands_sent
+        with pytest.raises(LimitError):
+            robot.write(np.full(7, np.nan))
+        assert robot.commands_sent == sent
+        robot.deactivate()
+    assert robot.malformed == 0 and robot.stale == 0
+
+
+def test_graph_shows_kinlearn(arm, tmp_path):
+    """The node and its endpoints appear in the ROS graph (what ros2 node/topic list read)."""
+    handle = open_robot(_config(tmp_path, arm))
+    with handle:
+        handle.robot.configure()
+        handle.sensor.configure()
+        s = Ros2Session(Ros2Link(endpoint=f"tcp/127.0.0.1:{arm}"))
+        try:
+            graph = s.graph()
+        finally:
+            s.close()
+    js = msgs.type_hash(msgs.JOINT_STATE)
+    cmd = msgs.type_hash(msgs.FLOAT64_MULTI_ARRAY)
+    suffixes = [
+        "/NN/%/%/kinlearn",
+        f"/MS/%/%/kinlearn/%joint_states/sensor_msgs::msg::dds_::JointState_/{js}/::,10:,:,:,,",
+        "/MP/%/%/kinlearn/%forward_position_controller%commands/"
+        f"std_msgs::msg::dds_::Float64MultiArray_/{cmd}/::,10:,:,:,,",
+        "/NN/%/%/kinlearn_tracker",
+        "/NN/%/%/joint_state_broadcaster",
+        "/NN/%/%/forward_position_controller",
+    ]
+    for suffix in suffixes:
+        assert any(k.endswith(suffix) for k in graph), (suffix, graph)
+    assert any("/MS/%/%/kinlearn_tracker/%vrpn_mocap%iiwa14%pose/" in k for k in graph), graph
+
+
+def test_rogue_samples_are_refused(arm, tmp_path):
+    """Missing or malformed attachments, bad CDR, replays, forged sequence numbers, another
+    publisher of our joints: all refused and counted; the robot goes on as before."""
+    handle = open_robot(_config(tmp_path, arm, name="rogue"))
+    robot = handle.robot
+    key = topic_key(0, "/joint_states", msgs.JOINT_STATE, msgs.type_hash(msgs.JOINT_STATE))
+    with handle:
+        robot.configure()
+        q = np.array(robot.activate().theta)
+        gid = robot._publisher_gid
+        last = robot._seq_check.last(gid)
+        fake = msgs.encode_joint_state(time.time(), STATE_ORDER, np.full(7, 0.3))
+        rogue = Ros2Session(Ros2Link(endpoint=f"tcp/127.0.0.1:{arm}"))
+        try:
+            pub = rogue.zenoh.declare_publisher(key)
+
+            def att(seq, g=gid):
+                return ATTACHMENT.pack(seq, time.time_ns(), GID_SIZE, g)
+
+            pub.put(fake)  # no attachment
+            pub.put(fake, attachment=b"\x01" * 20)  # malformed attachment
+            pub.put(b"\x00\x01\x00\x00garbage", attachment=att(last + 100_000_000))
+            pub.put(fake, attachment=att(2**62))  # forged: a huge sequence number
+            pub.put(fake, attachment=att(last))  # replayed
+            pub.put(fake, attachment=att(1, b"x" * 16))  # another publisher of our joints
+            time.sleep(0.1)
+            for _ in range(40):  # the genuine stream goes on: nothing was poisoned
+                robot.write(q)
+        finally:
+            rogue.close()
+        theta = np.array([s.theta for s in robot.read_since(0)])
+        assert not np.any(np.all(np.abs(theta - 0.3) < 1e-9, axis=1))  # no forged state read
+        assert robot._sub.malformed >= 2  # missing + malformed attachment
+        assert robot.stale >= 3  # garbage with a jump, forged, replayed
+        assert robot.foreign >= 1
+        robot.deactivate()
+
+
+def test_commands_from_another_publisher_are_refused(arm, tmp_path):
+    """The arm follows one commander; another's commands (even valid ones) move nothing."""
+    handle = open_robot(_config(tmp_path, arm, name="owner"))
+    robot = handle.robot
+    key = topic_key(
+        0,
+        "/forward_position_controller/commands",
+        msgs.FLOAT64_MULTI_ARRAY,
+        msgs.type_hash(msgs.FLOAT64_MULTI_ARRAY),
+    )
+    with handle:
+        robot.configure()
+        q = np.array(robot.activate().theta)
+        for _ in range(10):
+            robot.write(q)
+        other = Ros2Session(Ros2Link(endpoint=f"tcp/127.0.0.1:{arm}"))
+        try:
+            pub = other.node("intruder").publisher(
+                "/forward_position_controller/commands", msgs.FLOAT64_MULTI_ARRAY, Qos()
+            )
+            assert pub.key == key
+            for _ in range(20):
+                pub.put(msgs.encode_commands((q + 0.002)[robot._command_order]))
+                robot.write(q)
+        finally:
+            other.close()
+        time.sleep(0.05)
+        assert np.max(np.abs(robot.read().theta - q)) < 1e-3
+        robot.deactivate()
+
+
+def test_wrong_setups_are_config_errors(arm, tmp_path, capsys):
+    """A wrong joint set, controller or control period is named in one line, exit 2."""
+    cases = {
+        "backend_options.joint_names": {"joint_names": CONTROLS, "controller_joints": CONTROLS},
+        "backend_options.controller": {"controller": "no_such_controller"},
+        "control_period": {},
+    }
+    for field, options in cases.items():
+        path = _config_file(tmp_path, arm, name="bad", connect_timeout=1.0, **options)
+        if field == "control_period":
+            text = path.read_text().replace("control_period: 0.005", "control_period: 0.01")
+            path.write_text(text)
+        handle = open_robot(load_robot_config(path))
+        with handle, pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+            handle.robot.configure()
+    # not a permutation: refused before connecting; from the CLI in one line, exit 2
+    from kinlearn.cli.main import main
+
+    path = _config_file(tmp_path, arm, name="perm", controller_joints=ROS_NAMES[:6] + ["x"])
+    argv = ["collect", "--robot", str(path), "--motions", "1", "--samples", "8"]
+    code = main([*argv, "-o", str(tmp_path / "never"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "backend_options.controller_joints" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def _collect(robot, out, samples: int) -> None:
+    run = subprocess.run(
+        [*KINLEARN, "collect", "--robot", str(robot), "--motions", "1", "--samples", str(samples)]
+        + ["-o", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+
+
+def test_collect_through_ros2_equals_in_process(arm, tmp_path):
+    """``kinlearn collect`` through ROS 2: the in-process dataset, a whole period or more later.
+
+    The same check as the Zenoh driver's (test_zenoh.py): same commands; each moving
+    sample, shifted by its best whole number of control periods (1-6: a command answers a
+    JointState and applies at the next cycle, one more for each late answer), agrees to
+    about the encoder noise, unshifted it does not; joints and tip were measured in the
+    same cycle.
+    """
+    from kinlearn.dataset import Dataset
+
+    N = 50
+    _collect(_config_file(tmp_path, arm), tmp_path / "ds", N)
+    _collect("iiwa14", tmp_path / "local", N)
+    ds, local = Dataset.open(tmp_path / "ds"), Dataset.open(tmp_path / "local")
+    assert ds.robot_identity == local.robot_identity
+    rec, ref = ds.motion(ds.motion_indices[0]), local.motion(local.motion_indices[0])
+    np.testing.assert_array_equal(ref.theta_cmd, rec.theta_cmd)
+    # 0.5 % of the simulated readings are dropouts (a JointState with NaN, no pose)
+    assert rec.theta_valid.sum() >= N - 3 and rec.pose_valid.sum() >= N - 3
+    h, period = 0.1, 0.005
+    moving = np.abs(ref.dtheta).max(1) > 0.01
+    assert moving.sum() >= N // 2
+    err = np.stack(
+        [
+            np.abs(ref.theta - ref.dtheta * (k * period / h) - rec.theta).max(1)[moving]
+            for k in range(7)
+        ]
+    )
+    best = np.nanmin(err[1:], axis=0)
+    ok = np.isfinite(best)
+    assert np.median(best[ok]) < 6e-4 and np.percentile(best[ok], 90) < 3e-3, best
+    assert np.nanmedian(err[0]) > 4 * np.median(best[ok]), (err[0], best)
+    truth = open_robot("iiwa14").robot.ground_truth()
+    both = rec.theta_valid & rec.pose_valid
+    P, _ = truth.fk(rec.theta_raw[both])
+    assert np.median(np.linalg.norm(P - rec.position_raw[both], axis=1)) < 2e-3
+
+
+def test_sigkill_arm_raises_link_lost(own_router, tmp_path):
+    router = own_router
+    proc = _arm(router)
+    timeout = 0.25
+    handle = open_robot(_config(tmp_path, router, timeout=timeout))
+    try:
+        robot = handle.robot
+        robot.configure()
+        q = np.array(robot.activate().theta)
+        for _ in range(20):
+            robot.write(q)
+        proc.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        with pytest.raises(LinkLostError):
+            for _ in range(1000):
+                robot.write(q)
+        assert time.monotonic() - killed < timeout + 0.2
+    finally:
+        handle.close()
+        stop(proc)
+
+
+def test_driver_counts_refused_commands(own_router, tmp_path):
+    router = own_router
+    """The simulated arm refuses out-of-limit, non-finite and wrong-length commands."""
+    proc = _arm(router, "--watchdog", "0.5")
+    try:
+        s = Ros2Session(Ros2Link(endpoint=f"tcp/127.0.0.1:{router}"))
+        try:
+            pub = s.node("raw").publisher(
+                "/forward_position_controller/commands", msgs.FLOAT64_MULTI_ARRAY, Qos()
+            )
+            time.sleep(0.3)
+            home = np.array(load_robot_config("iiwa14").home)[[3, 4, 5, 6, 0, 1, 2]]
+            pub.put(msgs.encode_commands(home))  # takes the arm (holds home)
+            far = home.copy()
+            far[0] += 2.5  # beyond a step the velocity limit allows
+            pub.put(msgs.encode_commands(far))
+            pub.put(msgs.encode_commands(home[:6]))  # wrong length
+            nan = msgs.encode_commands(home)[:-8] + np.float64(np.nan).tobytes()
+            pub.put(nan)  # NaN on the wire (a ROS node could send it; kinlearn never does)
+            time.sleep(0.2)
+        finally:
+            s.close()
+    finally:
+        stats = driver_stats(stop(proc))
+    assert stats["rejected"] >= 2 and stats["malformed"] >= 1, stats
+    assert stats["activations"] == 1, stats
+
+
+LINE_PATH = """\
+robot: iiwa14
+description: 3 cm line from the model's own tip at home, position only (link loss test)
+controlled: [x, y, z]
+tolerance: {{position: 0.3, angle_deg: 180.0}}
+path:
+  duration: 3.0
+  samples: 30
+  timing: smooth
+  generator: {{type: line, start: {start}, end: {end}, rpy: [3.141593, 0.0, 3.141593]}}
+"""
+
+
+@pytest.mark.slow
+def test_execute_through_ros2_then_sigkill(own_router, tmp_path):
+    """``kinlearn execute`` through ROS 2; the arm dies mid-run: exit 1, the partial run kept."""
+
+    from kinlearn.cli.main import main  # in process: two Python start-ups less
+
+    ds, model = str(tmp_path / "ds"), str(tmp_path / "model")
+    argv = ["--motions", "3", "--samples", "40", "-o", ds, "--no-progress"]
+    assert main(["collect", "--robot", "iiwa14", *argv]) == 0
+    assert main(["fit", ds, "-o", model, "--epochs", "20", "--seeds", "1", "--no-progress"]) == 0
+    from kinlearn.model_io import load_model
+
+    home = load_robot_config("iiwa14").robot_description().home
+    tip = load_model(tmp_path / "model").pose(home)[:3]
+    path = tmp_path / "line.yaml"
+    path.write_text(
+        LINE_PATH.format(start=tip.round(4).tolist(), end=(tip + [0, 0.03, 0]).round(4).tolist())
+    )
+    router = own_router
+    proc = _arm(router)
+    run_dir = tmp_path / "run"
+    ex = subprocess.Popen(
+        [*KINLEARN, "execute", str(path), "--model", str(tmp_path / "model")]
+        + ["--robot", str(_config_file(tmp_path, router)), "--allow-extrapolation"]
+        + ["-o", str(run_dir)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        first = ""
+        for line in iter(ex.stdout.readline, ""):
+            first += line
+            if line.startswith("plan:"):
+                break
+        assert first.splitlines() and first.splitlines()[-1].startswith("plan:"), first
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGKILL)
+        out = first + ex.communicate(timeout=60)[0]
+    finally:
+        if ex.poll() is None:
+            ex.kill()
+        stop(proc)
+    assert ex.returncode == 1, out
+    assert "link lost" in out, out
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert "link_lost" in json.dumps(metrics), metrics
+    assert (run_dir / "measured.csv").stat().st_size > 0
