@@ -78,7 +78,8 @@ class Ros2ArmDriver:
         self._to_server = np.array([self.controller_joints.index(n) for n in self.joint_names])
         # JointState positions (in joint_state_order) from theta
         self._to_state = np.array([self.joint_names.index(n) for n in self.joint_state_order])
-        self.frame_id = frame_id
+        # a simulated tracker that names its frame (the lab tracker's ``frame``) wins
+        self.frame_id = getattr(server.sensor, "frame", None) or frame_id
         self._epoch = time.time() - server.robot.read().t  # robot time 0 on the ROS clock
         self._session = Ros2Session(link)
         s = self._session

@@ -122,7 +122,7 @@ def ros2_session_config(link: Ros2Link, *, router: bool = False) -> zenoh.Config
 
 
 def open_ros2_session(link: Ros2Link, *, router: bool = False) -> zenoh.Session:
-    zenoh.init_log_from_env_or("error")
+    # zenoh's own log is not initialised: it would print on stdout (drvsec's finding).
     config = ros2_session_config(link, router=router)
     try:
         return zenoh.open(config)

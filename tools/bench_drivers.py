@@ -1,4 +1,4 @@
-"""Benchmark the Zenoh and CAN drivers on loopback: round trip, late cycles, lost commands.
+"""Benchmark the Zenoh, CAN and ROS 2 drivers on loopback: round trip, late cycles, lost commands.
 
 For each transport: start ``kinlearn driver …`` (a separate process) serving the
 simulated iiwa14 at ``--period`` (default 1 ms = 1 kHz), connect the HAL backend
@@ -24,6 +24,14 @@ see ``drivers/cpu_latency.py``), as a real-time controller host is set up: on th
 VM an idle CPU's halt costs more than the whole round trip's work. ``--cpu-latency -1``
 measures the host as it is.
 
+ROS 2 (``--transport ros2``): a Zenoh router in its own process (``kinlearn driver router``,
+the stand-in for rmw_zenohd), the simulated ros2_control arm (``kinlearn driver ros2``) and
+the ``ros2`` backend, once per ``--ros2-mode`` (``client``: kinlearn's default, every sample
+through the router; ``peer``: rmw_zenoh's topology, direct links). The round trip is the
+arm's JointState ``put`` to its receipt of the command that answers it, joined by sequence
+numbers (the arm's ``--trace`` of publish/receipt times, the backend's log of which
+JointState each command answered): a Float64MultiArray carries no reference to the state.
+
 CAN runs twice by default: at ``--period`` (1 kHz, the stream the issue asks for; a
 pty has no bit timing, so it carries what a classic bus could not) and at the
 iiwa14 config's 5 ms period, the rate chosen for the bus load (drivers/README.md).
@@ -32,6 +40,7 @@ Usage::
 
     python tools/bench_drivers.py                 # 60 s per transport at 1 kHz
     python tools/bench_drivers.py --seconds 10 --transport zenoh
+    python tools/bench_drivers.py --transport zenoh ros2 --rt-priority 20  # issue #20
     python tools/bench_drivers.py --cpu-latency -1  # CPUs free to halt when idle
 """
 
@@ -83,6 +92,18 @@ def robot_configs(tmp: Path, period: float, port: int, tracker: int, pty: str | 
     return tmp / "sim.yaml", tmp / "zenoh.yaml", tmp / "can.yaml"
 
 
+def ros2_config(tmp: Path, period: float, port: int, mode: str, low_latency: bool) -> Path:
+    folder = REPO / "robots" / "iiwa14"
+    cfg = yaml.safe_load((folder / "ros2.yaml").read_text())
+    cfg.update(control_period=period, collision_model=str(folder / cfg["collision_model"]))
+    cfg["backend_options"].update(
+        endpoint=f"tcp/127.0.0.1:{port}", mode=mode, low_latency=low_latency
+    )
+    path = tmp / f"ros2-{mode}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
 def start_driver(args: list[str], ready: str) -> subprocess.Popen:
     # Raw reads on the pipe: select() on a buffered text stream misses a line that
     # arrived in the same chunk as the one before it.
@@ -117,7 +138,9 @@ def stop_driver(proc: subprocess.Popen, stats_file: Path) -> dict:
     return json.loads(stats_file.read_text())
 
 
-def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority: int) -> dict:
+def stream(
+    config: Path, seconds: float, *, joints_per_command: int, rt_priority: int, log=False
+) -> dict:
     from kinlearn.drivers.realtime import set_realtime_priority
     from kinlearn.hal.registry import load_robot_config, open_robot
 
@@ -129,6 +152,8 @@ def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority
     handle = open_robot(load_robot_config(config))
     robot = handle.robot
     robot.configure()
+    if log:
+        robot.answer_log = []  # ros2: which JointState each command answered
     q0 = np.array(robot.activate().theta)
     d = robot.description
     amplitude = np.full(d.dof, 0.05)  # rad at 0.5 Hz: 0.16 rad/s, well inside the limits
@@ -155,6 +180,7 @@ def stream(config: Path, seconds: float, *, joints_per_command: int, rt_priority
         "writes": sent,
         "on_receive": getattr(robot, "commands_on_receive", None),
         "elapsed": time.monotonic() - start,
+        "answers": getattr(robot, "answer_log", None),
     }
 
 
@@ -252,7 +278,25 @@ def main() -> int:
         help="CAN period(s), s (default: --period, then the iiwa14 config's 0.005 = the "
         "rate chosen for the bus load, see drivers/README.md)",
     )
-    ap.add_argument("--transport", choices=["zenoh", "can", "both"], default="both")
+    ap.add_argument(
+        "--transport",
+        nargs="+",
+        choices=["zenoh", "can", "ros2", "both", "all"],
+        default=["all"],
+        help="both = zenoh can; all = zenoh can ros2",
+    )
+    ap.add_argument(
+        "--ros2-mode",
+        nargs="+",
+        choices=["client", "peer"],
+        default=["client", "peer"],
+        help="how the ros2 backend joins the router (client: all via the router)",
+    )
+    ap.add_argument(
+        "--ros2-low-latency",
+        action="store_true",
+        help="zenoh's low-latency transport on the router, the arm and the backend",
+    )
     ap.add_argument(
         "--rt-priority",
         type=int,
@@ -274,6 +318,11 @@ def main() -> int:
         help="first run a bare loop this long to show the machine's own late cycles (0: skip)",
     )
     args = ap.parse_args()
+    chosen = set(args.transport)
+    if "both" in chosen:
+        chosen |= {"zenoh", "can"}
+    if "all" in chosen:
+        chosen |= {"zenoh", "can", "ros2"}
     rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
     if args.cpu_latency >= 0:
         rt += ["--cpu-latency", str(args.cpu_latency)]
@@ -298,7 +347,7 @@ def main() -> int:
         )
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        if args.transport in ("zenoh", "both"):
+        if "zenoh" in chosen:
             port = free_port()
             sim, zen, _ = robot_configs(tmp, args.period, port, 0, None)
             stats_file = tmp / "zenoh-stats.json"
@@ -324,7 +373,10 @@ def main() -> int:
             finally:
                 stats = stop_driver(proc, stats_file)
             report("Zenoh (tcp/127.0.0.1)", args.period, client, stats, 1, load_before)
-        if args.transport in ("can", "both"):
+        if "ros2" in chosen:
+            for mode in args.ros2_mode:
+                ros2_run(args, tmp, rt, mode)
+        if "can" in chosen:
             default = [args.period] + ([0.005] if args.period != 0.005 else [])
             for can_period in args.can_period or default:
                 socat = subprocess.Popen(
@@ -342,6 +394,67 @@ def main() -> int:
                         socat.terminate()
                         socat.wait(timeout=5)
     return 0
+
+
+def ros2_round_trips(trace: Path, answers: list[tuple[int, int]]) -> dict:
+    """Round trips (s) from the arm's trace and the backend's answer log (see the docstring)."""
+    with np.load(trace) as t:
+        state_t = dict(zip(t["state_seq"].astype(int).tolist(), t["state_t"].tolist(), strict=True))
+        cmd_t = dict(zip(t["cmd_seq"].astype(int).tolist(), t["cmd_t"].tolist(), strict=True))
+    rtt = np.array(
+        [
+            cmd_t[c] - state_t[s]
+            for c, s in answers
+            if s > 0 and c in cmd_t and s in state_t  # s = 0: a keep-alive hold
+        ]
+    )
+    out = {"rtt_count": int(rtt.size)}
+    if rtt.size:
+        out.update(
+            rtt_median=float(np.median(rtt)),
+            rtt_p99=float(np.percentile(rtt, 99)),
+            rtt_max=float(rtt.max()),
+        )
+    return out
+
+
+def ros2_run(args, tmp: Path, rt: list[str], mode: str) -> None:
+    port = free_port()
+    sim, _, _ = robot_configs(tmp, args.period, 0, 0, None)
+    client_cfg = ros2_config(tmp, args.period, port, mode, args.ros2_low_latency)
+    ll = ["--low-latency"] if args.ros2_low_latency else []
+    prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
+    router = start_driver(
+        ["driver", "router", "--listen", f"tcp/127.0.0.1:{port}", *ll, *prio],
+        "router listening",
+    )
+    stats_file, trace = tmp / f"ros2-{mode}-stats.json", tmp / f"ros2-{mode}-trace.npz"
+    try:
+        load_before = load_average()
+        proc = start_driver(
+            ["driver", "ros2", "--robot", str(sim), "--router", f"tcp/127.0.0.1:{port}"]
+            + ["--stats", str(stats_file), "--trace", str(trace), *ll, *rt],
+            "kinlearn driver ros2:",
+        )
+        try:
+            client = stream(
+                client_cfg,
+                args.seconds,
+                joints_per_command=1,
+                rt_priority=args.rt_priority,
+                log=True,
+            )
+        finally:
+            stats = stop_driver(proc, stats_file)
+        stats.update(ros2_round_trips(trace, client["answers"]))
+        stats.setdefault("rejected", 0)
+        stats["stale"] += stats.get("malformed", 0)  # every command received counts once
+        report(
+            f"ROS 2 over rmw_zenoh, kinlearn as {mode}", args.period, client, stats, 1, load_before
+        )
+    finally:
+        router.send_signal(signal.SIGTERM)
+        router.communicate(timeout=20)
 
 
 def can_run(args, tmp: Path, names: list[str], rt: list[str], can_period: float) -> None:
