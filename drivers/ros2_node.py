@@ -90,13 +90,21 @@ class Ros2Link(LinkOptions):
         return check_namespace(v)
 
 
-def ros2_session_config(link: Ros2Link, *, router: bool = False) -> zenoh.Config:
-    """The Zenoh config of a participant (or, ``router=True``, of a stand-in for rmw_zenohd)."""
+def ros2_session_config(
+    link: Ros2Link, *, router: bool = False, access_control: str | None = None
+) -> zenoh.Config:
+    """The Zenoh config of a participant (or, ``router=True``, of a stand-in for rmw_zenohd,
+    with zenoh's ``access_control`` section given as JSON5 text)."""
     c = session_config(link, listen=router)
     put = lambda key, value: c.insert_json5(key, json.dumps(value))  # noqa: E731
     if router:
         put("mode", "router")
         put("scouting/gossip/enabled", True)  # rmw_zenohd's default: introduce the peers
+        if access_control is not None:
+            try:
+                c.insert_json5("access_control", access_control)
+            except zenoh.ZError as err:
+                raise ConfigError(f"invalid access_control: {err}", field="--acl") from None
         return c
     if link.mode == "peer":
         scheme = link.endpoint.split("/", 1)[0]
@@ -121,9 +129,11 @@ def ros2_session_config(link: Ros2Link, *, router: bool = False) -> zenoh.Config
     return c
 
 
-def open_ros2_session(link: Ros2Link, *, router: bool = False) -> zenoh.Session:
+def open_ros2_session(
+    link: Ros2Link, *, router: bool = False, access_control: str | None = None
+) -> zenoh.Session:
     # zenoh's own log is not initialised: it would print on stdout (drvsec's finding).
-    config = ros2_session_config(link, router=router)
+    config = ros2_session_config(link, router=router, access_control=access_control)
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:

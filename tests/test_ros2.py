@@ -406,3 +406,97 @@ def test_execute_through_ros2_then_sigkill(own_router, tmp_path):
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert "link_lost" in json.dumps(metrics), metrics
     assert (run_dir / "measured.csv").stat().st_size > 0
+
+
+def test_tls_auth_and_router_acl(tmp_path):
+    """TLS + user/password to the router and its access control, kinlearn as a client: an
+    authenticated intruder's forged JointStates (with the followed publisher's GID and the
+    next sequence number) and commands never reach anyone; a wrong password cannot connect."""
+    from test_zenoh import _certificates
+
+    ca, key, cert = _certificates(tmp_path)
+    users = tmp_path / "users.txt"
+    users.write_text("robot:r0b0t\nkinlearn:k1n\nintruder:bad\n")
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    from pathlib import Path
+
+    acl = Path(__file__).with_name("ros2_acl.json5")
+    router = start(
+        ["driver", "router", "--listen", endpoint, "--acl", str(acl)]
+        + ["--tls-certificate", str(cert), "--tls-private-key", str(key)]
+        + ["--auth-user", "router", "--auth-password", "x", "--auth-dictionary", str(users)],
+        ready="router listening",
+    )
+    arm = start(
+        ["driver", "ros2", "--robot", "iiwa14", "--router", endpoint, "--mode", "client"]
+        + ["--tls-root-ca", str(ca), "--auth-user", "robot", "--auth-password", "r0b0t"]
+        + ["--joint-names", ",".join(ROS_NAMES), "--controller-joints", ",".join(ROS_NAMES)],
+        ready="kinlearn driver ros2:",
+    )
+    tls = {"root_ca_certificate": str(ca)}
+    try:
+        cfg = _config(
+            tmp_path,
+            port,
+            endpoint=endpoint,
+            tls=tls,
+            auth={"user": "kinlearn", "password": "k1n"},
+            controller_joints=ROS_NAMES,
+        )
+        handle = open_robot(cfg)
+        robot = handle.robot
+        with handle:
+            robot.configure()
+            q = np.array(robot.activate().theta)
+            gid = robot._publisher_gid
+            from kinlearn.drivers.zenoh_config import AuthOptions, TlsOptions
+
+            intruder = Ros2Session(
+                Ros2Link(
+                    endpoint=endpoint,
+                    tls=TlsOptions(root_ca_certificate=ca),
+                    auth=AuthOptions(user="intruder", password="bad"),
+                )
+            )
+            try:
+                key = topic_key(
+                    0, "/joint_states", msgs.JOINT_STATE, msgs.type_hash(msgs.JOINT_STATE)
+                )
+                forged = intruder.zenoh.declare_publisher(key)
+                commands = intruder.node("intruder").publisher(
+                    "/forward_position_controller/commands", msgs.FLOAT64_MULTI_ARRAY, Qos()
+                )
+                fake = msgs.encode_joint_state(time.time(), ROS_NAMES, np.full(7, 0.3))
+                for _ in range(30):
+                    last = robot._seq_check.last(gid)
+                    forged.put(fake, attachment=ATTACHMENT.pack(last + 1, 0, GID_SIZE, gid))
+                    commands.put(msgs.encode_commands(q + 0.002))
+                    robot.write(q)
+            finally:
+                intruder.close()
+            theta = np.array([s.theta for s in robot.read_since(0)])
+            assert not np.any(np.all(np.abs(theta - 0.3) < 1e-9, axis=1))
+            assert robot.stale == 0 and robot.foreign == 0 and robot._sub.malformed == 0
+            time.sleep(0.05)
+            assert np.max(np.abs(robot.read().theta - q)) < 1e-3
+            robot.deactivate()
+        wrong = open_robot(
+            _config(
+                tmp_path,
+                port,
+                name="wrong",
+                endpoint=endpoint,
+                tls=tls,
+                auth={"user": "kinlearn", "password": "nope"},
+                connect_timeout=1.0,
+            )
+        )
+        with wrong, pytest.raises(LinkLostError):
+            wrong.robot.configure()
+    finally:
+        stats = driver_stats(stop(arm))
+        stop(router)
+    # the intruder's commands never reached the arm: every command it got was kinlearn's
+    assert stats["rejected"] == 0 and stats["stale"] == 0 and stats["malformed"] == 0, stats
+    assert stats["activations"] == 1, stats
