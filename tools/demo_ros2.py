@@ -1,0 +1,145 @@
+"""The demo through ROS 2: collect → fit → execute over rmw_zenoh against the in-process robot.
+
+Starts a Zenoh router (``kinlearn driver router``, the stand-in for rmw_zenohd) and the
+simulated ros2_control iiwa14 (``kinlearn driver ros2``), then with the same settings:
+
+1. ``collect`` through the ``ros2`` backend (``iiwa14-ros2``, real time) and in process;
+2. ``fit`` a model on each dataset (the default model; held-out figures against ground
+   truth, as ``fit`` reports them for a shipped simulated robot);
+3. ``execute`` the shipped infinity path with the ROS 2 model through ROS 2 (measured by the
+   simulated tracker over ``/vrpn_mocap/iiwa14/pose``: its noise and dropouts included), the
+   same model in process (ground truth: what the model learnt through ROS 2 is worth), and
+   the in-process model in process (the reference).
+
+Usage::
+
+    python tools/demo_ros2.py                       # 10 motions x 150 samples (~3 min of collect)
+    python tools/demo_ros2.py --motions 30 --samples 443 --out runs/demo_ros2   # paper size
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+from bench_drivers import free_port
+from bench_drivers import start_driver as start  # tools/ is on the path when run as a script
+
+REPO = Path(__file__).resolve().parents[1]
+KINLEARN = [sys.executable, "-m", "kinlearn.cli.main"]
+PATH = REPO / "examples" / "iiwa14_infinity.yaml"
+
+
+def run(*args: str) -> float:
+    print("$ kinlearn " + " ".join(args), flush=True)
+    t = time.monotonic()
+    subprocess.run([*KINLEARN, *args], check=True)
+    return time.monotonic() - t
+
+
+def held_out(model: Path) -> str:
+    meta = json.loads((model / "model.json").read_text())
+    rep = meta.get("metrics", {}).get("test_ground_truth") or meta.get("metrics", {}).get(
+        "test_measured", {}
+    )
+    tip = rep.get("tip_error_mm", {}).get("median")
+    ang = rep.get("orientation_error_deg", {}).get("median")
+    tip_s = f"{tip:.3f} mm" if tip is not None else "?"
+    ang_s = f"{ang:.3f} deg" if ang is not None else "?"
+    return f"held-out median tip {tip_s}, orientation {ang_s} ({rep.get('reference', '?')})"
+
+
+def executed(run_dir: Path) -> str:
+    ev = json.loads((run_dir / "metrics.json").read_text()).get("evaluation", {})
+    p = ev.get("eps_p_mm", {}).get("mean")
+    r = ev.get("eps_rpy", {}).get("mean")
+    g = ev.get("geodesic_deg", {}).get("mean")
+    return (
+        f"eps_P {p:.3f} mm, eps_RPY {r:.2e}, geodesic {g:.3f} deg "
+        f"({ev.get('samples_reached', '?')} samples, {ev.get('source', '?')})"
+        if p is not None
+        else f"no evaluation ({ev.get('status', '?')})"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--motions", type=int, default=10)
+    ap.add_argument("--samples", type=int, default=150)
+    ap.add_argument("--epochs", type=int, default=None, help="override the fit preset's epochs")
+    ap.add_argument("--out", type=Path, default=Path("runs/demo_ros2"))
+    ap.add_argument("--mode", choices=["client", "peer"], default="client")
+    args = ap.parse_args()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("run-ros2", "run-ros2-model-local", "run-local"):
+        shutil.rmtree(out / name, ignore_errors=True)  # execute refuses an existing folder
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = yaml.safe_load((REPO / "robots" / "iiwa14" / "ros2.yaml").read_text())
+    cfg["collision_model"] = str(REPO / "robots" / "iiwa14" / cfg["collision_model"])
+    cfg["backend_options"].update(endpoint=endpoint, mode=args.mode)
+    ros2_cfg = out / "iiwa14-ros2.yaml"
+    ros2_cfg.write_text(yaml.safe_dump(cfg))
+    one, five, _ = os.getloadavg()
+    print(f"== demo through ROS 2 (load {one:.1f} / {five:.1f} on {os.cpu_count()} CPUs)")
+    router = start(["driver", "router", "--listen", endpoint], "router listening")
+    arm = start(["driver", "ros2", "--robot", "iiwa14", "--router", endpoint], "driver ros2:")
+    size = ["--motions", str(args.motions), "--samples", str(args.samples), "--force"]
+    size += ["--no-progress"]
+    fit = ["--force", "--no-progress"] + (
+        [] if args.epochs is None else ["--epochs", str(args.epochs)]
+    )
+    times: dict[str, float] = {}
+    try:
+        times["collect ros2"] = run(
+            "collect", "--robot", str(ros2_cfg), "-o", str(out / "data-ros2"), *size
+        )
+        times["collect in process"] = run(
+            "collect", "--robot", "iiwa14", "-o", str(out / "data-local"), *size
+        )
+        times["fit ros2"] = run("fit", str(out / "data-ros2"), "-o", str(out / "model-ros2"), *fit)
+        times["fit in process"] = run(
+            "fit", str(out / "data-local"), "-o", str(out / "model-local"), *fit
+        )
+        ex = ["execute", str(PATH)]
+        times["execute ros2"] = run(
+            *ex,
+            "--model",
+            str(out / "model-ros2"),
+            "--robot",
+            str(ros2_cfg),
+            "-o",
+            str(out / "run-ros2"),
+        )
+        run(*ex, "--model", str(out / "model-ros2"), "-o", str(out / "run-ros2-model-local"))
+        run(*ex, "--model", str(out / "model-local"), "-o", str(out / "run-local"))
+    finally:
+        for proc in (arm, router):
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    print("\n== results (same settings; held-out = test motions only)")
+    print(f"dataset through ROS 2:   {held_out(out / 'model-ros2')}")
+    print(f"dataset in process:      {held_out(out / 'model-local')}")
+    print(f"execute, ROS 2 model through ROS 2:  {executed(out / 'run-ros2')}")
+    print(f"execute, ROS 2 model in process:     {executed(out / 'run-ros2-model-local')}")
+    print(f"execute, in-process model in process: {executed(out / 'run-local')}")
+    print("times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
+    one, five, _ = os.getloadavg()
+    print(f"load after: {one:.1f} / {five:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
