@@ -30,6 +30,7 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
+
 from kinlearn.drivers.joint_server import Cycle, JointServer
 from kinlearn.drivers.ros2_inbox import SequenceCheck
 from kinlearn.drivers.ros2_messages import (
@@ -43,8 +44,7 @@ from kinlearn.drivers.ros2_messages import (
 )
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session
 from kinlearn.drivers.ros2_wire import Attachment, Qos
-
-from kinlearn.quaternions import quat_from_matrix
+from kinlearn.geometry.quaternions import quat_from_matrix
 
 log = logging.getLogger(__name__)
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from functools import cache, lru_cache
 
 import numpy as np
+
 from kinlearn.drivers.ros2_wire import WireError
 
 JOINT_STATE = "sensor_msgs/msg/JointState"

@@ -30,6 +30,8 @@ from collections.abc import Callable
 from typing import Literal
 
 import zenoh
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
 from kinlearn.drivers.ros2_messages import type_hash
 from kinlearn.drivers.ros2_wire import (
     ATTACHMENT,
@@ -46,8 +48,6 @@ from kinlearn.drivers.ros2_wire import (
     topic_key,
 )
 from kinlearn.drivers.zenoh_config import LinkOptions, session_config
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-
 from kinlearn.errors import ConfigError, LinkLostError
 
 log = logging.getLogger(__name__)

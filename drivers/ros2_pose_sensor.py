@@ -19,18 +19,18 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from pydantic import Field
+
 from kinlearn.drivers.ros2_inbox import SequenceCheck, TopicInbox
 from kinlearn.drivers.ros2_messages import POSE_STAMPED, MessageError, decode_pose_stamped
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session
 from kinlearn.drivers.ros2_robot import TrackerTopic
 from kinlearn.drivers.ros2_wire import Attachment
-from pydantic import Field
-
-from kinlearn.config import RobotConfig
 from kinlearn.errors import ConfigError, LinkLostError
+from kinlearn.geometry.quaternions import matrix_from_quat
+from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.samples import PoseSample
-from kinlearn.quaternions import matrix_from_quat
 
 log = logging.getLogger(__name__)
 

@@ -44,6 +44,8 @@ import threading
 import time
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from kinlearn.drivers.ros2_inbox import SequenceCheck, TopicInbox
 from kinlearn.drivers.ros2_messages import (
@@ -61,10 +63,8 @@ from kinlearn.drivers.ros2_wire import (
     check_topic_name,
     dds_type_name,
 )
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from kinlearn.config import RobotConfig, validate_model
 from kinlearn.errors import ConfigError, LimitError, LinkLostError
+from kinlearn.hal.config import RobotConfig, validate_model
 from kinlearn.hal.description import RobotDescription
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import Robot

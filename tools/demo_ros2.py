@@ -35,7 +35,7 @@ from bench_drivers import start_driver as start  # tools/ is on the path when ru
 
 REPO = Path(__file__).resolve().parents[1]
 KINLEARN = [sys.executable, "-m", "kinlearn.cli.main"]
-PATH = REPO / "examples" / "iiwa14_infinity.yaml"
+PATH = REPO / "robots" / "iiwa14" / "paths" / "infinity.yaml"
 
 
 def run(*args: str) -> float:

@@ -7,12 +7,12 @@ import time
 import numpy as np
 import pytest
 from driver_helpers import client_config
+
 from kinlearn.drivers import ros2_messages as msgs
 from kinlearn.drivers.ros2_robot import Ros2Robot
 from kinlearn.drivers.ros2_wire import Attachment
-
 from kinlearn.errors import LimitError, LinkLostError
-from kinlearn.registry import load_robot_config
+from kinlearn.hal.registry import load_robot_config
 
 NAMES = [f"j{i}" for i in range(7)]
 GID = b"r" * 16

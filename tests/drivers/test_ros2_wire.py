@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from kinlearn.drivers import ros2_messages as msgs
 from kinlearn.drivers.ros2_inbox import SequenceCheck
 from kinlearn.drivers.ros2_wire import (

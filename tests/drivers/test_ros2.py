@@ -15,12 +15,12 @@ import time
 import numpy as np
 import pytest
 from driver_helpers import KINLEARN, client_config, driver_stats, free_port, start, stop
+
 from kinlearn.drivers import ros2_messages as msgs
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, open_ros2_session
 from kinlearn.drivers.ros2_wire import ATTACHMENT, GID_SIZE, Qos, topic_key
-
 from kinlearn.errors import ConfigError, LimitError, LinkLostError
-from kinlearn.registry import load_robot_config, open_robot
+from kinlearn.hal.registry import load_robot_config, open_robot
 
 pytestmark = pytest.mark.multiprocess
 
@@ -265,7 +265,7 @@ def test_collect_through_ros2_equals_in_process(arm, tmp_path):
     about the encoder noise, unshifted it does not; joints and tip were measured in the
     same cycle.
     """
-    from kinlearn.dataset import Dataset
+    from kinlearn.data.dataset import Dataset
 
     N = 50
     _collect(_config_file(tmp_path, arm), tmp_path / "ds", N)
@@ -368,7 +368,7 @@ def test_execute_through_ros2_then_sigkill(own_router, tmp_path):
     argv = ["--motions", "3", "--samples", "40", "-o", ds, "--no-progress"]
     assert main(["collect", "--robot", "iiwa14", *argv]) == 0
     assert main(["fit", ds, "-o", model, "--epochs", "20", "--seeds", "1", "--no-progress"]) == 0
-    from kinlearn.model_io import load_model
+    from kinlearn.model.folder import load_model
 
     home = load_robot_config("iiwa14").robot_description().home
     tip = load_model(tmp_path / "model").pose(home)[:3]
