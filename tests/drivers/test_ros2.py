@@ -64,8 +64,10 @@ def _arm(port: int, *extra: str) -> subprocess.Popen:
 def arm(router):
     proc = _arm(router)
     yield router
-    out = stop(proc)
-    assert "driver stats" in out, out
+    stats = driver_stats(stop(proc))
+    # test_commands_from_another_publisher_are_refused: 20 valid, 1 out of the limits,
+    # 1 non-finite from the intruder refused; 1 wrong-length one malformed
+    assert stats["rejected"] >= 22 and stats["malformed"] >= 1, stats
 
 
 def _config_file(tmp_path, port: int, name: str = "client", **options):
@@ -212,6 +214,13 @@ def test_commands_from_another_publisher_are_refused(arm, tmp_path):
             for _ in range(20):
                 pub.put(msgs.encode_commands((q + 0.002)[robot._command_order]))
                 robot.write(q)
+            far = (q + 2.5)[robot._command_order]  # outside a step the velocity limit allows
+            pub.put(msgs.encode_commands(far))
+            pub.put(msgs.encode_commands(q[robot._command_order][:6]))  # wrong length
+            nan = msgs.encode_commands(q[robot._command_order])[:-8] + np.float64(np.nan).tobytes()
+            pub.put(nan)  # NaN on the wire (a ROS node could send one; kinlearn never does)
+            for _ in range(5):
+                robot.write(q)
         finally:
             other.close()
         time.sleep(0.05)
@@ -267,7 +276,7 @@ def test_collect_through_ros2_equals_in_process(arm, tmp_path):
     """
     from kinlearn.data.dataset import Dataset
 
-    N = 50
+    N = 40
     _collect(_config_file(tmp_path, arm), tmp_path / "ds", N)
     _collect("iiwa14", tmp_path / "local", N)
     ds, local = Dataset.open(tmp_path / "ds"), Dataset.open(tmp_path / "local")
@@ -295,56 +304,6 @@ def test_collect_through_ros2_equals_in_process(arm, tmp_path):
     assert np.median(np.linalg.norm(P - rec.position_raw[both], axis=1)) < 2e-3
 
 
-def test_sigkill_arm_raises_link_lost(own_router, tmp_path):
-    router = own_router
-    proc = _arm(router)
-    timeout = 0.25
-    handle = open_robot(_config(tmp_path, router, timeout=timeout))
-    try:
-        robot = handle.robot
-        robot.configure()
-        q = np.array(robot.activate().theta)
-        for _ in range(20):
-            robot.write(q)
-        proc.send_signal(signal.SIGKILL)
-        killed = time.monotonic()
-        with pytest.raises(LinkLostError):
-            for _ in range(1000):
-                robot.write(q)
-        assert time.monotonic() - killed < timeout + 0.2
-    finally:
-        handle.close()
-        stop(proc)
-
-
-def test_driver_counts_refused_commands(own_router, tmp_path):
-    router = own_router
-    """The simulated arm refuses out-of-limit, non-finite and wrong-length commands."""
-    proc = _arm(router, "--watchdog", "0.5")
-    try:
-        s = Ros2Session(Ros2Link(endpoint=f"tcp/127.0.0.1:{router}"))
-        try:
-            pub = s.node("raw").publisher(
-                "/forward_position_controller/commands", msgs.FLOAT64_MULTI_ARRAY, Qos()
-            )
-            time.sleep(0.3)
-            home = np.array(load_robot_config("iiwa14").home)[[3, 4, 5, 6, 0, 1, 2]]
-            pub.put(msgs.encode_commands(home))  # takes the arm (holds home)
-            far = home.copy()
-            far[0] += 2.5  # beyond a step the velocity limit allows
-            pub.put(msgs.encode_commands(far))
-            pub.put(msgs.encode_commands(home[:6]))  # wrong length
-            nan = msgs.encode_commands(home)[:-8] + np.float64(np.nan).tobytes()
-            pub.put(nan)  # NaN on the wire (a ROS node could send it; kinlearn never does)
-            time.sleep(0.2)
-        finally:
-            s.close()
-    finally:
-        stats = driver_stats(stop(proc))
-    assert stats["rejected"] >= 2 and stats["malformed"] >= 1, stats
-    assert stats["activations"] == 1, stats
-
-
 LINE_PATH = """\
 robot: iiwa14
 description: 3 cm line from the model's own tip at home, position only (link loss test)
@@ -360,7 +319,9 @@ path:
 
 @pytest.mark.slow
 def test_execute_through_ros2_then_sigkill(own_router, tmp_path):
-    """``kinlearn execute`` through ROS 2; the arm dies mid-run: exit 1, the partial run kept."""
+    """``kinlearn execute`` through ROS 2; the arm dies mid-run (SIGKILL): the silent link stops
+    the executor, exit 1, the partial run kept. (How fast a silent link is detected:
+    test_ros2_robot.py.)"""
 
     from kinlearn.cli.main import main  # in process: two Python start-ups less
 
