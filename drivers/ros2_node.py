@@ -81,7 +81,9 @@ class Ros2Link(LinkOptions):
     namespace: str = Field("/", description="namespace of this side's nodes")
     enclave: str = Field("/", description="SROS2 enclave named in the liveliness tokens")
     low_latency: bool = Field(
-        False, description="zenoh's low-latency transport; rmw_zenohd's default config has it off"
+        True,
+        description="zenoh's low-latency transport on this side's links; a link whose other "
+        "end has it off (rmw_zenoh's default config) falls back to the queued transport",
     )
 
     @field_validator("namespace")
@@ -279,11 +281,18 @@ class Ros2Node:
 
 
 class Ros2Session:
-    """One Zenoh session (a ROS 2 context) and its nodes."""
+    """One Zenoh session (a ROS 2 context) and its nodes.
 
-    def __init__(self, link: Ros2Link):
+    A bad link setting is a ``ConfigError`` naming ``file`` and ``prefix.<field>``.
+    """
+
+    def __init__(self, link: Ros2Link, *, file=None, prefix: str = ""):
         self.link = link
-        self.zenoh = open_ros2_session(link)
+        try:
+            self.zenoh = open_ros2_session(link)
+        except ConfigError as err:
+            field = ".".join(p for p in (prefix, err.field) if p) or None
+            raise ConfigError(err.message, file=file or err.file, field=field) from None
         self.zid = str(self.zenoh.zid())
         self._ids = 0
         self.nodes: list[Ros2Node] = []

@@ -94,7 +94,8 @@ class Ros2PoseSensor(PoseSensor):
 
     def _configure(self) -> None:
         o = self.options
-        self._session = Ros2Session(o)
+        prefix = self.field_prefix.removesuffix(".tracker")  # the link is the robot's there
+        self._session = Ros2Session(o, file=self.config.source, prefix=prefix)
         try:
             node = self._session.node(o.node)
             self._sub = node.subscription(o.topic, POSE_STAMPED, o.qos.qos(), self._on_pose)

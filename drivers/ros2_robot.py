@@ -348,7 +348,7 @@ class Ros2Robot(Robot):
     # -- hooks ------------------------------------------------------------------------
     def _configure(self) -> RobotDescription:
         o = self.options
-        self._session = Ros2Session(o)
+        self._session = Ros2Session(o, file=self.config.source, prefix="backend_options")
         try:
             node = self._session.node(o.node)
             self._configuring = True

@@ -293,9 +293,10 @@ def main() -> int:
         help="how the ros2 backend joins the router (client: all via the router)",
     )
     ap.add_argument(
-        "--ros2-low-latency",
-        action="store_true",
-        help="zenoh's low-latency transport on the router, the arm and the backend",
+        "--ros2-no-low-latency",
+        dest="ros2_low_latency",
+        action="store_false",
+        help="zenoh's queued transport (rmw_zenoh's default) on router, arm and backend",
     )
     ap.add_argument(
         "--rt-priority",
@@ -422,7 +423,7 @@ def ros2_run(args, tmp: Path, rt: list[str], mode: str) -> None:
     port = free_port()
     sim, _, _ = robot_configs(tmp, args.period, 0, 0, None)
     client_cfg = ros2_config(tmp, args.period, port, mode, args.ros2_low_latency)
-    ll = ["--low-latency"] if args.ros2_low_latency else []
+    ll = [] if args.ros2_low_latency else ["--no-low-latency"]
     prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
     router = start_driver(
         ["driver", "router", "--listen", f"tcp/127.0.0.1:{port}", *ll, *prio],

@@ -71,7 +71,7 @@ def test_joint_states_are_read_by_name(tmp_path):
 def test_commands_in_controller_order_never_faster_than_the_velocity_limit(tmp_path):
     """JointStates arriving at once must not make the commands go out faster than the
     velocity limit allows for each step (the pace comes from the robot's topic)."""
-    robot = _robot(tmp_path)
+    robot = _robot(tmp_path, keepalive_period=10.0)  # no hold in between, however slow the host
     d = robot.config.robot_description()
     theta = np.array(d.home)
     _state(robot, 1, theta)
@@ -113,3 +113,30 @@ def test_write_without_joint_states_is_link_lost(tmp_path):
     robot._deactivate()
     with pytest.raises(LinkLostError):
         robot.read()
+
+
+@pytest.mark.parametrize(
+    ("options", "field", "message"),
+    [
+        ({"joint_states": "joint_states"}, "backend_options.joint_states", "fully qualified"),
+        ({"domain_id": 300}, "backend_options.domain_id", "less than or equal to 232"),
+        ({"timeout": float("inf")}, "backend_options.timeout", ""),
+        ({"commands_qos": {"durability": "transient_local"}}, "commands_qos.durability", ""),
+        ({"endpoint": "tcp/10.0.0.1:7447"}, "", "loopback"),
+        ({"joint_names": NAMES[:6], "controller_joints": NAMES[:6]}, "joint_names", "7 distinct"),
+        ({"controller_joints": NAMES[:6] + ["j0"]}, "controller_joints", "misses ['j6']"),
+        ({"tracker": {"topic": "/pose", "frame_id": 3}}, "tracker.frame_id", ""),
+    ],
+)
+def test_bad_options_name_file_and_field(tmp_path, options, field, message):
+    from kinlearn.errors import ConfigError
+    from kinlearn.hal.registry import open_robot
+
+    opts = {"joint_names": NAMES, "controller_joints": NAMES, **options}
+    path = client_config(tmp_path, "ros2", backend_options=opts)
+    with pytest.raises(ConfigError) as err:
+        handle = open_robot(load_robot_config(path))
+        handle.robot.configure()  # the loopback check happens when the session opens
+    text = str(err.value)
+    assert text.startswith(str(path)) and field in text and message in text, text
+    assert "\n" not in text
