@@ -38,11 +38,25 @@ KINLEARN = [sys.executable, "-m", "kinlearn.cli.main"]
 PATH = REPO / "robots" / "iiwa14" / "paths" / "infinity.yaml"
 
 
-def run(*args: str) -> float:
+def run(*args: str, check: bool = True) -> float:
+    """Run ``kinlearn ARGS``: its wall time, or minus its exit code when it failed."""
     print("$ kinlearn " + " ".join(args), flush=True)
     t = time.monotonic()
-    subprocess.run([*KINLEARN, *args], check=True)
-    return time.monotonic() - t
+    done = subprocess.run([*KINLEARN, *args], check=check)
+    return time.monotonic() - t if done.returncode == 0 else -float(done.returncode)
+
+
+def collect(robot: str, out: Path, size: list[str], retries: int) -> float:
+    """Collect, resuming after a lost link (the finished motions are kept) up to ``retries``."""
+    first = ["--resume"] if (out / "meta.json").exists() else ["--force"]
+    took = run("collect", "--robot", robot, "-o", str(out), *size, *first, check=False)
+    while took == -1 and retries > 0:  # exit 1: a failure while running (link lost)
+        retries -= 1
+        print("  link lost: resuming (the finished motions are kept)")
+        took = run("collect", "--robot", robot, "-o", str(out), *size, "--resume", check=False)
+    if took < 0:
+        raise SystemExit(f"collect into {out} failed")
+    return took
 
 
 def held_out(model: Path) -> str:
@@ -77,12 +91,17 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=None, help="override the fit preset's epochs")
     ap.add_argument("--out", type=Path, default=Path("runs/demo_ros2"))
     ap.add_argument("--mode", choices=["client", "peer"], default="client")
+    ap.add_argument(
+        "--rt-priority", type=int, default=0, help="SCHED_FIFO for the router and the arm"
+    )
+    ap.add_argument("--retries", type=int, default=3, help="resumes after a lost link")
+    ap.add_argument("--port", type=int, default=0, help="the router's port (default: a free one)")
     args = ap.parse_args()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     for name in ("run-ros2", "run-ros2-model-local", "run-local"):
         shutil.rmtree(out / name, ignore_errors=True)  # execute refuses an existing folder
-    port = free_port()
+    port = args.port or free_port()  # resuming a dataset needs the same robot config
     endpoint = f"tcp/127.0.0.1:{port}"
     cfg = yaml.safe_load((REPO / "robots" / "iiwa14" / "ros2.yaml").read_text())
     cfg["collision_model"] = str(REPO / "robots" / "iiwa14" / cfg["collision_model"])
@@ -91,21 +110,17 @@ def main() -> int:
     ros2_cfg.write_text(yaml.safe_dump(cfg))
     one, five, _ = os.getloadavg()
     print(f"== demo through ROS 2 (load {one:.1f} / {five:.1f} on {os.cpu_count()} CPUs)")
-    router = start(["driver", "router", "--listen", endpoint], "router listening")
-    arm = start(["driver", "ros2", "--robot", "iiwa14", "--router", endpoint], "driver ros2:")
-    size = ["--motions", str(args.motions), "--samples", str(args.samples), "--force"]
-    size += ["--no-progress"]
+    rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority > 0 else []
+    router = start(["driver", "router", "--listen", endpoint, *rt], "router listening")
+    arm = start(["driver", "ros2", "--robot", "iiwa14", "--router", endpoint, *rt], "driver ros2:")
+    size = ["--motions", str(args.motions), "--samples", str(args.samples), "--no-progress"]
     fit = ["--force", "--no-progress"] + (
         [] if args.epochs is None else ["--epochs", str(args.epochs)]
     )
     times: dict[str, float] = {}
     try:
-        times["collect ros2"] = run(
-            "collect", "--robot", str(ros2_cfg), "-o", str(out / "data-ros2"), *size
-        )
-        times["collect in process"] = run(
-            "collect", "--robot", "iiwa14", "-o", str(out / "data-local"), *size
-        )
+        times["collect ros2"] = collect(str(ros2_cfg), out / "data-ros2", size, args.retries)
+        times["collect in process"] = collect("iiwa14", out / "data-local", size, 0)
         times["fit ros2"] = run("fit", str(out / "data-ros2"), "-o", str(out / "model-ros2"), *fit)
         times["fit in process"] = run(
             "fit", str(out / "data-local"), "-o", str(out / "model-local"), *fit
