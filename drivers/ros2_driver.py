@@ -29,6 +29,7 @@ import time
 from collections import deque
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from kinlearn.drivers.joint_server import Cycle, JointServer
@@ -37,14 +38,13 @@ from kinlearn.drivers.ros2_messages import (
     FLOAT64_MULTI_ARRAY,
     JOINT_STATE,
     POSE_STAMPED,
+    JointStateEncoder,
     MessageError,
+    PoseStampedEncoder,
     decode_commands,
-    encode_joint_state,
-    encode_pose_stamped,
 )
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session
 from kinlearn.drivers.ros2_wire import Attachment, Qos
-from kinlearn.geometry.quaternions import quat_from_matrix
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,9 @@ class Ros2ArmDriver:
         self._cmd_sub = fcc.subscription(
             self.commands_topic, FLOAT64_MULTI_ARRAY, Qos(), self._on_command, direct=True
         )
+        self._js_encoder = JointStateEncoder(self.joint_state_order)
+        self._pose_encoder = PoseStampedEncoder(frame_id=self.frame_id)
+        self._quat = np.zeros(4)
         self._pose_pub = None
         if tracker_topic is not None and server.sensor is not None:
             mocap = s.node("vrpn_mocap")
@@ -144,16 +147,13 @@ class Ros2ArmDriver:
     def publish(self, cycle: Cycle) -> None:
         pose = cycle.pose
         if self._pose_pub is not None and pose is not None and pose.valid:
-            q = quat_from_matrix(pose.rotation)  # w, x, y, z
+            q = self._quat  # w, x, y, z (MuJoCo's conversion: µs, not a batched numpy one)
+            mujoco.mju_mat2Quat(q, np.ascontiguousarray(pose.rotation, dtype=np.float64).ravel())
             self._pose_pub.put(
-                encode_pose_stamped(
-                    self._epoch + pose.t, pose.position, q[[1, 2, 3, 0]], frame_id=self.frame_id
-                )
+                self._pose_encoder.encode(self._epoch + pose.t, pose.position, q[[1, 2, 3, 0]])
             )
-        payload = encode_joint_state(
-            self._epoch + cycle.joints.t,
-            self.joint_state_order,
-            np.asarray(cycle.joints.theta)[self._to_state],
+        payload = self._js_encoder.encode(
+            self._epoch + cycle.joints.t, np.asarray(cycle.joints.theta)[self._to_state]
         )
         sent = time.monotonic()
         att = self._js_pub.put(payload)

@@ -124,6 +124,28 @@ def encode_joint_state(
     return _serialize(msg, JOINT_STATE)
 
 
+class JointStateEncoder:
+    """``encode_joint_state`` for a publisher of fixed joint names, once per control cycle:
+    one rosbags message object kept and updated, so each cycle costs the serialisation only."""
+
+    def __init__(self, names, *, frame_id: str = ""):
+        t = _types()
+        empty = np.zeros(0)
+        self._msg = t[JOINT_STATE](
+            header=_header(0.0, frame_id),
+            name=list(names),
+            position=np.zeros(len(names)),
+            velocity=empty,
+            effort=empty,
+        )
+
+    def encode(self, stamp: float, position) -> bytes:
+        msg = self._msg
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_parts(stamp)
+        msg.position = np.asarray(position, dtype=np.float64)
+        return _serialize(msg, JOINT_STATE)
+
+
 def decode_joint_state(data: bytes) -> JointStateMessage:
     """A JointState, checked: one position per name (velocity, effort empty or one per name)."""
     msg = _decode(data, JOINT_STATE)
@@ -189,6 +211,28 @@ def encode_pose_stamped(stamp: float, position, quaternion_xyzw, *, frame_id: st
         orientation=t["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
     )
     return _serialize(t[POSE_STAMPED](header=_header(stamp, frame_id), pose=pose), POSE_STAMPED)
+
+
+class PoseStampedEncoder:
+    """``encode_pose_stamped`` with one kept message object (see :class:`JointStateEncoder`)."""
+
+    def __init__(self, *, frame_id: str):
+        t = _types()
+        self._msg = t[POSE_STAMPED](
+            header=_header(0.0, frame_id),
+            pose=t["geometry_msgs/msg/Pose"](
+                position=t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
+                orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+            ),
+        )
+
+    def encode(self, stamp: float, position, quaternion_xyzw) -> bytes:
+        msg = self._msg
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_parts(stamp)
+        p, o = msg.pose.position, msg.pose.orientation
+        p.x, p.y, p.z = (float(v) for v in position)
+        o.x, o.y, o.z, o.w = (float(v) for v in quaternion_xyzw)
+        return _serialize(msg, POSE_STAMPED)
 
 
 def decode_pose_stamped(data: bytes, *, unit_tolerance: float = 1e-3) -> PoseMessage:

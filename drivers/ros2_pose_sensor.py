@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 
+import mujoco
 import numpy as np
 from pydantic import Field
 
@@ -27,7 +28,6 @@ from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session
 from kinlearn.drivers.ros2_robot import TrackerTopic
 from kinlearn.drivers.ros2_wire import Attachment
 from kinlearn.errors import ConfigError, LinkLostError
-from kinlearn.geometry.quaternions import matrix_from_quat
 from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.samples import PoseSample
@@ -83,7 +83,9 @@ class Ros2PoseSensor(PoseSensor):
                 )
             return
         x, y, z, w = msg.quaternion
-        rotation = matrix_from_quat(np.array([w, x, y, z]))
+        rotation = np.empty(9)  # MuJoCo's unit quaternion → matrix: µs on the receive thread
+        mujoco.mju_quat2Mat(rotation, np.array([w, x, y, z]))
+        rotation = rotation.reshape(3, 3)
         stamp = msg.stamp
         self._inbox.store(
             lambda seq: PoseSample(t=stamp, position=msg.position, rotation=rotation, seq=seq),

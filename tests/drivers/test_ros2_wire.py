@@ -178,6 +178,18 @@ def test_joint_state_cdr_bytes():
     assert m.stamp == pytest.approx(1234.567, abs=1e-9)
 
 
+def test_cycle_encoders_write_the_same_bytes():
+    """The simulated arm's per-cycle encoders (one kept rosbags message) = the plain functions."""
+    js = msgs.JointStateEncoder(["joint1", "joint2"])
+    assert js.encode(1234.567, [0.5, -1.0]) == JOINT_STATE_CDR
+    assert js.encode(2.0, [1.0, 2.0]) == msgs.encode_joint_state(2.0, ["joint1", "joint2"], [1, 2])
+    pose = msgs.PoseStampedEncoder(frame_id="world")
+    q = np.array([0.0, 0.6, 0.0, 0.8])
+    assert pose.encode(5.5, [1, 2, 3], q) == msgs.encode_pose_stamped(
+        5.5, [1, 2, 3], q, frame_id="world"
+    )
+
+
 def test_malformed_messages_are_refused():
     good = JOINT_STATE_CDR
     bad = [
