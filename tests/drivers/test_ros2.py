@@ -60,14 +60,16 @@ def _arm(port: int, *extra: str) -> subprocess.Popen:
     )
 
 
+REFUSED: dict[str, int] = {}  # what the shared arm must have refused, by the tests that ran
+
+
 @pytest.fixture(scope="module")
 def arm(router):
     proc = _arm(router)
     yield router
     stats = driver_stats(stop(proc))
-    # test_commands_from_another_publisher_are_refused: 20 valid, 1 out of the limits,
-    # 1 non-finite from the intruder refused; 1 wrong-length one malformed
-    assert stats["rejected"] >= 22 and stats["malformed"] >= 1, stats
+    assert stats["rejected"] >= REFUSED.get("rejected", 0), stats
+    assert stats["malformed"] >= REFUSED.get("malformed", 0), stats
 
 
 def _config_file(tmp_path, port: int, name: str = "client", **options):
@@ -221,6 +223,9 @@ def test_commands_from_another_publisher_are_refused(arm, tmp_path):
             pub.put(nan)  # NaN on the wire (a ROS node could send one; kinlearn never does)
             for _ in range(5):
                 robot.write(q)
+            # 20 valid ones, the jump and the NaN refused; the wrong length malformed: the
+            # shared arm's counters say so when it stops (fixture ``arm``)
+            REFUSED.update(rejected=22, malformed=1)
         finally:
             other.close()
         time.sleep(0.05)
