@@ -300,3 +300,35 @@ class RawClient:
     def close(self) -> None:
         self._sub.undeclare()
         self.session.close()
+
+
+def execute_then_kill(argv: list[str], driver: subprocess.Popen, run_dir: Path) -> None:
+    """Run ``kinlearn execute ARGV``, SIGKILL ``driver`` 1 s into the streaming, and check
+    the controlled failure: exit 1, "link lost", the partial run saved."""
+    import json
+
+    ex = subprocess.Popen(
+        [*KINLEARN, "execute", *argv, "-o", str(run_dir)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        first = ""
+        for line in iter(ex.stdout.readline, ""):
+            first += line  # a warning may come first (stderr is merged)
+            if line.startswith("plan:"):
+                break
+        assert first.splitlines() and first.splitlines()[-1].startswith("plan:"), first
+        time.sleep(1.0)  # streaming now (approach + 3 s path)
+        driver.send_signal(signal.SIGKILL)
+        out = first + ex.communicate(timeout=60)[0]
+    finally:
+        if ex.poll() is None:
+            ex.kill()
+        stop(driver)
+    assert ex.returncode == 1, out
+    assert "link lost" in out, out
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert "link_lost" in json.dumps(metrics), metrics
+    assert (run_dir / "measured.csv").stat().st_size > 0

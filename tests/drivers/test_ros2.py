@@ -7,14 +7,20 @@ its joints in yet another order, so a backend that read or wrote by position wou
 
 from __future__ import annotations
 
-import json
-import signal
 import subprocess
 import time
 
 import numpy as np
 import pytest
-from driver_helpers import KINLEARN, client_config, driver_stats, free_port, start, stop
+from driver_helpers import (
+    KINLEARN,
+    client_config,
+    driver_stats,
+    execute_then_kill,
+    free_port,
+    start,
+    stop,
+)
 
 from kinlearn.drivers import ros2_messages as msgs
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, open_ros2_session
@@ -309,69 +315,18 @@ def test_collect_through_ros2_equals_in_process(arm, tmp_path):
     assert np.median(np.linalg.norm(P - rec.position_raw[both], axis=1)) < 2e-3
 
 
-LINE_PATH = """\
-robot: iiwa14
-description: 3 cm line from the model's own tip at home, position only (link loss test)
-controlled: [x, y, z]
-tolerance: {{position: 0.3, angle_deg: 180.0}}
-path:
-  duration: 3.0
-  samples: 30
-  timing: smooth
-  generator: {{type: line, start: {start}, end: {end}, rpy: [3.141593, 0.0, 3.141593]}}
-"""
-
-
 @pytest.mark.slow
-def test_execute_through_ros2_then_sigkill(own_router, tmp_path):
+def test_execute_through_ros2_then_sigkill(own_router, tmp_path, small_model):
     """``kinlearn execute`` through ROS 2; the arm dies mid-run (SIGKILL): the silent link stops
     the executor, exit 1, the partial run kept. (How fast a silent link is detected:
     test_ros2_robot.py.)"""
 
-    from kinlearn.cli.main import main  # in process: two Python start-ups less
-
-    ds, model = str(tmp_path / "ds"), str(tmp_path / "model")
-    argv = ["--motions", "3", "--samples", "40", "-o", ds, "--no-progress"]
-    assert main(["collect", "--robot", "iiwa14", *argv]) == 0
-    assert main(["fit", ds, "-o", model, "--epochs", "20", "--seeds", "1", "--no-progress"]) == 0
-    from kinlearn.model.folder import load_model
-
-    home = load_robot_config("iiwa14").robot_description().home
-    tip = load_model(tmp_path / "model").pose(home)[:3]
-    path = tmp_path / "line.yaml"
-    path.write_text(
-        LINE_PATH.format(start=tip.round(4).tolist(), end=(tip + [0, 0.03, 0]).round(4).tolist())
-    )
+    model, path = small_model
     router = own_router
     proc = _arm(router)
-    run_dir = tmp_path / "run"
-    ex = subprocess.Popen(
-        [*KINLEARN, "execute", str(path), "--model", str(tmp_path / "model")]
-        + ["--robot", str(_config_file(tmp_path, router)), "--allow-extrapolation"]
-        + ["-o", str(run_dir)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        first = ""
-        for line in iter(ex.stdout.readline, ""):
-            first += line
-            if line.startswith("plan:"):
-                break
-        assert first.splitlines() and first.splitlines()[-1].startswith("plan:"), first
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGKILL)
-        out = first + ex.communicate(timeout=60)[0]
-    finally:
-        if ex.poll() is None:
-            ex.kill()
-        stop(proc)
-    assert ex.returncode == 1, out
-    assert "link lost" in out, out
-    metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert "link_lost" in json.dumps(metrics), metrics
-    assert (run_dir / "measured.csv").stat().st_size > 0
+    cfg = _config_file(tmp_path, router)
+    argv = [str(path), "--model", str(model), "--robot", str(cfg), "--allow-extrapolation"]
+    execute_then_kill(argv, proc, tmp_path / "run")
 
 
 def test_tls_auth_and_router_acl(tmp_path):

@@ -17,6 +17,7 @@ from driver_helpers import (
     KINLEARN,
     RawClient,
     client_config,
+    execute_then_kill,
     free_port,
     start,
     stop,
@@ -449,100 +450,17 @@ def test_sigkill_driver_raises_link_lost(tmp_path):
         stop(proc)
 
 
-LINE_PATH = """\
-robot: iiwa14
-description: 3 cm line from the model's own tip at home, position only (driver kill test)
-controlled: [x, y, z]
-tolerance: {{position: 0.3, angle_deg: 180.0}}
-path:
-  duration: 3.0
-  samples: 30
-  timing: smooth
-  generator: {{type: line, start: {start}, end: {end}, rpy: [3.141593, 0.0, 3.141593]}}
-"""
-
-
 @pytest.mark.slow
-def test_execute_through_driver_then_sigkill(tmp_path):
+def test_execute_through_driver_then_sigkill(tmp_path, small_model):
     """``kinlearn execute`` streams through the driver; SIGKILL it mid-run: exit 1, run saved.
 
-    The model is a quick, inaccurate one (in-process data, 20 epochs): only the
-    transport is under test, so the path is a short line with a loose tolerance.
+    The model and path: the ``small_model`` fixture (quick and inaccurate: only the
+    transport is under test).
     """
 
-    def kl(*args, timeout=120):
-        run = subprocess.run([*KINLEARN, *args], capture_output=True, text=True, timeout=timeout)
-        assert run.returncode == 0, run.stdout + run.stderr
-
-    kl(
-        "collect",
-        "--robot",
-        "iiwa14",
-        "--motions",
-        "3",
-        "--samples",
-        "40",
-        "-o",
-        str(tmp_path / "ds"),
-        "--no-progress",
-    )
-    kl(
-        "fit",
-        str(tmp_path / "ds"),
-        "-o",
-        str(tmp_path / "model"),
-        "--epochs",
-        "20",
-        "--seeds",
-        "1",
-        "--no-progress",
-    )
-    from kinlearn.model.folder import load_model
-
-    # Start where the (inaccurate) model itself puts the tip at home: IK stays near home.
-    home = load_robot_config("iiwa14").robot_description().home
-    tip = load_model(tmp_path / "model").pose(home)[:3]
-    path = tmp_path / "line.yaml"
-    path.write_text(
-        LINE_PATH.format(start=tip.round(4).tolist(), end=(tip + [0, 0.03, 0]).round(4).tolist())
-    )
+    model, path = small_model
     port = free_port()
     proc = _driver(port)
     cfg = client_config(tmp_path, "zenoh", backend_options={"endpoint": f"tcp/127.0.0.1:{port}"})
-    run_dir = tmp_path / "run"
-    ex = subprocess.Popen(
-        [
-            *KINLEARN,
-            "execute",
-            str(path),
-            "--model",
-            str(tmp_path / "model"),
-            "--robot",
-            str(cfg),
-            "--allow-extrapolation",
-            "-o",
-            str(run_dir),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        first = ""
-        for line in iter(ex.stdout.readline, ""):
-            first += line  # a warning may come first (stderr is merged)
-            if line.startswith("plan:"):
-                break
-        assert first.splitlines() and first.splitlines()[-1].startswith("plan:"), first
-        time.sleep(1.0)  # streaming now (approach + 3 s path)
-        proc.send_signal(signal.SIGKILL)
-        out = first + ex.communicate(timeout=60)[0]
-    finally:
-        if ex.poll() is None:
-            ex.kill()
-        stop(proc)
-    assert ex.returncode == 1, out
-    assert "link lost" in out, out
-    metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert "link_lost" in json.dumps(metrics), metrics
-    assert (run_dir / "measured.csv").stat().st_size > 0
+    argv = [str(path), "--model", str(model), "--robot", str(cfg), "--allow-extrapolation"]
+    execute_then_kill(argv, proc, tmp_path / "run")
