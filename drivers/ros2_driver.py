@@ -117,7 +117,7 @@ class Ros2ArmDriver:
             if self._trace_path is not None:
                 self._cmd_trace.append((att.sequence_number, received))
             if self._seq.check(att.gid, att.sequence_number, received) is not None:
-                self.server.count_stale()
+                self.server.count("stale")
                 return
             last = self._last_cmd_seq.get(att.gid)
             if last is not None and att.sequence_number > last + 1:
@@ -126,12 +126,12 @@ class Ros2ArmDriver:
             try:
                 values = decode_commands(payload)
             except MessageError as err:
-                self.server.count_malformed()
+                self.server.count("malformed")
                 log.debug("rejected command: %s", err)
                 return
             if values.size != len(self.controller_joints):
                 # forward_command_controller: "command size does not match number of joints"
-                self.server.count_malformed()
+                self.server.count("malformed")
                 return
             client = int.from_bytes(att.gid[:8], "little") | 1
             server = self.server

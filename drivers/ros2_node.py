@@ -42,12 +42,14 @@ from kinlearn.drivers.ros2_wire import (
     WireError,
     check_namespace,
     check_node_name,
+    check_topic_name,
     decode_attachment,
     entity_gid,
     mangle,
     topic_key,
 )
 from kinlearn.drivers.zenoh_config import LinkOptions, session_config
+from kinlearn.drivers.zenoh_session import diagnose, zenoh_reason
 from kinlearn.errors import ConfigError, LinkLostError
 
 log = logging.getLogger(__name__)
@@ -92,12 +94,36 @@ class Ros2Link(LinkOptions):
         return check_namespace(v)
 
 
+class TrackerTopic(BaseModel):
+    """A PoseStamped topic (e.g. vrpn_mocap's ``/vrpn_mocap/<body>/pose``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    topic: str = Field(description="geometry_msgs/msg/PoseStamped topic")
+    qos: TopicQos = TopicQos(reliability="best_effort")  # vrpn_mocap publishes best effort
+    frame_id: str | None = Field(
+        None, description="refuse poses stamped in another frame (None: accept any)"
+    )
+    node: str = "kinlearn_tracker"
+    timeout: float = Field(0.25, gt=0, le=60, description="s without a pose → LinkLostError")
+
+    @field_validator("topic")
+    @classmethod
+    def _topic(cls, v: str) -> str:
+        return check_topic_name(v)
+
+    @field_validator("node")
+    @classmethod
+    def _node(cls, v: str) -> str:
+        return check_node_name(v)
+
+
 def ros2_session_config(
     link: Ros2Link, *, router: bool = False, access_control: str | None = None
 ) -> zenoh.Config:
     """The Zenoh config of a participant (or, ``router=True``, of a stand-in for rmw_zenohd,
     with zenoh's ``access_control`` section given as JSON5 text)."""
-    c = session_config(link, listen=router)
+    c = session_config(link, listen=router, driver_acl=False)
     put = lambda key, value: c.insert_json5(key, json.dumps(value))  # noqa: E731
     if router:
         put("mode", "router")
@@ -134,13 +160,18 @@ def ros2_session_config(
 def open_ros2_session(
     link: Ros2Link, *, router: bool = False, access_control: str | None = None
 ) -> zenoh.Session:
+    """Open a participant's (or the router stand-in's) session; ``LinkLostError`` saying why
+    when a participant cannot reach the router (nothing listening, TLS, credentials)."""
     # zenoh's own log is not initialised: it would print on stdout (drvsec's finding).
     config = ros2_session_config(link, router=router, access_control=access_control)
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:
-        what = "listen on" if router else "reach the Zenoh router at"
-        raise LinkLostError(f"cannot {what} {link.endpoint}: {err}") from None
+        if router:
+            raise LinkLostError(f"cannot listen on {link.endpoint}: {zenoh_reason(err)}") from None
+        raise LinkLostError(
+            f"cannot reach the Zenoh router at {link.endpoint}: {diagnose(link)}"
+        ) from None
 
 
 class Ros2Publisher:

@@ -24,8 +24,7 @@ from pydantic import Field
 
 from kinlearn.drivers.ros2_inbox import SequenceCheck, TopicInbox
 from kinlearn.drivers.ros2_messages import POSE_STAMPED, MessageError, decode_pose_stamped
-from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session
-from kinlearn.drivers.ros2_robot import TrackerTopic
+from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, TrackerTopic
 from kinlearn.drivers.ros2_wire import Attachment
 from kinlearn.errors import ConfigError, LinkLostError
 from kinlearn.hal.config import RobotConfig

@@ -44,7 +44,7 @@ import threading
 import time
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
 from kinlearn.drivers.ros2_inbox import SequenceCheck, TopicInbox
@@ -56,7 +56,7 @@ from kinlearn.drivers.ros2_messages import (
     encode_commands,
     type_hash,
 )
-from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, TopicQos
+from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, TopicQos, TrackerTopic
 from kinlearn.drivers.ros2_wire import (
     Attachment,
     check_node_name,
@@ -64,37 +64,13 @@ from kinlearn.drivers.ros2_wire import (
     dds_type_name,
 )
 from kinlearn.errors import ConfigError, LimitError, LinkLostError
-from kinlearn.hal.config import RobotConfig, validate_model
+from kinlearn.hal.config import RobotConfig
 from kinlearn.hal.description import RobotDescription
 from kinlearn.hal.pose_sensor import PoseSensor
 from kinlearn.hal.robot import Robot
 from kinlearn.hal.samples import JointSample
 
 log = logging.getLogger(__name__)
-
-
-class TrackerTopic(BaseModel):
-    """A PoseStamped topic (e.g. vrpn_mocap's ``/vrpn_mocap/<body>/pose``)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-    topic: str = Field(description="geometry_msgs/msg/PoseStamped topic")
-    qos: TopicQos = TopicQos(reliability="best_effort")  # vrpn_mocap publishes best effort
-    frame_id: str | None = Field(
-        None, description="refuse poses stamped in another frame (None: accept any)"
-    )
-    node: str = "kinlearn_tracker"
-    timeout: float = Field(0.25, gt=0, le=60, description="s without a pose → LinkLostError")
-
-    @field_validator("topic")
-    @classmethod
-    def _topic(cls, v: str) -> str:
-        return check_topic_name(v)
-
-    @field_validator("node")
-    @classmethod
-    def _node(cls, v: str) -> str:
-        return check_node_name(v)
 
 
 class Ros2Robot(Robot):
@@ -219,10 +195,8 @@ class Ros2Robot(Robot):
             )
 
     @classmethod
-    def from_config(cls, config: RobotConfig) -> Ros2Robot:
-        options = validate_model(
-            cls.Options, config.backend_options, file=config.source, prefix="backend_options"
-        )
+    def from_config(cls, config: RobotConfig, options: Options) -> Ros2Robot:
+        """``options``: ``backend_options`` as the registry validated them."""
         return cls(config, options)
 
     def pose_sensor(self) -> PoseSensor:

@@ -371,11 +371,14 @@ def session_config(
     listen: bool,
     access: AccessOptions | None = None,
     robot_keys: dict[str, str] | None = None,
+    driver_acl: bool = True,
 ) -> zenoh.Config:
     """A ``zenoh.Config`` for the driver (``listen=True``, peer mode) or a client.
 
     A listener with authenticated clients always gets access control (``access``,
     default: any authenticated client may operate), which needs ``robot_keys``.
+    ``driver_acl=False``: a listener that is not a kinlearn driver (the ROS 2 router
+    stand-in), whose access control, if any, the caller adds.
     """
     check_endpoint(link.endpoint, allow_remote=link.allow_remote)
     if link.endpoint.startswith("tls/") and link.tls is None:
@@ -399,7 +402,7 @@ def session_config(
         _tls_config(c, link.tls, listen=listen)
     if link.auth is not None:
         _auth_config(c, link.auth, listen=listen)
-    if listen and (access is not None or link.authenticated):
+    if listen and driver_acl and (access is not None or link.authenticated):
         if robot_keys is None:
             raise ValueError("access control needs the robot's keys")
         _put(c, "access_control", access_control(robot_keys, access or AccessOptions(), link))

@@ -483,6 +483,8 @@ CASES: list[Case] = [
 # -- the drivers (items 2, 3, 10-CAN, 13; drvsec): exit 2 before anything is opened ------------
 Z = ["driver", "zenoh", "--robot", "iiwa14"]
 C = ["driver", "can", "--robot", "iiwa14", "--interface", "virtual", "--channel", "bad-input"]
+R2 = ["driver", "ros2", "--robot", "iiwa14"]
+RT = ["driver", "router"]
 WATCHDOG = "--watchdog: .*must be a finite number of seconds from 0.02 to 5"
 USERS = "users.txt"  # written into the case's folder, the working directory of every case
 
@@ -554,6 +556,41 @@ DRIVER_CASES: dict[str, list[tuple[list[str], str]]] = {
         ),
         (
             [*Z, "--auth-dictionary", "/nonexistent/users"],
+            "/nonexistent/users: auth.dictionary_file",
+        ),
+    ],
+    # the simulated ROS 2 arm and the router stand-in (#20)
+    "20": [
+        ([*R2, "--watchdog", "nan"], WATCHDOG),
+        ([*R2, "--router", "garbage"], "--router: 'garbage' is not an endpoint"),
+        ([*R2, "--router", "tcp/10.1.2.3:7447"], "--router: .*not on loopback"),
+        ([*R2, "--domain-id", "233"], "--domain-id: 233: must be 0..232"),
+        ([*R2, "--robot", "iiwa14-ros2"], "backend: the driver serves a simulated robot"),
+        ([*R2, "--joint-names", "a,b"], "--joint-names: expected 7 distinct names"),
+        ([*R2, "--joint-names", ","], "--joint-names: expected comma-separated joint names"),
+        (
+            [*R2, "--controller-joints", "a,b,c,d,e,f,g"],
+            "--controller-joints: must be a permutation",
+        ),
+        ([*R2, "--joint-state-order", "joint1"], "--joint-state-order: must be a permutation"),
+        ([*R2, "--auth-user", "kinlearn"], "auth: --auth-user and --auth-password go together"),
+        (
+            [*R2, "--router", "tls/127.0.0.1:7447", "--tls-root-ca", "/nonexistent/ca.pem"],
+            "--mode: a peer over TLS listens too .*use --mode client",
+        ),
+        (
+            [*R2, "--mode", "client", "--router", "tls/127.0.0.1:7447"]
+            + ["--tls-root-ca", "/nonexistent/ca.pem"],
+            "/nonexistent/ca.pem: tls.root_ca_certificate: file not found",
+        ),
+        ([*R2, "--stats", "/proc/x"], "/proc/x: --stats: cannot write"),
+        ([*RT, "--listen", "garbage"], "--listen: 'garbage' is not an endpoint"),
+        ([*RT, "--listen", "tcp/0.0.0.0:7447"], "--listen: .*not on loopback"),
+        ([*RT, "--tls-root-ca", "ca.pem"], "--tls-root-ca: the listener's root CA is for client"),
+        ([*RT, "--acl", "/nonexistent/acl.json5"], "/nonexistent/acl.json5: --acl: cannot read"),
+        ([*RT, "--acl", USERS], "--acl: invalid access_control"),
+        (
+            [*RT, "--auth-dictionary", "/nonexistent/users"],
             "/nonexistent/users: auth.dictionary_file",
         ),
     ],

@@ -1,13 +1,16 @@
-"""``kinlearn driver zenoh|can``: serve a simulated robot the way a real controller would.
+"""``kinlearn driver zenoh|can|ros2|router``: serve a simulated robot as a real controller would.
 
 Examples::
 
     kinlearn driver zenoh --robot iiwa14 --listen tcp/127.0.0.1:7447
     kinlearn driver can --robot iiwa14 --interface serial --channel /dev/pts/3 \\
         --tracker tcp/127.0.0.1:7448
+    kinlearn driver router --listen tcp/127.0.0.1:7447     # a stand-in for rmw_zenohd
+    kinlearn driver ros2 --robot iiwa14 --router tcp/127.0.0.1:7447
 
 The robot named by ``--robot`` must be an in-process backend (a simulator); the
-client then uses ``iiwa14-zenoh`` or ``iiwa14-can``, which describe the same robot.
+client then uses ``iiwa14-zenoh``, ``iiwa14-can`` or ``iiwa14-ros2``, which describe the
+same robot (``router`` serves no robot: it is the Zenoh router of a ROS 2 graph).
 The driver runs until interrupted or for ``--duration`` s, then stops the cycle (the
 robot holds), closes, and prints its counters (``--stats FILE`` also writes them as
 JSON; the file is opened before serving). Exit codes: 0 after ``--duration``, 130 after
@@ -22,6 +25,7 @@ import json
 import math
 import signal
 import sys
+import threading
 from pathlib import Path
 
 from kinlearn.errors import ConfigError, RuntimeFailure
@@ -62,31 +66,35 @@ def _integer(low: int, high: int, what: str = ""):
 
 
 def register(sub) -> None:
-    parser = sub.add_parser("driver", help="run a Zenoh or CAN driver stub for a simulated robot")
+    parser = sub.add_parser(
+        "driver", help="run a Zenoh, CAN or ROS 2 driver stub for a simulated robot"
+    )
     kinds = parser.add_subparsers(dest="transport", metavar="TRANSPORT", required=True)
 
-    def common(p) -> None:
-        p.add_argument("--robot", required=True, help="simulated robot name or config file")
-        lo, hi = WATCHDOG_RANGE
-        p.add_argument(
-            "--watchdog",
-            type=_seconds(lo, hi),
-            default=0.2,
-            help=f"s without commands from the owner -> halt and release ({lo:g}-{hi:g} s, "
-            f"at least {WATCHDOG_MIN_PERIODS} control periods; default 0.2)",
-        )
+    def common(p, *, robot: bool = True) -> None:
+        if robot:
+            p.add_argument("--robot", required=True, help="simulated robot name or config file")
+            lo, hi = WATCHDOG_RANGE
+            p.add_argument(
+                "--watchdog",
+                type=_seconds(lo, hi),
+                default=0.2,
+                help=f"s without commands from the owner -> halt and release ({lo:g}-{hi:g} s, "
+                f"at least {WATCHDOG_MIN_PERIODS} control periods; default 0.2)",
+            )
+            p.add_argument(
+                "--stats", type=Path, default=None, help="write the counters here (JSON) at the end"
+            )
         p.add_argument(
             "--duration", type=_seconds(0.001, 1e7), default=None, help="stop after this many s"
-        )
-        p.add_argument(
-            "--stats", type=Path, default=None, help="write the counters here (JSON) at the end"
         )
         p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
         p.add_argument(
             "--no-low-latency",
             dest="low_latency",
             action="store_false",
-            help="zenoh's queued transport with QoS (clients need low_latency: false too)",
+            help="zenoh's queued transport with QoS (a link falls back to it when one end "
+            "does not use the low-latency one)",
         )
         p.add_argument(
             "--rt-priority",
@@ -94,6 +102,8 @@ def register(sub) -> None:
             default=0,
             help="run under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE; 0 = off)",
         )
+        if not robot:
+            return
         p.add_argument(
             "--cpu-latency",
             type=_integer(0, 1_000_000),
@@ -134,6 +144,70 @@ def register(sub) -> None:
         "authenticated client may read",
     )
     z.set_defaults(func=run_zenoh)
+
+    r = kinds.add_parser("ros2", help="a simulated ros2_control arm + mocap on a ROS 2 graph")
+    common(r)
+    r.add_argument(
+        "--router", default="tcp/127.0.0.1:7447", help="the Zenoh router (rmw_zenohd) endpoint"
+    )
+    r.add_argument(
+        "--mode",
+        choices=["peer", "client"],
+        default="peer",
+        help="peer: as rmw_zenoh's nodes (direct links, router for discovery); client: via it",
+    )
+    r.add_argument("--domain-id", type=_integer(0, 232), default=0, help="ROS_DOMAIN_ID (0-232)")
+    r.add_argument("--controller", default="forward_position_controller", help="its name")
+    r.add_argument(
+        "--joint-names", default=None, help="ROS joint names, comma-separated (default: controls)"
+    )
+    r.add_argument(
+        "--controller-joints",
+        default=None,
+        help="the controller's joint order, comma-separated (default: --joint-names)",
+    )
+    r.add_argument(
+        "--joint-state-order",
+        default=None,
+        help="order of the names in /joint_states, comma-separated (default: --joint-names)",
+    )
+    r.add_argument(
+        "--tracker-topic",
+        default=None,
+        help="PoseStamped topic of the simulated tracker (default /vrpn_mocap/<robot>/pose; "
+        "'none' for no tracker)",
+    )
+    r.add_argument("--frame-id", default="world", help="frame of the tracker's poses")
+    r.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        help="write JointState publish / command receipt times here (.npz, for benchmarks)",
+    )
+    r.add_argument("--tls-root-ca", type=Path, help="PEM root CA of the router's certificate")
+    r.add_argument("--auth-user", help="user/password authentication to the router: user")
+    r.add_argument("--auth-password", help="user/password authentication: password")
+    r.set_defaults(func=run_ros2)
+
+    rt = kinds.add_parser("router", help="a Zenoh router for a ROS 2 graph (rmw_zenohd stand-in)")
+    common(rt, robot=False)
+    rt.add_argument("--listen", default="tcp/127.0.0.1:7447", help="router listen endpoint")
+    rt.add_argument(
+        "--acl",
+        type=Path,
+        default=None,
+        help="JSON5 file: zenoh's access_control section (see drivers/README.md)",
+    )
+    rt.add_argument("--tls-certificate", type=Path, help="PEM certificate (tls/ endpoints)")
+    rt.add_argument("--tls-private-key", type=Path, help="PEM private key (tls/ endpoints)")
+    rt.add_argument(
+        "--mtls", action="store_true", help="require client certificates signed by --tls-root-ca"
+    )
+    rt.add_argument("--tls-root-ca", type=Path, help="PEM CA of the client certificates (--mtls)")
+    rt.add_argument(
+        "--auth-dictionary", type=Path, help="user/password authentication: user:password lines"
+    )
+    rt.set_defaults(func=run_router)
 
     c = kinds.add_parser("can", help="emulate per-joint motor controllers on a CAN bus")
     common(c)
@@ -323,6 +397,170 @@ def run_zenoh(args) -> int:
     return _serve(
         server, driver.serve, driver.close, args, banner, latency=latency, stats_file=stats_file
     )
+
+
+def _names(text: str | None, flag: str) -> list[str] | None:
+    if text is None:
+        return None
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ConfigError("expected comma-separated joint names", field=flag)
+    return names
+
+
+def _joint_orders(args, config) -> tuple[list[str], list[str], list[str]]:
+    """``(joint_names, controller_joints, joint_state_order)`` from the flags, checked."""
+    names = _names(args.joint_names, "--joint-names") or list(config.controls)
+    if len(names) != len(config.controls) or len(set(names)) != len(names):
+        raise ConfigError(
+            f"expected {len(config.controls)} distinct names (one per control of {config.name})",
+            field="--joint-names",
+        )
+    orders = []
+    for flag, text in (
+        ("--controller-joints", args.controller_joints),
+        ("--joint-state-order", args.joint_state_order),
+    ):
+        order = _names(text, flag) or names
+        if sorted(order) != sorted(names):
+            raise ConfigError("must be a permutation of --joint-names", field=flag)
+        orders.append(order)
+    return names, orders[0], orders[1]
+
+
+def _flag_error(err: ConfigError, endpoint_flag: str) -> ConfigError:
+    """A link option's error named by its flag (``endpoint`` is ``endpoint_flag``)."""
+    flag = endpoint_flag if err.field in (None, "endpoint") else err.field
+    return ConfigError(err.message, file=err.file, field=flag)
+
+
+def _ros2_link(endpoint_flag: str, **fields):
+    """``Ros2Link`` from flags; a bad value is a ``ConfigError`` naming its flag."""
+    from pydantic import ValidationError
+
+    from kinlearn.drivers.ros2_node import Ros2Link
+    from kinlearn.hal.config import format_validation_error
+
+    try:
+        return Ros2Link(**fields)
+    except ValidationError as err:
+        field, message = format_validation_error(err)
+        flag = endpoint_flag if field in ("", "endpoint") else "--" + field.replace("_", "-")
+        raise ConfigError(message, field=flag) from None
+
+
+def run_ros2(args) -> int:
+    from kinlearn.drivers.ros2_node import ros2_session_config
+    from kinlearn.drivers.zenoh_config import AuthOptions, TlsOptions, check_endpoint
+
+    check_endpoint(args.router, allow_remote=args.allow_remote, field="--router")
+    tls = TlsOptions(root_ca_certificate=args.tls_root_ca) if args.tls_root_ca else None
+    auth = None
+    if args.auth_user or args.auth_password:
+        if not (args.auth_user and args.auth_password):
+            raise ConfigError("--auth-user and --auth-password go together", field="auth")
+        auth = AuthOptions(user=args.auth_user, password=args.auth_password)
+    link = _ros2_link(
+        "--router",
+        endpoint=args.router,
+        allow_remote=args.allow_remote,
+        tls=tls,
+        auth=auth,
+        low_latency=args.low_latency,
+        mode=args.mode,
+        domain_id=args.domain_id,
+    )
+    if link.mode == "peer" and args.router.startswith("tls/"):
+        raise ConfigError(
+            "a peer over TLS listens too and needs a certificate of its own: use --mode client",
+            field="--mode",
+        )
+    config = _sim_config(args.robot)
+    _check_watchdog(args.watchdog, config)
+    names, controller_joints, state_order = _joint_orders(args, config)
+    try:
+        ros2_session_config(link)  # TLS files etc. checked before anything opens
+    except ConfigError as err:
+        raise _flag_error(err, "--router") from None
+    stats_file = _open_stats(args.stats)
+
+    from kinlearn.drivers.joint_server import JointServer
+    from kinlearn.drivers.realtime import set_realtime_priority
+    from kinlearn.drivers.ros2_driver import Ros2ArmDriver
+    from kinlearn.hal.registry import open_robot
+
+    set_realtime_priority(args.rt_priority)
+    latency = _hold_cpu_latency(args)
+    handle = open_robot(config)
+    server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
+    d = server.description
+    topic = args.tracker_topic or f"/vrpn_mocap/{d.name}/pose"
+    try:
+        driver = Ros2ArmDriver(
+            server,
+            link,
+            controller=args.controller,
+            joint_names=names,
+            controller_joints=controller_joints,
+            joint_state_order=state_order,
+            tracker_topic=None if topic == "none" else topic,
+            frame_id=args.frame_id,
+            trace=args.trace,
+        )
+    except ConfigError as err:  # the link's own checks name the option: say the flag
+        server.close()
+        raise _flag_error(err, "--router") from None
+    except BaseException:
+        server.close()
+        raise
+    banner = (
+        f"kinlearn driver ros2: {d.name} as a ros2_control arm on the router at {args.router} "
+        f"(domain {args.domain_id}, {args.mode}; /joint_states, {driver.commands_topic}, "
+        f"tracker {topic}; period {d.control_period * 1e3:g} ms, watchdog {args.watchdog:g} s"
+        f"{_latency_note(latency)})"
+    )
+    return _serve(
+        server, driver.serve, driver.close, args, banner, latency=latency, stats_file=stats_file
+    )
+
+
+def run_router(args) -> int:
+    from kinlearn.drivers.ros2_node import open_ros2_session, ros2_session_config
+
+    base = _link(args)  # --listen, TLS, --mtls, --auth-dictionary as the Zenoh driver's
+    link = _ros2_link("--listen", **dict(base))
+    acl = None
+    if args.acl is not None:
+        try:
+            acl = args.acl.read_text()
+        except (OSError, UnicodeDecodeError) as err:
+            why = getattr(err, "strerror", None) or err
+            raise ConfigError(f"cannot read: {why}", file=args.acl, field="--acl") from None
+    try:
+        ros2_session_config(link, router=True, access_control=acl)  # checked before opening
+    except ConfigError as err:
+        raise _flag_error(err, "--listen") from None
+
+    from kinlearn.drivers.realtime import set_realtime_priority
+
+    set_realtime_priority(args.rt_priority)  # before the session starts its threads
+    session = open_ros2_session(link, router=True, access_control=acl)
+    stop = threading.Event()
+    got: list[int] = []
+
+    def on_signal(signum, frame):
+        got.append(signum)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in _SIGNALS}
+    print(f"kinlearn driver router: Zenoh router listening on {args.listen}", flush=True)
+    try:
+        stop.wait(args.duration)
+    finally:
+        session.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 128 + got[0] if got else 0
 
 
 def run_can(args) -> int:

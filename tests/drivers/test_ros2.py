@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from driver_helpers import (
     KINLEARN,
+    certificates,
     client_config,
     driver_stats,
     execute_then_kill,
@@ -111,15 +112,15 @@ def test_hal_through_the_router(arm, tmp_path):
         js = [s for s in robot.read_since(0) if s.valid][-1]  # 0.5 % are simulated dropouts
         assert np.max(np.abs(js.theta - q)) < 2e-3, js.theta - q  # encoder noise 1e-4
         assert js.t > 1e9  # header.stamp on the ROS clock (UNIX epoch)
-        poses = sensor.read_since(0)
-        assert any(p.t == js.t for p in poses[-5:] + [sensor.read()])  # same cycle, same stamp
         states = robot.read_since(js.seq - 5)
         assert [s.seq for s in states][:5] == list(range(js.seq - 4, js.seq + 1))
         # the tip pose is the iiwa14's: FK of the measured joints, to the tracker noise
         truth = open_robot("iiwa14").robot.ground_truth()
         pairs = {s.t: s for s in robot.read_since(0) if s.valid}
-        matched = [(pairs[p.t], p) for p in sensor.read_since(0) if p.t in pairs]
-        assert len(matched) > 10
+        poses = sensor.read_since(0)
+        # same cycle, same stamp (best-effort poses may arrive late or not at all under load)
+        matched = [(pairs[p.t], p) for p in poses if p.t in pairs]
+        assert len(matched) > 10 and len(matched) >= len(poses) // 2, (len(matched), len(poses))
         P, _ = truth.fk(np.array([s.theta for s, _ in matched]))
         err = np.linalg.norm(P - np.array([p.position for _, p in matched]), axis=1)
         assert np.median(err) < 2e-3, err
@@ -333,9 +334,8 @@ def test_tls_auth_and_router_acl(tmp_path):
     """TLS + user/password to the router and its access control, kinlearn as a client: an
     authenticated intruder's forged JointStates (with the followed publisher's GID and the
     next sequence number) and commands never reach anyone; a wrong password cannot connect."""
-    from test_zenoh import _certificates
-
-    ca, key, cert = _certificates(tmp_path)
+    pem = certificates(tmp_path, clients=())
+    ca, key, cert = pem["ca"], pem["server_key"], pem["server"]
     users = tmp_path / "users.txt"
     users.write_text("robot:r0b0t\nkinlearn:k1n\nintruder:bad\n")
     port = free_port()
@@ -346,7 +346,7 @@ def test_tls_auth_and_router_acl(tmp_path):
     router = start(
         ["driver", "router", "--listen", endpoint, "--acl", str(acl)]
         + ["--tls-certificate", str(cert), "--tls-private-key", str(key)]
-        + ["--auth-user", "router", "--auth-password", "x", "--auth-dictionary", str(users)],
+        + ["--auth-dictionary", str(users)],
         ready="router listening",
     )
     arm = start(

@@ -12,7 +12,7 @@ from kinlearn.drivers import ros2_messages as msgs
 from kinlearn.drivers.ros2_robot import Ros2Robot
 from kinlearn.drivers.ros2_wire import Attachment
 from kinlearn.errors import LimitError, LinkLostError
-from kinlearn.hal.registry import load_robot_config
+from kinlearn.hal.registry import build_robot, load_robot_config
 
 NAMES = [f"j{i}" for i in range(7)]
 GID = b"r" * 16
@@ -31,9 +31,7 @@ class _Publisher:
 
 def _robot(tmp_path, **options) -> Ros2Robot:
     opts = {"joint_names": NAMES, "controller_joints": NAMES[::-1], **options}
-    robot = Ros2Robot.from_config(
-        load_robot_config(client_config(tmp_path, "ros2", backend_options=opts))
-    )
+    robot = build_robot(load_robot_config(client_config(tmp_path, "ros2", backend_options=opts)))
     robot._pub = _Publisher()
     robot._configuring = True
     return robot
