@@ -13,6 +13,16 @@ Decoding never trusts the payload: a wrong header, a truncated or oversized body
 lengths that disagree, a ``nanosec`` out of range or a non-unit quaternion raise
 :class:`MessageError`, which the receivers count and drop.
 
+Per-message cost: rosbags' serialiser and deserialiser take 20-120 µs a message in Python
+(more on a loaded host), several times per 1 ms control cycle on both sides. A message of
+a fixed shape (the same names, frame and array lengths each cycle) is therefore encoded
+and decoded through a :class:`Template`: rosbags' own bytes for that shape, serialised
+once with marker numbers, whose number fields ("holes": the stamp and the float64 arrays)
+are patched or read in place. A payload is read through a template only when every byte
+outside the holes equals rosbags' bytes for that shape (header, lengths, strings, padding);
+any other payload goes through rosbags, whose decode then adds its shape's template. The
+holes carry raw int32/uint32/float64 values, so reading them directly is what rosbags does.
+
 Times: ``builtin_interfaces/Time`` is ``sec`` (int32) + ``nanosec`` (uint32, < 1e9);
 :func:`stamp_seconds` turns it into float seconds on the publisher's clock (ROS time,
 normally the UNIX epoch), which is what the HAL samples carry.
@@ -20,6 +30,8 @@ normally the UNIX epoch), which is what the HAL samples carry.
 
 from __future__ import annotations
 
+import math
+import struct
 from dataclasses import dataclass
 from functools import cache, lru_cache
 
@@ -95,6 +107,122 @@ def _serialize(message, msgtype: str) -> bytes:
     return bytes(typestore().serialize_cdr(message, msgtype))
 
 
+# -- templates: rosbags' bytes for one message shape, numbers patched in place ----------------
+_STAMP = struct.Struct("<iI")
+_MARK_SEC, _MARK_NANOSEC = 0x3C5EC0DE, 0x1A2B3C4D  # marker stamp (valid: nanosec < 1e9)
+_F8 = np.dtype("<f8")
+_TEMPLATES_KEPT = 16  # decode templates per message type (shapes seen), newest kept
+
+
+def _marks(n: int, field: int) -> np.ndarray:
+    """``n`` marker float64 values for one field, unlike any other bytes of the message."""
+    return 1.0 + np.random.default_rng(1000 + field).random(n)
+
+
+def _find(blob: bytes, part: bytes, what: str) -> int:
+    at = blob.find(part)
+    if at < 0 or blob.find(part, at + 1) >= 0:
+        raise RuntimeError(f"template: marker of {what} not found once in rosbags' bytes")
+    return at
+
+
+class Template:
+    """rosbags' CDR bytes of a message of one shape, with the stamp and float64 arrays as holes.
+
+    ``blob`` was serialised by rosbags with marker values; ``stamp`` is the offset of
+    ``header.stamp`` (int32 sec, uint32 nanosec), ``arrays`` the ``(offset, length)`` of
+    each float64 field in order. :meth:`fill` writes a payload, :meth:`matches` tells a
+    payload of exactly this shape (every byte outside the holes equal to rosbags').
+    """
+
+    __slots__ = ("blob", "stamp", "arrays", "_fixed", "_spans", "_floats")
+
+    def __init__(self, blob: bytes, stamp: int | None, arrays: list[tuple[int, int]]):
+        self.blob = blob
+        self.stamp = stamp
+        self.arrays = arrays
+        holes = [(o, 8 * n) for o, n in arrays if n]
+        holes = sorted(holes + ([(stamp, 8)] if stamp is not None else []))
+        fixed, pos = [], 0
+        for offset, size in holes:
+            if offset > pos:
+                fixed.append((pos, offset, blob[pos:offset]))
+            pos = offset + size
+        if pos < len(blob):
+            fixed.append((pos, len(blob), blob[pos:]))
+        self._fixed = fixed
+        self._spans = [(o, o + 8 * n) for o, n in arrays if n]
+        self._floats = struct.Struct(f"<{sum(n for _, n in arrays)}d")
+
+    @classmethod
+    def of(cls, msgtype: str, message, stamp, arrays: list[np.ndarray]) -> Template:
+        """From a rosbags ``message`` holding the marker stamp (a Time or None) and arrays."""
+        blob = _serialize(message, msgtype)
+        at = None
+        if stamp is not None:
+            at = _find(blob, _STAMP.pack(_MARK_SEC, _MARK_NANOSEC), f"{msgtype} stamp")
+        spans = [
+            (_find(blob, a.astype(_F8).tobytes(), f"{msgtype} array {i}") if a.size else 0, a.size)
+            for i, a in enumerate(arrays)
+        ]
+        return cls(blob, at, spans)
+
+    def matches(self, data: bytes) -> bool:
+        return len(data) == len(self.blob) and all(data[a:b] == part for a, b, part in self._fixed)
+
+    def fill(self, stamp: float | None, arrays) -> bytes:
+        """A payload of this shape with ``stamp`` (s) and the float64 ``arrays`` (sizes checked)."""
+        buf = bytearray(self.blob)
+        if stamp is not None:
+            _STAMP.pack_into(buf, self.stamp, *stamp_parts(stamp))
+        for (offset, n), values in zip(self.arrays, arrays, strict=True):
+            v = np.asarray(values, dtype=_F8).ravel()
+            if v.size != n:
+                raise ValueError(f"expected {n} values, got {v.size}")
+            buf[offset : offset + 8 * n] = v.tobytes()
+        return bytes(buf)
+
+    def read(self, data: bytes) -> tuple[int | None, int | None, list[np.ndarray]]:
+        """``(sec, nanosec, arrays)`` of a payload that :meth:`matches`."""
+        sec = nanosec = None
+        if self.stamp is not None:
+            sec, nanosec = _STAMP.unpack_from(data, self.stamp)
+        arrays = [np.frombuffer(data, _F8, n, offset).copy() for offset, n in self.arrays]
+        return sec, nanosec, arrays
+
+    def read_floats(self, data: bytes) -> tuple[int | None, int | None, tuple[float, ...]]:
+        """``(sec, nanosec, floats)``: every array's values in one tuple (small messages:
+        plain floats are checked faster than numpy arrays)."""
+        sec = nanosec = None
+        if self.stamp is not None:
+            sec, nanosec = _STAMP.unpack_from(data, self.stamp)
+        return sec, nanosec, self._floats.unpack(b"".join(data[a:b] for a, b in self._spans))
+
+
+class _TemplateCache:
+    """Decode templates by payload length (the shapes seen last), for one message type."""
+
+    def __init__(self) -> None:
+        self._by_size: dict[int, tuple[Template, object]] = {}
+
+    def lookup(self, data: bytes):
+        """``(template, extra)`` when ``data`` has a known shape, else None."""
+        hit = self._by_size.get(len(data))
+        if hit is not None and hit[0].matches(data):
+            return hit
+        return None
+
+    def add(self, build, extra) -> None:
+        """Keep ``build()``'s template (none if rosbags' bytes hide a marker: rare, harmless)."""
+        try:
+            template = build()
+        except RuntimeError:
+            return
+        if len(self._by_size) >= _TEMPLATES_KEPT:
+            self._by_size.pop(next(iter(self._by_size)))
+        self._by_size[len(template.blob)] = (template, extra)
+
+
 # -- sensor_msgs/msg/JointState ---------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class JointStateMessage:
@@ -107,6 +235,23 @@ class JointStateMessage:
     @property
     def stamp(self) -> float:
         return stamp_seconds(self.sec, self.nanosec)
+
+
+def _joint_state_template(frame_id: str, names, nv: int, ne: int) -> Template:
+    t = _types()
+    arrays = [_marks(len(names), 1), _marks(nv, 2), _marks(ne, 3)]
+    stamp = t["builtin_interfaces/msg/Time"](sec=_MARK_SEC, nanosec=_MARK_NANOSEC)
+    msg = t[JOINT_STATE](
+        header=t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id),
+        name=list(names),
+        position=arrays[0],
+        velocity=arrays[1],
+        effort=arrays[2],
+    )
+    return Template.of(JOINT_STATE, msg, stamp, arrays)
+
+
+_JOINT_STATES = _TemplateCache()
 
 
 def encode_joint_state(
@@ -125,29 +270,26 @@ def encode_joint_state(
 
 
 class JointStateEncoder:
-    """``encode_joint_state`` for a publisher of fixed joint names, once per control cycle:
-    one rosbags message object kept and updated, so each cycle costs the serialisation only."""
+    """``encode_joint_state`` for a publisher of fixed joint names (positions only), once per
+    control cycle: rosbags' bytes for that shape (a :class:`Template`) with the stamp and the
+    positions patched in."""
 
     def __init__(self, names, *, frame_id: str = ""):
-        t = _types()
-        empty = np.zeros(0)
-        self._msg = t[JOINT_STATE](
-            header=_header(0.0, frame_id),
-            name=list(names),
-            position=np.zeros(len(names)),
-            velocity=empty,
-            effort=empty,
-        )
+        self._template = _joint_state_template(frame_id, names, 0, 0)
 
     def encode(self, stamp: float, position) -> bytes:
-        msg = self._msg
-        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_parts(stamp)
-        msg.position = np.asarray(position, dtype=np.float64)
-        return _serialize(msg, JOINT_STATE)
+        return self._template.fill(stamp, (position, (), ()))
 
 
 def decode_joint_state(data: bytes) -> JointStateMessage:
     """A JointState, checked: one position per name (velocity, effort empty or one per name)."""
+    hit = _JOINT_STATES.lookup(data)
+    if hit is not None:
+        template, (frame_id, names) = hit
+        sec, nanosec, (position, _, _) = template.read(data)
+        if not 0 <= nanosec < 1_000_000_000:
+            raise MessageError(f"stamp nanosec {nanosec} outside [0, 1e9)")
+        return JointStateMessage(sec, nanosec, frame_id, names, position)
     msg = _decode(data, JOINT_STATE)
     n = len(msg.name)
     if n > MAX_JOINTS:
@@ -159,9 +301,12 @@ def decode_joint_state(data: bytes) -> JointStateMessage:
         if size not in (0, n):
             raise MessageError(f"JointState has {n} names and {size} {field} values")
     sec, nanosec = _time(msg.header.stamp)
-    return JointStateMessage(
-        sec, nanosec, msg.header.frame_id, tuple(msg.name), np.asarray(msg.position, np.float64)
-    )
+    names = tuple(msg.name)
+    frame_id = msg.header.frame_id
+    if data[:4] == CDR_LE:  # this shape is read through its template from now on
+        shape = (frame_id, names, len(msg.velocity), len(msg.effort))
+        _JOINT_STATES.add(lambda: _joint_state_template(*shape), (frame_id, names))
+    return JointStateMessage(sec, nanosec, frame_id, names, np.asarray(msg.position, np.float64))
 
 
 # -- std_msgs/msg/Float64MultiArray -----------------------------------------------------------
@@ -170,21 +315,36 @@ def encode_commands(values) -> bytes:
 
     Refuses non-finite values (``ValueError``): only recent ros2_controllers drop them.
     """
-    data = np.asarray(values, dtype=np.float64).reshape(-1)
-    if not np.all(np.isfinite(data)):
+    data = np.asarray(values, dtype=np.float64).ravel()
+    if not all(map(math.isfinite, data.tolist())):  # numpy's all(): µs more per command
         raise ValueError("a command must be finite")
+    return _commands_template(data.size).fill(None, (data,))
+
+
+@lru_cache(maxsize=64)
+def _commands_template(n: int) -> Template:
     t = _types()
     layout = t["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
-    return _serialize(t[FLOAT64_MULTI_ARRAY](layout=layout, data=data), FLOAT64_MULTI_ARRAY)
+    marks = _marks(n, 1)
+    msg = t[FLOAT64_MULTI_ARRAY](layout=layout, data=marks)
+    return Template.of(FLOAT64_MULTI_ARRAY, msg, None, [marks])
+
+
+_COMMANDS = _TemplateCache()
 
 
 def decode_commands(data: bytes) -> np.ndarray:
+    hit = _COMMANDS.lookup(data)
+    if hit is not None:
+        return hit[0].read(data)[2][0]
     msg = _decode(data, FLOAT64_MULTI_ARRAY)
     if msg.layout.data_offset != 0 or msg.layout.dim:
         raise MessageError("commands with a multi-dimensional layout")
     values = np.asarray(msg.data, dtype=np.float64)
     if values.size > MAX_JOINTS:
         raise MessageError(f"{values.size} command values")
+    if data[:4] == CDR_LE:
+        _COMMANDS.add(lambda: _commands_template(values.size), None)
     return values
 
 
@@ -213,38 +373,62 @@ def encode_pose_stamped(stamp: float, position, quaternion_xyzw, *, frame_id: st
     return _serialize(t[POSE_STAMPED](header=_header(stamp, frame_id), pose=pose), POSE_STAMPED)
 
 
+@lru_cache(maxsize=16)
+def _pose_template(frame_id: str) -> Template:
+    t = _types()
+    p, q = _marks(3, 1), _marks(4, 2)
+    stamp = t["builtin_interfaces/msg/Time"](sec=_MARK_SEC, nanosec=_MARK_NANOSEC)
+    msg = t[POSE_STAMPED](
+        header=t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id),
+        pose=t["geometry_msgs/msg/Pose"](
+            position=t["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+            orientation=t["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+        ),
+    )
+    # Point and Quaternion are float64 fields, not arrays: their markers are found the same way
+    return Template.of(POSE_STAMPED, msg, stamp, [p, q])
+
+
+_POSES = _TemplateCache()
+
+
 class PoseStampedEncoder:
-    """``encode_pose_stamped`` with one kept message object (see :class:`JointStateEncoder`)."""
+    """``encode_pose_stamped`` for one frame, once per cycle: rosbags' bytes for it (a
+    :class:`Template`) with the stamp, position and orientation patched in."""
 
     def __init__(self, *, frame_id: str):
-        t = _types()
-        self._msg = t[POSE_STAMPED](
-            header=_header(0.0, frame_id),
-            pose=t["geometry_msgs/msg/Pose"](
-                position=t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
-                orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-            ),
-        )
+        self._template = _pose_template(frame_id)
 
     def encode(self, stamp: float, position, quaternion_xyzw) -> bytes:
-        msg = self._msg
-        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_parts(stamp)
-        p, o = msg.pose.position, msg.pose.orientation
-        p.x, p.y, p.z = (float(v) for v in position)
-        o.x, o.y, o.z, o.w = (float(v) for v in quaternion_xyzw)
-        return _serialize(msg, POSE_STAMPED)
+        return self._template.fill(stamp, (position, quaternion_xyzw))
 
 
 def decode_pose_stamped(data: bytes, *, unit_tolerance: float = 1e-3) -> PoseMessage:
     """A PoseStamped with a finite position and a unit quaternion (within ``unit_tolerance``)."""
+    hit = _POSES.lookup(data)
+    if hit is not None:
+        sec, nanosec, values = hit[0].read_floats(data)
+        return _checked_pose(sec, nanosec, hit[1], values, unit_tolerance)
     msg = _decode(data, POSE_STAMPED)
     p, o = msg.pose.position, msg.pose.orientation
-    position = np.array([p.x, p.y, p.z], dtype=np.float64)
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
-    if not (np.all(np.isfinite(position)) and np.all(np.isfinite(q))):
+    values = tuple(float(v) for v in (p.x, p.y, p.z, o.x, o.y, o.z, o.w))
+    sec, nanosec = _time(msg.header.stamp)
+    pose = _checked_pose(sec, nanosec, msg.header.frame_id, values, unit_tolerance)
+    if data[:4] == CDR_LE:
+        _POSES.add(lambda: _pose_template(pose.frame_id), pose.frame_id)
+    return pose
+
+
+def _checked_pose(sec, nanosec, frame_id, values, unit_tolerance) -> PoseMessage:
+    """``values``: position x, y, z then quaternion x, y, z, w (plain floats: µs, not numpy's
+    reductions, which take several µs each on the receive thread)."""
+    if not 0 <= nanosec < 1_000_000_000:
+        raise MessageError(f"stamp nanosec {nanosec} outside [0, 1e9)")
+    if not all(map(math.isfinite, values)):
         raise MessageError("PoseStamped is not finite")
-    norm = float(np.linalg.norm(q))
+    norm = math.hypot(*values[3:])
     if abs(norm - 1.0) > unit_tolerance:
         raise MessageError(f"PoseStamped quaternion has norm {norm:.6g}, not 1")
-    sec, nanosec = _time(msg.header.stamp)
-    return PoseMessage(sec, nanosec, msg.header.frame_id, position, q / norm)
+    q = np.array(values[3:])
+    q /= norm
+    return PoseMessage(sec, nanosec, frame_id, np.array(values[:3]), q)

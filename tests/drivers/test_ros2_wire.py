@@ -190,8 +190,103 @@ def test_cycle_encoders_write_the_same_bytes():
     )
 
 
+def _rosbags(msgtype: str, **fields) -> bytes:
+    """rosbags' own serialisation, for comparison with the templates."""
+    t = msgs.typestore().types
+
+    def build(name, value):
+        return t[name](**value) if isinstance(value, dict) else value
+
+    if msgtype == msgs.FLOAT64_MULTI_ARRAY:
+        layout = t["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+        msg = t[msgtype](layout=layout, data=np.asarray(fields["data"], np.float64))
+    else:
+        sec, nanosec = msgs.stamp_parts(fields.pop("stamp"))
+        header = t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
+            frame_id=fields.pop("frame_id", ""),
+        )
+        if msgtype == msgs.POSE_STAMPED:
+            p, q = fields["position"], fields["orientation"]
+            pose = t["geometry_msgs/msg/Pose"](
+                position=t["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+                orientation=t["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+            )
+            msg = t[msgtype](header=header, pose=pose)
+        else:
+            arrays = {
+                k: np.asarray(fields.get(k, ()), np.float64)
+                for k in ("position", "velocity", "effort")
+            }
+            msg = t[msgtype](header=header, name=list(fields["name"]), **arrays)
+    return bytes(msgs.typestore().serialize_cdr(msg, msgtype))
+
+
+def test_templates_write_and_read_rosbags_bytes():
+    """The per-shape templates: byte for byte what rosbags writes, read back as rosbags reads."""
+    rng = np.random.default_rng(7)
+    names = [f"lbr_A{i}" for i in range(1, 8)]
+    js = msgs.JointStateEncoder(names)
+    pose = msgs.PoseStampedEncoder(frame_id="world")
+    for _ in range(50):
+        stamp = float(rng.uniform(0, 2e9))
+        q = rng.normal(size=7) * 10.0 ** rng.integers(-300, 300, size=7)
+        data = js.encode(stamp, q)
+        assert data == _rosbags(msgs.JOINT_STATE, stamp=stamp, name=names, position=q)
+        m = msgs.decode_joint_state(data)  # after the first: through the template
+        assert m.names == tuple(names) and m.stamp == msgs.stamp_seconds(*msgs.stamp_parts(stamp))
+        np.testing.assert_array_equal(m.position, q)
+        cmd = msgs.encode_commands(q)
+        assert cmd == _rosbags(msgs.FLOAT64_MULTI_ARRAY, data=q)
+        np.testing.assert_array_equal(msgs.decode_commands(cmd), q)
+        quat = rng.normal(size=4)
+        quat /= np.linalg.norm(quat)
+        p = rng.normal(size=3)
+        data = pose.encode(stamp, p, quat)
+        ref = _rosbags(
+            msgs.POSE_STAMPED, stamp=stamp, frame_id="world", position=p, orientation=quat
+        )
+        assert data == ref
+        back = msgs.decode_pose_stamped(data)
+        assert back.frame_id == "world" and back.sec == msgs.stamp_parts(stamp)[0]
+        np.testing.assert_array_equal(back.position, p)
+        np.testing.assert_allclose(back.quaternion, quat, rtol=1e-15)
+    assert msgs._JOINT_STATES.lookup(data := js.encode(1.0, q)) is not None  # the fast path ran
+    assert msgs._COMMANDS.lookup(msgs.encode_commands(q)) is not None
+    assert msgs._POSES.lookup(pose.encode(1.0, p, quat)) is not None
+    # a real joint_state_broadcaster's shape (velocity, effort) and another frame, read twice
+    vel, eff = rng.normal(size=7), rng.normal(size=7)
+    data = _rosbags(
+        msgs.JOINT_STATE,
+        stamp=3.25,
+        frame_id="base",
+        name=names,
+        position=vel * 2,
+        velocity=vel,
+        effort=eff,
+    )
+    for _ in range(2):
+        m = msgs.decode_joint_state(data)
+        assert (m.frame_id, m.stamp) == ("base", 3.25)
+        np.testing.assert_array_equal(m.position, vel * 2)
+    # the same length with one name byte changed is another shape: read by rosbags, not the template
+    other = data.replace(b"lbr_A3", b"lbr_B3")
+    assert len(other) == len(data) and msgs.decode_joint_state(other).names[2] == "lbr_B3"
+    # a stamp's nanosec out of range in a payload of a known shape is still refused
+    bad = bytearray(js.encode(1.0, np.zeros(7)))
+    bad[8:12] = (1_000_000_000).to_bytes(4, "little")
+    with pytest.raises(msgs.MessageError, match="nanosec"):
+        msgs.decode_joint_state(bytes(bad))
+    # a non-unit quaternion in a known shape too
+    with pytest.raises(msgs.MessageError, match="norm"):
+        msgs.decode_pose_stamped(pose.encode(1.0, [0, 0, 0], [0, 0, 0, 2.0]))
+    with pytest.raises(ValueError, match="expected 7 values"):
+        js.encode(1.0, np.zeros(6))
+
+
 def test_malformed_messages_are_refused():
     good = JOINT_STATE_CDR
+    msgs.decode_joint_state(good)  # its shape's template is known: the bad ones must still fail
     bad = [
         b"",
         good[:3],
