@@ -59,6 +59,17 @@ def typestore():
     return get_typestore(Stores.ROS2_JAZZY)
 
 
+def prepare() -> None:
+    """Load rosbags' definitions and this module's type hashes now (~0.4 s of CPU).
+
+    Call it before a process goes real-time: under SCHED_FIFO, that much CPU without
+    blocking trips the drivers' RLIMIT_RTTIME guard (kinlearn.drivers.realtime), which
+    then drops every thread to normal scheduling for the rest of the run.
+    """
+    for msgtype in (JOINT_STATE, FLOAT64_MULTI_ARRAY, POSE_STAMPED):
+        type_hash(msgtype)
+
+
 @cache
 def type_hash(msgtype: str) -> str:
     """``RIHS01_<sha256>`` of a message type, as rosbags computes it."""

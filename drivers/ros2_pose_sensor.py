@@ -23,7 +23,12 @@ import numpy as np
 from pydantic import Field
 
 from kinlearn.drivers.ros2_inbox import SequenceCheck, TopicInbox
-from kinlearn.drivers.ros2_messages import POSE_STAMPED, MessageError, decode_pose_stamped
+from kinlearn.drivers.ros2_messages import (
+    POSE_STAMPED,
+    MessageError,
+    decode_pose_stamped,
+    prepare,
+)
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, TrackerTopic
 from kinlearn.drivers.ros2_wire import Attachment
 from kinlearn.errors import ConfigError, LinkLostError
@@ -43,6 +48,7 @@ class Ros2PoseSensor(PoseSensor):
         self, config: RobotConfig, options: Options, *, field_prefix: str = "pose_sensor.options"
     ) -> None:
         super().__init__()
+        prepare()  # rosbags' definitions now, not in configure() (see Ros2Robot)
         self.config = config
         self.options = options
         self.field_prefix = field_prefix  # where a config error points

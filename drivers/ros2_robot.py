@@ -54,6 +54,7 @@ from kinlearn.drivers.ros2_messages import (
     MessageError,
     decode_joint_state,
     encode_commands,
+    prepare,
     type_hash,
 )
 from kinlearn.drivers.ros2_node import Ros2Link, Ros2Session, TopicQos, TrackerTopic
@@ -122,6 +123,7 @@ class Ros2Robot(Robot):
 
     def __init__(self, config: RobotConfig, options: Options | None = None) -> None:
         super().__init__()
+        prepare()  # rosbags' definitions now, not in configure() (a real-time caller's guard)
         self.config = config
         self.options = o = options or self.Options()
         controls = list(config.controls)

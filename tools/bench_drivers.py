@@ -146,10 +146,12 @@ def stream(
 
     policy = os.sched_getscheduler(0), os.sched_getparam(0)
     switch = sys.getswitchinterval()
+    # Built before SCHED_FIFO: imports and a backend's set-up (rosbags' definitions for
+    # ros2) are CPU-bound for long enough to trip the RLIMIT_RTTIME guard; configure()
+    # starts the transport's threads, after the policy is set.
+    handle = open_robot(load_robot_config(config))
     if rt_priority > 0:  # this client's threads (and the transport's, started below)
         set_realtime_priority(rt_priority)  # with the driver's RLIMIT_RTTIME guard
-
-    handle = open_robot(load_robot_config(config))
     robot = handle.robot
     robot.configure()
     if log:

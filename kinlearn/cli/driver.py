@@ -487,8 +487,10 @@ def run_ros2(args) -> int:
     from kinlearn.drivers.joint_server import JointServer
     from kinlearn.drivers.realtime import set_realtime_priority
     from kinlearn.drivers.ros2_driver import Ros2ArmDriver
+    from kinlearn.drivers.ros2_messages import prepare
     from kinlearn.hal.registry import open_robot
 
+    prepare()  # rosbags' definitions loaded before SCHED_FIFO (its CPU guard)
     set_realtime_priority(args.rt_priority)
     latency = _hold_cpu_latency(args)
     handle = open_robot(config)
