@@ -138,3 +138,18 @@ def test_bad_options_name_file_and_field(tmp_path, options, field, message):
     text = str(err.value)
     assert text.startswith(str(path)) and field in text and message in text, text
     assert "\n" not in text
+
+
+def test_rosbags_is_loaded_before_configure(tmp_path):
+    """Building the backend and its sensor loads rosbags' definitions (~0.4 s of CPU): under
+    --rt-priority, configure() doing it tripped the RLIMIT_RTTIME guard (SIGXCPU), which
+    dropped the whole process to normal scheduling."""
+    from kinlearn.hal.registry import open_robot
+
+    config = load_robot_config(client_config(tmp_path, "ros2"))
+    msgs.typestore.cache_clear()
+    msgs.type_hash.cache_clear()
+    handle = open_robot(config)  # nothing configured
+    assert handle.sensor is not None
+    assert msgs.typestore.cache_info().currsize == 1
+    assert msgs.type_hash.cache_info().currsize == 3
