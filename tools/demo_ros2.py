@@ -72,6 +72,8 @@ def held_out(model: Path) -> str:
 
 
 def executed(run_dir: Path) -> str:
+    if not (run_dir / "metrics.json").exists():
+        return "not executed (refused or failed: see its output above)"
     ev = json.loads((run_dir / "metrics.json").read_text()).get("evaluation", {})
     p = ev.get("eps_p_mm", {}).get("mean")
     r = ev.get("eps_rpy", {}).get("mean")
@@ -126,17 +128,13 @@ def main() -> int:
             "fit", str(out / "data-local"), "-o", str(out / "model-local"), *fit
         )
         ex = ["execute", str(PATH)]
+        # a model too poor for the path is refused (exit 2, nothing moves): reported below
+        ros2_model, run_ros2 = ["--model", str(out / "model-ros2")], ["-o", str(out / "run-ros2")]
         times["execute ros2"] = run(
-            *ex,
-            "--model",
-            str(out / "model-ros2"),
-            "--robot",
-            str(ros2_cfg),
-            "-o",
-            str(out / "run-ros2"),
+            *ex, *ros2_model, "--robot", str(ros2_cfg), *run_ros2, check=False
         )
-        run(*ex, "--model", str(out / "model-ros2"), "-o", str(out / "run-ros2-model-local"))
-        run(*ex, "--model", str(out / "model-local"), "-o", str(out / "run-local"))
+        run(*ex, *ros2_model, "-o", str(out / "run-ros2-model-local"), check=False)
+        run(*ex, "--model", str(out / "model-local"), "-o", str(out / "run-local"), check=False)
     finally:
         for proc in (arm, router):
             proc.send_signal(signal.SIGTERM)
@@ -150,7 +148,10 @@ def main() -> int:
     print(f"execute, ROS 2 model through ROS 2:  {executed(out / 'run-ros2')}")
     print(f"execute, ROS 2 model in process:     {executed(out / 'run-ros2-model-local')}")
     print(f"execute, in-process model in process: {executed(out / 'run-local')}")
-    print("times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
+    print(
+        "times: "
+        + ", ".join(f"{k} {v:.0f} s" if v >= 0 else f"{k} exit {-v:.0f}" for k, v in times.items())
+    )
     one, five, _ = os.getloadavg()
     print(f"load after: {one:.1f} / {five:.1f}")
     return 0
