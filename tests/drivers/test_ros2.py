@@ -278,13 +278,15 @@ def _collect(robot, out, samples: int) -> None:
 
 
 def test_collect_through_ros2_equals_in_process(arm, tmp_path):
-    """``kinlearn collect`` through ROS 2: the in-process dataset, a whole period or more later.
+    """``kinlearn collect`` through ROS 2: the in-process dataset, 1-6 periods later.
 
-    The same check as the Zenoh driver's (test_zenoh.py): same commands; each moving
-    sample, shifted by its best whole number of control periods (1-6: a command answers a
-    JointState and applies at the next cycle, one more for each late answer), agrees to
-    about the encoder noise, unshifted it does not; joints and tip were measured in the
-    same cycle.
+    Same commands; each moving sample equals the in-process one delayed by 1-6 control
+    periods, to about the encoder noise (1e-4 rad), and unshifted it does not; joints and tip
+    were measured in the same cycle. The delay is fitted per sample and need not be a whole
+    number of periods (test_zenoh's check): a command answered late is held one cycle, and
+    the arm then catches up at its velocity limit over the following cycles, so through the
+    router's extra hops on a loaded host the lag grows in fractions of a period (seen: 1 ->
+    2.2 -> 5.3 periods within one motion, all at 1e-4 rad residuals).
     """
     from kinlearn.data.dataset import Dataset
 
@@ -300,16 +302,14 @@ def test_collect_through_ros2_equals_in_process(arm, tmp_path):
     h, period = 0.1, 0.005
     moving = np.abs(ref.dtheta).max(1) > 0.01
     assert moving.sum() >= N // 2
-    err = np.stack(
-        [
-            np.abs(ref.theta - ref.dtheta * (k * period / h) - rec.theta).max(1)[moving]
-            for k in range(7)
-        ]
-    )
-    best = np.nanmin(err[1:], axis=0)
+    gap, rate = (ref.theta - rec.theta)[moving], (ref.dtheta / h)[moving]  # rad, rad/s
+    delay = np.clip(np.nansum(gap * rate, 1) / np.nansum(rate * rate, 1), period, 6 * period)
+    best = np.abs(gap - rate * delay[:, None]).max(1)
     ok = np.isfinite(best)
-    assert np.median(best[ok]) < 6e-4 and np.percentile(best[ok], 90) < 3e-3, best
-    assert np.nanmedian(err[0]) > 4 * np.median(best[ok]), (err[0], best)
+    assert ok.sum() >= moving.sum() - 3
+    assert np.median(best[ok]) < 3e-4 and np.percentile(best[ok], 90) < 1e-3, (best, delay)
+    unshifted = np.abs(gap).max(1)
+    assert np.nanmedian(unshifted) > 10 * np.median(best[ok]), (unshifted, best)
     truth = open_robot("iiwa14").robot.ground_truth()
     both = rec.theta_valid & rec.pose_valid
     P, _ = truth.fk(rec.theta_raw[both])
