@@ -277,16 +277,43 @@ def _collect(robot, out, samples: int) -> None:
     assert run.returncode == 0, run.stdout + run.stderr
 
 
-def test_collect_through_ros2_equals_in_process(arm, tmp_path):
-    """``kinlearn collect`` through ROS 2: the in-process dataset, 1-6 periods later.
+def _best_delay(theta, dtheta, measured, step: float):
+    """Per sample: the delay ``d`` (in samples, from ``step`` = one control period up to two
+    samples) at which the reference trajectory (``theta`` and its rate × sample period
+    ``dtheta``, cubic Hermite between samples) is nearest ``measured``; returns
+    ``(max-joint residual, d)``."""
+    n = len(theta)
+    grid = np.arange(step, 2.0 + step / 2, step / 4)
+    best = np.full(n, np.nan)
+    delay = np.full(n, np.nan)
+    for i in range(n):
+        tau = i - grid
+        j = np.floor(tau).astype(int)
+        use = j >= 0
+        j, u = j[use], (tau - np.floor(tau))[use][:, None]
+        h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+        h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+        k = np.minimum(j + 1, n - 1)
+        at = h00 * theta[j] + h10 * dtheta[j] + h01 * theta[k] + h11 * dtheta[k]
+        res = np.abs(at - measured[i]).max(1)
+        if np.isfinite(res).any():
+            m = int(np.nanargmin(res))
+            best[i], delay[i] = res[m], grid[use][m]
+    return best, delay
 
-    Same commands; each moving sample equals the in-process one delayed by 1-6 control
-    periods, to about the encoder noise (1e-4 rad), and unshifted it does not; joints and tip
-    were measured in the same cycle. The delay is fitted per sample and need not be a whole
-    number of periods (test_zenoh's check): a command answered late is held one cycle, and
-    the arm then catches up at its velocity limit over the following cycles, so through the
-    router's extra hops on a loaded host the lag grows in fractions of a period (seen: 1 ->
-    2.2 -> 5.3 periods within one motion, all at 1e-4 rad residuals).
+
+def test_collect_through_ros2_equals_in_process(arm, tmp_path):
+    """``kinlearn collect`` through ROS 2: the in-process dataset, delayed.
+
+    Same commands; each moving sample equals the commanded trajectory delayed by one control
+    period or more, to about the encoder noise (1e-4 rad), and the in-process sample (the
+    commands applied at once) it does not; joints and tip were measured in the same cycle.
+    The delay is fitted per sample (up to two samples, cubic Hermite between samples) and
+    need not be a whole number of periods (test_zenoh's check): a command
+    answered late is held a cycle and every later one comes a cycle later (the collector
+    streams its commands, it does not skip), and the arm catches up at its velocity limit,
+    so on a loaded host the lag grows in fractions of a period within a motion (seen: 1 ->
+    2.2 -> 5.3 periods, and after the other tests on the shared arm 2 -> 18 periods).
     """
     from kinlearn.data.dataset import Dataset
 
@@ -302,13 +329,14 @@ def test_collect_through_ros2_equals_in_process(arm, tmp_path):
     h, period = 0.1, 0.005
     moving = np.abs(ref.dtheta).max(1) > 0.01
     assert moving.sum() >= N // 2
-    gap, rate = (ref.theta - rec.theta)[moving], (ref.dtheta / h)[moving]  # rad, rad/s
-    delay = np.clip(np.nansum(gap * rate, 1) / np.nansum(rate * rate, 1), period, 6 * period)
-    best = np.abs(gap - rate * delay[:, None]).max(1)
+    # against the commanded trajectory (the same in both: Ruckig's, exact), which in process
+    # is applied at once and through the driver one period or more later
+    best, delay = _best_delay(ref.theta_cmd, ref.dtheta_cmd, rec.theta, period / h)
+    best, delay = best[moving], delay[moving]
     ok = np.isfinite(best)
     assert ok.sum() >= moving.sum() - 3
     assert np.median(best[ok]) < 3e-4 and np.percentile(best[ok], 90) < 1e-3, (best, delay)
-    unshifted = np.abs(gap).max(1)
+    unshifted = np.abs(ref.theta - rec.theta).max(1)[moving]
     assert np.nanmedian(unshifted) > 10 * np.median(best[ok]), (unshifted, best)
     truth = open_robot("iiwa14").robot.ground_truth()
     both = rec.theta_valid & rec.pose_valid
