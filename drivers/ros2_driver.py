@@ -62,7 +62,7 @@ class Ros2ArmDriver:
         controller_joints: list[str] | None = None,
         joint_state_order: list[str] | None = None,
         tracker_topic: str | None = None,
-        frame_id: str = "world",
+        frame_id: str = "base",
         trace: Path | None = None,
     ):
         self.server = server
@@ -152,6 +152,13 @@ class Ros2ArmDriver:
             self._pose_pub.put(
                 self._pose_encoder.encode(self._epoch + pose.t, pose.position, q[[1, 2, 3, 0]])
             )
+        for f in getattr(cycle, "frames", ()):  # an own-clock tracker: its own stamps
+            if self._pose_pub is not None and f.valid:
+                q = self._quat
+                mujoco.mju_mat2Quat(q, np.ascontiguousarray(f.rotation, dtype=np.float64).ravel())
+                self._pose_pub.put(
+                    self._pose_encoder.encode(self._epoch + f.t, f.position, q[[1, 2, 3, 0]])
+                )
         payload = self._js_encoder.encode(
             self._epoch + cycle.joints.t, np.asarray(cycle.joints.theta)[self._to_state]
         )

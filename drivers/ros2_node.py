@@ -101,8 +101,18 @@ class TrackerTopic(BaseModel):
 
     topic: str = Field(description="geometry_msgs/msg/PoseStamped topic")
     qos: TopicQos = TopicQos(reliability="best_effort")  # vrpn_mocap publishes best effort
-    frame_id: str | None = Field(
-        None, description="refuse poses stamped in another frame (None: accept any)"
+    frame_id: str = Field(
+        "base",
+        min_length=1,
+        description="the frame the poses are in (PoseSample.frame; poses in another frame are "
+        "refused): 'base' is the robot's base frame, else the tracker's own, e.g. "
+        "vrpn_mocap's 'world'",
+    )
+    own_clock: bool = Field(
+        False,
+        description="a motion-capture system on its own clock and rate (vrpn_mocap: true), "
+        "whose offset and latency kinlearn collect estimates; false: each pose is stamped "
+        "with its control cycle's JointState stamp (the simulated arm's cycle tracker)",
     )
     node: str = "kinlearn_tracker"
     timeout: float = Field(0.25, gt=0, le=60, description="s without a pose → LinkLostError")

@@ -60,6 +60,12 @@ class Ros2PoseSensor(PoseSensor):
         self.stale = 0
         self.wrong_frame = 0
         self._seen_frame: str | None = None
+        self.own_clock = options.own_clock
+
+    @property
+    def frame(self) -> str:
+        """The frame the poses are in (``tracker.frame_id``; others are refused)."""
+        return self.options.frame_id
 
     @classmethod
     def from_config(cls, config: RobotConfig, options: Options) -> Ros2PoseSensor:
@@ -76,7 +82,7 @@ class Ros2PoseSensor(PoseSensor):
             log.debug("%s: rejected: %s", self.options.topic, err)
             return
         frame = self.options.frame_id
-        if frame is not None and msg.frame_id != frame:
+        if msg.frame_id != frame:
             self.wrong_frame += 1
             self._seen_frame = msg.frame_id
             if self.wrong_frame == 1:

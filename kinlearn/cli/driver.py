@@ -177,7 +177,12 @@ def register(sub) -> None:
         help="PoseStamped topic of the simulated tracker (default /vrpn_mocap/<robot>/pose; "
         "'none' for no tracker)",
     )
-    r.add_argument("--frame-id", default="world", help="frame of the tracker's poses")
+    r.add_argument(
+        "--frame-id",
+        default="base",
+        help="frame of the tracker's poses when the simulated tracker names none "
+        "(default base: the robot's base frame)",
+    )
     r.add_argument(
         "--trace",
         type=Path,

@@ -50,7 +50,8 @@ backend_options:
   commands_qos: {reliability: reliable, history: keep_last, depth: 10}
   tracker:
     topic: /vrpn_mocap/iiwa14/pose
-    frame_id: world
+    frame_id: base      # the simulated arm's tracker measures in the robot base; a lab's
+                        # mocap: its frame (vrpn_mocap: world) and own_clock: true
     qos: {reliability: best_effort, history: keep_last, depth: 10}
   timeout: 0.25                  # s without JointState -> LinkLostError (executor stops)
   connect_timeout: 5.0

@@ -153,3 +153,22 @@ def test_rosbags_is_loaded_before_configure(tmp_path):
     assert handle.sensor is not None
     assert msgs.typestore.cache_info().currsize == 1
     assert msgs.type_hash.cache_info().currsize == 3
+
+
+def test_pose_sensor_frame_and_clock_from_config(tmp_path):
+    """The tracker's frame and clock kind come from the config (the collector asks before
+    connecting); poses stamped in another frame are refused and counted."""
+    from kinlearn.hal.registry import open_robot
+
+    sensor = open_robot(load_robot_config(client_config(tmp_path, "ros2"))).sensor
+    assert sensor.frame == "base" and sensor.own_clock is False
+    pose = msgs.PoseStampedEncoder(frame_id="base").encode(7.0, [0.1, 0.2, 0.3], [0, 0, 0, 1])
+    other = msgs.PoseStampedEncoder(frame_id="world").encode(7.1, [0.1, 0.2, 0.3], [0, 0, 0, 1])
+    sensor._on_pose(pose, Attachment(1, 0, GID), time.monotonic())
+    sensor._on_pose(other, Attachment(2, 0, GID), time.monotonic())
+    (sample,) = sensor._inbox.since(0, timeout=60)
+    assert sample.t == 7.0 and sensor.wrong_frame == 1
+    lab = {"tracker": {"topic": "/vrpn_mocap/arm/pose", "frame_id": "world", "own_clock": True}}
+    cfg = client_config(tmp_path, "ros2", name="lab", backend_options=lab)
+    sensor = open_robot(load_robot_config(cfg)).sensor
+    assert sensor.frame == "world" and sensor.own_clock is True
