@@ -6,9 +6,13 @@ delivered as it is (vrpn_mocap stamps on receipt unless ``use_vrpn_timestamps``;
 tracker's offset and latency are the collector's to estimate, not this backend's).
 The quaternion (x, y, z, w) becomes a rotation matrix. Freshness is judged by receipt
 time on this host's monotonic clock: no pose for ``timeout`` s → ``LinkLostError``.
-Poses from a frame other than ``frame_id`` (when set), with a non-unit quaternion or a
-non-finite value are refused and counted, as are malformed samples. Poses from several
-publishers are all kept (a restarted tracker is a new publisher).
+Each sample's ``frame`` is its ``header.frame_id``; poses from a frame other than
+``frame_id`` (default ``base``, the robot's base; a lab's mocap: its own, e.g. ``world``),
+with a non-unit quaternion or a non-finite value are refused and counted, as are malformed
+samples. ``own_clock`` (config) says which kind of tracker it is (see
+``kinlearn.hal.pose_sensor``): a motion-capture system with its own clock and rate (true,
+vrpn_mocap) or one stamped with its control cycle's JointState (false, the simulated arm's).
+Poses from several publishers are all kept (a restarted tracker is a new publisher).
 
 Used on its own (``pose_sensor: {backend: ros2, options: {...}}``, e.g. beside a CAN
 arm) or through ``Ros2Robot.pose_sensor()`` (``backend_options.tracker``).
@@ -97,9 +101,11 @@ class Ros2PoseSensor(PoseSensor):
         rotation = np.empty(9)  # MuJoCo's unit quaternion → matrix: µs on the receive thread
         mujoco.mju_quat2Mat(rotation, np.array([w, x, y, z]))
         rotation = rotation.reshape(3, 3)
-        stamp = msg.stamp
+        stamp, frame = msg.stamp, msg.frame_id  # the header's frame (= frame_id: others refused)
         self._inbox.store(
-            lambda seq: PoseSample(t=stamp, position=msg.position, rotation=rotation, seq=seq),
+            lambda seq: PoseSample(
+                t=stamp, position=msg.position, rotation=rotation, seq=seq, frame=frame
+            ),
             received=received,
             source_seq=att.sequence_number,
             source_stamp=att.source_timestamp,

@@ -167,7 +167,7 @@ def test_pose_sensor_frame_and_clock_from_config(tmp_path):
     sensor._on_pose(pose, Attachment(1, 0, GID), time.monotonic())
     sensor._on_pose(other, Attachment(2, 0, GID), time.monotonic())
     (sample,) = sensor._inbox.since(0, timeout=60)
-    assert sample.t == 7.0 and sensor.wrong_frame == 1
+    assert sample.t == 7.0 and sample.frame == "base" and sensor.wrong_frame == 1
     lab = {"tracker": {"topic": "/vrpn_mocap/arm/pose", "frame_id": "world", "own_clock": True}}
     cfg = client_config(tmp_path, "ros2", name="lab", backend_options=lab)
     sensor = open_robot(load_robot_config(cfg)).sensor
