@@ -584,6 +584,7 @@ DRIVER_CASES: dict[str, list[tuple[list[str], str]]] = {
             "/nonexistent/ca.pem: tls.root_ca_certificate: file not found",
         ),
         ([*R2, "--stats", "/proc/x"], "/proc/x: --stats: cannot write"),
+        ([*R2, "--tracker-topic", "/a-b/pose"], "--tracker-topic: topic '/a-b/pose' is not a"),
         ([*RT, "--listen", "garbage"], "--listen: 'garbage' is not an endpoint"),
         ([*RT, "--listen", "tcp/0.0.0.0:7447"], "--listen: .*not on loopback"),
         ([*RT, "--tls-root-ca", "ca.pem"], "--tls-root-ca: the listener's root CA is for client"),

@@ -433,6 +433,22 @@ def _joint_orders(args, config) -> tuple[list[str], list[str], list[str]]:
     return names, orders[0], orders[1]
 
 
+def _tracker_topic(flag: str | None, robot: str) -> str:
+    """``--tracker-topic`` checked, or vrpn_mocap's ``/vrpn_mocap/<body>/pose`` with the robot's
+    name as the body (a ROS name: other characters become ``_``); ``none`` for no tracker."""
+    import re
+
+    from kinlearn.drivers.ros2_wire import check_topic_name
+
+    if flag == "none":
+        return flag
+    topic = flag or f"/vrpn_mocap/{re.sub(r'[^A-Za-z0-9_]', '_', robot)}/pose"
+    try:
+        return check_topic_name(topic)
+    except ValueError as err:
+        raise ConfigError(str(err), field="--tracker-topic") from None
+
+
 def _flag_error(err: ConfigError, endpoint_flag: str) -> ConfigError:
     """A link option's error named by its flag (``endpoint`` is ``endpoint_flag``)."""
     flag = endpoint_flag if err.field in (None, "endpoint") else err.field
@@ -483,6 +499,7 @@ def run_ros2(args) -> int:
     config = _sim_config(args.robot)
     _check_watchdog(args.watchdog, config)
     names, controller_joints, state_order = _joint_orders(args, config)
+    topic = _tracker_topic(args.tracker_topic, config.name)
     try:
         ros2_session_config(link)  # TLS files etc. checked before anything opens
     except ConfigError as err:
@@ -501,7 +518,6 @@ def run_ros2(args) -> int:
     handle = open_robot(config)
     server = JointServer(handle.robot, handle.sensor, watchdog=args.watchdog)
     d = server.description
-    topic = args.tracker_topic or f"/vrpn_mocap/{d.name}/pose"
     try:
         driver = Ros2ArmDriver(
             server,
