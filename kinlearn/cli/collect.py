@@ -190,14 +190,20 @@ def summary_text(dataset, *, elapsed: float | None = None) -> str:
 
 
 def _clock_lines(meta: dict) -> list[str]:
-    """The own-clock tracker's clock model, if the dataset has one."""
+    """The own-clock tracker's clock model, if the dataset has one. A 1σ is missing where
+    it is not estimated (a given clock; a drift from a single motion)."""
     ta = meta.get("time_alignment")
     if not ta:
         return []
+
+    def sigma(key: str, scale: float, digits: int) -> str:
+        v = ta.get(key)
+        return "not estimated" if v is None else f"{v * scale:.{digits}f}"
+
     return [
         f"tracker:     clock {ta['method']}: shift {ta['shift_at_t_ref'] * 1e3:.3f} ms "
-        f"(1σ {ta['sigma_shift_at_t_ref'] * 1e3:.3f} ms) at t = {ta['t_ref']:.1f} s, drift "
-        f"{ta['d'] * 1e6:.2f} ppm (1σ {ta['sigma_d'] * 1e6:.2f})"
+        f"(1σ {sigma('sigma_shift_at_t_ref', 1e3, 3)} ms) at t = {ta['t_ref']:.1f} s, drift "
+        f"{ta['d'] * 1e6:.2f} ppm (1σ {sigma('sigma_d', 1e6, 2)})"
     ]
 
 

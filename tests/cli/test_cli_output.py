@@ -117,3 +117,13 @@ def test_a_result_that_cannot_be_saved_anywhere_is_a_runtime_failure(tmp_path, m
         str(caught.value),
     ), str(caught.value)
     assert list((tmp_path / "tmp").iterdir()) == []  # no empty rescue folder left
+
+
+def test_collect_summary_clock_line_without_a_drift_sigma():
+    """One motion estimates no drift 1σ (None): the summary says so instead of crashing."""
+    from kinlearn.cli.collect import _clock_lines
+
+    ta = {"method": "estimated", "shift_at_t_ref": 3.209, "sigma_shift_at_t_ref": 3.9e-5,
+          "t_ref": 1.0, "d": 3.0e-5, "sigma_d": None}  # fmt: skip
+    (line,) = _clock_lines({"time_alignment": ta})
+    assert "shift 3209.000 ms (1σ 0.039 ms)" in line and "(1σ not estimated)" in line
