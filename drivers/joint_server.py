@@ -140,6 +140,9 @@ class JointServer:
         self._ack = 0
         self._fault = False
         self._stop = threading.Event()
+        self._idle = threading.Event()  # set while no thread is inside run()
+        self._idle.set()
+        self._runner: int | None = None
         self.publish_times: dict[int, float] = {}  # transport cycle id -> publish time
 
     # -- ownership ----------------------------------------------------------------
@@ -285,6 +288,15 @@ class JointServer:
         forth) and, under SCHED_FIFO, can starve the host. Lateness is what the sleep
         overshoots; :func:`precise_timers` keeps that near the scheduler's wake-up time.
         """
+        self._runner = threading.get_ident()
+        self._idle.clear()
+        try:
+            self._run(publish, duration)
+        finally:
+            self._runner = None
+            self._idle.set()
+
+    def _run(self, publish: Callable[[Cycle], None], duration: float | None) -> None:
         precise_timers()
         start = time.perf_counter()
         deadline = start
@@ -309,8 +321,17 @@ class JointServer:
             if rest > 0:
                 self._stop.wait(rest)
 
+    #: how long :meth:`stop` waits for the cycle in progress (a cycle takes one period)
+    STOP_WAIT = 1.0
+
     def stop(self) -> None:
+        """Stop :meth:`run`; from another thread, return once its cycle in progress has
+        finished, so the caller may release what ``publish`` uses (zenoh handles refuse use
+        from two threads at once)."""
         self._stop.set()
+        if self._runner is not None and self._runner != threading.get_ident():
+            if not self._idle.wait(self.STOP_WAIT):
+                log.warning("the serving loop did not stop within %.1f s", self.STOP_WAIT)
 
     def close(self) -> None:
         self.stop()

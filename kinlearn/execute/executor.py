@@ -367,6 +367,17 @@ class Executor:
                 best, dev = scale, d
         return best
 
+    def _check_track(self, spec: PathSpec, path: DesiredPath, track, hint: str) -> None:
+        """Refuse a track that diverged or is far off the path on the model (unreachable)."""
+        if not np.all(np.isfinite(track.theta)):
+            raise IKError("path tracking diverged (non-finite joint values)")
+        th_k = _interp_rows(path.times, track.times, track.theta)
+        e = pose_error(path.poses, self.model.pose(th_k))
+        _check_errors(
+            e, path.mask, path.tolerance, spec.source, "path", path.times,
+            unit="t = {:.3f} s", hint=hint,
+        )  # fmt: skip
+
     def _unreachable_hint(self) -> str:
         if self._kept_range() is None:
             return ""
@@ -383,9 +394,18 @@ class Executor:
         hint = self._unreachable_hint()
         dt_ik = self._ik_period(d, path.duration)
         ik_plan = None
-        if s.ik_scheme == "qp":
-            track, theta0, ik_plan = self._track_qp(spec, d, dt_ik)
-        else:
+        scheme = s.ik_scheme
+        if scheme == "qp":
+            try:
+                track, theta0, ik_plan = self._track_qp(spec, d, dt_ik)
+                self._check_track(spec, path, track, hint)
+            except (IKError, ConfigError) as err:
+                # never worse than the DLS scheme: a path the QP cannot track within the
+                # tolerance (e.g. sharp corners on tight limits) goes to DLS + the time warp
+                log.warning("QP path IK: %s; planning with the DLS scheme instead", err)
+                scheme = "dls"
+                ik_plan = {"fallback": "dls", "qp_error": str(err).splitlines()[0]}
+        if scheme == "dls":
             start = self.regulate(path.poses[:1], path.mask, d)
             _check_reached(
                 start, tol, file=spec.source, field="path", what="the path's first pose", hint=hint
@@ -393,18 +413,10 @@ class Executor:
             tracker = PathTracker(self.model, lower=lower, upper=upper, settings=s.ik)
             track = tracker.track(path, start.theta[0], dt=dt_ik)
             theta0 = start.theta[0]
-        if not np.all(np.isfinite(track.theta)):
-            raise IKError("path tracking diverged (non-finite joint values)")
-        # Model-space tracking error at the desired samples: far off = unreachable.
-        th_k = _interp_rows(path.times, track.times, track.theta)
-        predicted = self.model.pose(th_k)
-        e = pose_error(path.poses, predicted)
-        _check_errors(
-            e, path.mask, tol, spec.source, "path", path.times, unit="t = {:.3f} s", hint=hint
-        )
+            self._check_track(spec, path, track, hint)
         smoother = TrajectorySmoother(d, margin=s.smoother_margin)
         warped = smoother.time_warp(track.times, track.theta, coarse_period=s.warp_grid)
-        if s.ik_scheme == "qp":
+        if scheme == "qp":
             warped = self._follow_scale(smoother, warped, track.theta) * warped
         lam = float(warped[-1] / track.times[-1]) if track.times[-1] > 0 else 1.0
         stretch = np.diff(warped) / np.diff(track.times)
@@ -430,7 +442,7 @@ class Executor:
             max_deviation=report.max_deviation,
             ik_period=dt_ik,
             gain=min(s.ik.gain, 1.0 / dt_ik),
-            ik_scheme=s.ik_scheme,
+            ik_scheme=scheme,
             ik_plan=ik_plan,
             time_warp_share=warp_share,
         )
@@ -445,7 +457,12 @@ class Executor:
                 f"smoothing: commands deviate up to {report.max_deviation:.3g} rad from the IK "
                 "solution where it exceeds the acceleration/jerk limits (e.g. corners)"
             )
-        if ik_plan is not None:
+        if ik_plan is not None and "fallback" in ik_plan:
+            plan.warnings.append(
+                f"IK: the QP scheme could not track the path ({ik_plan['qp_error']}); planned "
+                "with the DLS scheme and the time warp"
+            )
+        if scheme == "qp" and ik_plan is not None:
             if ik_plan["min_limit_margin"] <= 1e-6:
                 plan.warnings.append(
                     "joint limits: the planned path reaches a joint's limit margin"

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from kinlearn.cli.main import main
@@ -453,6 +453,9 @@ def test_render_writes_frames(tmp_path):
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# sharp corners on tight limits: the QP scheme cannot track it within the tolerance and the
+# executor falls back to DLS + the time warp (it refused the path as unreachable before)
+@example(slow=0.904, duration=1.455, width=1 / 3, sharp=True)
 @given(
     slow=st.floats(0.2, 1.0),
     duration=st.floats(1.0, 4.0),
