@@ -254,39 +254,27 @@ class ZenohDriver:
             flags |= Flag.WATCHDOG
         if cycle.fault:
             flags |= Flag.FAULT
+        tag = session.tag if session is not None else 0
+        key = session.keys.driver_to_client if session is not None else None
         t = cycle.joints.t
         payload = codec.state(
             self._seq,
             t,
             cycle.joints.theta,
             flags=int(flags),
-            tag=session.tag if session is not None else 0,
+            tag=tag,
             ack=cycle.ack,
-            key=session.keys.driver_to_client if session is not None else None,
+            key=key,
         )
-        if cycle.pose is not None:  # before the state: a reader of state k finds pose k
-            p = cycle.pose
-            pose = codec.pose(
-                self._seq,
-                p.t,
-                p.position,
-                p.rotation,
-                valid=p.valid,
-                tag=session.tag if session is not None else 0,
-                key=session.keys.driver_to_client if session is not None else None,
+        # the pose before the state (a reader of state k finds pose k), then a motion-capture
+        # tracker's frames with their own stamps and frame numbers
+        poses = ([(self._seq, cycle.pose)] if cycle.pose is not None else []) + [
+            (f.seq, f) for f in cycle.frames
+        ]
+        for seq, p in poses:
+            self._pose_pub.put(
+                codec.pose(seq, p.t, p.position, p.rotation, valid=p.valid, tag=tag, key=key)
             )
-            self._pose_pub.put(pose)
-        for f in cycle.frames:  # a motion-capture tracker: its own stamps and frame numbers
-            frame = codec.pose(
-                f.seq,
-                f.t,
-                f.position,
-                f.rotation,
-                valid=f.valid,
-                tag=session.tag if session is not None else 0,
-                key=session.keys.driver_to_client if session is not None else None,
-            )
-            self._pose_pub.put(frame)
         # The round trip starts when the state is handed to zenoh (after the pose put).
         times = self.server.publish_times
         times[self._seq] = time.monotonic()
