@@ -254,6 +254,20 @@ class Collector:
         )
         return self.config.model_copy(update={"noise": noise})
 
+    def start_motion(self, robot, sensor, motion: ExcitationMotion) -> None:
+        """Configure (the robot must be the one the config names), activate from the measured
+        state and move to the motion's first configuration: every motion starts so."""
+        reported = robot.configure()
+        check_identity(
+            self.description.identity(),
+            reported.identity(),
+            what="the robot config",
+            against="the robot",
+        )
+        sensor.configure()
+        robot.activate()
+        self._stream(robot, self.excitation.move(robot.last_command, motion.theta[0]))
+
     def _stream(self, robot, commands: np.ndarray, on_tick=None) -> None:
         period = self.config.control_period
         next_time = time.monotonic()
@@ -277,16 +291,7 @@ class Collector:
         stride = r // m
         with open_robot(cfg) as handle:
             robot, sensor = handle.robot, handle.sensor
-            reported = robot.configure()
-            check_identity(
-                self.description.identity(),
-                reported.identity(),
-                what="the robot config",
-                against="the robot",
-            )
-            sensor.configure()
-            robot.activate()
-            self._stream(robot, self.excitation.move(robot.last_command, motion.theta[0]))
+            self.start_motion(robot, sensor, motion)
             merger: SampleMerger | None = None
             realtime = robot.realtime
             seen = [0, 0]  # seq of the newest joint and pose reading merged

@@ -37,7 +37,6 @@ from kinlearn.collect.time_alignment import ClockEstimate, JointTrack, TrackerTr
 from kinlearn.data.raw_record import RawMotion
 from kinlearn.geometry.quaternions import make_continuous, matrix_from_quat, quat_from_matrix
 from kinlearn.geometry.rotations import rpy_from_matrix
-from kinlearn.hal.description import check_identity
 from kinlearn.hal.registry import open_robot
 
 
@@ -102,16 +101,7 @@ def record_raw(collector, index: int, *, progress=None, observer=None) -> RawMot
         robot, sensor = handle.robot, handle.sensor
         if hasattr(robot, "set_clock") and not robot.realtime:
             robot.set_clock(index * clock_slot(N, config.sample_period))
-        reported = robot.configure()
-        check_identity(
-            collector.description.identity(),
-            reported.identity(),
-            what="the robot config",
-            against="the robot",
-        )
-        sensor.configure()
-        robot.activate()
-        collector._stream(robot, collector.excitation.move(robot.last_command, motion.theta[0]))
+        collector.start_motion(robot, sensor, motion)
         merger: SampleMerger | None = None
         realtime = robot.realtime
         seen = [0, 0]  # newest joint reading merged, newest frame kept
