@@ -56,6 +56,7 @@ from kinlearn.drivers.can_protocol import (
 )
 from kinlearn.drivers.codec import CodecError
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+from kinlearn.drivers.keep_alive import KeepAlive
 from kinlearn.drivers.sequence_window import SequenceWindow, Verdict
 from kinlearn.errors import LifecycleError, LinkLostError
 from kinlearn.hal.config import RobotConfig
@@ -150,7 +151,12 @@ class CanRobot(Robot):
         self._hold: np.ndarray | None = None
         self._last_sent = 0.0
         self._active = threading.Event()
-        self._keepalive: threading.Thread | None = None
+        self._keepalive = KeepAlive(
+            active=self._active,
+            period=self.options.keepalive_period,
+            last_sent=lambda: self._last_sent,
+            hold=self._send_hold,
+        )
         self._rx: threading.Thread | None = None
         self._latency: CpuLatencyRequest | None = None
         self._heartbeat_limit = max(o.timeout, 3 * HEARTBEAT_PERIOD)
@@ -441,7 +447,6 @@ class CanRobot(Robot):
         self._hold = np.array(hold, dtype=np.float64)
         self._last_sent = time.monotonic()
         self._active.set()
-        self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
         self._keepalive.start()
 
     def _send_prepared(self, prepared: PreparedCommands, ref: int) -> None:
@@ -484,24 +489,18 @@ class CanRobot(Robot):
                 self._active.clear()
                 raise LinkLostError(f"CAN {self.options.channel}: cannot send: {err}") from None
 
-    def _keep_alive(self) -> None:
-        period = self.options.keepalive_period
-        while self._active.is_set():
-            time.sleep(period / 2)
-            if not self._active.is_set() or time.monotonic() - self._last_sent < period:
-                continue
-            try:
-                c = self._latest_cycle()
-                self._send_commands(self._hold, c.seq)
-            except (LinkLostError, can.CanError, OSError):
-                continue
+    def _send_hold(self) -> None:
+        try:
+            c = self._latest_cycle()
+            self._send_commands(self._hold, c.seq)
+        except (LinkLostError, can.CanError, OSError):
+            return  # nothing to hold against; the caller's next call raises
 
     def _deactivate(self) -> None:
         self._active.clear()
         with self._arm_lock:
             self._armed = None
-        if self._keepalive is not None:
-            self._keepalive.join(timeout=1.0)
+        self._keepalive.stop()
         try:
             self._send_enable(False)
         except (can.CanError, OSError) as err:

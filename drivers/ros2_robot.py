@@ -47,6 +47,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+from kinlearn.drivers.keep_alive import KeepAlive
 from kinlearn.drivers.ros2_inbox import SequenceCheck, TopicInbox
 from kinlearn.drivers.ros2_messages import (
     FLOAT64_MULTI_ARRAY,
@@ -168,7 +169,12 @@ class Ros2Robot(Robot):
         self._sent_theta: np.ndarray | None = None
         self._hold_payload: bytes | None = None
         self._active = threading.Event()
-        self._keepalive: threading.Thread | None = None
+        self._keepalive = KeepAlive(
+            active=self._active,
+            period=self.options.keepalive_period,
+            last_sent=lambda: self._last_send,
+            hold=self._send_hold,
+        )
         self._latency: CpuLatencyRequest | None = None
 
     def _check_joint_sets(self, controls: list[str]) -> None:
@@ -440,7 +446,6 @@ class Ros2Robot(Robot):
             self._answered = self._inbox.source_seq
             self._send(self._payload(hold), hold, answers=self._answered)
         self._active.set()
-        self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
         self._keepalive.start()
 
     def _write(self, theta: np.ndarray) -> None:
@@ -473,34 +478,25 @@ class Ros2Robot(Robot):
             self._answered = inbox.source_seq
             self._send(payload, theta, answers=self._answered)
 
-    def _keep_alive(self) -> None:
-        period = self.options.keepalive_period
-        while self._active.is_set():
-            time.sleep(period / 2)
-            if not self._active.is_set():
-                break
-            if time.monotonic() - self._last_send < period:
-                continue
-            if self._inbox.age() > self.options.timeout:
-                continue  # nothing to hold against; the caller's next call raises
-            with self._arm_lock:
-                if self._armed is None and self._hold_payload is not None:
-                    try:
-                        self._send(self._hold_payload, self._sent_theta, answers=0)
-                    except Exception:  # a closed session: the caller's next call raises
-                        log.debug("keep-alive hold not sent", exc_info=True)
+    def _send_hold(self) -> None:
+        if self._inbox.age() > self.options.timeout:
+            return  # nothing to hold against; the caller's next call raises
+        with self._arm_lock:
+            if self._armed is None and self._hold_payload is not None:
+                try:
+                    self._send(self._hold_payload, self._sent_theta, answers=0)
+                except Exception:  # a closed session: the caller's next call raises
+                    log.debug("keep-alive hold not sent", exc_info=True)
 
     def _deactivate(self) -> None:
         self._active.clear()
         with self._arm_lock:
             self._armed = None
-        if self._keepalive is not None:
-            self._keepalive.join(timeout=1.0)
+        self._keepalive.stop()
 
     def _close(self) -> None:
         self._active.clear()
-        if self._keepalive is not None:
-            self._keepalive.join(timeout=1.0)
+        self._keepalive.stop()
         if self._latency is not None:
             self._latency.close()
             self._latency = None

@@ -44,6 +44,7 @@ from pydantic import Field
 from kinlearn.drivers import codec
 from kinlearn.drivers.codec import CodecError, Flag, Kind
 from kinlearn.drivers.cpu_latency import CpuLatencyRequest
+from kinlearn.drivers.keep_alive import KeepAlive
 from kinlearn.drivers.session_keys import KeyPair, SessionKeys
 from kinlearn.drivers.zenoh_config import LinkOptions, keys
 from kinlearn.drivers.zenoh_link import LatestMessage
@@ -114,8 +115,13 @@ class ZenohRobot(Robot):
         self.commands_on_receive = 0  # writes the receive thread answered
         self._send_lock = threading.Lock()
         self._last_sent = 0.0
-        self._keepalive: threading.Thread | None = None
         self._active = threading.Event()
+        self._keepalive = KeepAlive(
+            active=self._active,
+            period=self.options.keepalive_period,
+            last_sent=lambda: self._last_sent,
+            hold=self._send_hold,
+        )
         self._theta_hold: np.ndarray | None = None
         self.driver_info: dict = {}
         self._latency: CpuLatencyRequest | None = None
@@ -282,7 +288,6 @@ class ZenohRobot(Robot):
         self._theta_hold = np.array(hold, dtype=np.float64)
         self._last_sent = time.monotonic()
         self._active.set()
-        self._keepalive = threading.Thread(target=self._keep_alive, daemon=True)
         self._keepalive.start()
 
     def _confirmed(self, session: SessionKeys, hold: np.ndarray) -> codec.Message:
@@ -392,26 +397,18 @@ class ZenohRobot(Robot):
             self._theta_hold = theta
             self._send_prepared(prepared, msg.seq)
 
-    def _keep_alive(self) -> None:
-        period = self.options.keepalive_period
-        while self._active.is_set():
-            time.sleep(period / 2)
-            if not self._active.is_set():
-                break
-            if time.monotonic() - self._last_sent < period:
-                continue
-            try:
-                latest = self._rx.latest(timeout=self.options.timeout)
-            except LinkLostError:
-                continue  # nothing to hold against; the caller's next call raises
-            self._send_command(self._theta_hold, latest.seq)
+    def _send_hold(self) -> None:
+        try:
+            latest = self._rx.latest(timeout=self.options.timeout)
+        except LinkLostError:
+            return  # nothing to hold against; the caller's next call raises
+        self._send_command(self._theta_hold, latest.seq)
 
     def _deactivate(self) -> None:
         self._active.clear()
         with self._arm_lock:
             self._armed = None
-        if self._keepalive is not None:
-            self._keepalive.join(timeout=1.0)
+        self._keepalive.stop()
         keys = self._session_keys
         try:
             if keys is not None:

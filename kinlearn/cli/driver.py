@@ -65,6 +65,20 @@ def _integer(low: int, high: int, what: str = ""):
     return parse
 
 
+def _listener_security(p) -> None:
+    """A listener's TLS and authentication flags (the Zenoh driver's and the router's; read
+    by :func:`_link`)."""
+    p.add_argument("--tls-certificate", type=Path, help="PEM certificate (tls/ endpoints)")
+    p.add_argument("--tls-private-key", type=Path, help="PEM private key (tls/ endpoints)")
+    p.add_argument(
+        "--mtls", action="store_true", help="require client certificates signed by --tls-root-ca"
+    )
+    p.add_argument("--tls-root-ca", type=Path, help="PEM CA of the client certificates (--mtls)")
+    p.add_argument(
+        "--auth-dictionary", type=Path, help="user/password authentication: user:password lines"
+    )
+
+
 def register(sub) -> None:
     parser = sub.add_parser(
         "driver", help="run a Zenoh, CAN or ROS 2 driver stub for a simulated robot"
@@ -117,15 +131,7 @@ def register(sub) -> None:
     common(z)
     z.add_argument("--listen", default="tcp/127.0.0.1:7447", help="Zenoh listen endpoint")
     z.add_argument("--prefix", default="kinlearn", help="key expression prefix")
-    z.add_argument("--tls-certificate", type=Path, help="PEM certificate (tls/ endpoints)")
-    z.add_argument("--tls-private-key", type=Path, help="PEM private key (tls/ endpoints)")
-    z.add_argument(
-        "--mtls", action="store_true", help="require client certificates signed by --tls-root-ca"
-    )
-    z.add_argument("--tls-root-ca", type=Path, help="PEM CA of the client certificates (--mtls)")
-    z.add_argument(
-        "--auth-dictionary", type=Path, help="user/password authentication: user:password lines"
-    )
+    _listener_security(z)
     z.add_argument(
         "--operator",
         action="append",
@@ -203,15 +209,7 @@ def register(sub) -> None:
         default=None,
         help="JSON5 file: zenoh's access_control section (see drivers/README.md)",
     )
-    rt.add_argument("--tls-certificate", type=Path, help="PEM certificate (tls/ endpoints)")
-    rt.add_argument("--tls-private-key", type=Path, help="PEM private key (tls/ endpoints)")
-    rt.add_argument(
-        "--mtls", action="store_true", help="require client certificates signed by --tls-root-ca"
-    )
-    rt.add_argument("--tls-root-ca", type=Path, help="PEM CA of the client certificates (--mtls)")
-    rt.add_argument(
-        "--auth-dictionary", type=Path, help="user/password authentication: user:password lines"
-    )
+    _listener_security(rt)
     rt.set_defaults(func=run_router)
 
     c = kinds.add_parser("can", help="emulate per-joint motor controllers on a CAN bus")

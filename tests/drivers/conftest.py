@@ -19,22 +19,21 @@ path:
 
 @pytest.fixture(scope="session")
 def small_model(tmp_path_factory):
-    """``(model folder, path file)``: a quick, inaccurate model (in-process data, 20 epochs)
-    and a 3 cm line from where that model puts the tip at home (IK stays near home). Only a
-    transport is under test where it is used, hence the loose tolerance. Built once."""
-    from kinlearn.cli.main import main  # in process: no Python start-up per step
+    """``(model folder, path file)``: the analytic iiwa14 written exactly as a chain model
+    (nothing trained: only a transport is under test where it is used) and a 3 cm line from
+    its tip at home. (A model trained for seconds planned this line 340x slowed down: the
+    IK on a wrong model ran into the limits, and the plan took minutes.)"""
+    from dh_arm import dh_chain_model
+
     from kinlearn.hal.registry import load_robot_config
-    from kinlearn.model.folder import load_model
+    from kinlearn.model.folder import save_model
 
     root = tmp_path_factory.mktemp("small_model")
-    ds, model = str(root / "ds"), root / "model"
-    argv = ["--motions", "3", "--samples", "40", "-o", ds, "--no-progress"]
-    assert main(["collect", "--robot", "iiwa14", *argv]) == 0
-    fit = ["fit", ds, "-o", str(model), "--epochs", "20", "--seeds", "1", "--no-progress"]
-    assert main(fit) == 0
-    home = load_robot_config("iiwa14").robot_description().home
-    tip = load_model(model).pose(home)[:3]
+    description = load_robot_config("iiwa14").robot_description()
+    model = dh_chain_model(robot_identity=description.identity())
+    folder = save_model(root / "model", model, meta={})
+    tip = model.pose(description.home)[:3]
     path = root / "line.yaml"
     start, end = tip.round(4).tolist(), (tip + [0, 0.03, 0]).round(4).tolist()
     path.write_text(LINE_PATH.format(start=start, end=end))
-    return model, path
+    return folder, path

@@ -454,7 +454,7 @@ def test_sigkill_driver_raises_link_lost(tmp_path):
 def test_execute_through_driver_then_sigkill(tmp_path, small_model):
     """``kinlearn execute`` streams through the driver; SIGKILL it mid-run: exit 1, run saved.
 
-    The model and path: the ``small_model`` fixture (quick and inaccurate: only the
+    The model and path: the ``small_model`` fixture (the exact chain: only the
     transport is under test).
     """
 
