@@ -280,6 +280,11 @@ CASES: list[Case] = [
                 r"chain_harmonics: 0 must be a finite number in \[1, 8\]$",
                 "9 held",
             ),
+            (
+                "compliance_start=1",
+                r"compliance_start: 1.0 must be a finite number in \[0, 1\)$",
+                "16",
+            ),
             ("batch_size=0", r"batch_size: 0 must be a finite number in \[1, 1e\+06\]$", "9 held"),
             ("threads=-1", r"threads: -1 must be a finite number in \[0, 256\]$", "9"),
             (

@@ -14,6 +14,10 @@ Step rules (``settings.optimizer``):
   from epoch to epoch); the schedule's learning rate is not used. A curvature model of a
   small smooth least-squares problem (the chain: hundreds of parameters) can take far
   fewer passes over the data than Adam's noisy steps.
+
+A kind whose objective has ``progress(net, fraction)`` is told before each step how far
+its member's training has come (steps done / ``epochs × steps per epoch``), e.g. to switch
+a part of its model on late (:mod:`kinlearn.model.compliant.objective`).
 """
 
 from __future__ import annotations
@@ -66,6 +70,8 @@ class SingleJob:
         self.steps_per_epoch = [math.ceil(N / self.bs)]
         self.checkpoints = Checkpoints(params, [objective.parts(net)])
         self._data = None
+        self._progress = getattr(objective, "progress", None)
+        self._done, self._total = 0, max(1, settings.epochs * self.steps_per_epoch[0])
 
     def shuffle(self) -> None:
         if self.rule == "lbfgs":  # full batch: the order does not matter
@@ -78,6 +84,9 @@ class SingleJob:
         return [max(0, min(self.bs, N - j * self.bs))]
 
     def step(self, j: int, lrs, active) -> list[float]:
+        if self._progress is not None:
+            self._progress(self.net, self._done / self._total)
+        self._done += 1
         if self.rule == "lbfgs":
             return [self._lbfgs_step()]
         batch = self._data.rows(slice(j * self.bs, (j + 1) * self.bs))

@@ -74,6 +74,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "chain_rank": (1, 128, True, True),
     "chain_columns": (1, 64, True, True),
     "chain_harmonics": (1, 8, True, True),
+    "compliance_rank": (1, 64, True, True),
+    "compliance_harmonics": (1, 8, True, True),
+    "compliance_start": (0, 1, True, False),
     "w1": (0, 1e6, True, True),
     "w2": (0, 1e6, True, True),
     "w3": (0, 1e6, True, True),
@@ -99,6 +102,8 @@ WHOLE_NUMBERS = frozenset(
         "chain_rank",
         "chain_columns",
         "chain_harmonics",
+        "compliance_rank",
+        "compliance_harmonics",
         "epochs",
         "batch_size",
         "eval_every",
@@ -155,6 +160,13 @@ class TrainSettings:
     chain_harmonics: int = 1
     # the control of each chain core, in product order (None: each control once, in order)
     chain_order: tuple[str, ...] | None = None
+    # architecture="compliant" (kinlearn.model.compliant): the rank and harmonics of the
+    # learned potential whose gradient, times a learned compliance, deflects the joints
+    # (5: a rigid serial arm's gravity potential is a rank-5 chain product)
+    compliance_rank: int = 5
+    compliance_harmonics: int = 1
+    # ... switched on after this fraction of the steps (before: the plain chain)
+    compliance_start: float = 0.5
     position_layers: tuple[int, ...] | None = None
     angle_layers: tuple[int, ...] | None = None
     activation: str = "silu"
