@@ -108,6 +108,45 @@ class CompliantPoseModel(TrainedPoseModel):
         D[:, np.arange(n), np.arange(n)] += 1.0
         return delta, D
 
+    def _single_deflection(self, th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``δ (n,)`` and ``∂δ/∂θ (n, n)`` of one configuration (the control loop's call):
+        the rows ``l_i N'_i N_{i+1} ⋯ N_{j−1}`` of all ``i < j`` ride as one matrix."""
+        n, r = th.shape[0], self._r
+        ku = ((th - self._off) * self._inv)[:, None] * self._k
+        c, s = np.cos(ku), np.sin(ku)
+        k1 = self._k * self._inv[:, None]
+        f = np.zeros((n, 3, 1 + 2 * len(self._k)))
+        f[:, 0, 0] = 1.0
+        H = len(self._k)
+        f[:, 0, 1 : 1 + H], f[:, 0, 1 + H :] = c, s
+        f[:, 1, 1 : 1 + H], f[:, 1, 1 + H :] = -s * k1, c * k1
+        f[:, 2, 1 : 1 + H], f[:, 2, 1 + H :] = -c * k1**2, -s * k1**2
+        cores = np.matmul(f, self._E).reshape(n, 3, r, r)
+        M, M1, M2 = cores[:, 0], cores[:, 1], cores[:, 2]
+        left = np.empty((n, r))
+        left[0] = self._a
+        for i in range(n - 1):
+            left[i + 1] = left[i] @ M[i]
+        right = np.empty((n, r))
+        right[n - 1] = self._v
+        for i in range(n - 1, 0, -1):
+            right[i - 1] = M[i] @ right[i]
+        lM1 = np.matmul(left[:, None, :], M1)[:, 0]  # (n, r)
+        Q = np.matmul(M1, right[:, :, None])[:, :, 0]  # N'_j ρ_j
+        Hs = np.empty((n, n))
+        Hs[np.arange(n), np.arange(n)] = np.matmul(
+            np.matmul(left[:, None, :], M2), right[:, :, None]
+        )[:, 0, 0]
+        rows = lM1[:1]
+        for j in range(1, n):
+            col = rows @ Q[j]
+            Hs[:j, j] = col
+            Hs[j, :j] = col
+            rows = np.concatenate([rows @ M[j], lM1[j : j + 1]])
+        D = Hs * self._sc[:, None]
+        D[np.arange(n), np.arange(n)] += 1.0
+        return np.sum(lM1 * right, axis=1) * self._sc, D
+
     def pose(self, theta: np.ndarray) -> np.ndarray:
         th, single = self._check(theta)
         delta, _ = self.deflection(th, hessian=False)
@@ -115,6 +154,10 @@ class CompliantPoseModel(TrainedPoseModel):
         return pose[0] if single else pose
 
     def pose_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if isinstance(theta, np.ndarray) and theta.shape == (self.spec.n_inputs,):
+            delta, D = self._single_deflection(theta.astype(np.float64, copy=False))
+            pose, Jc = self.chain.pose_and_jacobian(theta + delta)
+            return pose, Jc @ D
         th, single = self._check(theta)
         delta, D = self.deflection(th, hessian=True)
         if single:
