@@ -1,6 +1,7 @@
 """Benchmarks of the lab arm pipeline (issue 16). Prints figures; asserts nothing.
 
     .venv/bin/python tools/bench_lab.py heldout [--dataset DIR] [--motions 30] [--keep DIR]
+                                                [--set architecture=compliant]
     .venv/bin/python tools/bench_lab.py clock   [--seeds 5] [--first 0] [--motions 30]
     .venv/bin/python tools/bench_lab.py collect [--motions 30] [--workers N]
     .venv/bin/python tools/bench_lab.py openloop [--model DIR]
@@ -10,7 +11,9 @@
 fit, and on the held-out whole test motions, against the static truth (the settled marker
 pose at the measured motor angles): the default learned model against the nominal
 kinematics — the published DH table handed the true registration and marker offset for
-free. Targets: learned median ≤ 0.2 mm and ≤ 0.05°, ≥ 10× below the nominal's.
+free — and the nominal with the registration fitted (A X = Y B) on the non-test motions, the
+honest baseline. Targets: learned median ≤ 0.2 mm and ≤ 0.05°, ≥ 10× below the nominal's.
+``--set key=value`` (repeatable) changes the fit's settings as ``kinlearn fit --set`` does.
 
 ``clock``: for each seed a paper-size collection (seed 0: the shipped tracker; others: a
 random clock offset of 1–8 s, drift of ±50 ppm, latency of 4–12 ms, the registration and
@@ -124,9 +127,9 @@ def cmd_heldout(args) -> None:
             _, wall, cpu = collect_timed(config, ds_dir, args.motions)
             print(f"collect: {args.motions} motions in {wall:.1f} s wall, {cpu:.1f} s CPU")
         t0 = time.perf_counter()
-        saved = fit_dataset(
-            ds_dir, Path(args.keep or tmp) / "model", overrides={"threads": args.threads}
-        )
+        overrides = {"threads": args.threads} | dict(kv.split("=", 1) for kv in args.set)
+        print(f"fit overrides: {overrides}")
+        saved = fit_dataset(ds_dir, Path(args.keep or tmp) / "model", overrides=overrides)
         print(f"fit: {time.perf_counter() - t0:.1f} s wall ({args.threads} thread); {load()}")
         result = saved[0].result
         ds = Dataset.open(ds_dir)
@@ -137,7 +140,7 @@ def cmd_heldout(args) -> None:
         truth = open_robot(ds.meta["robot_config"]["name"]).robot.ground_truth()
         true = truth.pose(test.theta)
         poses = {
-            "learned (default)": result.model.pose(test.theta),
+            "learned": result.model.pose(test.theta),
             "nominal DH + calib. reg.": nominal_calibrated(he, test.theta),
             "nominal DH + true reg.": nominal_true_registration(truth, test.theta),
         }
@@ -157,7 +160,7 @@ def cmd_heldout(args) -> None:
             rows[name] = (np.median(e), np.median(a))
             print(f"  {name:26s} tip mm  {pct(e)}")
             print(f"  {'':26s} deg     {pct(a)}")
-        le, la = rows["learned (default)"]
+        le, la = rows["learned"]
         for name in ("nominal DH + calib. reg.", "nominal DH + true reg."):
             ne, na = rows[name]
             print(f"  {name} / learned: tip {ne / le:.1f}x, orientation {na / la:.1f}x")
@@ -307,6 +310,7 @@ def main() -> None:
     h.add_argument("--dataset", default=None)
     h.add_argument("--keep", default=None, help="keep the dataset and model in this folder")
     h.add_argument("--threads", type=int, default=1, help="torch threads of the fit")
+    h.add_argument("--set", action="append", default=[], help="a fit setting key=value")
     c = sub.add_parser("clock")
     c.add_argument("--seeds", type=int, default=5)
     c.add_argument("--first", type=int, default=0, help="first seed (split a run in parts)")
