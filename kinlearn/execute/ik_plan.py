@@ -20,6 +20,9 @@ at the start. So:
    (``drifts``, fractions of the velocity limits along a null-space direction carried through
    the path), the furthest kept and repaired in turn. Near the velocity limits only some
    self-motions fit the rest of the path, and the minimum-norm step does not look ahead.
+   If none is within still, the self-motion search over the whole path
+   (:func:`~kinlearn.execute.ik_search.search`: a beam over piecewise-constant self-motion
+   rates, from every start) adds its track.
 4. **Pick**: the track whose largest model-space error is within the tolerance
    (``position``, ``angle``), else the smallest (normalised) error; among those within, the
    largest limit margin (the smallest distance of any joint to its position limit along the
@@ -51,6 +54,7 @@ import numpy as np
 
 from kinlearn.execute.ik import RegulationResult, Regulator, solve_within
 from kinlearn.execute.ik_qp import JointLimits, QPRegulator, QPSettings, QPTrack, QPTracker
+from kinlearn.execute.ik_search import search
 from kinlearn.model.pose_model import PoseModel
 
 log = logging.getLogger(__name__)
@@ -72,6 +76,11 @@ class PlanSettings:
     # plan_staged: repair only if the position-only tracks need less than this × the
     # velocity limits (a path too fast for the limits is not fixed by a self-motion)
     repair_below: float = 1.5
+    # if the repair did not help either: the self-motion search (kinlearn.execute.ik_search)
+    # from every start, branching into these rates every ``segment`` s, ``beam`` tracks kept
+    search_rates: tuple[float, ...] = (0.0, -0.15, 0.15, -0.3, 0.3)
+    segment: float = 0.5
+    beam: int = 4
     seed: int = 0
 
 
@@ -228,6 +237,12 @@ def plan_path(
                 cands += _candidates([tr], starts[i][None], changes, plan)
             if cands[-1].within:
                 break
+    if not any(c.within for c in cands) and plan.drifts and plan.search_rates:
+        tr, changes = search(
+            tracker, path, starts, dt=dt, tolerance=prune, segment=plan.segment,
+            rates=plan.search_rates, beam=plan.beam,
+        )  # fmt: skip
+        cands += _candidates([tr], tr.theta[:1], changes, plan)
     t2 = time.perf_counter()
 
     def key(c: StartCandidate):

@@ -76,6 +76,7 @@ whole batch of targets at once.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from collections import deque
@@ -846,6 +847,7 @@ class _Stepper:
         self.v = None if lim.velocity is None else lim.velocity
         self.drift_step = self.drift * h
         self.drift_k0: int | None = None  # the step the drift began (it fades in from there)
+        self.drift_from = 0.0  # × h: the rate it fades from (a search's change of rate)
         self.ndir = None
         self.curvature = s.curvature
         self.pred = None
@@ -1033,11 +1035,12 @@ class _Stepper:
         g = self._posture_step(theta, th) if self.posture else None
         self.k += 1
         lo, hi = self._bounds(th, previous, previous2, accw)
-        if self.drift:
+        if self.drift or self.drift_from:
             t = self._drift_direction(theta) if self.ndir is None else self.ndir
             if self.drift_k0 is None:
                 self.drift_k0 = self.k - 1
-            c = self.drift_step * _fade((self.k - 1 - self.drift_k0) * self.h, self.settings)
+            f = _fade((self.k - 1 - self.drift_k0) * self.h, self.settings)
+            c = self.drift_from + (self.drift_step - self.drift_from) * f
             g = c * t if g is None else g + c * t
             x, used, Nt = self.solver.solve(A, b, g, lo, hi, transport=t)
             den = np.abs(Nt) / self.v if self.v is not None else np.abs(Nt)
@@ -1108,6 +1111,22 @@ class _Run:
         if k > 0:
             r.worst = (float(np.max(r.pe[:k])), float(np.max(r.ae[:k])))
         r.used = track.solver_steps  # an upper bound: the steps of the part repeated and after
+        return r
+
+    def fork(self, drift: float) -> _Run:
+        """A copy of this run that goes on with the self-motion rate ``drift`` (fraction of
+        the velocity limits), faded in from the current rate along the carried direction."""
+        sp = copy.copy(self.stepper)
+        sp.solver = copy.copy(sp.solver)
+        f = 0.0 if sp.drift_k0 is None else _fade((sp.k - 1 - sp.drift_k0) * sp.h, sp.settings)
+        sp.drift_from = sp.drift_from + (sp.drift_step - sp.drift_from) * f  # the current rate
+        sp.drift = float(drift)
+        sp.drift_step = sp.drift * sp.h
+        sp.drift_k0 = None
+        r = copy.copy(self)
+        r.stepper = sp
+        r.theta, r.pose, r.pe, r.ae = (a.copy() for a in (self.theta, self.pose, self.pe, self.ae))
+        r.hist = deque(self.hist, maxlen=self.hist.maxlen)
         return r
 
     def advance(self, k: int, frame=None) -> None:
