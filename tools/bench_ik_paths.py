@@ -410,26 +410,20 @@ def bench_step(models) -> None:
     th0 = start.theta[0]
     print(f"[step] IK step, learned iiwa14 model, one thread ({_load()}):")
     print(_us("model pose + Jacobian", _timeit(lambda: model.pose_and_jacobian(th0), 3000)))
-    from kinlearn.execute.ik_qp import _PathData
+    from kinlearn.execute.ik_qp import _PathData, _Run
 
     data = _PathData(path, d.control_period)  # what a track precomputes once per path
     for forced in (False, True):
-        st = tracker.prepare(path.mask, data.h, length_scale(model, th0))
-        st.solver.always_daqp = forced  # every step's QP through DAQP
-        th = th0.copy()
-        prev = prev2 = None
+        # one IK step as a track runs it (_Run.advance: rows, posture, bounds, QP, bookkeeping)
+        run = _Run(tracker.prepare(path.mask, data.h, length_scale(model, th0)), data, th0)
+        run.stepper.solver.always_daqp = forced  # every step's QP through DAQP
         wall, cpu = np.empty(data.steps), np.empty(data.steps)
-        used = 0
         for k in range(data.steps):
             t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-            x, _, _, _, u = st.step(
-                th, data.dl[k], data.dl[k + 1], prev, data.Rl[k], data.fl[k], prev2
-            )
+            run.advance(k)
             c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-            th = th + x
-            prev2, prev = prev, x.tolist()
-            used += u
             wall[k], cpu[k] = (t1 - t0) * 1e-9, (c1 - c0) * 1e-9
+        used = run.used
         what = "every QP by DAQP" if forced else f"as run (DAQP on {used} of {len(wall)})"
         print(_us(f"step along the path, {what}", (wall, cpu), "  (target <= 50 us)"))
     old = PathTracker(model, lower=d.lower, upper=d.upper)
@@ -489,9 +483,9 @@ def bench_regulation(models) -> None:
             ("QP, LM fallback", "executor"),  # the executor's (ik_scheme "qp")
             ("today's", Regulator),
         ):
-            times = []
+            times, cpus = [], []
             for _ in range(3):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 if reg == "executor":
                     sol = regulate(
                         model, task.targets, task.mask, d.home, box=(d.lower, d.upper),
@@ -503,8 +497,10 @@ def bench_regulation(models) -> None:
                         limits=(d.lower, d.upper), regulator=reg,
                     )  # fmt: skip
                 times.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
             print(
-                f"    {label:14s} {name:17s} median {np.median(times):.3f} s (target <= 1 s), "
+                f"    {label:14s} {name:17s} median {np.median(times):.3f} s wall, "
+                f"{np.median(cpus):.3f} s CPU (target <= 1 s), "
                 f"{int(sol.converged.sum())} converged, residual median "
                 f"{np.median(sol.position_error) * 1e3:.2e} mm"
                 + (f", {sol.solver}" if sol.solver else "")

@@ -443,6 +443,9 @@ class _Rows:
         self.direct = getattr(model, "frame_and_jacobian", None)
         # the common case of a learned model: all six components, RPY pose and Jacobian
         self.full_rpy = self.direct is None and self.m == 6
+        self.E6 = np.eye(6)
+        self.E6[5, 5] = self.wa
+        self.e_idx = np.array([21, 22, 27, 28, 33])  # (3,3) (3,4) (4,3) (4,4) (5,3)
 
     def _full_rpy(self, theta, d, dn, kappa, Rd, ff, frame):
         """:meth:`build` for all six components of an RPY model: ``A = blkdiag(I, w E) J``."""
@@ -452,15 +455,9 @@ class _Rows:
         cr, sr, cp, sp = math.cos(r), math.sin(r), math.cos(pc), math.sin(pc)
         cy, sy = math.cos(yw), math.sin(yw)
         wa = self.wa
-        A = np.dot(
-            np.array([
-                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.0, wa * cy * cp, -wa * sy, 0.0],
-                [0.0, 0.0, 0.0, wa * sy * cp, wa * cy, 0.0], [0.0, 0.0, 0.0, -wa * sp, 0.0, wa],
-            ]),
-            J,
-        )  # fmt: skip
+        E = self.E6  # blkdiag(I, w E(rpy)): its five varying entries, then one matmul
+        E.flat[self.e_idx] = (wa * cy * cp, -wa * sy, wa * sy * cp, wa * cy, -wa * sp)
+        A = np.dot(E, J)
         Rf = [
             cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
             sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
