@@ -22,7 +22,8 @@ at the start. So:
    self-motions fit the rest of the path, and the minimum-norm step does not look ahead.
    If none is within still, the self-motion search over the whole path
    (:func:`~kinlearn.execute.ik_search.search`: a beam over piecewise-constant self-motion
-   rates, from every start) adds its track.
+   rates, from every start) adds its track; if that is not within either, the same search
+   on the path backwards, from solutions of its last pose (its track reversed).
 4. **Pick**: the track whose largest model-space error is within the tolerance
    (``position``, ``angle``), else the smallest (normalised) error; among those within, the
    largest limit margin (the smallest distance of any joint to its position limit along the
@@ -54,7 +55,7 @@ import numpy as np
 
 from kinlearn.execute.ik import RegulationResult, Regulator, solve_within
 from kinlearn.execute.ik_qp import JointLimits, QPRegulator, QPSettings, QPTrack, QPTracker
-from kinlearn.execute.ik_search import search
+from kinlearn.execute.ik_search import reversed_path, reversed_track, search, starts_at_rest
 from kinlearn.model.pose_model import PoseModel
 
 log = logging.getLogger(__name__)
@@ -81,6 +82,10 @@ class PlanSettings:
     search_rates: tuple[float, ...] = (0.0, -0.15, 0.15, -0.3, 0.3)
     segment: float = 0.5
     beam: int = 4
+    # and if that fails too: the same search on the path backwards (its self-motion faded out
+    # ``settle`` s before its end, so the reversed track starts from rest)
+    backwards: bool = True
+    settle: float = 1.0
     seed: int = 0
 
 
@@ -243,6 +248,8 @@ def plan_path(
             rates=plan.search_rates, beam=plan.beam,
         )  # fmt: skip
         cands += _candidates([tr], tr.theta[:1], changes, plan)
+        if not cands[-1].within and plan.backwards:
+            cands += _backwards(model, path, tracker, limits, home, dt, settings, plan, prune)
     t2 = time.perf_counter()
 
     def key(c: StartCandidate):
@@ -257,6 +264,28 @@ def plan_path(
         np.degrees(cands[chosen].max_angle_error), cands[chosen].min_margin,
     )  # fmt: skip
     return PathPlan(cands[chosen].track, chosen, cands, found, seconds)
+
+
+def _backwards(model, path, tracker, limits, home, dt, settings, plan, prune) -> list:
+    """The self-motion search on the reversed path from solutions of its last pose, its
+    track reversed (:mod:`kinlearn.execute.ik_search`); none if it does not start from rest."""
+    back = reversed_path(path)
+    ends, _ = start_solutions(
+        model, back.poses[0], back.mask, lower=limits.lower, upper=limits.upper, home=home,
+        settings=settings, plan=plan,
+    )  # fmt: skip
+    if len(ends) == 0:
+        return []
+    tr, changes = search(
+        tracker, back, ends, dt=dt, tolerance=prune, segment=plan.segment,
+        rates=plan.search_rates, beam=plan.beam, settle=plan.settle,
+    )  # fmt: skip
+    tr = reversed_track(tr)
+    if not starts_at_rest(tr, tracker.limits, tracker.settings.limit_fraction):
+        log.info("plan: the backward search's track does not start from rest; not used")
+        return []
+    T = float(tr.times[-1])
+    return _candidates([tr], tr.theta[:1], [(T - t, c) for t, c in changes], plan)
 
 
 def _candidates(tracks, starts, drifts: list, plan: PlanSettings) -> list[StartCandidate]:

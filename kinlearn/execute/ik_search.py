@@ -20,6 +20,13 @@ redundancy offsets whose states are whole tracks so far:
 
 The search ends with the first track that completes the path within the tolerance, or
 returns the one that got furthest, tracked to the end (its errors then tell).
+
+**Backwards.** Which self-motions fit a path depends on its direction: a track that must
+have begun a self-motion early going forwards may only need to end one going backwards.
+:func:`reversed_path` and :func:`reversed_track` let the planner search the path backwards,
+from solutions of its last pose, with the self-motion faded out ``settle`` s before the end
+(the reversed track must start from rest: :func:`starts_at_rest`); every bound of the QP
+(position, velocity, acceleration, jerk) holds in either direction of time.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import numpy as np
 
 from kinlearn.execute.ik import length_scale
 from kinlearn.execute.ik_qp import QPTrack, QPTracker, _PathData, _Run
+from kinlearn.execute.tasks import DesiredPath
 
 
 def search(
@@ -41,9 +49,12 @@ def search(
     rates: tuple[float, ...] = (0.0, -0.15, 0.15, -0.3, 0.3),
     beam: int = 4,
     distinct: float = 0.002,
+    settle: float = 0.0,
 ) -> tuple[QPTrack, list[tuple[float, float]]]:
     """The track of ``path`` found by the beam (module docstring) from the rows of
-    ``starts``, and its ``(from t, rate)`` changes of self-motion."""
+    ``starts``, and its ``(from t, rate)`` changes of self-motion. ``settle`` s before the
+    end only the rate 0 is branched into (the self-motion fades out: a track that ends at
+    rest, as a reversed track must start)."""
     data = _PathData(path, dt)
     starts = np.atleast_2d(np.asarray(starts, dtype=float))
     lim = tracker.limits
@@ -56,8 +67,9 @@ def search(
     while k < data.steps:
         t = float(data.times[k])
         children = []
+        here = (0.0,) if float(data.times[-1]) - t <= settle + 1e-9 else rates
         for run, changes in kept:
-            for c in rates:
+            for c in here:
                 if c == run.stepper.drift:  # the parent itself goes on at its rate
                     children.append((run, changes))
                 else:
@@ -105,3 +117,39 @@ def _spread(runs: list[_Run], k: int, lim, beam: int, distinct: float) -> list[i
         picked.append(i)
         dist = np.minimum(dist, np.max(np.abs(u - u[i]), axis=1))
     return picked
+
+
+def reversed_path(path) -> DesiredPath:
+    """``path`` backwards in time: ``P_r(t) = P(T − t)``."""
+    T = path.duration
+    return DesiredPath(
+        T - path.times[::-1], path.poses[::-1].copy(), path.mask,
+        lambda t, f=path.pose_at, T=T: f(T - np.asarray(t)), path.tolerance,
+    )  # fmt: skip
+
+
+def reversed_track(track: QPTrack) -> QPTrack:
+    """A track of the reversed path, forwards: every bound on the steps (position, velocity,
+    acceleration, jerk) is symmetric in time, the errors stay at the same samples."""
+    T = track.times[-1]
+    return QPTrack(
+        times=T - track.times[::-1],
+        theta=track.theta[::-1].copy(),
+        predicted=track.predicted[::-1].copy(),
+        error=track.error[::-1].copy(),
+        limit_steps=track.limit_steps,
+        position_error=track.position_error[::-1].copy(),
+        angle_error=track.angle_error[::-1].copy(),
+        solver_steps=track.solver_steps,
+        margin=track.margin[::-1].copy(),
+        complete=track.complete,
+    )
+
+
+def starts_at_rest(track: QPTrack, limits, fraction: float) -> bool:
+    """Whether the first step can follow rest: within ``fraction`` × the acceleration limits."""
+    if limits.acceleration is None or track.theta.shape[0] < 2:
+        return True
+    h = float(track.times[1] - track.times[0])
+    first = np.abs(track.theta[1] - track.theta[0])
+    return bool(np.all(first <= fraction * limits.acceleration * h * h * (1 + 1e-9)))

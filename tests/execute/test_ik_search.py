@@ -7,7 +7,7 @@ import pytest
 
 from kinlearn.execute.ik import length_scale
 from kinlearn.execute.ik_qp import JointLimits, QPRegulator, QPTracker, _PathData, _Run
-from kinlearn.execute.ik_search import search
+from kinlearn.execute.ik_search import reversed_path, reversed_track, search, starts_at_rest
 from kinlearn.execute.tasks import parse_path
 from kinlearn.hal.registry import open_robot
 
@@ -68,3 +68,21 @@ def test_search_returns_a_complete_track_within_the_tolerance_and_the_limits(set
     vel = np.abs(np.diff(tr.theta, axis=0)) / np.diff(tr.times)[:, None]
     assert np.all(vel <= d.velocity * (1 + 1e-9))
     assert all(0.0 <= t < path.duration and c in (0.0, 0.3) for t, c in changes)
+
+
+def test_a_track_of_the_reversed_path_reversed_tracks_the_path_from_rest(setup):
+    d, gt, path, lim, _ = setup
+    back = reversed_path(path)
+    np.testing.assert_allclose(back.pose_at(np.array([0.0])), path.poses[-1:], atol=1e-12)
+    end = QPRegulator(gt, lower=d.lower, upper=d.upper).solve(back.poses[:1], path.mask, d.home)
+    tracker = QPTracker(gt, limits=lim)
+    tr, _ = search(
+        tracker, back, end.theta, dt=d.control_period, tolerance=(2e-5, 2e-4), rates=(0.0,),
+        settle=1.0,
+    )  # fmt: skip
+    fwd = reversed_track(tr)
+    assert fwd.times[0] == 0.0 and np.isclose(fwd.times[-1], path.duration)
+    P = gt.pose(fwd.theta)
+    err = np.linalg.norm(P[:, :3] - path.pose_at(fwd.times)[:, :3], axis=1)
+    assert np.max(err) < 2e-5
+    assert starts_at_rest(fwd, tracker.limits, tracker.settings.limit_fraction)
