@@ -36,6 +36,9 @@
   (:func:`solve_within`) and today's.
 - ``solvers``: one step's QP by DAQP's direct API, through ``qpsolvers`` (daqp, proxqp,
   quadprog), agreement.
+
+With ``BENCH_ROWS=FILE`` every path's figures are appended to FILE (JSON lines) as each is done,
+so a run cut short still has its figures (``--summary FILE`` prints the summary of such a file).
 Wall and this process's CPU time are printed with the load average: on a shared machine the
 wall figure includes time lost to other processes.
 """
@@ -124,9 +127,15 @@ def evaluate(gt, d, path, times, theta) -> dict:
 CONTROLLED = {"soft3cc": ("x", "y", "z")}  # soft robots: redundant in a position-only task
 
 
+_GENERATED: dict = {}  # generated once in the parent; forked workers inherit it
+
+
 def _paths(robot, count, seed):
-    controlled = CONTROLLED.get(robot, feasible_paths.COMPONENTS)
-    return feasible_paths.generate(robot, count, seed=seed, controlled=controlled)
+    key = (robot, count, seed)
+    if key not in _GENERATED:
+        controlled = CONTROLLED.get(robot, feasible_paths.COMPONENTS)
+        _GENERATED[key] = feasible_paths.generate(robot, count, seed=seed, controlled=controlled)
+    return _GENERATED[key]
 
 
 def _job(args) -> list[dict]:
@@ -188,6 +197,9 @@ def _job(args) -> list[dict]:
             row["learned"] = evaluate(gt, d, p, plan.track.times, plan.track.theta)
             row["learned"]["model_max_mm"] = float(np.max(plan.track.position_error) * 1e3)
         rows.append(row)
+        if os.environ.get("BENCH_ROWS"):  # each path's figures as it is done (a partial run)
+            with open(os.environ["BENCH_ROWS"], "a") as f:
+                f.write(json.dumps(row, default=float) + "\n")
     return rows
 
 
@@ -268,6 +280,7 @@ def _run_paths(robot, count, seed, jobs, model_dir=None, variant=None, first=Non
     args = [(robot, c, count, seed, model_dir, variant) for c in chunks if c]
     if jobs == 1:
         return _job(args[0])
+    _paths(robot, count, seed)  # before the fork
     with ProcessPoolExecutor(jobs) as pool:
         return [r for part in pool.map(_job, args) for r in part]
 
@@ -346,13 +359,13 @@ def _held_out_median_mm(model_dir: str) -> float:
     return float(meta["metrics"]["test_ground_truth"]["tip_error_mm"]["median"])
 
 
-def bench_learned(models: dict, count, seed, jobs, out: dict) -> None:
+def bench_learned(models: dict, count, seed, jobs, out: dict, first=None) -> None:
     print(
         "[learned] the same paths, planned on the learned model, evaluated on ground truth "
-        f"({_load()})"
+        f"({'all' if first is None else f'the first {first}'} of them, {_load()})"
     )
     for robot, model_dir in models.items():
-        rows = _run_paths(robot, count, seed, jobs, model_dir)
+        rows = _run_paths(robot, count, seed, jobs, model_dir, first=first)
         out.setdefault("learned", {})[robot] = rows
         med = _held_out_median_mm(model_dir)
         mean = np.mean([r["learned"]["mean_mm"] for r in rows])
@@ -532,6 +545,24 @@ def bench_solvers() -> None:
         print(_us(f"qpsolvers {name} (|dx| {np.max(np.abs(x - x0)):.1e})", wc))
 
 
+def summarize_rows(path: str) -> None:
+    """The ``paths`` summary of a ``BENCH_ROWS`` file (a run cut short)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    for robot in sorted({r["robot"] for r in rows}):
+        rs = sorted((r for r in rows if r["robot"] == robot and "qp" in r), key=lambda r: r["name"])
+        if not rs:
+            continue
+        print(f"  {robot} ({len(rs)} paths: {rs[0]['name']} ... {rs[-1]['name']}):")
+        print(f"    QP IK + start planning: {_summary(rs, 'qp')}")
+        print(f"    today's IK            : {_summary(rs, 'old')}")
+        for r in rs:
+            if not r["qp"]["tracked"]:
+                q = r["qp"]
+                print(f"      not tracked: {r['name']} {r['family']} {q['max_mm']:.4f} mm "
+                      f"{q['max_deg']:.4f} deg broken={q['broken']} time scale "
+                      f"{q['time_scale']:.3f}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--count", type=int, default=200)
@@ -540,9 +571,14 @@ def main() -> None:
     ap.add_argument("--model", action="append", default=[], help="ROBOT=MODEL_DIR")
     ap.add_argument("--parts", default="paths,learned,step,plan,regulation,solvers")
     ap.add_argument("--variants-first", type=int, default=48, help="paths per robot (variants)")
+    ap.add_argument("--learned-first", type=int, help="paths per robot (learned; default all)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", help="write every path's figures here (JSON)")
+    ap.add_argument("--summary", help="print the summary of a BENCH_ROWS file and stop")
     args = ap.parse_args()
+    if args.summary:
+        summarize_rows(args.summary)
+        return
     parts = set(args.parts.split(","))
     robots = args.robots.split(",")
     models = dict(m.split("=", 1) for m in args.model)
@@ -554,7 +590,7 @@ def main() -> None:
     if "variants" in parts:
         bench_variants(robots, args.count, args.seed, args.jobs, args.variants_first, out)
     if "learned" in parts and models:
-        bench_learned(models, args.count, args.seed, args.jobs, out)
+        bench_learned(models, args.count, args.seed, args.jobs, out, args.learned_first)
     if "step" in parts and models:
         bench_step(models)
     if "plan" in parts and models:
