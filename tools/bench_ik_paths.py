@@ -274,8 +274,10 @@ def bench_executor(robots, count, seed, jobs, out: dict) -> None:
                       f"dls tracked {o['tracked']}")  # fmt: skip
 
 
-def _run_paths(robot, count, seed, jobs, model_dir=None, variant=None, first=None) -> list[dict]:
-    todo = list(range(count if first is None else min(first, count)))
+def _run_paths(
+    robot, count, seed, jobs, model_dir=None, variant=None, first=None, start=0
+) -> list[dict]:
+    todo = list(range(start, count if first is None else min(first, count)))
     chunks = [todo[i::jobs] for i in range(jobs)]
     args = [(robot, c, count, seed, model_dir, variant) for c in chunks if c]
     if jobs == 1:
@@ -301,11 +303,12 @@ def _summary(rows: list[dict], key: str) -> str:
     )
 
 
-def bench_paths(robots, count, seed, jobs, out: dict) -> None:
-    print(f"[paths] {count} feasible paths per robot, exact model, QP IK vs today's ({_load()})")
+def bench_paths(robots, count, seed, jobs, out: dict, start: int = 0) -> None:
+    print(f"[paths] {count - start} feasible paths per robot (from {start}), exact model, QP IK "
+          f"vs today's ({_load()})")  # fmt: skip
     for robot in robots:
         t0 = time.perf_counter()
-        rows = _run_paths(robot, count, seed, jobs)
+        rows = _run_paths(robot, count, seed, jobs, start=start)
         out.setdefault("paths", {})[robot] = rows
         print(f"  {robot} ({time.perf_counter() - t0:.0f} s):")
         print(f"    QP IK + start planning: {_summary(rows, 'qp')}")
@@ -571,6 +574,7 @@ def main() -> None:
     ap.add_argument("--model", action="append", default=[], help="ROBOT=MODEL_DIR")
     ap.add_argument("--parts", default="paths,learned,step,plan,regulation,solvers")
     ap.add_argument("--variants-first", type=int, default=48, help="paths per robot (variants)")
+    ap.add_argument("--start", type=int, default=0, help="paths: skip the first START paths")
     ap.add_argument("--learned-first", type=int, help="paths per robot (learned; default all)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", help="write every path's figures here (JSON)")
@@ -584,7 +588,7 @@ def main() -> None:
     models = dict(m.split("=", 1) for m in args.model)
     out: dict = {"load": os.getloadavg(), "count": args.count, "seed": args.seed}
     if "paths" in parts:
-        bench_paths(robots, args.count, args.seed, args.jobs, out)
+        bench_paths(robots, args.count, args.seed, args.jobs, out, args.start)
     if "executor" in parts:
         bench_executor(robots, args.count, args.seed, args.jobs, out)
     if "variants" in parts:
