@@ -36,6 +36,9 @@
   (:func:`solve_within`) and today's.
 - ``solvers``: one step's QP by DAQP's direct API, through ``qpsolvers`` (daqp, proxqp,
   quadprog), agreement.
+
+With ``BENCH_ROWS=FILE`` every path's figures are appended to FILE (JSON lines) as each is done,
+so a run cut short still has its figures (``--summary FILE`` prints the summary of such a file).
 Wall and this process's CPU time are printed with the load average: on a shared machine the
 wall figure includes time lost to other processes.
 """
@@ -124,9 +127,15 @@ def evaluate(gt, d, path, times, theta) -> dict:
 CONTROLLED = {"soft3cc": ("x", "y", "z")}  # soft robots: redundant in a position-only task
 
 
+_GENERATED: dict = {}  # generated once in the parent; forked workers inherit it
+
+
 def _paths(robot, count, seed):
-    controlled = CONTROLLED.get(robot, feasible_paths.COMPONENTS)
-    return feasible_paths.generate(robot, count, seed=seed, controlled=controlled)
+    key = (robot, count, seed)
+    if key not in _GENERATED:
+        controlled = CONTROLLED.get(robot, feasible_paths.COMPONENTS)
+        _GENERATED[key] = feasible_paths.generate(robot, count, seed=seed, controlled=controlled)
+    return _GENERATED[key]
 
 
 def _job(args) -> list[dict]:
@@ -188,6 +197,9 @@ def _job(args) -> list[dict]:
             row["learned"] = evaluate(gt, d, p, plan.track.times, plan.track.theta)
             row["learned"]["model_max_mm"] = float(np.max(plan.track.position_error) * 1e3)
         rows.append(row)
+        if os.environ.get("BENCH_ROWS"):  # each path's figures as it is done (a partial run)
+            with open(os.environ["BENCH_ROWS"], "a") as f:
+                f.write(json.dumps(row, default=float) + "\n")
     return rows
 
 
@@ -262,12 +274,15 @@ def bench_executor(robots, count, seed, jobs, out: dict) -> None:
                       f"dls tracked {o['tracked']}")  # fmt: skip
 
 
-def _run_paths(robot, count, seed, jobs, model_dir=None, variant=None, first=None) -> list[dict]:
-    todo = list(range(count if first is None else min(first, count)))
+def _run_paths(
+    robot, count, seed, jobs, model_dir=None, variant=None, first=None, start=0
+) -> list[dict]:
+    todo = list(range(start, count if first is None else min(first, count)))
     chunks = [todo[i::jobs] for i in range(jobs)]
     args = [(robot, c, count, seed, model_dir, variant) for c in chunks if c]
     if jobs == 1:
         return _job(args[0])
+    _paths(robot, count, seed)  # before the fork
     with ProcessPoolExecutor(jobs) as pool:
         return [r for part in pool.map(_job, args) for r in part]
 
@@ -288,11 +303,12 @@ def _summary(rows: list[dict], key: str) -> str:
     )
 
 
-def bench_paths(robots, count, seed, jobs, out: dict) -> None:
-    print(f"[paths] {count} feasible paths per robot, exact model, QP IK vs today's ({_load()})")
+def bench_paths(robots, count, seed, jobs, out: dict, start: int = 0) -> None:
+    print(f"[paths] {count - start} feasible paths per robot (from {start}), exact model, QP IK "
+          f"vs today's ({_load()})")  # fmt: skip
     for robot in robots:
         t0 = time.perf_counter()
-        rows = _run_paths(robot, count, seed, jobs)
+        rows = _run_paths(robot, count, seed, jobs, start=start)
         out.setdefault("paths", {})[robot] = rows
         print(f"  {robot} ({time.perf_counter() - t0:.0f} s):")
         print(f"    QP IK + start planning: {_summary(rows, 'qp')}")
@@ -346,13 +362,13 @@ def _held_out_median_mm(model_dir: str) -> float:
     return float(meta["metrics"]["test_ground_truth"]["tip_error_mm"]["median"])
 
 
-def bench_learned(models: dict, count, seed, jobs, out: dict) -> None:
+def bench_learned(models: dict, count, seed, jobs, out: dict, first=None) -> None:
     print(
         "[learned] the same paths, planned on the learned model, evaluated on ground truth "
-        f"({_load()})"
+        f"({'all' if first is None else f'the first {first}'} of them, {_load()})"
     )
     for robot, model_dir in models.items():
-        rows = _run_paths(robot, count, seed, jobs, model_dir)
+        rows = _run_paths(robot, count, seed, jobs, model_dir, first=first)
         out.setdefault("learned", {})[robot] = rows
         med = _held_out_median_mm(model_dir)
         mean = np.mean([r["learned"]["mean_mm"] for r in rows])
@@ -410,26 +426,20 @@ def bench_step(models) -> None:
     th0 = start.theta[0]
     print(f"[step] IK step, learned iiwa14 model, one thread ({_load()}):")
     print(_us("model pose + Jacobian", _timeit(lambda: model.pose_and_jacobian(th0), 3000)))
-    from kinlearn.execute.ik_qp import _PathData
+    from kinlearn.execute.ik_qp import _PathData, _Run
 
     data = _PathData(path, d.control_period)  # what a track precomputes once per path
     for forced in (False, True):
-        st = tracker.prepare(path.mask, data.h, length_scale(model, th0))
-        st.solver.always_daqp = forced  # every step's QP through DAQP
-        th = th0.copy()
-        prev = prev2 = None
+        # one IK step as a track runs it (_Run.advance: rows, posture, bounds, QP, bookkeeping)
+        run = _Run(tracker.prepare(path.mask, data.h, length_scale(model, th0)), data, th0)
+        run.stepper.solver.always_daqp = forced  # every step's QP through DAQP
         wall, cpu = np.empty(data.steps), np.empty(data.steps)
-        used = 0
         for k in range(data.steps):
             t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-            x, _, _, _, u = st.step(
-                th, data.dl[k], data.dl[k + 1], prev, data.Rl[k], data.fl[k], prev2
-            )
+            run.advance(k)
             c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-            th = th + x
-            prev2, prev = prev, x.tolist()
-            used += u
             wall[k], cpu[k] = (t1 - t0) * 1e-9, (c1 - c0) * 1e-9
+        used = run.used
         what = "every QP by DAQP" if forced else f"as run (DAQP on {used} of {len(wall)})"
         print(_us(f"step along the path, {what}", (wall, cpu), "  (target <= 50 us)"))
     old = PathTracker(model, lower=d.lower, upper=d.upper)
@@ -489,9 +499,9 @@ def bench_regulation(models) -> None:
             ("QP, LM fallback", "executor"),  # the executor's (ik_scheme "qp")
             ("today's", Regulator),
         ):
-            times = []
+            times, cpus = [], []
             for _ in range(3):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 if reg == "executor":
                     sol = regulate(
                         model, task.targets, task.mask, d.home, box=(d.lower, d.upper),
@@ -503,8 +513,10 @@ def bench_regulation(models) -> None:
                         limits=(d.lower, d.upper), regulator=reg,
                     )  # fmt: skip
                 times.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
             print(
-                f"    {label:14s} {name:17s} median {np.median(times):.3f} s (target <= 1 s), "
+                f"    {label:14s} {name:17s} median {np.median(times):.3f} s wall, "
+                f"{np.median(cpus):.3f} s CPU (target <= 1 s), "
                 f"{int(sol.converged.sum())} converged, residual median "
                 f"{np.median(sol.position_error) * 1e3:.2e} mm"
                 + (f", {sol.solver}" if sol.solver else "")
@@ -536,6 +548,24 @@ def bench_solvers() -> None:
         print(_us(f"qpsolvers {name} (|dx| {np.max(np.abs(x - x0)):.1e})", wc))
 
 
+def summarize_rows(path: str) -> None:
+    """The ``paths`` summary of a ``BENCH_ROWS`` file (a run cut short)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    for robot in sorted({r["robot"] for r in rows}):
+        rs = sorted((r for r in rows if r["robot"] == robot and "qp" in r), key=lambda r: r["name"])
+        if not rs:
+            continue
+        print(f"  {robot} ({len(rs)} paths: {rs[0]['name']} ... {rs[-1]['name']}):")
+        print(f"    QP IK + start planning: {_summary(rs, 'qp')}")
+        print(f"    today's IK            : {_summary(rs, 'old')}")
+        for r in rs:
+            if not r["qp"]["tracked"]:
+                q = r["qp"]
+                print(f"      not tracked: {r['name']} {r['family']} {q['max_mm']:.4f} mm "
+                      f"{q['max_deg']:.4f} deg broken={q['broken']} time scale "
+                      f"{q['time_scale']:.3f}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--count", type=int, default=200)
@@ -544,21 +574,27 @@ def main() -> None:
     ap.add_argument("--model", action="append", default=[], help="ROBOT=MODEL_DIR")
     ap.add_argument("--parts", default="paths,learned,step,plan,regulation,solvers")
     ap.add_argument("--variants-first", type=int, default=48, help="paths per robot (variants)")
+    ap.add_argument("--start", type=int, default=0, help="paths: skip the first START paths")
+    ap.add_argument("--learned-first", type=int, help="paths per robot (learned; default all)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", help="write every path's figures here (JSON)")
+    ap.add_argument("--summary", help="print the summary of a BENCH_ROWS file and stop")
     args = ap.parse_args()
+    if args.summary:
+        summarize_rows(args.summary)
+        return
     parts = set(args.parts.split(","))
     robots = args.robots.split(",")
     models = dict(m.split("=", 1) for m in args.model)
     out: dict = {"load": os.getloadavg(), "count": args.count, "seed": args.seed}
     if "paths" in parts:
-        bench_paths(robots, args.count, args.seed, args.jobs, out)
+        bench_paths(robots, args.count, args.seed, args.jobs, out, args.start)
     if "executor" in parts:
         bench_executor(robots, args.count, args.seed, args.jobs, out)
     if "variants" in parts:
         bench_variants(robots, args.count, args.seed, args.jobs, args.variants_first, out)
     if "learned" in parts and models:
-        bench_learned(models, args.count, args.seed, args.jobs, out)
+        bench_learned(models, args.count, args.seed, args.jobs, out, args.learned_first)
     if "step" in parts and models:
         bench_step(models)
     if "plan" in parts and models:

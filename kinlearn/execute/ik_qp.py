@@ -76,6 +76,7 @@ whole batch of targets at once.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from collections import deque
@@ -442,6 +443,9 @@ class _Rows:
         self.direct = getattr(model, "frame_and_jacobian", None)
         # the common case of a learned model: all six components, RPY pose and Jacobian
         self.full_rpy = self.direct is None and self.m == 6
+        self.E6 = np.eye(6)
+        self.E6[5, 5] = self.wa
+        self.e_idx = np.array([21, 22, 27, 28, 33])  # (3,3) (3,4) (4,3) (4,4) (5,3)
 
     def _full_rpy(self, theta, d, dn, kappa, Rd, ff, frame):
         """:meth:`build` for all six components of an RPY model: ``A = blkdiag(I, w E) J``."""
@@ -451,15 +455,9 @@ class _Rows:
         cr, sr, cp, sp = math.cos(r), math.sin(r), math.cos(pc), math.sin(pc)
         cy, sy = math.cos(yw), math.sin(yw)
         wa = self.wa
-        A = np.dot(
-            np.array([
-                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.0, wa * cy * cp, -wa * sy, 0.0],
-                [0.0, 0.0, 0.0, wa * sy * cp, wa * cy, 0.0], [0.0, 0.0, 0.0, -wa * sp, 0.0, wa],
-            ]),
-            J,
-        )  # fmt: skip
+        E = self.E6  # blkdiag(I, w E(rpy)): its five varying entries, then one matmul
+        E.flat[self.e_idx] = (wa * cy * cp, -wa * sy, wa * sy * cp, wa * cy, -wa * sp)
+        A = np.dot(E, J)
         Rf = [
             cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
             sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
@@ -846,6 +844,7 @@ class _Stepper:
         self.v = None if lim.velocity is None else lim.velocity
         self.drift_step = self.drift * h
         self.drift_k0: int | None = None  # the step the drift began (it fades in from there)
+        self.drift_from = 0.0  # × h: the rate it fades from (a search's change of rate)
         self.ndir = None
         self.curvature = s.curvature
         self.pred = None
@@ -1033,11 +1032,12 @@ class _Stepper:
         g = self._posture_step(theta, th) if self.posture else None
         self.k += 1
         lo, hi = self._bounds(th, previous, previous2, accw)
-        if self.drift:
+        if self.drift or self.drift_from:
             t = self._drift_direction(theta) if self.ndir is None else self.ndir
             if self.drift_k0 is None:
                 self.drift_k0 = self.k - 1
-            c = self.drift_step * _fade((self.k - 1 - self.drift_k0) * self.h, self.settings)
+            f = _fade((self.k - 1 - self.drift_k0) * self.h, self.settings)
+            c = self.drift_from + (self.drift_step - self.drift_from) * f
             g = c * t if g is None else g + c * t
             x, used, Nt = self.solver.solve(A, b, g, lo, hi, transport=t)
             den = np.abs(Nt) / self.v if self.v is not None else np.abs(Nt)
@@ -1108,6 +1108,22 @@ class _Run:
         if k > 0:
             r.worst = (float(np.max(r.pe[:k])), float(np.max(r.ae[:k])))
         r.used = track.solver_steps  # an upper bound: the steps of the part repeated and after
+        return r
+
+    def fork(self, drift: float) -> _Run:
+        """A copy of this run that goes on with the self-motion rate ``drift`` (fraction of
+        the velocity limits), faded in from the current rate along the carried direction."""
+        sp = copy.copy(self.stepper)
+        sp.solver = copy.copy(sp.solver)
+        f = 0.0 if sp.drift_k0 is None else _fade((sp.k - 1 - sp.drift_k0) * sp.h, sp.settings)
+        sp.drift_from = sp.drift_from + (sp.drift_step - sp.drift_from) * f  # the current rate
+        sp.drift = float(drift)
+        sp.drift_step = sp.drift * sp.h
+        sp.drift_k0 = None
+        r = copy.copy(self)
+        r.stepper = sp
+        r.theta, r.pose, r.pe, r.ae = (a.copy() for a in (self.theta, self.pose, self.pe, self.ae))
+        r.hist = deque(self.hist, maxlen=self.hist.maxlen)
         return r
 
     def advance(self, k: int, frame=None) -> None:
