@@ -4,6 +4,7 @@
     .venv/bin/python tools/bench_fit.py fit     [--dataset DIR] [--epochs N]
                                                 [--methods augnet,ffnet] [--seeds 1]
     .venv/bin/python tools/bench_fit.py call
+    .venv/bin/python tools/bench_fit.py compare [--dataset DIR] [--threads 2] [--seeds 1]
     .venv/bin/python tools/bench_fit.py stack   [--dataset DIR] [--epochs 3] [--seeds 5]
                                                 [--threads 1] [--methods augnet,ffnet]
 
@@ -22,6 +23,11 @@ the Jacobian accuracy comparison. ``call``: the single-sample pose + Jacobian ca
 architecture=cells``): training-loop seconds per epoch per seed, and the largest weight
 difference between the two ways (they train the same models). A chain preset is skipped:
 ``fit_seeds`` fits a chain's seeds one after another, there is no stack.
+
+``compare``: in one run, the default fit (``--preset``, with ``--set``) against the
+one-model Adam recipe of earlier versions (``--set optimizer=adam ensemble_members=1
+epochs=1000``: 0.03 mm / 0.01° on the paper-size iiwa14): wall and CPU seconds, held-out
+errors against ground truth, per seed.
 
 Without ``--dataset`` the data are a synthetic iiwa14 (analytic DH, 30 motions × 443
 samples, exact same-instant rates) from the test helpers.
@@ -251,10 +257,29 @@ def _progress(method, t0):
     return report
 
 
+#: the one-model Adam recipe the default replaced (issue 19): ``compare``'s baseline
+ADAM_ONE_MODEL = {"optimizer": "adam", "ensemble_members": "1", "epochs": "1000"}
+
+
+def bench_compare(ts, gt, args):
+    """The default fit and the one-model Adam recipe, alternately per seed, same data."""
+    base = list(args.set)
+    print(f"{args.threads} torch thread(s), {_load()} at start")
+    for seed in range(args.seeds):
+        for label, extra in (("default", []), ("adam 1 model", ADAM_ONE_MODEL)):
+            one = argparse.Namespace(**{**vars(args), "seeds": 1, "json": None})
+            one.set = base + [f"{k}={v}" for k, v in dict(extra).items()]
+            one.first_seed = seed
+            print(f"-- {label} (seed {seed}): --set {' '.join(one.set) or '(none)'}", flush=True)
+            bench_fit(ts, gt, one)
+            print(f"   {_load()}", flush=True)
+
+
 def bench_fit(ts, gt, args):
     rows = []
+    first = getattr(args, "first_seed", 0)
     for method in args.methods.split(","):
-        for seed in range(args.seeds):
+        for seed in range(first, first + args.seeds):
             over = {"threads": args.threads}
             if args.epochs:
                 over["epochs"] = args.epochs
@@ -282,11 +307,12 @@ def bench_fit(ts, gt, args):
             }
             rows.append(row)
             print(
-                f"{method} seed {seed}: {s.epochs} epochs, wall {wall:.1f} s (CPU {cpu:.1f} s)"
+                f"{method} seed {seed}: {s.epochs} epochs ({s.optimizer}, "
+                f"{s.ensemble_members} member(s)), wall {wall:.1f} s (CPU {cpu:.1f} s)"
                 f" | tip mm mean "
-                f"{row['tip_mm']['mean']:.3f} median {row['tip_mm']['median']:.3f} p95 "
-                f"{row['tip_mm']['p95']:.3f} | orient deg median {row['orient_deg']['median']:.3f}"
-                f" p95 {row['orient_deg']['p95']:.3f} | eps_RPY median {row['eps_rpy_median']:.2e}"
+                f"{row['tip_mm']['mean']:.4g} median {row['tip_mm']['median']:.4g} p95 "
+                f"{row['tip_mm']['p95']:.4g} | orient deg median {row['orient_deg']['median']:.4g}"
+                f" p95 {row['orient_deg']['p95']:.4g} | eps_RPY median {row['eps_rpy_median']:.2e}"
                 f" | rate mm median {row['rate_mm_median']:.4f} | Jacobian rel. median pos "
                 f"{row['jac_pos']} rpy {row['jac_rpy']} all {row['jac_all']}",
                 flush=True,
@@ -470,7 +496,7 @@ def bench_stack(ts, args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("part", choices=("epoch", "fit", "call", "stack"))
+    p.add_argument("part", choices=("epoch", "fit", "call", "stack", "compare"))
     p.add_argument("--dataset", default=None)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=2)
@@ -497,6 +523,8 @@ def main():
         bench_epoch(ts, args)
     elif args.part == "stack":
         bench_stack(ts, args)
+    elif args.part == "compare":
+        bench_compare(ts, gt, args)
     else:
         bench_fit(ts, gt, args)
 

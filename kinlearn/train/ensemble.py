@@ -10,8 +10,10 @@ almost the same data (too little spread where data are missing).
 
 The members train as :class:`MembersJob`: one :class:`~kinlearn.train.job.SingleJob` per
 member (its own step rule, Adam or L-BFGS), stepped in turn inside the one loop, which
-keeps each member's checkpoints and checks each for divergence. (The arithmetic is not
-batched across members: the chain, the default kind, does not stack.)
+keeps each member's checkpoints and checks each for divergence. With ``optimizer="lm"``
+the members' Levenberg–Marquardt iterations are batched (one
+:class:`~kinlearn.train.lm.StackedLevenbergMarquardt` for all: one ``vmap`` over members,
+one batched solve); their Adam warm starts step in turn.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from kinlearn.data.training_set import TrainingSet
+from kinlearn.train.job import least_squares
 
 
 def member_seed(seed: int, k: int) -> int:
@@ -66,12 +69,24 @@ class _MemberCheckpoints:
 class MembersJob:
     """:class:`~kinlearn.train.loop.TrainingJob` of several one-member jobs, stepped in turn."""
 
-    def __init__(self, jobs: Sequence) -> None:
+    def __init__(self, jobs: Sequence, *, settings=None) -> None:
         self.jobs = list(jobs)
         self.seeds = [job.seeds[0] for job in self.jobs]
         self.n_rows = [job.n_rows[0] for job in self.jobs]
         self.steps_per_epoch = [job.steps_per_epoch[0] for job in self.jobs]
+        self.schedule_steps = [job.schedule_steps[0] for job in self.jobs]
         self.checkpoints = _MemberCheckpoints(self.jobs)
+        self.lm = None  # the members' LM iterations, batched
+        if settings is not None and all(job.lm is not None for job in self.jobs):
+            first = self.jobs[0]
+            self.lm = least_squares(
+                first.objective,
+                [job.net for job in self.jobs],
+                settings,
+                first.weights,
+                first.rate,
+                [job.generator for job in self.jobs],
+            )
 
     def shuffle(self) -> None:
         for job in self.jobs:
@@ -81,6 +96,8 @@ class MembersJob:
         return [job.step_rows(j)[0] if j < job.steps_per_epoch[0] else 0 for job in self.jobs]
 
     def step(self, j: int, lrs, active) -> list[float]:
+        if self.lm is not None and self.jobs[0].polishing:
+            return self.lm.step([job.train for job in self.jobs], active)
         return [
             job.step(j, [lr], [True])[0] if on else 0.0
             for job, lr, on in zip(self.jobs, lrs, active, strict=True)

@@ -26,7 +26,7 @@ import torch
 
 from kinlearn import __version__
 from kinlearn.data.training_set import TrainingSet
-from kinlearn.errors import DatasetError
+from kinlearn.errors import ConfigError, DatasetError
 from kinlearn.fileio import write_json
 from kinlearn.geometry.rotations import RPY_CONVENTION
 from kinlearn.model import kinds
@@ -137,7 +137,9 @@ def fit_ensemble(
                     generator=gen,
                 )
             )
-        runs, seconds = run_training(MembersJob(jobs), settings=settings, progress=progress)
+        runs, seconds = run_training(
+            MembersJob(jobs, settings=settings), settings=settings, progress=progress
+        )
         tensors = [objective.weights(job.net) for job in jobs]
     trange = training_range(train_ts)
     members = [
@@ -386,7 +388,14 @@ def _prepare(training_set: TrainingSet, *, method: str, settings: TrainSettings)
     kind = kinds.kind(settings.architecture)
     weights = settings.loss_weights(method)
     check_training_set(training_set)
-    return kind, kind.training_objective(), weights
+    objective = kind.training_objective()
+    if settings.optimizer == "lm" and not hasattr(objective, "residuals"):
+        raise ConfigError(
+            f"optimizer: lm needs a least-squares model kind (one with residuals); "
+            f"{settings.architecture!r} has none: use adam or lbfgs",
+            field="settings",
+        )
+    return kind, objective, weights
 
 
 def _rate_mode(settings: TrainSettings, weights: tuple[float, float, float]) -> str:

@@ -14,6 +14,11 @@ Step rules (``settings.optimizer``):
   from epoch to epoch); the schedule's learning rate is not used. A curvature model of a
   small smooth least-squares problem (the chain: hundreds of parameters) can take far
   fewer passes over the data than Adam's noisy steps.
+- ``"lm"``: a short Adam warm start, then Levenberg–Marquardt (:mod:`kinlearn.train.lm`,
+  for a kind whose objective gives its residuals): the first ``settings.lm_adam_epochs``
+  epochs are Adam's (the learning-rate schedule runs over those epochs only), every later
+  epoch is one LM iteration over all rows (one step; the other steps of the epoch have no
+  rows). The loss is the same; only the step differs.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import math
 
 import torch
 
+from kinlearn.train.lm import StackedLevenbergMarquardt
 from kinlearn.train.loop import Checkpoints
 
 
@@ -64,22 +70,38 @@ class SingleJob:
             self.bs = min(settings.batch_size, N)
         self.n_rows = [N]
         self.steps_per_epoch = [math.ceil(N / self.bs)]
+        self.schedule_steps = [settings.epochs * self.steps_per_epoch[0]]
+        self.epoch, self.adam_epochs, self.lm = 0, settings.epochs, None
+        if self.rule == "lm":
+            self.lm = least_squares(objective, [net], settings, weights, rate, [generator])
+            self.adam_epochs = min(settings.lm_adam_epochs, settings.epochs)
+            self.schedule_steps = [max(1, self.adam_epochs * self.steps_per_epoch[0])]
         self.checkpoints = Checkpoints(params, [objective.parts(net)])
         self._data = None
 
+    @property
+    def polishing(self) -> bool:
+        """In the LM phase of ``optimizer="lm"`` (one LM iteration per epoch)."""
+        return self.lm is not None and self.epoch > self.adam_epochs
+
     def shuffle(self) -> None:
-        if self.rule == "lbfgs":  # full batch: the order does not matter
+        self.epoch += 1
+        if self.rule == "lbfgs" or self.polishing:  # full batch: the order does not matter
             self._data = self.train
             return
         self._data = self.train.rows(torch.randperm(self.n_rows[0], generator=self.generator))
 
     def step_rows(self, j: int) -> list[int]:
         N = self.n_rows[0]
+        if self.polishing:
+            return [N if j == 0 else 0]
         return [max(0, min(self.bs, N - j * self.bs))]
 
     def step(self, j: int, lrs, active) -> list[float]:
         if self.rule == "lbfgs":
             return [self._lbfgs_step()]
+        if self.polishing:
+            return self.lm.step([self.train], [j == 0 and active[0]])
         batch = self._data.rows(slice(j * self.bs, (j + 1) * self.bs))
         for group in self.opt.param_groups:
             group["lr"] = lrs[0]
@@ -112,3 +134,16 @@ class SingleJob:
                     checkpoint_on=self.checkpoint_on,
                 )
             ]
+
+
+def least_squares(objective, nets, settings, weights, rate, generators):
+    """The LM step rule for ``nets`` (one architecture; the kind's objective gives
+    ``residuals``, checked by :func:`kinlearn.train.fitting._prepare`)."""
+    return StackedLevenbergMarquardt(
+        objective,
+        nets,
+        weights=weights,
+        rate=rate,
+        hessian_rows=settings.lm_rows,
+        generators=generators,
+    )

@@ -43,6 +43,9 @@ class TrainingJob(Protocol):
     seeds: Sequence[int]  # one member per seed
     n_rows: Sequence[int]  # training rows per member
     steps_per_epoch: Sequence[int]  # per member
+    # optional, per member: the steps the learning-rate schedule spans (default: epochs ×
+    # steps_per_epoch; a step rule whose Adam phase is shorter, such as "lm", sets it)
+    schedule_steps: Sequence[int]
 
     def shuffle(self) -> None:
         """Start an epoch: draw each member's order of its rows."""
@@ -101,7 +104,8 @@ def run_training(
     seeds = list(job.seeds)
     S = len(seeds)
     epochs = settings.epochs
-    schedules = [settings.lr_schedule(epochs * n) for n in job.steps_per_epoch]
+    spans = getattr(job, "schedule_steps", None) or [epochs * n for n in job.steps_per_epoch]
+    schedules = [settings.lr_schedule(n) for n in spans]
     n_steps = max(job.steps_per_epoch)
     best: list[dict[str, float]] = [{} for _ in seeds]
     validated = [False] * S

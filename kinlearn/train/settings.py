@@ -64,6 +64,7 @@ from kinlearn.model import kinds
 from kinlearn.model.cells.spec import ACTIVATIONS
 
 METHODS = ("augnet", "ffnet")
+OPTIMIZERS = ("adam", "lbfgs", "lm")
 METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
 
 #: The range of every numeric setting: (low, high, low included, high included). A value
@@ -91,6 +92,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "threads": (0, 256, True, True),
     "lbfgs_history": (1, 1000, True, True),
     "lbfgs_iterations": (1, 10_000, True, True),
+    "lm_adam_epochs": (0, 1_000_000, True, True),
+    "lm_rows": (1, 1_000_000, True, True),
     "ensemble_members": (1, 64, True, True),
     "train_row_stride": (1, 1000, True, True),
 }
@@ -105,6 +108,8 @@ WHOLE_NUMBERS = frozenset(
         "threads",
         "lbfgs_history",
         "lbfgs_iterations",
+        "lm_adam_epochs",
+        "lm_rows",
         "ensemble_members",
         "train_row_stride",
     )
@@ -169,10 +174,13 @@ class TrainSettings:
     # residuals ruin a squared derivative loss). None: every row, the paper exactly.
     rate_pitch_limit_deg: float | None = None
     epochs: int = 2000  # with optimizer="lbfgs": lbfgs_iterations L-BFGS iterations each
-    # the step rule (kinlearn.train.job): "adam" (minibatches) or "lbfgs" (full batch)
+    # the step rule (kinlearn.train.job): "adam" (minibatches), "lbfgs" (full batch) or
+    # "lm" (lm_adam_epochs of Adam, then one Levenberg–Marquardt iteration per epoch)
     optimizer: str = "adam"
     lbfgs_history: int = 20
     lbfgs_iterations: int = 10
+    lm_adam_epochs: int = 10
+    lm_rows: int = 200  # rows drawn per LM iteration for its Gauss–Newton matrix
     # members of the ensemble a fit trains (bootstraps of whole training motions,
     # kinlearn.train.ensemble); 1: one model, no uncertainty
     ensemble_members: int = 1
@@ -207,8 +215,8 @@ class TrainSettings:
             problems.append(f"architecture: {self.architecture!r} not in {kinds.names()}")
         if self.schedule not in ("cosine", "constant"):
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
-        if self.optimizer not in ("adam", "lbfgs"):
-            problems.append(f"optimizer: {self.optimizer!r} not in ('adam', 'lbfgs')")
+        if self.optimizer not in OPTIMIZERS:
+            problems.append(f"optimizer: {self.optimizer!r} not in {OPTIMIZERS}")
         if (
             min(self.lbfgs_history, self.lbfgs_iterations, self.ensemble_members) < 1
             or self.train_row_stride < 1

@@ -112,6 +112,10 @@ class ChainTargets:
     def __len__(self) -> int:
         return int(self.theta.shape[0])
 
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        """The fields in constructor order (``ChainTargets(*t.tensors())`` is ``t``)."""
+        return self.theta, self.dtheta, self.y, self.dy, self.rate_mask
+
     def rows(self, index: torch.Tensor | slice) -> ChainTargets:
         return ChainTargets(
             self.theta[index],
@@ -130,6 +134,29 @@ class ChainTargets:
             }
             for part, sl in (("position", slice(0, 3)), ("rotation", slice(3, 12)))
         }
+
+
+def chain_residuals(
+    net: ChainNet,
+    batch: ChainTargets,
+    *,
+    weights: tuple[float, float, float],
+    rate: str = "tangent",
+) -> torch.Tensor:
+    """Per row ``r_i (B, 33)``: √w1 (y − ŷ), √w2 (Δy − JΔθ) (masked rows 0), √w3 (RRᵀ − I);
+    ``mean_i ‖r_i‖²`` is :func:`chain_loss` (the rate block is left out when unused)."""
+    w1, w2, w3 = weights
+    if rate == "none" or w2 == 0:
+        out, jv = net(batch.theta), None
+    else:
+        out, jv = net.value_and_rate(batch.theta, batch.dtheta, mode=rate)
+    parts = [math.sqrt(w1) * (out - batch.y)]
+    if jv is not None:
+        parts.append(math.sqrt(w2) * (jv - batch.dy) * batch.rate_mask)  # mask: 0 or 1
+    R = out[:, 3:].reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=out.dtype)
+    parts.append(math.sqrt(w3) * (R @ R.transpose(1, 2) - eye).flatten(1))
+    return torch.cat(parts, -1)
 
 
 def chain_loss(
@@ -178,6 +205,10 @@ class ChainObjective:
 
     def loss(self, net: ChainNet, batch: ChainTargets, *, weights, rate: str) -> torch.Tensor:
         return chain_loss(net, batch, weights=weights, rate=rate)
+
+    def residuals(self, net: ChainNet, batch: ChainTargets, *, weights, rate: str):
+        """Per-row residuals whose mean squared norm is :meth:`loss` (for least squares)."""
+        return chain_residuals(net, batch, weights=weights, rate=rate)
 
     def validate(self, net: ChainNet, val: ChainTargets, *, weights, rate: str, checkpoint_on):
         vl = float(chain_loss(net, val, weights=weights, rate=rate))
