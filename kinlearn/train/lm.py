@@ -32,8 +32,13 @@ import math
 import torch
 from torch.func import functional_call, jacrev, vmap
 
+from kinlearn.errors import ConfigError
+
 #: damping: start, tries per iteration, floor of diag H
 LAMBDA0, TRIES, DIAG_FLOOR = 1e-3, 6, 1e-9
+#: the most parameters LM takes: its P × P matrix per member (float64) and O(P³) solve.
+#: The iiwa14's chain (rank 4) has 556; the soft robot's (rank 16, 2 harmonics) 12,400.
+MAX_PARAMETERS = 4096
 
 
 class _Residuals(torch.nn.Module):
@@ -58,6 +63,12 @@ class StackedLevenbergMarquardt:
         self.params = [list(net.parameters()) for net in self.nets]
         self.shapes = [p.shape for p in self.params[0]]
         self.sizes = [p.numel() for p in self.params[0]]
+        if sum(self.sizes) > MAX_PARAMETERS:
+            raise ConfigError(
+                f"optimizer: lm takes at most {MAX_PARAMETERS} parameters (a P x P matrix "
+                f"per member); this model has {sum(self.sizes)}: use adam",
+                field="settings",
+            )
         self.hessian_rows = hessian_rows
         self.generators = list(generators)
         self.lam = [LAMBDA0] * len(self.nets)

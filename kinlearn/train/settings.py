@@ -46,7 +46,10 @@ default stays one model until the fit is fast enough for the ensemble to cost no
 (issue #19). Cheaper members do not work here: on the iiwa14 (13,157 rows, 1 thread)
 members on every 4th row (``train_row_stride=4``, 4,000 steps each) reached 3 to 131 mm
 held out (the ensemble 34 mm, against 0.03 mm for one full model), and full-batch L-BFGS
-(``optimizer=lbfgs``, 400 iterations) 8 mm.
+(``optimizer=lbfgs``, 400 iterations) 8 mm. ``optimizer=lm`` (Adam warm start, then
+Levenberg–Marquardt, :mod:`kinlearn.train.lm`) fits one iiwa14 model as well as Adam in a
+sixth of the CPU time, but its bootstrap members generalise worse than one model on all the
+motions (figures: README), so the default stays one Adam-trained model.
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).

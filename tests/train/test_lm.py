@@ -114,3 +114,9 @@ def test_lm_needs_a_least_squares_kind():
     )
     with pytest.raises(ConfigError, match="optimizer: lm needs a least-squares"):
         fit(TS, settings=s, seed=0)
+
+
+def test_lm_refuses_a_model_too_large_for_its_matrix():
+    s = with_overrides(preset("default"), {"optimizer": "lm", "chain_rank": 16, "threads": 1})
+    with pytest.raises(ConfigError, match="lm takes at most 4096 parameters"):
+        fit(TS, settings=s, seed=0)
