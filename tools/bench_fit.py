@@ -24,7 +24,7 @@ architecture=cells``): training-loop seconds per epoch per seed, and the largest
 difference between the two ways (they train the same models). A chain preset is skipped:
 ``fit_seeds`` fits a chain's seeds one after another, there is no stack.
 
-``compare``: in one run, the default fit (``--preset``, with ``--set``) against the
+``compare``: in one run, a candidate fit (``--preset`` with ``--set``) against the
 one-model Adam recipe of earlier versions (``--set optimizer=adam ensemble_members=1
 epochs=1000``: 0.03 mm / 0.01° on the paper-size iiwa14): wall and CPU seconds, held-out
 errors against ground truth, per seed.
@@ -266,7 +266,7 @@ def bench_compare(ts, gt, args):
     base = list(args.set)
     print(f"{args.threads} torch thread(s), {_load()} at start")
     for seed in range(args.seeds):
-        for label, extra in (("default", []), ("adam 1 model", ADAM_ONE_MODEL)):
+        for label, extra in (("candidate", []), ("adam 1 model", ADAM_ONE_MODEL)):
             one = argparse.Namespace(**{**vars(args), "seeds": 1, "json": None})
             one.set = base + [f"{k}={v}" for k, v in dict(extra).items()]
             one.first_seed = seed
