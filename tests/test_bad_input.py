@@ -282,6 +282,8 @@ CASES: list[Case] = [
             ),
             ("batch_size=0", r"batch_size: 0 must be a finite number in \[1, 1e\+06\]$", "9 held"),
             ("threads=-1", r"threads: -1 must be a finite number in \[0, 256\]$", "9"),
+            ("lm_rows=0", r"lm_rows: 0 must be a finite number in \[1, 1e\+06\]$", "19"),
+            ("optimizer=newton", r"optimizer: 'newton' not in \('adam', 'lbfgs', 'lm'\)$", "19"),
             (
                 "position_layers=100000",
                 r"position_layers: \[100000\]: needs 1..8 layers of 1..1024 units$",
@@ -306,6 +308,24 @@ CASES: list[Case] = [
             "w2=0",
         ],
         r"^kinlearn fit: error: settings: w1 and w2 are both 0 for augnet: the loss has no data",
+    ),
+    Case(
+        "fit optimizer=lm on cells",
+        "19",
+        lambda e: [
+            "fit",
+            str(e.dataset),
+            "-o",
+            str(e.tmp / "m"),
+            "--epochs",
+            "1",
+            "--no-progress",
+            "--set",
+            "optimizer=lm",
+            "--set",
+            "architecture=cells",
+        ],
+        r"^kinlearn fit: error: settings: optimizer: lm needs a least-squares model kind",
     ),
     Case(
         "fit --epochs 0",
