@@ -74,6 +74,7 @@ class StackedLevenbergMarquardt:
         self.lam = [LAMBDA0] * len(self.nets)
         self.nu = [2.0] * len(self.nets)
         self.objective, self.weights, self.rate = objective, weights, rate
+        self.batch_type = None  # the objective's batch class (rebuilt from tensors per row)
 
     # -- flat parameters ------------------------------------------------------------
     def _flat(self, s: int) -> torch.Tensor:
