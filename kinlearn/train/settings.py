@@ -183,7 +183,7 @@ class TrainSettings:
     lbfgs_history: int = 20
     lbfgs_iterations: int = 10
     lm_adam_epochs: int = 10
-    lm_rows: int = 200  # rows drawn per LM iteration for its Gauss–Newton matrix
+    lm_rows: int = 100  # rows drawn per LM iteration for its Gauss–Newton matrix
     # members of the ensemble a fit trains (bootstraps of whole training motions,
     # kinlearn.train.ensemble); 1: one model, no uncertainty
     ensemble_members: int = 1
