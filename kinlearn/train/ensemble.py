@@ -13,7 +13,8 @@ member (its own step rule, Adam or L-BFGS), stepped in turn inside the one loop,
 keeps each member's checkpoints and checks each for divergence. With ``optimizer="lm"``
 the members' Levenberg–Marquardt iterations are batched (one
 :class:`~kinlearn.train.lm.StackedLevenbergMarquardt` for all: one ``vmap`` over members,
-one batched solve); their Adam warm starts step in turn.
+one batched solve; the arithmetic is per member, so no cheaper than one after another); their
+Adam warm starts step in turn.
 """
 
 from __future__ import annotations

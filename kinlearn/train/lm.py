@@ -23,6 +23,8 @@ which make ``H`` singular and the damping necessary).
 Several members of the same architecture (an ensemble) step together
 (:class:`StackedLevenbergMarquardt`): their parameters stacked on a leading axis, one
 ``vmap`` more, one batched solve; each keeps its own λ and accepts or refuses its own step.
+That saves calls, not arithmetic: the Jacobians and ``JᵀJ`` are per member, so five members
+cost five times one (tools/bench_fit.py and notes: no faster than one after another).
 """
 
 from __future__ import annotations
