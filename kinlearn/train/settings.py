@@ -49,7 +49,7 @@ held out (the ensemble 34 mm, against 0.03 mm for one full model), and full-batc
 (``optimizer=lbfgs``, 400 iterations) 8 mm. ``optimizer=lm`` (Adam warm start, then
 Levenberg–Marquardt, :mod:`kinlearn.train.lm`) fits one iiwa14 model as well as Adam in a
 sixth of the CPU time, but its bootstrap members generalise worse than one model on all the
-motions (figures: README), so the default stays one Adam-trained model.
+motions and some members stall (figures: README), so the default stays one Adam model.
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
