@@ -33,7 +33,9 @@ demo: setup
 test: setup system-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q
+	# two workers for the compute tests, then the wall-clock ones alone (tests/conftest.py)
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m 'not realtime'
+	$(BIN)/python -m pytest -q -m realtime
 
 lint: setup
 	$(BIN)/ruff check --fix .

@@ -333,6 +333,7 @@ def test_sample_merger_nearest_reading_and_invalid_marks():
         m.add_joint(JointSample(10.2, [np.nan, 0.0], valid=True))
 
 
+@pytest.mark.realtime
 def test_real_time_backend_is_paced_and_read_every_period(tmp_path, monkeypatch):
     """A real-time robot: commands paced at the control period, a reading after each."""
     from kinlearn.robots.lockstep_robot import LockstepRobot
