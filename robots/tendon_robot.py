@@ -87,7 +87,7 @@ class TendonOptions(StrictModel):
     tracker: MocapOptions = MocapOptions()
     clock_start: float = Field(0.0, ge=0, description="s, the robot clock when opened")
     history: float = Field(
-        120.0, gt=1, description="s of tip poses kept for the true pose at past instants"
+        900.0, gt=1, description="s of tip poses kept for the true pose at past instants"
     )
 
 

@@ -311,9 +311,9 @@ class Executor:
         finally:
             self.model = learned
         plan.tool = spec.tool
-        self._check_before_motion(spec, plan)
-        if d.feasible is not None:
+        if d.feasible is not None:  # before the checks: they see the commands sent
             self._into_feasible(plan, d, self.ik_box(d))
+        self._check_before_motion(spec, plan)
         problem = check_commands(d, plan.stream.position)
         if problem is None and d.feasible is not None:
             outside = np.flatnonzero(~d.feasible.contains(plan.stream.position))

@@ -42,8 +42,9 @@ def test_shipped_paths_load(name):
     if isinstance(spec.task, DesiredPath):
         assert spec.task.poses.shape == (spec.task.times.size, 6)
     else:
-        # the paper's 100 random targets; the lab arm's few poses around home
-        assert spec.task.targets.shape == (8 if spec.relative_to == "home" else 100, 6)
+        # the paper's 100 random targets; the lab arm's few poses around home; softtendon's 30
+        count = 8 if spec.relative_to == "home" else 30 if spec.robot == "softtendon" else 100
+        assert spec.task.targets.shape == (count, 6)
     assert np.all(
         np.isfinite(spec.task.poses if isinstance(spec.task, DesiredPath) else spec.task.targets)
     )
