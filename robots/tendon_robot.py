@@ -38,6 +38,7 @@ is the config's ``feasible_set``.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -85,6 +86,11 @@ class TendonOptions(StrictModel):
     )
     relaxation: RelaxationOptions = RelaxationOptions()
     tracker: MocapOptions = MocapOptions()
+    tracker_kind: Literal["mocap", "ideal"] = Field(
+        "mocap",
+        description="mocap: the tracker above; ideal: the tip site in the base frame, "
+        "read with the robot's state (noise.position_sigma / orientation_sigma)",
+    )
     clock_start: float = Field(0.0, ge=0, description="s, the robot clock when opened")
     history: float = Field(
         900.0, gt=1, description="s of tip poses kept for the true pose at past instants"
@@ -213,6 +219,7 @@ class TendonTruth(GroundTruth):
         self._relax = robot.options.relaxation
         self.geometry: MocapGeometry = robot.geometry
         self.clock: TrackerClock = robot.clock
+        self._ideal = robot.options.tracker_kind == "ideal"
         self._last: np.ndarray | None = None  # the command the private data settled at
 
     def _settle(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -235,7 +242,8 @@ class TendonTruth(GroundTruth):
         return P, R
 
     def fk(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.geometry.marker_in_tracker(*self.settled_base(theta))
+        P, R = self.settled_base(theta)
+        return (P, R) if self._ideal else self.geometry.marker_in_tracker(P, R)
 
     def geometric_jacobian(self, theta: np.ndarray):
         theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
@@ -265,8 +273,10 @@ class TendonTruth(GroundTruth):
         return Jp, Jw
 
     def pose_at(self, t) -> tuple[np.ndarray, np.ndarray]:
-        """True marker pose ``(N, 3)``, ``(N, 3, 3)`` at robot-clock instants ``t`` (s)."""
-        return self._robot.marker_at(np.atleast_1d(np.asarray(t, dtype=np.float64)))
+        """True marker pose ``(N, 3)``, ``(N, 3, 3)`` at robot-clock instants ``t`` (s)
+        (the tip site in the base frame with the ideal tracker)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        return self._robot.tip_at(t) if self._ideal else self._robot.marker_at(t)
 
     def backbone_strain(self, theta: np.ndarray) -> np.ndarray:
         """``(N, sections)`` the largest bending strain of each section's rod when settled."""
@@ -377,7 +387,8 @@ class TendonRobot(LockstepRobot):
             self._tracker.restart()
 
     def _tip_pose(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        P, R = self.marker_at(np.array([self._t]))
+        """The ideal tracker's reading: the tip site now, base frame."""
+        P, R = self.tip_at(np.array([self._t]))
         return P[0], R[0]
 
     # -- the recorded past ------------------------------------------------------------
@@ -420,8 +431,11 @@ class TendonRobot(LockstepRobot):
             self._truth = TendonTruth(self)
         return self._truth
 
-    def pose_sensor(self) -> MocapTracker:
-        """The simulated motion-capture tracker watching the marker on the distal disc."""
+    def pose_sensor(self):
+        """The simulated motion-capture tracker watching the marker on the distal disc (or,
+        ``tracker_kind: ideal``, the tip site read with the state, base frame)."""
+        if self.options.tracker_kind == "ideal":
+            return super().pose_sensor()
         if self._tracker is None:
             self._tracker = MocapTracker(
                 self, self.options.tracker, self.config.noise, stream=POSE_STREAM

@@ -12,7 +12,12 @@ from kinlearn.cli.main import main
 from kinlearn.collect.collector import collect
 from kinlearn.data.dataset import Dataset
 from kinlearn.errors import ConfigError
-from kinlearn.hal.registry import load_robot_config, shipped_ground_truth, shipped_paths
+from kinlearn.hal.registry import (
+    load_robot_config,
+    open_robot,
+    shipped_ground_truth,
+    shipped_paths,
+)
 
 # the tracker's true clock (robot.yaml: clock_offset + latency, drift): given, so three
 # short motions are enough here (the estimate needs longer ones: tools/bench_tendon.py)
@@ -77,3 +82,19 @@ def test_fit_and_plan_inside_the_feasible_set(dataset, tmp_path, capsys):
     assert np.all(stream >= lo - 1e-9) and np.all(stream <= hi + 1e-9)
     guard = json.loads((run / "metrics.json").read_text())["plan"]["guard"]
     assert not any(guard["outside_training_range"])
+
+
+def test_settled_samples_with_a_tracker_on_the_robots_clock(tmp_path):
+    """The robot-clock path (an ideal tracker read with the state) records settled samples
+    too: the same schedule, windows and labels."""
+    cfg = load_robot_config("softtendon")
+    opts = dict(cfg.backend_options, tracker_kind="ideal")
+    cfg = cfg.model_copy(update={"backend_options": opts})
+    ds = collect(cfg, tmp_path / "d", motions=1, samples_per_motion=30, seed=2)
+    assert ds.meta["pose_frame"] == "base" and ds.meta.get("time_alignment") is None
+    rec = ds.motion(0)
+    with open_robot(cfg) as handle:  # this config's truth: the tip site, base frame
+        settled, _ = handle.robot.ground_truth().fk(rec.theta_cmd)
+    e = np.linalg.norm(rec.position_raw[rec.pose_valid] - settled[rec.pose_valid], axis=1)
+    assert rec.pose_valid.all() and np.median(e) < 1e-4
+    assert np.allclose(np.diff(rec.robot_time), 0.3)
