@@ -27,6 +27,7 @@ from kinlearn.errors import ConfigError
 KINDS: dict[str, str] = {
     "cells": "kinlearn.model.cells:KIND",
     "chain": "kinlearn.model.chain:KIND",
+    "pcc": "kinlearn.model.pcc:KIND",
 }
 
 #: the kind of a model.json architecture that names none (format 1 wrote ``kind`` only

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -26,7 +27,7 @@ import torch
 
 from kinlearn import __version__
 from kinlearn.data.training_set import TrainingSet
-from kinlearn.errors import DatasetError
+from kinlearn.errors import ConfigError, DatasetError
 from kinlearn.fileio import write_json
 from kinlearn.geometry.rotations import RPY_CONVENTION
 from kinlearn.model import kinds
@@ -105,6 +106,11 @@ def fit_ensemble(
     on one split (seeded by ``seed``), its uncertainty calibrated on the split's
     calibration motions (:mod:`kinlearn.train.calibrate`). ``progress(member seed, …)``."""
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
+    if getattr(objective, "direct", False):
+        raise ConfigError(
+            f"{settings.architecture}: a directly fitted model has no ensemble",
+            field="settings.ensemble_members",
+        )
     M = settings.ensemble_members
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
@@ -271,6 +277,11 @@ def _fit_one(
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
+    if getattr(objective, "direct", False):
+        return _fit_direct(
+            kind, objective, training_set, method=method, settings=settings, weights=weights,
+            split=split, train_ts=train_ts, seed=seed,
+        )  # fmt: skip
     spec = objective.make_spec(train_ts, settings)
     with torch_threads(settings.threads):
         torch.manual_seed(seed)
@@ -306,6 +317,52 @@ def _fit_one(
         tensors=objective.weights(net),
         run=run,
         train_seconds=seconds,
+    )
+
+
+def _fit_direct(
+    kind, objective, training_set, *, method, settings, weights, split, train_ts, seed
+) -> FitResult:
+    """A kind fitted without the training loop (``objective.direct``: the PCC baseline's
+    least squares): its constants from the training rows, scored like every model."""
+    t0 = time.perf_counter()
+    spec, tensors, record = objective.fit(train_ts, settings=settings, seed=seed)
+    seconds = time.perf_counter() - t0
+    meta = {
+        **fit_meta(
+            training_set,
+            method=method,
+            seed=seed,
+            settings=settings,
+            weights=weights,
+            split=split,
+            train_seconds=seconds,
+        ),
+        "method": "least_squares",
+        "direct_fit": record,
+        "best_val_loss": None,
+    }
+    model = kind.evaluator.from_weights(
+        spec,
+        tensors,
+        robot_identity=training_set.robot_identity,
+        training_range=training_range(train_ts),
+        meta=meta,
+    )
+    if len(split["val"]):
+        meta["validation_measured"] = evaluate(model, training_set.subset(split["val"]))
+    test_metrics = evaluate(model, training_set.subset(split["test"]))
+    model.meta["metrics"] = {"test_measured": test_metrics}
+    return FitResult(
+        model=model,
+        method="least_squares",
+        seed=seed,
+        settings=settings,
+        history=[],
+        split=split,
+        test_metrics=test_metrics,
+        train_seconds=seconds,
+        meta=model.meta,
     )
 
 
