@@ -3,7 +3,11 @@
 - ``fit DATASET -o MODEL_DIR [--method augnet|ffnet] [--preset default|paper] [--seeds N]
   [--epochs N] [--set key=value ...]``: trains, saves one model folder per seed (plus
   ``summary.json`` for several seeds) and prints the test-set report, against the
-  simulator's ground truth when the dataset's robot is a shipped simulated one.
+  simulator's ground truth when the dataset's robot is a shipped simulated one. The default
+  preset chooses the model's form from the data (``form_selection``,
+  :mod:`kinlearn.train.form_selection`) unless the robot's ``model_hints`` or ``--set``
+  name it; ``--set architecture=pcc`` fits the constant-curvature baseline of a tendon
+  robot (:mod:`kinlearn.model.pcc`) by least squares.
 - ``eval MODEL DATASET [--json]``: the same report for any model on any dataset; for an
   ensemble also its calibration on the dataset's measured values (predicted against
   observed error, coverage of the 68 % and 95 % intervals) and the drift check: the
@@ -186,6 +190,20 @@ def _fit(args, dataset, overrides) -> int:
             f"{r.method} seed {r.seed}: {r.settings.epochs} epochs in {r.train_seconds:.1f} s"
             f" -> {s.folder}"
         )
+        form = r.meta.get("form_selection")
+        if form and form.get("selected"):
+            tried = "; ".join(
+                f"{c['form']} ({c['run']}): {c['val_tip_median_mm']:.3g} mm, "
+                f"{c['val_orientation_median_deg']:.3g} deg"
+                for c in form["candidates"]
+            )
+            print(
+                f"  form: {form['winner']}, chosen from the data in +{form['seconds']:.1f} s "
+                f"(fit {r.meta['fit_seconds_total']:.1f} s in all): {form['why']}; "
+                f"validation: {tried}"
+            )
+        elif form:
+            print(f"  form: not selected ({form['why']})")
         print(format_report(rep, title="  test set"))
         metrics = r.meta.get("metrics", {})
         unc = metrics.get("uncertainty_test_ground_truth") or metrics.get(

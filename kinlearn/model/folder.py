@@ -20,6 +20,12 @@ the members' tensors under ``member<k>.<name>`` (one shared architecture and
 normalisation), and ``ensemble: {members, calibration, …}`` in model.json (the
 uncertainty calibration: the distribution assumed and, per output, the fitted scale and
 floor). A format-1 folder (one model, no ``ensemble``) still loads.
+
+Format 3 adds ``form_selection``: how ``kinlearn fit`` chose the model's form from the data
+(:mod:`kinlearn.train.form_selection`: each candidate tried, its validation errors and
+score, the winner and why, the seconds it took), or why it did not (a form given by the
+robot's ``model_hints`` or ``--set``); and the ``pcc`` kind (:mod:`kinlearn.model.pcc`).
+Format-1 and -2 folders (no ``form_selection``) still load.
 """
 
 from __future__ import annotations
@@ -48,8 +54,8 @@ from kinlearn.model.trained import TrainedPoseModel
 log = logging.getLogger(__name__)
 
 FORMAT = "kinlearn-model"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 WEIGHTS = "model.safetensors"
 METADATA = "model.json"
 _META_HASH_KEY = "kinlearn_model_json_sha256"
@@ -102,6 +108,8 @@ def save_model(folder: str | Path, model: TrainedPoseModel, *, meta: dict) -> Pa
         "tensors": {name: list(t.shape) for name, t in sorted(tensors.items())},
         "meta": meta,
     }
+    if "form_selection" in meta:
+        doc["form_selection"] = meta["form_selection"]
     if ensemble:
         doc["ensemble"] = {
             "members": model.size,

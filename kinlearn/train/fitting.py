@@ -36,10 +36,11 @@ from kinlearn.model.pose_model import PoseModel
 from kinlearn.train.calibrate import fit_calibration, uncertainty_report
 from kinlearn.train.ensemble import MembersJob, bootstrap_rows, member_seed
 from kinlearn.train.evaluate import evaluate
+from kinlearn.train.form_selection import choose_form
 from kinlearn.train.job import SingleJob
 from kinlearn.train.loop import MemberRun, SeedProgress, run_training
 from kinlearn.train.seeds import StackJob
-from kinlearn.train.settings import TrainSettings, with_overrides
+from kinlearn.train.settings import FORM_KEYS, TrainSettings, with_overrides
 from kinlearn.train.settings import preset as get_preset
 from kinlearn.train.split import check_training_set, split_indices, split_motions
 
@@ -89,9 +90,57 @@ def fit(
     """Train one seed of ``settings.architecture`` on ``training_set``: the model and its
     test metrics. :func:`fit_seeds` trains several."""
     cb = None if progress is None else (lambda _seed, *a: progress(*a))
-    if settings.ensemble_members > 1:
-        return fit_ensemble(training_set, method=method, settings=settings, seed=seed, progress=cb)
-    return _fit_one(training_set, method=method, settings=settings, seed=seed, progress=cb)
+    record, result = None, None
+    if settings.form_selection == "auto":
+        members = settings.ensemble_members
+        settings, record, result = _choose(
+            training_set, method=method, settings=settings, seed=seed, progress=cb
+        )
+        settings = replace(settings, ensemble_members=members)
+        if members > 1:
+            result = None
+    if result is None and settings.ensemble_members > 1:
+        result = fit_ensemble(
+            training_set, method=method, settings=settings, seed=seed, progress=cb
+        )
+    elif result is None:
+        result = _fit_one(training_set, method=method, settings=settings, seed=seed, progress=cb)
+    return _with_selection(result, record)
+
+
+def _choose(
+    training_set: TrainingSet,
+    *,
+    method: str,
+    settings: TrainSettings,
+    seed: int,
+    progress: SeedProgress | None,
+):
+    """The form chosen from the data (:func:`kinlearn.train.form_selection.choose_form`):
+    ``(settings, record, the winner's one-model result or None)``."""
+    check_training_set(training_set)
+
+    def train(ts, *, method, settings, seed, full):
+        # progress for the first candidate's full run only (one bar per seed); the
+        # winner's, if another, is logged
+        cb = progress if full == 1 else None
+        if full == 2:
+            log.info("training the chosen form in full (%d epochs)", settings.epochs)
+        return _fit_one(ts, method=method, settings=settings, seed=seed, progress=cb)
+
+    return choose_form(training_set, method=method, settings=settings, seed=seed, train=train)
+
+
+def _with_selection(result: FitResult, record: dict | None) -> FitResult:
+    """The selection's record in the result's metadata (model.json ``form_selection``) and
+    its seconds in the fit's total (``fit_seconds_total``)."""
+    if record is not None:
+        result.meta["form_selection"] = record
+        if record.get("selected"):
+            result.meta["settings"]["form_selection"] = "auto"
+    extra = (record or {}).get("seconds", 0.0)
+    result.meta["fit_seconds_total"] = result.train_seconds + extra
+    return result
 
 
 def fit_ensemble(
@@ -236,9 +285,26 @@ def fit_seeds(
         raise ValueError(f"repeated seeds in {seeds}")
     if stack_size is not None and stack_size < 1:
         raise ValueError("stack_size must be >= 1")
+    # the form is chosen once, on the first seed's split, for every seed
+    record, first = None, []
+    if settings.form_selection == "auto":
+        members = settings.ensemble_members
+        settings, record, result = _choose(
+            training_set, method=method, settings=settings, seed=seeds[0], progress=progress
+        )
+        settings = replace(settings, ensemble_members=members)
+        if members == 1 and result is not None:
+            first, seeds = [_with_selection(result, record)], seeds[1:]
+            if not seeds:
+                return first
     if settings.ensemble_members > 1:
         return [
-            fit_ensemble(training_set, method=method, settings=settings, seed=k, progress=progress)
+            _with_selection(
+                fit_ensemble(
+                    training_set, method=method, settings=settings, seed=k, progress=progress
+                ),
+                record,
+            )
             for k in seeds
         ]
     objective = kinds.kind(settings.architecture).training_objective()
@@ -263,7 +329,7 @@ def fit_seeds(
             results += _fit_stack(
                 training_set, method=method, settings=settings, seeds=chunk, progress=progress
             )
-    return results
+    return first + [_with_selection(r, record) for r in results]
 
 
 def _fit_one(
@@ -595,8 +661,18 @@ def train_dataset(
         raise DatasetError("seeds must be >= 1", field="--seeds")
     dataset = Dataset.open(dataset_path)
     hints = model_hints(dataset.meta, file=Path(dataset_path) / "meta.json")
+    auto = get_preset(preset).form_selection == "auto"
     settings = with_overrides(get_preset(preset), {**hints, **(overrides or {})})
     settings.loss_weights(method)  # validates the method name early
+    given = sorted(set(hints) | (set(overrides or {}) & FORM_KEYS))
+    given_note = None
+    if given and auto and settings.form_selection == "off":
+        # a form the robot's description or the user names is trained as given
+        given_note = {
+            "selected": False,
+            "why": "the form was given: "
+            + ", ".join(f"{k} ({'robot model_hints' if k in hints else '--set'})" for k in given),
+        }
     ts = dataset.training_set(smoothed=True)
     if not ts.checksum:
         ts = replace(ts, checksum=str(getattr(dataset, "checksum", "")))
@@ -609,6 +685,8 @@ def train_dataset(
         stack_size=stack_size,
     )
     for result in results:
+        if given_note is not None:
+            result.meta["form_selection"] = given_note
         if ground_truth is not None:
             test = ts.subset(result.split["test"])
             report = evaluate(result.model, test, ground_truth=ground_truth)

@@ -93,6 +93,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "lbfgs_iterations": (1, 10_000, True, True),
     "ensemble_members": (1, 64, True, True),
     "train_row_stride": (1, 1000, True, True),
+    "form_screen_steps": (1, 1_000_000, True, True),
 }
 WHOLE_NUMBERS = frozenset(
     (
@@ -107,9 +108,24 @@ WHOLE_NUMBERS = frozenset(
         "lbfgs_iterations",
         "ensemble_members",
         "train_row_stride",
+        "form_screen_steps",
     )
 )
 OPTIONAL = frozenset(("w1", "w2", "rate_pitch_limit_deg"))  # None: by method / every row
+#: settings that name a form: an override of any of them (``--set``, the robot's
+#: ``model_hints``, :func:`with_overrides`) turns ``form_selection`` off, unless
+#: ``form_selection`` itself is given
+FORM_KEYS = frozenset(
+    (
+        "architecture",
+        "chain_rank",
+        "chain_columns",
+        "chain_harmonics",
+        "chain_order",
+        "position_layers",
+        "angle_layers",
+    )
+)
 MAX_LAYER_WIDTH = 1024  # per layer of an MLP cell
 MAX_LAYERS = 8  # hidden layers of an MLP cell
 
@@ -198,6 +214,11 @@ class TrainSettings:
     # `--set threads=1`: with 2 threads and the other core taken, an epoch took 7-20x longer
     # (OpenMP workers spin-waiting); tools/reproduce.py runs its processes on 1 thread each.
     threads: int = 2
+    # "auto": choose the form (architecture, chain rank, harmonics, order) from the data
+    # by short runs of a generic list of candidates scored on the validation motions
+    # (kinlearn.train.form_selection); "off": train the form these settings name
+    form_selection: str = "off"
+    form_screen_steps: int = 1500  # optimiser steps of each candidate's short run
 
     def __post_init__(self):
         problems = [p for p in _range_problems(self) if p]
@@ -216,6 +237,8 @@ class TrainSettings:
             problems.append(
                 "lbfgs_history, lbfgs_iterations, ensemble_members, train_row_stride: >= 1"
             )
+        if self.form_selection not in ("auto", "off"):
+            problems.append(f"form_selection: {self.form_selection!r} not in ('auto', 'off')")
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
         if self.checkpoint_on not in ("value", "loss"):
@@ -303,6 +326,7 @@ PRESETS: dict[str, TrainSettings] = {
         calib_fraction=0.1,
         val_split="motion",
         rate_pitch_limit_deg=75.0,
+        form_selection="auto",
     ),
     "paper": TrainSettings(
         position_layers=None,
@@ -361,4 +385,6 @@ def with_overrides(settings: TrainSettings, overrides: dict[str, object] | None)
             )
         current = getattr(settings, key)
         changes[key] = _parse_value(key, value, current) if isinstance(value, str) else value
+    if set(changes) & FORM_KEYS and "form_selection" not in changes:
+        changes["form_selection"] = "off"  # a named form is trained as named
     return dataclasses.replace(settings, **changes)

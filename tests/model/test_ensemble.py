@@ -75,7 +75,7 @@ def test_ensemble_folder_round_trip_and_format_1_still_loads(tmp_path, monkeypat
     ens = ensemble(scale=1e-3, members=3, calibration=cal)
     save_model(tmp_path / "ens", ens, meta={"dataset_checksum": "x"})
     doc = json.loads((tmp_path / "ens" / "model.json").read_text())
-    assert doc["format_version"] == 2 and doc["ensemble"]["members"] == 3
+    assert doc["format_version"] == 3 and doc["ensemble"]["members"] == 3
     assert "member2.chain.G" in doc["tensors"]
     back = load_model(tmp_path / "ens")
     assert isinstance(back, EnsemblePoseModel) and back.size == 3
