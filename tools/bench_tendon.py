@@ -91,8 +91,8 @@ def cmd_heldout(a) -> int:
         path = base / "data"
         t0 = time.perf_counter()
         subprocess.run(
-            [str(Path(sys.executable).parent / "kinlearn"), "collect", "--robot", ROBOT, "-o", str(path),
-             "--motions", str(a.motions), "--force"],
+            [str(Path(sys.executable).parent / "kinlearn"), "collect", "--robot", ROBOT,
+             "-o", str(path), "--motions", str(a.motions), "--force"],
             check=True,
         )  # fmt: skip
         print(f"collect: {time.perf_counter() - t0:.0f} s wall")
