@@ -50,7 +50,7 @@ def _double_angle_set(motions: int = 8, samples: int = 60) -> TrainingSet:
     )
 
 
-SMALL = {"threads": 1, "epochs": 300, "eval_every": 10, "form_screen_steps": 150}
+SMALL = {"threads": 1, "epochs": 1000, "eval_every": 20, "form_screen_steps": 150}
 
 
 def test_the_selection_picks_the_form_that_holds_the_data_and_records_why(tmp_path):
