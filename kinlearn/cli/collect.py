@@ -64,6 +64,14 @@ def register(sub) -> None:
         "time + SHIFT (s: clock offset + latency) + DRIFT x robot time",
     )
     p.add_argument(
+        "--settle",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="quasi-static robot (e.g. softtendon): hold each sample's command this long before "
+        "the sample (default and minimum: its quasi_static.settle_time)",
+    )
+    p.add_argument(
         "--workers",
         type=int,
         default=2,
@@ -140,6 +148,7 @@ def run_collect(args) -> int:
             excitation=args.excitation,
             tracker_clock=None if args.tracker_clock is None else tuple(args.tracker_clock),
             workers=args.workers,
+            settle=args.settle,
         )
     finally:
         bar.close()
@@ -180,8 +189,19 @@ def summary_text(dataset, *, elapsed: float | None = None) -> str:
         f" R from {meta['calibration_file']}",
         f"checksum:    {dataset.checksum[:16]}",
     ]
+    qs = meta.get("quasi_static")
+    if qs:
+        speeds = [m["settled"]["tip_speed_max"] for m in meta["motions"] if m.get("settled")]
+        above = sum(m["settled"]["above_tolerance"] or 0 for m in meta["motions"])
+        lines.append(
+            f"settled:     held {qs['settle'] * 1000:g} ms at every sample (robot's settle time "
+            f"{qs['settle_time'] * 1000:g} ms); tip speed max "
+            f"{max((v for v in speeds if v is not None), default=float('nan')) * 1000:.3g} mm/s, "
+            f"{above} samples above {qs['tip_speed_tolerance'] * 1000:g} mm/s (no label)"
+        )
     if elapsed is not None and n_samples:
-        robot_time = n_samples * meta["sample_period"]
+        settled = [m["settled"]["robot_seconds"] for m in meta["motions"] if m.get("settled")]
+        robot_time = sum(settled) if settled else n_samples * meta["sample_period"]
         lines.append(
             f"time:        {elapsed:.1f} s wall for {robot_time:.0f} s of robot time "
             f"({n_samples / max(elapsed, 1e-9):.0f} samples/s)"

@@ -49,7 +49,8 @@ from kinlearn.collect import own_clock
 from kinlearn.collect.contact_checker import ContactChecker
 from kinlearn.collect.excitation import Excitation, ExcitationMotion, ExcitationSettings
 from kinlearn.collect.progress import CollectProgress, ProgressCallback
-from kinlearn.collect.sample_merger import SampleMerger
+from kinlearn.collect.sample_merger import MergedSamples, SampleMerger
+from kinlearn.collect.sample_schedule import SampleSchedule, tip_speed
 from kinlearn.collect.time_alignment import (
     AlignmentSettings,
     estimate_clock,
@@ -121,6 +122,7 @@ class Collector:
         observer=None,
         workers: int = 2,
         processing: own_clock.TrackerProcessing | None = None,
+        settle: float | None = None,
     ) -> None:
         if motions < 1:
             raise ConfigError("must be at least 1", field="motions")
@@ -146,14 +148,22 @@ class Collector:
             self.description, self.excitation_settings, seed=self.seed, free=self.checker
         )
         self.ticks_per_sample = r = self.excitation.ticks_per_sample
-        # Readings per sample period the smoother sees: the largest divisor of the ticks
-        # per sample up to max_readings_per_sample (iiwa14: 20 ticks -> 10, every 10 ms).
-        self.readings_per_sample = max(
-            d for d in range(1, min(r, max(1, max_readings_per_sample)) + 1) if r % d == 0
-        )
-        self.smoother = RtsSmoother(
-            config.sample_period / self.readings_per_sample, self.smoother_settings
-        )
+        self.quasi_static = config.quasi_static
+        self.settle = self._settle(settle)
+        if self.quasi_static is None:
+            # Readings per sample period the smoother sees: the largest divisor of the ticks
+            # per sample up to max_readings_per_sample (iiwa14: 20 ticks -> 10, every 10 ms).
+            m = max(d for d in range(1, min(r, max(1, max_readings_per_sample)) + 1) if r % d == 0)
+            self.schedule = SampleSchedule.plain(self.samples_per_motion, r, m)
+            smoother_period = config.sample_period / m
+        else:  # settled samples: wait at each, smooth only them, along the path (module doc)
+            hold = round(self.settle / config.control_period)
+            self.schedule = SampleSchedule.settled(self.samples_per_motion, r, hold)
+            smoother_period = config.sample_period
+        self.readings_per_sample = self.schedule.readings_per_sample
+        #: s of robot time between readings on the grid
+        self.reading_period = self.schedule.stride * config.control_period
+        self.smoother = RtsSmoother(smoother_period, self.smoother_settings)
         # The tracker: one that reads with the robot's state (merged by time stamp), or one
         # with its own clock (motion capture: recorded raw, aligned, then smoothed).
         with open_robot(config) as probe:  # built, not connected
@@ -161,6 +171,13 @@ class Collector:
             self.pose_frame = probe.sensor.frame
             probe_realtime = bool(probe.robot.realtime)
         self.tracker_clock = tracker_clock  # (shift s, drift) given instead of estimated
+        if alignment is None and self.quasi_static is not None:
+            # the coarse line, on speeds over 50 ms (a slow robot's are in the tracker's noise
+            # at one frame), trusted to a tenth of the settled window's guard
+            guard = 0.25 * self.settle
+            alignment = AlignmentSettings(
+                joint_fit=False, speed_frames=6, max_scatter=0.1 * guard, max_sigma=0.1 * guard
+            )
         self.alignment = alignment or AlignmentSettings()
         self.gating = GatingSettings()
         self.processing = processing or own_clock.TrackerProcessing()
@@ -168,6 +185,32 @@ class Collector:
         self.lockstep = not probe_realtime
         # motions recorded side by side: lockstep simulators only (a real robot is one)
         self.workers = 1 if (not self.lockstep or observer is not None) else max(1, workers)
+
+    def _settle(self, settle: float | None) -> float:
+        """The settle wait (s): the robot's ``quasi_static.settle_time`` unless given; a wait
+        shorter than that would record transients as kinematics and is refused."""
+        qs, period = self.quasi_static, self.config.control_period
+        if qs is None:
+            if settle:
+                raise ConfigError(
+                    "a settle wait is for a quasi-static robot (quasi_static in its config)",
+                    field="settle",
+                )
+            return 0.0
+        value = qs.settle_time if settle is None else float(settle)
+        if not np.isfinite(value) or value < qs.settle_time - 1e-9:
+            raise ConfigError(
+                f"{value:g} s is shorter than the robot's settle time {qs.settle_time:g} s "
+                "(quasi_static.settle_time): the samples would record transients as kinematics",
+                field="settle",
+            )
+        ticks = value / period
+        if abs(ticks - round(ticks)) > 1e-6:
+            raise ConfigError(
+                f"{value:g} s is not a whole number of control periods ({period:g} s)",
+                field="settle",
+            )
+        return value
 
     # -- meta -------------------------------------------------------------------------
     def settings(self) -> dict:
@@ -203,6 +246,7 @@ class Collector:
                 "home": d.home.tolist(),
             },
             "merge": self._merge_settings(),
+            "quasi_static": self._quasi_static_settings(),
             "smoother": {
                 **self.smoother_settings.to_dict(),
                 "rate": "smoothed velocity x sample_period, same sample for every channel",
@@ -216,6 +260,24 @@ class Collector:
                     "quaternion_sigma": cal.quaternion_sigma,
                 },
             },
+        }
+
+    def _quasi_static_settings(self) -> dict | None:
+        qs = self.quasi_static
+        if qs is None:
+            return None
+        return {
+            "settle": self.settle,
+            "settle_time": qs.settle_time,
+            "tip_speed_tolerance": qs.tip_speed,
+            **self.schedule.to_dict(),
+            "robot_time_per_sample": self.schedule.period * self.config.control_period,
+            "stream": "per sample: the path's moves, then its command held `settle` s; the "
+            "sample is the reading at the end of the hold",
+            "tip_speed": "norm of the least-squares slope of the tip position over the last "
+            "half of the hold; a sample above the tolerance is no label",
+            "rates": "smoothed across the settled samples along the path (t = k x "
+            "sample_period), not in robot time",
         }
 
     def _merge_settings(self) -> dict:
@@ -287,8 +349,8 @@ class Collector:
         """Drive motion ``index`` and return its record and its meta summary."""
         motion = self.excitation.motion(index)
         cfg = self.motion_config(index)
-        N, r, m = self.samples_per_motion, self.ticks_per_sample, self.readings_per_sample
-        stride = r // m
+        N, sched = self.samples_per_motion, self.schedule
+        stride, period = sched.stride, sched.period
         with open_robot(cfg) as handle:
             robot, sensor = handle.robot, handle.sensor
             self.start_motion(robot, sensor, motion)
@@ -317,8 +379,8 @@ class Collector:
                     merger = SampleMerger(
                         self.description.dof,
                         t0=js.t,
-                        sample_period=self.config.sample_period / m,
-                        num_samples=(N - 1) * m + 1,
+                        sample_period=self.reading_period,
+                        num_samples=sched.num_readings,
                         tolerance=0.5 * self.config.control_period,
                     )
                     merger.context = f"motion {index}: "
@@ -328,23 +390,34 @@ class Collector:
                     # instant's pose still lands if it arrived after this read.
                 else:
                     merge_new()
-                if progress is not None and k % r == 0:
-                    progress(CollectProgress("sample", index, self.motions, k // r + 1, N))
+                if progress is not None and k % period == sched.hold % period:
+                    done = (k - sched.hold) // period + 1
+                    progress(CollectProgress("sample", index, self.motions, done, N))
 
-            self._stream(robot, motion.theta, on_tick)
+            self._stream(robot, sched.stream(motion.theta), on_tick)
             if realtime and merger is not None:
                 time.sleep(3 * self.config.control_period)  # the last cycles' late poses
                 merge_new()
             robot.deactivate()
         assert merger is not None
-        record = self._record(index, motion, merger)
+        grid = merger.t0 + np.arange(sched.num_readings) * self.reading_period
+        record = self._record(index, motion, merger, grid)
         summary = self._summary(motion, record)
         return record, summary
 
-    def _record(self, index: int, motion: ExcitationMotion, merger: SampleMerger) -> MotionRecord:
-        """Smooth the readings (all of them, at the reading grid) and keep the sample instants."""
+    def _record(
+        self, index: int, motion: ExcitationMotion, merger: SampleMerger, grid: np.ndarray
+    ) -> MotionRecord:
+        """Smooth the readings (all of them, at the reading grid; a quasi-static robot's
+        settled ones only) and keep the sample instants. ``grid``: the readings' robot-clock
+        instants."""
         fine = merger.result()
+        rows = self.schedule.sample_rows()
+        windows = self.schedule.hold_rows()
+        speed = tip_speed(grid, fine.position, fine.pose_valid, windows)
         m = self.readings_per_sample
+        if self.quasi_static is not None:
+            fine, m = _settled_of(fine, rows, windows), 1
         h = self.config.sample_period
         cal = self.calibration
         n = self.description.dof
@@ -371,6 +444,11 @@ class Collector:
         rate = np.concatenate([out.rate[:, : n + 3], rpy_rate], axis=1)
         N = self.samples_per_motion
         at = slice(None, None, m)  # the sample instants on the reading grid
+        pose_valid = fine.pose_valid[at].copy()
+        if self.quasi_static is None:  # the tip's speed at the sample, from the smoother
+            speed = np.linalg.norm(rate[at, n : n + 3], axis=1)
+        else:  # a label only where the tip was still
+            pose_valid &= speed <= self.quasi_static.tip_speed
         return MotionRecord(
             index=int(index),
             t=np.arange(N) * h,
@@ -378,7 +456,7 @@ class Collector:
             theta_valid=fine.theta_valid[at].copy(),
             position_raw=fine.position[at].copy(),
             rpy_raw=fine.rpy[at].copy(),
-            pose_valid=fine.pose_valid[at].copy(),
+            pose_valid=pose_valid,
             align_theta=fine.align_theta[at].copy(),
             align_pose=fine.align_pose[at].copy(),
             theta_cmd=np.ascontiguousarray(motion.sample_theta),
@@ -391,6 +469,8 @@ class Collector:
             drpy=rate[at, n + 3 :] * h,
             q_theta=out.q[:n].copy(),
             q_pose=out.q[n:].copy(),
+            robot_time=grid[rows].copy(),
+            tip_speed=speed,
         )
 
     def _summary(self, motion: ExcitationMotion, record: MotionRecord) -> dict:
@@ -398,7 +478,20 @@ class Collector:
             a = a[np.isfinite(a)]
             return float(np.max(np.abs(a))) if a.size else None
 
+        finite = record.tip_speed[np.isfinite(record.tip_speed)]
+        qs = self.quasi_static
+        settled = {
+            "tip_speed_median": float(np.median(finite)) if finite.size else None,
+            "tip_speed_max": float(np.max(finite)) if finite.size else None,
+            "above_tolerance": None
+            if qs is None
+            else int(np.sum(~(record.tip_speed <= qs.tip_speed))),
+            "robot_seconds": float(
+                record.robot_time[-1] - record.robot_time[0] + self.config.control_period
+            ),
+        }
         return {
+            "settled": settled,
             "samples": record.num_samples,
             "valid": int(record.valid.sum()),
             "theta_valid": int(record.theta_valid.sum()),
@@ -549,6 +642,7 @@ def collect(
     alignment: AlignmentSettings | None = None,
     workers: int = 2,
     processing: own_clock.TrackerProcessing | None = None,
+    settle: float | None = None,
 ) -> Dataset:
     """Record a dataset (see the module docstring); returns it opened and validated.
 
@@ -561,7 +655,9 @@ def collect(
     ``out_dir/damaged/`` (:class:`kinlearn.data.writer.DatasetWriter`).
     With an own-clock tracker: ``tracker_clock = (shift, drift)`` gives its clock instead
     of estimating it (``alignment``: the estimator's settings); ``workers`` motions are
-    recorded side by side on a lockstep simulator with an own-clock tracker.
+    recorded side by side on a lockstep simulator with an own-clock tracker. ``settle``
+    (s; quasi-static robots only, default and minimum their ``quasi_static.settle_time``):
+    the wait at every sample (:mod:`kinlearn.collect.sample_schedule`).
     """
     config = robot_config
     if not isinstance(config, RobotConfig):
@@ -584,7 +680,45 @@ def collect(
         alignment=alignment,
         workers=workers,
         processing=processing,
+        settle=settle,
     )
     return collector.run(
         out_dir, resume=resume, force=force, rerecord_damaged=rerecord_damaged, progress=progress
+    )
+
+
+def _settled_of(fine: MergedSamples, rows: np.ndarray, windows: list) -> MergedSamples:
+    """A quasi-static robot's samples: per sample the mean of the readings in its settled
+    window (valid only if every one is; rotations as the sign-aligned quaternion mean),
+    the alignment errors of the reading at the sample instant."""
+    from kinlearn.geometry.quaternions import matrix_from_quat
+
+    N, n = len(rows), fine.theta.shape[1]
+    theta, position = np.full((N, n), np.nan), np.full((N, 3), np.nan)
+    rotation = np.full((N, 3, 3), np.nan)
+    theta_valid, pose_valid = np.zeros(N, bool), np.zeros(N, bool)
+    for k, idx in enumerate(windows):
+        if fine.theta_valid[idx].all():
+            theta_valid[k] = True
+            theta[k] = fine.theta[idx].mean(axis=0)
+        if fine.pose_valid[idx].all():
+            pose_valid[k] = True
+            position[k] = fine.position[idx].mean(axis=0)
+            q = quat_from_matrix(fine.rotation[idx])
+            q = np.where((q @ q[0])[:, None] < 0, -q, q).mean(axis=0)
+            rotation[k] = matrix_from_quat(q / np.linalg.norm(q))
+    rpy = np.full((N, 3), np.nan)
+    if pose_valid.any():
+        from kinlearn.geometry.rotations import rpy_from_matrix
+
+        rpy[pose_valid] = rpy_from_matrix(rotation[pose_valid])
+    return MergedSamples(
+        theta=theta,
+        theta_valid=theta_valid,
+        align_theta=fine.align_theta[rows],
+        position=position,
+        rpy=rpy,
+        rotation=rotation,
+        pose_valid=pose_valid,
+        align_pose=fine.align_pose[rows],
     )

@@ -16,7 +16,8 @@ pose is free, so the search ends). No dwell: every sample moves, and most joints
 together along curved paths, which covers the space between motions better than
 rest-to-rest straight lines.
 
-``method = "waypoints"``: Ruckig-connected random waypoints. Connecting random targets
+``method = "waypoints"``: Ruckig-connected random waypoints (inside the robot's feasible set if it
+has one, :meth:`kinlearn.hal.feasible_set.FeasibleSet.draw`). Connecting random targets
 with Ruckig's jerk-limited, time-optimal profiles gives
 
 - every position, velocity, acceleration and jerk limit by construction
@@ -206,6 +207,12 @@ class Excitation:
         self.low = description.lower + settings.margin * span
         self.high = description.upper - settings.margin * span
         self.home = np.clip(description.home, description.lower, description.upper)
+        # a robot with a feasible set (kinlearn.hal.feasible_set): waypoints are drawn inside
+        # it, shrunk by the margin, so every straight segment between them stays inside
+        fs = description.feasible
+        self.feasible = None if fs is None else fs.shrunk(settings.margin)
+        if fs is not None and not fs.contains(self.home):
+            raise ConfigError("the home pose is outside the robot's feasible set", field="home")
         self.duration = (settings.samples_per_motion - 1) * settings.sample_period
         self._n = description.dof
         self._otg = Ruckig(self._n)
@@ -248,6 +255,15 @@ class Excitation:
         s = np.linspace(0.0, 1.0, steps + 1)[1:, None]
         return bool(np.all(self.free(a + s * (b - a))))
 
+    def _segment_feasible(self, seg: Trajectory) -> bool:
+        """The segment inside the robot's feasible set (Ruckig falls back from phase to
+        time synchronisation when it must, and then the segment is no straight line)."""
+        if self.feasible is None:
+            return True
+        ts = np.linspace(0.0, seg.duration, 41)
+        theta = np.array([seg.at_time(t)[0] for t in ts])
+        return bool(np.all(self.description.feasible.contains(theta, tol=0.0)))
+
     # -- motions --------------------------------------------------------------------
     def motion(self, index: int) -> ExcitationMotion:
         """Motion ``index`` (deterministic in ``(seed, index)``)."""
@@ -285,7 +301,12 @@ class Excitation:
         raise RuntimeFailure(f"excitation motion {index}: no contact-free cosine motion found")
 
     def _stream_free(self, theta: np.ndarray) -> bool:
-        """Check the commands at a step of at most ``check_step`` per control."""
+        """Check the commands at a step of at most ``check_step`` per control (and every one
+        against the feasible set, if the robot has one)."""
+        if self.feasible is not None and not np.all(
+            self.description.feasible.contains(theta, tol=1e-12)
+        ):
+            return False
         if self.free is None:
             return True
         step = float(np.max(np.abs(np.diff(theta, axis=0)))) if len(theta) > 1 else 0.0
@@ -414,7 +435,10 @@ class Excitation:
                 # Later attempts draw closer to the current point: shorter segments fit
                 # into the remaining time and are less likely to hit something.
                 shrink = 1.0 - attempt / st.max_attempts
-                goal = q + shrink * (rng.uniform(self.low, self.high) - q)
+                if self.feasible is None:
+                    goal = q + shrink * (rng.uniform(self.low, self.high) - q)
+                else:  # convex: the segment from q (inside) to the goal stays inside
+                    goal = q + shrink * (self.feasible.draw(rng, self.low, self.high) - q)
                 speed = rng.uniform(st.speed_min, 1.0)
                 if np.max(np.abs(goal - q) / (self.high - self.low)) < 0.05:
                     continue
@@ -425,6 +449,8 @@ class Excitation:
                 if t + seg.duration + back.duration > self.duration:
                     continue
                 if not self._line_free(q, goal) or not self._line_free(goal, home):
+                    continue
+                if not (self._segment_feasible(seg) and self._segment_feasible(back)):
                     continue
                 accepted = (goal, seg)
                 break
@@ -437,7 +463,8 @@ class Excitation:
             q = goal
         if np.any(q != home):
             seg = self._segment(q, home, speed=1.0, min_duration=self.duration - t)
-            if seg is None:  # the time-optimal return fits (checked on accept); hold after it
+            if seg is None or not self._segment_feasible(seg):
+                # the time-optimal return fits (checked on accept); hold after it
                 seg = self._segment(q, home, speed=1.0)
             if seg is None or seg.duration > self.duration - t + 1e-9:
                 raise RuntimeFailure(f"excitation motion {index}: no return to home found")

@@ -93,9 +93,8 @@ def record_raw(collector, index: int, *, progress=None, observer=None) -> RawMot
     motion = collector.excitation.motion(index)
     config = collector.config
     cfg = collector.motion_config(index)
-    N, r = collector.samples_per_motion, collector.ticks_per_sample
-    m = collector.readings_per_sample
-    stride = r // m
+    N, sched = collector.samples_per_motion, collector.schedule
+    stride, period = sched.stride, sched.period
     frames: list = []
     with open_robot(cfg) as handle:
         robot, sensor = handle.robot, handle.sensor
@@ -119,8 +118,8 @@ def record_raw(collector, index: int, *, progress=None, observer=None) -> RawMot
                 merger = SampleMerger(
                     collector.description.dof,
                     t0=js.t,
-                    sample_period=config.sample_period / m,
-                    num_samples=(N - 1) * m + 1,
+                    sample_period=collector.reading_period,
+                    num_samples=sched.num_readings,
                     tolerance=0.5 * config.control_period,
                 )
                 merger.context = f"motion {index}: "
@@ -137,12 +136,13 @@ def record_raw(collector, index: int, *, progress=None, observer=None) -> RawMot
                 for js in robot.read_since(seen[0]):
                     merger.add_joint(js)
                     seen[0] = js.seq
-            if k % r == 0:
+            if k % period == sched.hold % period:
                 take_frames()
                 if progress is not None:
-                    progress(CollectProgress("sample", index, collector.motions, k // r + 1, N))
+                    done = (k - sched.hold) // period + 1
+                    progress(CollectProgress("sample", index, collector.motions, done, N))
 
-        collector._stream(robot, motion.theta, on_tick)
+        collector._stream(robot, sched.stream(motion.theta), on_tick)
         hold = motion.theta[-1]
         tail = max(1, round(TAIL / config.control_period))
         collector._stream(robot, np.repeat(hold[None], tail, axis=0))
@@ -282,7 +282,6 @@ def process(collector, raw: RawMotion, clock: ClockEstimate, tau: np.ndarray) ->
     from dataclasses import replace
 
     h = collector.config.sample_period
-    m = collector.readings_per_sample
     t_frames = clock.to_robot(tau)
     R = np.full((raw.num_frames, 3, 3), np.nan)
     v = raw.frame_valid
@@ -313,6 +312,7 @@ def process(collector, raw: RawMotion, clock: ClockEstimate, tau: np.ndarray) ->
     rpy = np.full((len(raw.t), 3), np.nan)
     if out.valid.any():
         rpy[out.valid] = rpy_from_matrix(out.rotation[out.valid])
+    quasi = collector.quasi_static is not None
     merged = MergedSamples(
         theta=raw.theta,
         theta_valid=raw.theta_valid,
@@ -320,13 +320,15 @@ def process(collector, raw: RawMotion, clock: ClockEstimate, tau: np.ndarray) ->
         position=out.position,
         rpy=rpy,
         rotation=out.rotation,
-        pose_valid=out.valid,
+        # a quasi-static sample is the mean over its settled window: labels only there
+        pose_valid=out.label if quasi else out.valid,
         align_pose=np.where(out.valid, 0.0, np.nan),
     )
     commands = _CommandSamples(raw.theta_cmd, raw.dtheta_cmd / h, np.zeros((0, 1)))
-    record = collector._record(raw.index, commands, _Merged(merged))
-    at = slice(None, None, m)
-    record = replace(record, pose_valid=out.label[at].copy())
+    record = collector._record(raw.index, commands, _Merged(merged), raw.t)
+    at = collector.schedule.sample_rows()
+    if not quasi:  # a label: no frame near it missing or an outlier
+        record = replace(record, pose_valid=out.label[at].copy())
     summary = collector._summary(commands, record)
     N = record.num_samples
     summary["tracker"] = {

@@ -91,6 +91,16 @@ class AlignmentSettings:
     max_scatter: float = 1e-3  # s, rms of the motions about the line above this: no trust
     max_sigma: float = 0.5e-3  # s, 1σ of the shift at any sample above this: no trust
     frame_numbers: bool = True  # regular frame times from the frame numbers (else stamps)
+    # A quasi-static robot (held at every sample, kinlearn.collect.sample_schedule): its pose
+    # is a function of the joints only when settled, so the joint fit's model does not hold
+    # while it moves (joint_fit False: the coarse line is the estimate), and its speeds pulse
+    # once per sample (smooth: a boxcar of this many s over both speed norms before the
+    # correlation, so the pulses' envelope, not their period, sets the peak).
+    joint_fit: bool = True
+    smooth: float = 0.0
+    # frames between the poses differenced for the marker's speeds (1: neighbours); a slow
+    # robot's speed is buried in the tracker's noise at one frame
+    speed_frames: int = 1
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -177,6 +187,48 @@ def fixed_clock(shift: float, drift: float = 0.0, *, t_ref: float = 0.0) -> Cloc
     )
 
 
+def _coarse_estimate(joints, a, d, t_ref, mids, coarse, peaks, period, jitter, s):
+    """The coarse line as the estimate (``joint_fit = False``): σ from the motions' scatter."""
+    D = len(mids)
+    resid = coarse - (a + d * mids)
+    scatter = float(np.sqrt(np.mean(resid**2)))
+    x = mids - t_ref
+    X = np.stack([np.ones(D), x], axis=1) if np.ptp(x) > 0 and D >= 3 else np.ones((D, 1))
+    spread = max(float(np.sum(resid**2)) / max(D - X.shape[1], 1), s.grid**2 / 12)
+    cov = spread * np.linalg.inv(X.T @ X)
+    if X.shape[1] == 1:
+        cov = np.diag([cov[0, 0], np.inf])
+    est = ClockEstimate(
+        a=float(a), d=float(d), t_ref=t_ref, cov=cov, frame_period=period,
+        frame_jitter=jitter, coarse=coarse, correlation=peaks, motion_shift=coarse.copy(),
+        motion_t=mids, scatter=scatter, iterations=0, rows=0, basis_size=0,
+        method="estimated: frame-number line, speed-norm cross-correlation (speeds over "
+        f"{s.speed_frames} frames{f', {s.smooth:g} s envelopes' if s.smooth > 0 else ''}; no "
+        "joint fit: a quasi-static robot's pose is a function of its joints only when "
+        "settled, so the shift includes its response lag)",
+    )  # fmt: skip
+    if D < 3:
+        raise AlignmentError(
+            f"{D} motions fit any clock line exactly and cannot check it: record at least 3 "
+            "(or give the shift)"
+        )
+    if scatter > s.max_scatter:
+        worst = int(np.argmax(np.abs(resid)))
+        raise AlignmentError(
+            f"motions disagree on the tracker's time shift (rms {scatter * 1e3:.2f} ms about "
+            f"one clock line, above {s.max_scatter * 1e3:.1f} ms; motion {worst} is "
+            f"{resid[worst] * 1e3:+.2f} ms off): a clock that jumps, or a tracker not "
+            "watching this robot"
+        )
+    worst_sigma = float(np.max(est.shift_sigma(np.concatenate([js.t for js in joints]))))
+    if worst_sigma > s.max_sigma:
+        raise AlignmentError(
+            f"the tracker's time shift is uncertain by {worst_sigma * 1e3:.2f} ms (1σ) at some "
+            f"samples, above {s.max_sigma * 1e3:.2f} ms: record more motions"
+        )
+    return est
+
+
 # -- step 1: frame times --------------------------------------------------------------------
 def frame_times(tracks: list[TrackerTrack]) -> tuple[list[np.ndarray], float | None, float]:
     """Regular frame times from a robust line of the stamps on the frame numbers."""
@@ -212,10 +264,10 @@ def _zscore(x: np.ndarray) -> np.ndarray:
     return (x - np.mean(x)) / (s if s > 0 else 1.0)
 
 
-def _angle_rate(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    D = np.einsum("nij,nkj->nik", R[1:], R[:-1])
+def _angle_rate(R: np.ndarray, t: np.ndarray, k: int = 1) -> np.ndarray:
+    D = np.einsum("nij,nkj->nik", R[k:], R[:-k])
     c = np.clip((np.trace(D, axis1=1, axis2=2) - 1) / 2, -1, 1)
-    return np.arccos(c) / np.diff(t)
+    return np.arccos(c) / (t[k:] - t[:-k])
 
 
 def coarse_shift(joints: JointTrack, tracker: TrackerTrack, tau: np.ndarray, s: AlignmentSettings):
@@ -230,13 +282,19 @@ def coarse_shift(joints: JointTrack, tracker: TrackerTrack, tau: np.ndarray, s: 
     a = _zscore(
         np.interp(g_j, tj, _median_filter(np.linalg.norm(np.gradient(th, tj, axis=0), axis=1)))
     )
-    mid = 0.5 * (tt[1:] + tt[:-1])
+    k = max(1, min(int(s.speed_frames), len(tt) // 4))
+    mid = 0.5 * (tt[k:] + tt[:-k])
     g_t = np.arange(tt[0], tt[-1], s.grid)
-    speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(tt)
+    speed = np.linalg.norm(p[k:] - p[:-k], axis=1) / (tt[k:] - tt[:-k])
     b = _zscore(np.interp(g_t, mid, _median_filter(speed, 7))) + _zscore(
-        np.interp(g_t, mid, _median_filter(_angle_rate(R, tt), 7))
+        np.interp(g_t, mid, _median_filter(_angle_rate(R, tt, k), 7))
     )
     b = _zscore(b)
+    if s.smooth > 0:
+        w = max(1, int(round(s.smooth / s.grid)))
+        box = np.ones(w) / w
+        a = _zscore(np.convolve(a, box, mode="same"))
+        b = _zscore(np.convolve(b, box, mode="same"))
     size = 1 << (len(a) + len(b) - 1).bit_length()
     corr = np.fft.irfft(np.fft.rfft(b, size) * np.conj(np.fft.rfft(a, size)), size)
     lags = np.arange(size)
@@ -416,6 +474,8 @@ def estimate_clock(
     t_ref = float(np.mean(mids))
     shift_ref, d = _robust_line(mids - t_ref, coarse, floor=0.05)
     a = shift_ref - d * t_ref
+    if not s.joint_fit:
+        return _coarse_estimate(joints, a, d, t_ref, mids, coarse, peaks, period, jitter, s)
     # -- joint fit: rows are thinned valid joint readings; Φ stays, the tracker side moves
     rows = [np.flatnonzero(js.valid) for js in joints]
     stride = max(1, math.ceil(sum(len(r) for r in rows) / s.max_rows))

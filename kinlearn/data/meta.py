@@ -43,6 +43,12 @@ clock model over the collection, its uncertainty and how it was found) and ``raw
 :class:`RawEntry` per motion: the kept raw joint readings and tracker frames in ``raw/``,
 which the dataset checksum covers through their SHA-256). Both are present exactly when
 ``merge.tracker`` is.
+4 — this schema: settled samples (a quasi-static robot, e.g. a continuum robot). Recording
+settings gain ``quasi_static`` (:class:`QuasiStaticRecording`: the settle wait at every
+sample, the robot's settle time, the tip-speed tolerance, the schedule; ``None`` for other
+robots), a motion entry ``settled`` (:class:`MotionSettled`: its tip-speed statistics and
+robot seconds), motion files (format 3) the per-sample ``robot_time`` and ``tip_speed``.
+Schema 3 reads as schema 4 without them (read-only: it cannot be resumed).
 """
 
 from __future__ import annotations
@@ -60,9 +66,9 @@ from kinlearn.hal.config import RobotConfig, format_validation_error
 log = logging.getLogger(__name__)
 
 DATASET_FORMAT = "kinlearn-dataset"
-SCHEMA_VERSION = 3
-#: schema versions this kinlearn opens (1: without the motion cross-check; 1, 2: read-only)
-READABLE_VERSIONS = (1, 2, 3)
+SCHEMA_VERSION = 4
+#: schema versions this kinlearn opens (1: without the motion cross-check; 1-3: read-only)
+READABLE_VERSIONS = (1, 2, 3, 4)
 META_FILE = "meta.json"
 RAW_DIR = "raw"
 
@@ -141,6 +147,22 @@ class MergeSection(_Section):
     tracker: TrackerRecording | None = None
 
 
+class QuasiStaticRecording(_Section):
+    """``quasi_static`` (schema 4): the samples are settled shapes (the collector waited)."""
+
+    settle: float = Field(gt=0, description="s the command was held before each sample")
+    settle_time: float = Field(gt=0, description="s, the robot's own settle time")
+    tip_speed_tolerance: float = Field(gt=0, description="m/s, above it a sample is no label")
+    hold_ticks: int = Field(ge=1)
+    robot_time_per_sample: float = Field(gt=0, description="s")
+
+    @model_validator(mode="after")
+    def _long_enough(self) -> QuasiStaticRecording:
+        if self.settle < self.settle_time - 1e-9:
+            raise ValueError("settle is shorter than the robot's settle_time")
+        return self
+
+
 class RecordingSettings(_Strict):
     """Group 1: fixed before the first motion; every motion file carries a copy.
 
@@ -161,6 +183,7 @@ class RecordingSettings(_Strict):
     excitation: ExcitationSection
     merge: MergeSection
     smoother: SmootherSection
+    quasi_static: QuasiStaticRecording | None = None
 
 
 class AlignError(_Strict):
@@ -188,6 +211,16 @@ class MotionTracker(_Strict):
         return self
 
 
+class MotionSettled(_Strict):
+    """How settled one motion's samples were (schema 4): tip speed (m/s) statistics, the
+    samples above the tolerance (quasi-static robots) and the robot seconds it took."""
+
+    tip_speed_median: float | None = Field(ge=0)
+    tip_speed_max: float | None = Field(ge=0)
+    above_tolerance: int | None = Field(ge=0)
+    robot_seconds: float = Field(ge=0)
+
+
 class MotionEntry(_Strict):
     """Group 2: one finished motion."""
 
@@ -202,6 +235,7 @@ class MotionEntry(_Strict):
     coverage: list[float]
     max_align_error: AlignError
     tracker: MotionTracker | None = None
+    settled: MotionSettled | None = None
 
     @model_validator(mode="after")
     def _file_and_counts(self) -> MotionEntry:
@@ -386,6 +420,13 @@ def check_consistency(meta: RecordingSettings, *, file: str | Path) -> None:
     if not isinstance(meta, DatasetMeta):
         return
     _check_own_clock(meta, file=file)
+    for i, entry in enumerate(meta.motions):
+        if (entry.settled is not None) != (meta.schema_version >= 4):
+            raise DatasetError(
+                "needed exactly from schema 4 on", file=file, field=f"motions.{i}.settled"
+            )
+    if meta.quasi_static is not None and meta.schema_version < 4:
+        raise DatasetError("settled samples need schema 4", file=file, field="quasi_static")
     indices = [m.index for m in meta.motions]
     if len(set(indices)) != len(indices):
         raise DatasetError("a motion index is listed twice", file=file, field="motions")

@@ -21,7 +21,13 @@ Per sample ``k`` (``N`` samples, ``n`` controls), arrays are float64 unless note
 ``drpy``             (N, 3)    smoothed ΔRPY: E(rpy)⁻¹ ω × sample period, ω from q and q̇
 ``q_theta``          (n,)      white-jerk spectral density the smoother used per channel
 ``q_pose``           (7,)      same for x, y, z and the quaternion w, x, y, z
+``robot_time``       (N,)      the sample's instant on the robot clock, s (waits included)
+``tip_speed``        (N,)      m/s, how settled: a quasi-static robot's tip speed over the
+                               settle wait's last half; else the smoothed tip speed
 ===================  ========  ==========================================================
+
+Format 3 (dataset schema 4) added ``robot_time`` and ``tip_speed``; a format 1 or 2 file
+reads with them NaN (not recorded).
 
 The file is safetensors (no pickle; deterministic bytes for the same content, so a
 resumed collection reproduces an uninterrupted one byte for byte). Its header holds the
@@ -43,13 +49,15 @@ from safetensors import SafetensorError
 
 from kinlearn.errors import DatasetError
 
-RECORD_FORMAT = "kinlearn-motion/2"
-#: formats read: 1 (dataset schema 1, no recording copy) and 2
-READABLE_FORMATS = ("kinlearn-motion/1", RECORD_FORMAT)
+RECORD_FORMAT = "kinlearn-motion/3"
+#: formats read: 1 (dataset schema 1, no recording copy), 2 (schemas 2, 3) and 3
+READABLE_FORMATS = ("kinlearn-motion/1", "kinlearn-motion/2", RECORD_FORMAT)
+#: arrays format 3 added (NaN when an older file is read)
+_ADDED_IN_3 = ("robot_time", "tip_speed")
 
 _PER_SAMPLE_N = ("theta_raw", "theta_cmd", "dtheta_cmd", "theta", "dtheta")
 _PER_SAMPLE_3 = ("position_raw", "rpy_raw", "position", "rpy", "dposition", "drpy")
-_PER_SAMPLE_1 = ("t", "align_theta", "align_pose")
+_PER_SAMPLE_1 = ("t", "align_theta", "align_pose", "robot_time", "tip_speed")
 _BOOL = ("theta_valid", "pose_valid")
 
 
@@ -74,6 +82,8 @@ class MotionRecord:
     drpy: np.ndarray
     q_theta: np.ndarray
     q_pose: np.ndarray
+    robot_time: np.ndarray
+    tip_speed: np.ndarray
     #: the dataset's recording settings (None: a format-1 file, or not yet written)
     recording: dict | None = field(default=None, compare=False, repr=False)
 
@@ -126,6 +136,9 @@ class MotionRecord:
         except (SafetensorError, ValueError) as err:
             raise DatasetError(f"not a readable motion file ({err})", file=file) from None
         names = list(_ARRAYS)
+        if meta["format"] != RECORD_FORMAT and "t" in tensors:
+            for key in _ADDED_IN_3:
+                tensors.setdefault(key, np.full(tensors["t"].shape, np.nan))
         missing = [k for k in names if k not in tensors]
         if missing:
             raise DatasetError(f"missing arrays {missing}", file=file)

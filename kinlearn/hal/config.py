@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from kinlearn.errors import ConfigError
 from kinlearn.hal.description import RobotDescription
+from kinlearn.hal.feasible_set import TendonSectionsConfig
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -67,6 +68,21 @@ class NoiseConfig(StrictModel):
 class ExcitationDefaults(StrictModel):
     motions: int = Field(30, ge=1)
     samples_per_motion: int = Field(443, ge=8)
+
+
+class QuasiStaticConfig(StrictModel):
+    """A robot whose kinematics are its *settled* shapes (a continuum robot with dynamics).
+
+    ``kinlearn collect`` then holds every sample's command for a settle wait (``--settle``,
+    at least ``settle_time``) before the sample is taken, measures the tip speed over the
+    hold's last half and labels only samples slower than ``tip_speed``. Robot time is
+    ``samples × (sample_period + settle)``.
+    """
+
+    settle_time: float = Field(
+        gt=0, le=60, description="s the command is held before the tip is settled (measured)"
+    )
+    tip_speed: float = Field(gt=0, description="m/s: a sample whose tip is faster is no label")
 
 
 class PoseSensorConfig(StrictModel):
@@ -133,6 +149,12 @@ class RobotConfig(StrictModel):
     )
     summary: str = ""
     model_hints: ModelHints = ModelHints()
+    quasi_static: QuasiStaticConfig | None = Field(
+        None, description="samples are settled shapes: collect waits at each (see the model)"
+    )
+    feasible_set: TendonSectionsConfig | None = Field(
+        None, description="the commands' feasible set beyond the box (kinlearn.hal.feasible_set)"
+    )
 
     # set by the loader, not by the file
     source: Path | None = Field(default=None, exclude=True)
@@ -163,6 +185,17 @@ class RobotConfig(StrictModel):
         home = np.array(self.home)
         if np.any(home < lo) or np.any(home > hi):
             raise ValueError("home is outside the position limits")
+        if self.feasible_set is not None:
+            named = [c for s in self.feasible_set.sections for c in s.controls]
+            unknown = sorted(set(named) - set(self.controls))
+            if unknown or len(set(named)) != len(named):
+                raise ValueError(
+                    "feasible_set.sections: every control at most once, and only controls"
+                    + (f" (unknown: {', '.join(unknown)})" if unknown else "")
+                )
+            problem = self.feasible_set.feasible_set(self.controls).first_violation(home)
+            if problem:
+                raise ValueError(f"home is outside the feasible set ({problem})")
         if self.sample_period + 1e-12 < self.control_period:
             raise ValueError("sample_period is shorter than control_period")
         ratio = self.sample_period / self.control_period
@@ -186,6 +219,9 @@ class RobotConfig(StrictModel):
             home=np.array(self.home),
             control_period=self.control_period,
             revolute=tuple(revolute),
+            feasible=None
+            if self.feasible_set is None
+            else self.feasible_set.feasible_set(list(self.controls)),
         )
 
     def resolve(self, relative: str | Path) -> Path:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinlearn.fileio import sha256_bytes
+from kinlearn.hal.feasible_set import FeasibleSet
 
 
 @dataclass(frozen=True)
@@ -22,6 +23,10 @@ class RobotDescription:
     limits: it is stored in datasets and models and checked wherever two meet.
     It does not depend on the backend, so a model learnt on the simulated
     ``iiwa14`` drives the ``iiwa14`` behind a Zenoh driver.
+
+    ``feasible`` (optional): the polytope the commands must also lie in
+    (:mod:`kinlearn.hal.feasible_set`, e.g. a tendon robot's pretension and strain limits);
+    it is part of the limits (and so of the identity) when present.
     """
 
     name: str
@@ -35,6 +40,7 @@ class RobotDescription:
     home: np.ndarray
     control_period: float
     revolute: tuple[bool, ...]
+    feasible: FeasibleSet | None = None
 
     def __post_init__(self):
         n = len(self.control_names)
@@ -47,6 +53,8 @@ class RobotDescription:
         object.__setattr__(self, "control_names", tuple(self.control_names))
         object.__setattr__(self, "units", tuple(self.units))
         object.__setattr__(self, "revolute", tuple(bool(r) for r in self.revolute))
+        if self.feasible is not None and self.feasible.dof != n:
+            raise ValueError(f"feasible: {self.feasible.dof} columns, expected {n}")
 
     @property
     def dof(self) -> int:
@@ -62,8 +70,13 @@ class RobotDescription:
         }
 
     def limits_hash(self) -> str:
-        """SHA-256 (16 hex digits) of the limits, rounded to 1e-9 so text round trips agree."""
+        """SHA-256 (16 hex digits) of the limits, rounded to 1e-9 so text round trips agree
+        (the feasible set's rows too, when there is one)."""
         rounded = {k: [round(v, 9) for v in vals] for k, vals in self.limits_dict().items()}
+        if self.feasible is not None:
+            f = self.feasible
+            rounded["feasible_A"] = [round(float(v), 9) for v in f.A.ravel()]
+            rounded["feasible_b"] = [round(float(v), 9) for v in f.b]
         text = json.dumps(rounded, sort_keys=True)
         return sha256_bytes(text.encode())[:16]
 
@@ -87,11 +100,17 @@ class RobotDescription:
 
     @classmethod
     def from_dict(cls, data: dict) -> RobotDescription:
-        return cls(**{k: data[k] for k in cls.__dataclass_fields__})
+        """From :meth:`to_dict` (which carries no feasible set: a driver's description of a
+        robot with one is checked against its config, which has it)."""
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k != "feasible"})
 
     def within_limits(self, theta: np.ndarray, *, tol: float = 1e-9) -> bool:
+        """Inside the position limits and, if the robot has one, the feasible set."""
         theta = np.asarray(theta, dtype=np.float64)
-        return bool(np.all(theta >= self.lower - tol) and np.all(theta <= self.upper + tol))
+        inside = bool(np.all(theta >= self.lower - tol) and np.all(theta <= self.upper + tol))
+        if inside and self.feasible is not None:
+            return bool(self.feasible.contains(theta, tol=tol))
+        return inside
 
 
 def check_identity(expected: dict, actual: dict, *, what: str, against: str) -> None:

@@ -10,7 +10,9 @@ starts from the *measured* state: the hold target and the reference for the
 first command's step check are the values just read, so the first command
 cannot jump. ``write()`` never clips: a command outside the position limits,
 or one that moves further in one control period than the velocity limit
-allows, raises :class:`~kinlearn.errors.LimitError` and nothing is sent.
+allows, or one outside the description's feasible set (a tendon robot's pretension and
+strain limits, :mod:`kinlearn.hal.feasible_set`), raises
+:class:`~kinlearn.errors.LimitError` and nothing is sent.
 
 Backends implement the ``_configure``/``_activate``/``_read``/``_write``/
 ``_deactivate``/``_close`` hooks; the checks live here, once.
@@ -92,7 +94,11 @@ class Robot(ABC):
                     break
             else:
                 raise LifecycleError("cannot activate: no valid measured state")
-        hold = np.clip(measured.theta, self.description.lower, self.description.upper)
+        d = self.description
+        hold = np.clip(measured.theta, d.lower, d.upper)
+        if d.feasible is not None and not d.feasible.contains(hold):
+            # a reading's noise may leave the set near its edge: hold the nearest inside
+            hold = d.feasible.project(hold, lower=d.lower, upper=d.upper)
         self._activate(hold)
         self._last_command = hold.copy()
         self._state = LifecycleState.ACTIVE
@@ -158,14 +164,17 @@ class Robot(ABC):
         if theta.shape != (d.dof,):
             raise LimitError(f"command has shape {theta.shape}, expected ({d.dof},)")
         lo, hi, max_step = self._bounds()
+        feasible = d.feasible
         # Fast path (one cycle at 1 kHz must stay cheap): all checks in one pass;
         # NaN fails every comparison, so it lands in the slow path too.
         if self._last_command is None:
-            if np.all((theta >= lo) & (theta <= hi)):
+            if np.all((theta >= lo) & (theta <= hi)) and (
+                feasible is None or feasible.contains(theta)
+            ):
                 return
         elif np.all(
             (theta >= lo) & (theta <= hi) & (np.abs(theta - self._last_command) <= max_step)
-        ):
+        ) and (feasible is None or feasible.contains(theta)):
             return
         if not np.all(np.isfinite(theta)):
             raise LimitError("command contains NaN or inf")
@@ -176,6 +185,8 @@ class Robot(ABC):
                 f"command {d.control_names[i]}={theta[i]:.6g} outside "
                 f"[{d.lower[i]:.6g}, {d.upper[i]:.6g}] {d.units[i]}"
             )
+        if feasible is not None and not feasible.contains(theta):
+            raise LimitError(f"command outside the feasible set: {feasible.first_violation(theta)}")
         step = np.abs(theta - self._last_command)
         i = int(np.flatnonzero(step > max_step)[0])
         raise LimitError(

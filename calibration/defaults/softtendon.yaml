@@ -1,0 +1,34 @@
+robot: softtendon
+robot_identity:
+  name: softtendon
+  controls:
+  - t1_1
+  - t1_2
+  - t1_3
+  - t2_1
+  - t2_2
+  - t2_3
+  limits_hash: 760255167a66ca05
+theta_sigma:
+- 1.0149176698485555e-06
+- 9.382193787504001e-07
+- 1.0034142244235168e-06
+- 9.960522677312387e-07
+- 9.660320110107411e-07
+- 9.964163832235935e-07
+position_sigma:
+- 0.0001009405442267092
+- 0.00010343731391659856
+- 9.889866123802529e-05
+rpy_sigma:
+- 0.0022537270889584973
+- 0.001011670073859975
+- 0.0022817295337598043
+rotation_sigma:
+- 0.0010109832990592444
+- 0.0010023259303351935
+- 0.0010041192765163362
+samples: 400
+drop_fraction: 0.015208333333333268
+method: stationary hold at the activation pose, robust sigma (1.4826 MAD) of every
+  tracker frame (own-clock tracker)
