@@ -28,6 +28,7 @@ KINDS: dict[str, str] = {
     "cells": "kinlearn.model.cells:KIND",
     "chain": "kinlearn.model.chain:KIND",
     "pcc": "kinlearn.model.pcc:KIND",
+    "mlp": "kinlearn.model.mlp:KIND",
 }
 
 #: the kind of a model.json architecture that names none (format 1 wrote ``kind`` only

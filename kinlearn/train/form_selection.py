@@ -6,8 +6,8 @@ One list for every robot (:data:`CANDIDATES`, cheapest first): the chain of an a
 harmonics, a chain in which each control drives two cores beside its neighbours'
 (``c1 c2 c1 c3 c2 … cn``: it holds ``ψ ρ ψ`` per constant-curvature segment, and any order
 whose repeated controls sit next to each other, the extra cores free to learn the
-identity), and an MLP on the controls (the cells with the default recipe; no product
-structure).
+identity), and one smooth MLP from the controls to ``[P; R]`` (:mod:`kinlearn.model.mlp`;
+no product structure).
 
 Adaptive, so that it costs an arm nothing: the first candidate is trained in full (it is
 the fit an arm needs anyway). If its validation medians are within the measurement noise
@@ -83,7 +83,7 @@ CANDIDATES: tuple[Form, ...] = (
         {"architecture": "chain", "chain_rank": 16, "chain_harmonics": 2},
         order="twice",
     ),
-    Form("MLP cells [64, 64, 64]", {"architecture": "cells"}),
+    Form("MLP [128, 128, 128] to [P; R]", {"architecture": "mlp"}),
 )
 
 

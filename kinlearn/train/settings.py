@@ -124,6 +124,7 @@ FORM_KEYS = frozenset(
         "chain_order",
         "position_layers",
         "angle_layers",
+        "mlp_layers",
     )
 )
 MAX_LAYER_WIDTH = 1024  # per layer of an MLP cell
@@ -151,7 +152,7 @@ def _range_problems(s: TrainSettings):
         )
         if not inside:
             yield f"{key}: {v!r} must be a finite number in {_interval(low, high, low_in, high_in)}"
-    for key in ("position_layers", "angle_layers"):
+    for key in ("position_layers", "angle_layers", "mlp_layers"):
         v = getattr(s, key)
         if v is None:
             continue
@@ -173,6 +174,8 @@ class TrainSettings:
     chain_order: tuple[str, ...] | None = None
     position_layers: tuple[int, ...] | None = None
     angle_layers: tuple[int, ...] | None = None
+    # hidden layers of the MLP pose model (architecture="mlp", kinlearn.model.mlp)
+    mlp_layers: tuple[int, ...] = (128, 128, 128)
     activation: str = "silu"
     sincos_inputs: bool = True
     w1: float | None = None  # None: by method (METHOD_WEIGHTS)
@@ -356,7 +359,7 @@ def _parse_value(name: str, text: str, current):
         if name == "chain_order":
             names = tuple(v for v in text.replace(" ", "").strip("[]()").split(",") if v)
             return None if text.lower() == "none" else names
-        if name in ("position_layers", "angle_layers"):
+        if name in ("position_layers", "angle_layers", "mlp_layers"):
             return tuple(int(v) for v in text.replace(" ", "").strip("[]()").split(",") if v)
         if isinstance(current, bool) or name == "sincos_inputs":
             low = text.lower()

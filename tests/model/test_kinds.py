@@ -17,7 +17,7 @@ TS = dh_training_set(motions=5, samples=40, seed=1)
 
 
 def test_the_registry_names_its_kinds_without_importing_them():
-    assert kinds.names() == ("cells", "chain", "pcc")
+    assert kinds.names() == ("cells", "chain", "pcc", "mlp")
     for name in kinds.names():
         k = kinds.kind(name)
         assert k.name == name
