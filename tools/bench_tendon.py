@@ -26,6 +26,7 @@ regulation ≤ 1.5 %.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import subprocess
 import sys
@@ -214,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--paths", nargs="*")
     o.set_defaults(func=cmd_openloop)
     a = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("kinlearn.train.form_selection").setLevel(logging.INFO)
     return a.func(a)
 
 

@@ -416,7 +416,7 @@ def _fit_direct(
         meta=meta,
     )
     if len(split["val"]):
-        meta["validation_measured"] = evaluate(model, training_set.subset(split["val"]))
+        model.meta["validation_measured"] = evaluate(model, training_set.subset(split["val"]))
     test_metrics = evaluate(model, training_set.subset(split["test"]))
     model.meta["metrics"] = {"test_measured": test_metrics}
     return FitResult(
