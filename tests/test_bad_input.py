@@ -314,6 +314,28 @@ CASES: list[Case] = [
         r"settings: epochs: 0 must be a finite number in \[1, 1e\+06\]$",
     ),
     Case(
+        "fit pcc ensemble",
+        "17",
+        lambda e: [
+            "fit",
+            str(e.dataset),
+            "-o",
+            str(e.tmp / "m"),
+            "--no-progress",
+            "--set",
+            "architecture=pcc",
+            "--set",
+            "ensemble_members=3",
+        ],  # fmt: skip
+        r"ensemble_members: pcc: a directly fitted model has no ensemble$",
+    ),
+    Case(
+        "fit form_selection=maybe",
+        "17",
+        lambda e: ["fit", str(e.dataset), "-o", str(e.tmp / "m"), "--set", "form_selection=maybe"],
+        r"settings: form_selection: 'maybe' not in \('auto', 'off'\)$",
+    ),
+    Case(
         "fit --seeds 100000",
         "9",
         lambda e: ["fit", str(e.dataset), "-o", str(e.tmp / "m"), "--seeds", "100000"],
