@@ -332,6 +332,36 @@ CASES: list[Case] = [
         lambda e: e.execute(e.file("path.yaml", b"robot: soft3cc\n# \xff\xfe\n")),
         r"/path.yaml: line 2: not UTF-8 text \(byte 0xff",
     ),
+    # -- issue #17: settings that would record transients as kinematics ---------------
+    Case(
+        "collect softtendon --settle too short",
+        "17",
+        lambda e: ["collect", "--robot", "softtendon", "-o", str(e.tmp / "d"), "--settle", "0.1"],
+        r"settle: 0.1 s is shorter than the robot's settle time 0.2 s",
+    ),
+    Case(
+        "collect soft3cc --settle (not quasi-static)",
+        "17",
+        lambda e: ["collect", *SMALL, "-o", str(e.tmp / "d"), "--settle", "0.2"],
+        r"settle: a settle wait is for a quasi-static robot",
+    ),
+    Case(
+        "robot config home outside the feasible set",
+        "17",
+        lambda e: [
+            "collect",
+            "--robot",
+            e.file(
+                "softtendon.yaml",
+                shipped_robots()["softtendon"]
+                .read_text()
+                .replace("home: [0.00025, 0.00025, 0.00025,", "home: [0.0007, 0.0007, 0.0007,"),
+            ),
+            "-o",
+            str(e.tmp / "d"),
+        ],
+        r"softtendon.yaml: home is outside the feasible set \(section 1 common mode",
+    ),
     Case(
         "calibration not UTF-8",
         "7",

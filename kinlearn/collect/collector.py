@@ -483,9 +483,7 @@ class Collector:
         settled = {
             "tip_speed_median": float(np.median(finite)) if finite.size else None,
             "tip_speed_max": float(np.max(finite)) if finite.size else None,
-            "above_tolerance": None
-            if qs is None
-            else int(np.sum(~(record.tip_speed <= qs.tip_speed))),
+            "above_tolerance": None if qs is None else int(np.sum(finite > qs.tip_speed)),
             "robot_seconds": float(
                 record.robot_time[-1] - record.robot_time[0] + self.config.control_period
             ),

@@ -109,11 +109,10 @@ class SampleSchedule:
 
 def tip_speed(times: np.ndarray, position: np.ndarray, valid: np.ndarray, rows) -> np.ndarray:
     """``(N,)`` m/s: per sample the norm of the least-squares slope of the tip position over
-    its rows (``hold_rows``; NaN with fewer than 3 valid readings)."""
+    its rows (``hold_rows``; NaN unless all of at least 3 are valid)."""
     out = np.full(len(rows), np.nan)
     for k, idx in enumerate(rows):
-        idx = idx[valid[idx]]
-        if idx.size < 3:
+        if idx.size < 3 or not valid[idx].all():
             continue
         t = times[idx] - times[idx].mean()
         p = position[idx] - position[idx].mean(axis=0)

@@ -13,7 +13,9 @@ Order of work (nothing moves before step 4):
    (:mod:`kinlearn.execute.trajectory_smoother`) with time scaling; the whole command
    stream is checked against every limit as the HAL checks it.
    The IK searches only the model's training range (intersected with the joint
-   limits) unless ``ik_range="limits"``: a redundant robot has many solutions, and
+   limits; on a robot with a feasible set, inside it too:
+   :mod:`kinlearn.execute.feasible_model`) unless ``ik_range="limits"``: a redundant
+   robot has many solutions, and
    the one the IK drifts to need not lie where the model was trained (on the soft
    robot, regulation targets solved at the limits were off by up to 12 mm).
    Two IK schemes (``ik_scheme``): ``"qp"`` (default) plans the redundancy over the
@@ -55,6 +57,7 @@ import numpy as np
 
 from kinlearn.errors import ConfigError, IKError, LinkLostError, RuntimeFailure, Terminated
 from kinlearn.execute import guard
+from kinlearn.execute.feasible_model import FeasibleModel
 from kinlearn.execute.ik import IKSettings, PathTracker, gimbal_lock, pose_error, solve_within
 from kinlearn.execute.ik_plan import PlanSettings, plan_staged
 from kinlearn.execute.ik_plan import regulate as regulate_qp
@@ -135,6 +138,20 @@ class ExecuteSettings:
             1, int(np.ceil(duration / (control_period * self.max_ik_steps)))
         )
         return min(coarse, duration / self.min_ik_steps)
+
+
+def in_control_units(settings: ExecuteSettings, d: RobotDescription) -> ExecuteSettings:
+    """The settings given in radians (the IK's limit margin and regulation step, the
+    smoother's follow tolerance) for a robot whose controls are not all revolute (a tendon
+    robot's displacements, m): scaled by ``span / 2π`` (the median span of its other
+    controls), so one radian of a full-turn joint maps to a prismatic control's span."""
+    rev = np.asarray(d.revolute, dtype=bool)
+    if rev.all():
+        return settings
+    k = float(np.median((d.upper - d.lower)[~rev])) / (2.0 * np.pi)
+    ik = replace(settings.ik, limit_margin=settings.ik.limit_margin * k,
+                 max_step=settings.ik.max_step * k)  # fmt: skip
+    return replace(settings, ik=ik, follow_tolerance=settings.follow_tolerance * k)
 
 
 @dataclass
@@ -257,6 +274,7 @@ class Executor:
         self.handle.sensor.configure()
         _check_reported(expected, reported, file=cfg.source)
         self.description = reported
+        self.settings = in_control_units(self.settings, reported)
         return reported
 
     # -- 2. plan -------------------------------------------------------------------------
@@ -282,6 +300,8 @@ class Executor:
         model = self.task_model(spec)
         if spec.relative_to == "home":
             spec = replace(spec, task=relative_to(spec.task, model.pose(d.home)))
+        if d.feasible is not None:  # the IK searches the feasible set ∩ its box
+            model = FeasibleModel(model, d.feasible, *self.ik_box(d))
         learned, self.model = self.model, model  # the planning below sees the task's model
         try:
             if isinstance(spec.task, DesiredPath):
@@ -292,13 +312,41 @@ class Executor:
             self.model = learned
         plan.tool = spec.tool
         self._check_before_motion(spec, plan)
+        if d.feasible is not None:
+            self._into_feasible(plan, d, self.ik_box(d))
         problem = check_commands(d, plan.stream.position)
+        if problem is None and d.feasible is not None:
+            outside = np.flatnonzero(~d.feasible.contains(plan.stream.position))
+            if outside.size:
+                k = int(outside[0])
+                why = d.feasible.first_violation(plan.stream.position[k])
+                problem = f"command {k} outside the feasible set: {why}"
         if problem:
             raise IKError(f"planned commands break a limit: {problem}")
         guard.assess(self.model, plan, spec.guard)
         if not s.allow_extrapolation:
             guard.refuse(plan, file=spec.source)
         return plan
+
+    @staticmethod
+    def _into_feasible(plan: Plan, d: RobotDescription, box) -> None:
+        """The IK's commands are inside the feasible set (less a margin); the smoother's
+        moves between them are not straight lines (Ruckig synchronises in time), so they may
+        leave it by a little: those rows are projected back (into the IK's ``box`` too), and
+        the plan says by how much (a step that then breaks a limit is still refused by the
+        check after)."""
+        pos = plan.stream.position
+        lo, hi = box
+        out = ~d.feasible.contains(pos) | np.any((pos < lo) | (pos > hi), axis=1)
+        if not out.any():
+            return
+        back = d.feasible.project(pos[out], lower=lo, upper=hi)
+        moved = float(np.max(np.abs(back - pos[out])))
+        pos[out] = back
+        plan.warnings.append(
+            f"feasible set: {int(out.sum())} smoothed commands projected back into it (by at "
+            f"most {moved:.3g} {d.units[0]})"
+        )
 
     def _kept_range(self):
         """The model's training range when the IK keeps to it, else ``None``."""
@@ -414,6 +462,10 @@ class Executor:
             track = tracker.track(path, start.theta[0], dt=dt_ik)
             theta0 = start.theta[0]
             self._check_track(spec, path, track, hint)
+        project = getattr(self.model, "project", None)
+        if project is not None:  # a feasible set: command the projections (FeasibleModel)
+            track.theta = project(track.theta)
+            theta0 = project(theta0)
         smoother = TrajectorySmoother(d, margin=s.smoother_margin)
         warped = smoother.time_warp(track.times, track.theta, coarse_period=s.warp_grid)
         if scheme == "qp":
@@ -486,6 +538,9 @@ class Executor:
         sol = self.regulate(task.targets, task.mask, d)
         if not np.all(np.isfinite(sol.theta)):
             raise IKError("regulation diverged (non-finite joint values)")
+        project = getattr(self.model, "project", None)
+        if project is not None:  # a feasible set: command the projections (FeasibleModel)
+            sol.theta = project(sol.theta)
         unreached: list[str] = []
         try:
             _check_reached(

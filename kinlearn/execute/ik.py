@@ -68,9 +68,11 @@ class IKSettings:
     tolerance: float = 1e-7  # regulation: stop when the weighted error is below (m)
 
     def limit_box(self, lower, upper) -> tuple[np.ndarray, np.ndarray]:
-        """The joint range the IK may use: the limits less ``limit_margin``."""
-        m = self.limit_margin
-        return np.asarray(lower, dtype=np.float64) + m, np.asarray(upper, dtype=np.float64) - m
+        """The joint range the IK may use: the limits less ``limit_margin`` (at most a tenth
+        of each half range, so a narrow training range never inverts the box)."""
+        lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+        m = np.minimum(self.limit_margin, 0.1 * (upper - lower) / 2)
+        return lower + m, upper - m
 
 
 def pose_error(desired: np.ndarray, predicted: np.ndarray) -> np.ndarray:

@@ -304,8 +304,10 @@ class JointLimits:
         return JointLimits(self.lower, self.upper)
 
     def inset(self, margin: float) -> JointLimits:
+        """The box less ``margin`` (at most a tenth of each half range: never inverted)."""
+        m = np.minimum(margin, 0.1 * (self.upper - self.lower) / 2)
         return JointLimits(
-            self.lower + margin, self.upper - margin, self.velocity, self.acceleration, self.jerk
+            self.lower + m, self.upper - m, self.velocity, self.acceleration, self.jerk
         )
 
 

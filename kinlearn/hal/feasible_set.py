@@ -214,10 +214,11 @@ class FeasibleSet:
         for k, y in enumerate(x):
             if np.all(y >= lo) and np.all(y <= hi) and np.all(A @ y <= self.b):
                 continue
-            sol, _, flag, _ = daqp.solve(H, -y, A, bu, bl, sense)
+            # DAQP's default primal tolerance (1e-6) is a micrometre of tendon: tighter
+            sol, _, flag, _ = daqp.solve(H, -y, A, bu, bl, sense, primal_tol=1e-13)
             if flag < 1:
                 raise ValueError(f"feasible set: projection failed (DAQP exit flag {flag})")
-            x[k] = sol
+            x[k] = np.clip(sol, lo, hi)
         return x[0] if np.ndim(theta) == 1 else x
 
     def draw(self, rng: np.random.Generator, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:

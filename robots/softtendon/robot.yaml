@@ -86,8 +86,11 @@ backend_options:
     gap_rate: 0.05
     gap_duration: [0.1, 1.0]
 # Its kinematics are its settled shapes: collect holds every sample's command settle_time
-# (measured: robots/softtendon/README.md, tools/bench_tendon.py settle) and labels only
-# samples whose tip moved slower than tip_speed over the hold's last half.
+# and labels only samples whose tip moved slower than tip_speed over the settled window (the
+# hold's second quarter from the end; a tracker's noise of 0.1 mm puts about 4 mm/s on that
+# estimate). Measured (tools/bench_tendon.py settle, one motion at the excitation's speed):
+# the tip at the sample is 0.13 mm (median) from its settled shape after 0.05 s, 0.002 mm
+# (p95 0.016, max 0.05) after 0.2 s, no better after 0.3 or 0.5 s.
 quasi_static:
-  settle_time: 0.3
-  tip_speed: 0.01
+  settle_time: 0.2
+  tip_speed: 0.02

@@ -61,7 +61,7 @@ def given(tmp_path_factory):
 def test_raw_kept_and_the_clock_recorded(given):
     config, ds, _ = given
     meta = ds.meta
-    assert meta["schema_version"] == 3 and meta["pose_frame"] == "tracker"
+    assert meta["schema_version"] == 4 and meta["pose_frame"] == "tracker"
     assert meta["merge"]["tracker"]["own_clock"] and meta["merge"]["tracker"]["frame"] == "tracker"
     files = [f"raw/motion_{i:04d}.safetensors" for i in range(MOTIONS)]
     assert [r["file"] for r in meta["raw"]] == files

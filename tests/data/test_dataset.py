@@ -36,7 +36,7 @@ def copy(dataset_dir, tmp_path):
 def test_meta_is_self_describing(dataset_dir):
     ds = Dataset.open(dataset_dir)
     meta = ds.meta
-    assert meta["schema_version"] == 3 and meta["pose_frame"] == "base"
+    assert meta["schema_version"] == 4 and meta["pose_frame"] == "base"
     assert "time_alignment" not in meta and "raw" not in meta
     assert meta["rpy_convention"] == RPY_CONVENTION == "ZYX"
     assert ds.robot_identity["name"] == "iiwa14"
@@ -268,3 +268,35 @@ def test_schema_1_dataset_still_opens_read_only(tmp_path, caplog):
     _edit_meta(target, lambda m: m["robot_identity"].update(name="paper7dof"))
     with pytest.raises(DatasetError, match="robot_identity.name"):
         Dataset.open(target)
+
+
+SCHEMA3 = Path(__file__).parent / "fixtures" / "schema3_soft3cc"
+
+
+def test_schema_3_dataset_still_opens_read_only(tmp_path):
+    """Schema 3 (before the settled samples of #17, written by main's kinlearn): opens and
+    trains, its motions without robot_time / tip_speed (NaN); resume is refused by name."""
+    ds = Dataset.open(SCHEMA3)
+    assert ds.meta["schema_version"] == 3 and ds.num_motions == 2
+    assert ds.meta.get("quasi_static") is None
+    rec = ds.motion(0)
+    assert np.all(np.isnan(rec.robot_time)) and np.all(np.isnan(rec.tip_speed))
+    assert len(ds.training_set()) > 0
+    target = tmp_path / "old"
+    shutil.copytree(SCHEMA3, target)
+    with pytest.raises(DatasetError, match=r"meta.json: schema_version: a schema 3 dataset cannot"):
+        collect("soft3cc", target, motions=2, samples_per_motion=10, seed=3, resume=True)
+
+
+def test_schema_4_records_robot_time_and_tip_speed(dataset_dir):
+    """Every schema-4 sample says when it was taken on the robot clock and how fast the
+    tip was; a robot that is not quasi-static records no settle wait."""
+    ds = Dataset.open(dataset_dir)
+    assert ds.meta["schema_version"] == 4 and ds.meta["quasi_static"] is None
+    rec = ds.motion(0)
+    assert np.allclose(np.diff(rec.robot_time), ds.meta["sample_period"])
+    assert np.all(np.isfinite(rec.tip_speed)) and np.all(rec.tip_speed >= 0)
+    entry = ds.meta["motions"][0]["settled"]
+    assert entry["above_tolerance"] is None and entry["tip_speed_max"] == max(rec.tip_speed)
+    again = MotionRecord.from_bytes(rec.to_bytes(), file="x")
+    assert np.array_equal(again.robot_time, rec.robot_time)
