@@ -442,7 +442,7 @@ class TendonRobot(LockstepRobot):
             self.model,
             data,
             lookat=(0.0, 0.0, 0.5 * total),
-            distance=2.2 * total,
+            distance=1.4 * total,
             width=width,
             height=height,
             azimuth=90.0,

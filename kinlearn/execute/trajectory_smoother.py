@@ -34,7 +34,15 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    RuckigError,
+    Synchronization,
+)
 from scipy.interpolate import CubicSpline
 
 from kinlearn.errors import IKError
@@ -143,7 +151,9 @@ class TrajectorySmoother:
         inp.target_position = np.asarray(target, dtype=float).tolist()
         inp.target_velocity = zero.tolist()
         inp.target_acceleration = zero.tolist()
-        return self._run(inp, lambda j, i: False, max_cycles=int(600 / self.dt))
+        if self.description.feasible is not None:  # rest to rest: a straight line, inside
+            inp.synchronization = Synchronization.Phase
+        return self._inside(self._run(inp, lambda j, i: False, max_cycles=int(600 / self.dt)))
 
     def stop(self, position, velocity, acceleration) -> JointTrajectory:
         """Brake to zero velocity as fast as the limits allow (velocity interface)."""
@@ -151,7 +161,20 @@ class TrajectorySmoother:
         inp.control_interface = ControlInterface.Velocity
         inp.target_velocity = np.zeros(self.n).tolist()
         inp.target_acceleration = np.zeros(self.n).tolist()
-        return self._run(inp, lambda j, i: False, max_cycles=int(60 / self.dt))
+        return self._inside(self._run(inp, lambda j, i: False, max_cycles=int(60 / self.dt)))
+
+    def _inside(self, traj: JointTrajectory) -> JointTrajectory:
+        """A robot with a feasible set (:mod:`kinlearn.hal.feasible_set`): rows a move or a
+        brake leaves it by (Ruckig falls back from phase to time synchronisation when it
+        must, and a brake is no line) projected back; nothing else changes."""
+        fs = self.description.feasible
+        if fs is None:
+            return traj
+        out = ~fs.contains(traj.position)
+        if out.any():
+            d = self.description
+            traj.position[out] = fs.project(traj.position[out], lower=d.lower, upper=d.upper)
+        return traj
 
     def hold(self, position, duration: float) -> JointTrajectory:
         cycles = max(0, int(round(duration / self.dt)))
