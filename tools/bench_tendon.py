@@ -258,8 +258,14 @@ def cost(args) -> None:
     t0 = time.perf_counter()
     out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ})
     wall = time.perf_counter() - t0
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     print(out.stdout[-1500:], out.stderr[-500:])
-    print(f"wall {wall:.1f} s (target <= 180 s), workers {args.workers}, after: {_load()}")
+    print(
+        f"wall {wall:.1f} s (target <= 180 s), CPU {ru.ru_utime + ru.ru_stime:.1f} s (user + "
+        f"system, all processes), workers {args.workers}, after: {_load()}"
+    )
 
 
 def main() -> None:
