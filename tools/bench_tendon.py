@@ -1,224 +1,290 @@
-"""Accuracy of the learned model on the tendon-driven soft robot (issue 17). Prints figures;
-asserts nothing.
+"""softtendon benchmarks (issue #17): gravity sag and coupling vs constant curvature, the
+settle wait, the collection cost. Prints figures (and writes a PNG); set
+``OMP_NUM_THREADS=1`` and state the load.
 
-    .venv/bin/python tools/bench_tendon.py heldout [--dataset DIR] [--motions 20] [--keep DIR]
-                                                   [--no-paper] [--threads 1]
-    .venv/bin/python tools/bench_tendon.py openloop --model DIR [--paths NAME ...]
+    python tools/bench_tendon.py sag [--count 400] [--png runs/tendon_sag.png]
+    python tools/bench_tendon.py settle [--samples 200]
+    python tools/bench_tendon.py cost [--workers 2] [-o /tmp/softtendon-paper]
 
-``heldout``: a ``softtendon`` dataset (collected with ``--motions`` unless ``--dataset``; its
-robot time is printed beside the paper-size arm set's 1,329 s), then on the same split's
-held-out whole test motions, against the simulator's ground truth where the robot ships
-one (else the measured values):
+``sag``: settled tip positions (base frame) of random commands inside the feasible set
+against the **best-fit constant-curvature model** (Webster & Jones 2010: each section an
+arc, its bend from the tendon displacements through the routing of every tendon through
+the proximal sections, ``B_k = 2/(3r) Σ_i (u_{k,i} − o_{k,i}) e(β_{k,i})``,
+``b_k = B_k − B_{k−1}``), its constants fitted by least squares on half the commands
+(tendon radius, both section lengths, the six tendon zero offsets) and scored on the
+other half; the same with gravity switched off (what is left is the tendons' loads on the
+discs: the distal tendons bend the proximal section, the coupling), and the sag itself
+(gravity on vs off at the same commands).
 
-- the shipped default fit, with no model hints (it chooses its form from the data; the
-  selection's candidates, scores and seconds are printed);
-- the fitted piecewise-constant-curvature baseline (``--set architecture=pcc``);
-- the paper's cells (``--preset paper``, its own 70/30 random split of samples).
+``settle``: the collector's stream (moves at the excitation's speed, holds) on one motion;
+per hold length the largest distance of the tip at the sample instant from its fully
+settled shape: what ``quasi_static.settle_time`` must cover.
 
-Targets: default median tip ≤ 0.5 % of the robot's length and ≤ 1°, ≥ 5× below PCC's.
-
-``openloop``: the shipped ``softtendon`` paths (``--paths``; default every shipped one)
-executed open loop with a model folder: ε_P (mean, mm and % of length) against the true
-tip, at the path's duration. Targets: a path in x, y, z ≤ 1 % of the length,
-regulation ≤ 1.5 %.
+``cost``: ``kinlearn collect`` of the paper-size set (30 x 443 settled samples), wall time.
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROBOT = "softtendon"
-ARM_ROBOT_TIME_S = 30 * 443 * 0.1  # the paper-size arm set: 30 motions × 443 samples × 0.1 s
+
+def _load() -> str:
+    return "load " + " ".join(f"{v:.1f}" for v in os.getloadavg())
 
 
-def load() -> str:
-    return f"load {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores"
+def _robot(gravity: bool = True):
+    from kinlearn.hal.registry import load_robot_config, open_robot
+
+    cfg = load_robot_config("softtendon")
+    if not gravity:
+        opts = dict(cfg.backend_options, gravity=[0.0, 0.0, 0.0])
+        cfg = cfg.model_copy(update={"backend_options": opts})
+    handle = open_robot(cfg)
+    handle.robot.configure()
+    return cfg, handle
 
 
-def robot_length(config) -> float | None:
-    """The robot's backbone length (m) from its feasible set's sections, if it states one."""
-    fs = getattr(config, "feasible_set", None)
-    sections = getattr(fs, "sections", None) if fs is not None else None
-    if not sections:
-        raw = (config.model_dump() if hasattr(config, "model_dump") else {}).get("feasible_set")
-        sections = (raw or {}).get("sections")
-    if not sections:
-        return None
-    return float(sum(s["length"] if isinstance(s, dict) else s.length for s in sections))
+def cc_tip(params: np.ndarray, u: np.ndarray, cfg) -> np.ndarray:
+    """Tip positions (N, 3) of the constant-curvature model; ``params`` = [r, L1, L2, o (6)]."""
+    fs = cfg.feasible_set
+    names = list(cfg.controls)
+    r, lengths, offsets = params[0], params[1:3], params[3:]
+    N = u.shape[0]
+    T = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+    prev = np.zeros((N, 2))
+    for k, sec in enumerate(fs.sections):
+        B = np.zeros((N, 2))
+        for name, beta in zip(sec.controls, np.radians(sec.tendon_angles_deg), strict=True):
+            j = names.index(name)
+            B += np.outer(u[:, j] - offsets[j], [np.cos(beta), np.sin(beta)])
+        B *= 2.0 / (3.0 * r)
+        b = B - prev
+        prev = B
+        th = np.linalg.norm(b, axis=1)
+        phi = np.arctan2(b[:, 1], b[:, 0])
+        L = lengths[k]
+        small = th < 1e-6
+        ths = np.where(small, 1.0, th)
+        s = np.where(small, L * (1 - th**2 / 6), L * np.sin(ths) / ths)  # L sin θ / θ
+        c = np.where(small, L * th / 2, L * (1 - np.cos(ths)) / ths)  # L (1 − cos θ) / θ
+        cp, sp, ct, st = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th)
+        A = np.zeros((N, 4, 4))
+        # Rz(φ) Ry(θ) Rz(−φ), position [cos φ c, sin φ c, s]
+        A[:, 0, 0] = cp * cp * ct + sp * sp
+        A[:, 0, 1] = cp * sp * (ct - 1)
+        A[:, 0, 2] = cp * st
+        A[:, 1, 0] = cp * sp * (ct - 1)
+        A[:, 1, 1] = sp * sp * ct + cp * cp
+        A[:, 1, 2] = sp * st
+        A[:, 2, 0] = -cp * st
+        A[:, 2, 1] = -sp * st
+        A[:, 2, 2] = ct
+        A[:, 0, 3], A[:, 1, 3], A[:, 2, 3], A[:, 3, 3] = cp * c, sp * c, s, 1.0
+        T = T @ A
+    return T[:, :3, 3]
 
 
-def robot_seconds(dataset) -> float:
-    """Simulated seconds of the dataset (its motions' robot time where recorded)."""
-    total = 0.0
-    for entry in dataset.meta.get("motions", []):
-        settled = entry.get("settled") or {}
-        if "robot_seconds" in settled:
-            total += float(settled["robot_seconds"])
-        else:
-            total += (
-                entry.get("samples", dataset.meta["samples_per_motion"]) * dataset.sample_period
-            )
-    return total
+def fit_cc(u: np.ndarray, P: np.ndarray, cfg) -> np.ndarray:
+    from scipy.optimize import least_squares
+
+    fs = cfg.feasible_set
+    x0 = np.r_[fs.tendon_radius, [s.length for s in fs.sections], np.zeros(u.shape[1])]
+    lo = np.r_[0.5 * x0[0], 0.5 * x0[1:3], np.full(u.shape[1], -5e-3)]
+    hi = np.r_[2.0 * x0[0], 1.5 * x0[1:3], np.full(u.shape[1], 5e-3)]
+
+    def residual(x):  # a section's common offset moves no bend: a tiny ridge pins it
+        return np.r_[(cc_tip(x, u, cfg) - P).ravel(), 1e-3 * x[3:]]
+
+    return least_squares(residual, x0, bounds=(lo, hi), x_scale=np.abs(x0) + 1e-3).x
 
 
-def fit_one(path: Path, *, label: str, gt, **kw):
-    from kinlearn.train.fitting import train_dataset
+def _commands(cfg, count: int, seed: int) -> np.ndarray:
+    d = cfg.robot_description()
+    rng = np.random.default_rng(seed)
+    return np.array([d.feasible.draw(rng, d.lower, d.upper) for _ in range(count)])
+
+
+def _settled(handle, u: np.ndarray) -> np.ndarray:
+    gt = handle.robot.ground_truth()
+    order = np.argsort(u[:, 0])  # neighbours warm-start each other
+    P = np.empty((len(u), 3))
+    P[order] = gt.settled_base(u[order])[0]
+    return P
+
+
+def sag(args) -> None:
+    t0 = time.perf_counter()
+    cfg, on = _robot(True)
+    _, off = _robot(False)
+    u = _commands(cfg, args.count, args.seed)
+    P_on, P_off = _settled(on, u), _settled(off, u)
+    total = sum(s.length for s in cfg.feasible_set.sections)
+    half = len(u) // 2
+    out = {}
+    for name, P in (("gravity on", P_on), ("gravity off", P_off)):
+        x = fit_cc(u[:half], P[:half], cfg)
+        e = np.linalg.norm(cc_tip(x, u[half:], cfg) - P[half:], axis=1) * 1e3
+        ideal = np.r_[cfg.feasible_set.tendon_radius, [s.length for s in cfg.feasible_set.sections]]
+        e0 = np.linalg.norm(cc_tip(np.r_[ideal, np.zeros(6)], u, cfg) - P, axis=1) * 1e3
+        out[name] = (x, e)
+        print(
+            f"{name}: best-fit CC on {half} commands, held-out {len(u) - half}: tip error "
+            f"median {np.median(e):.2f} mm, p95 {np.percentile(e, 95):.2f}, max {e.max():.2f} "
+            f"({np.median(e) / total / 10:.2f} % of {total * 1e3:.0f} mm); fitted r "
+            f"{x[0] * 1e3:.3f} mm, L {x[1] * 1e3:.1f}/{x[2] * 1e3:.1f} mm, offsets "
+            f"{np.abs(x[3:]).max() * 1e3:.3f} mm max; nominal constants: median {np.median(e0):.2f}"
+        )
+    s = np.linalg.norm(P_on - P_off, axis=1) * 1e3
+    home = cfg.robot_description().home[None]
+    straight = np.linalg.norm(_settled(on, home) - _settled(off, home)) * 1e3
+    print(
+        f"gravity sag (same commands, on vs off): median {np.median(s):.2f} mm, p95 "
+        f"{np.percentile(s, 95):.2f}, max {s.max():.2f}; straight (home): {straight:.2f} mm"
+    )
+    # coupling: section 2 driven alone moves section 1's end disc
+    d = cfg.robot_description()
+    gt = off.robot.ground_truth()
+    body = int(off.robot.tendon.model.body(f"link{off.robot.tendon.spec.links_per_section}").id)
+    fs = cfg.feasible_set
+    names = list(cfg.controls)
+    moved = []
+    for ang in np.linspace(0.0, 1.0, 6)[1:]:
+        uu = d.home.copy()
+        for name, beta in zip(
+            fs.sections[1].controls, np.radians(fs.sections[1].tendon_angles_deg), strict=True
+        ):
+            uu[names.index(name)] += fs.tendon_radius * ang * np.sin(beta)
+        gt.settled_base(d.home[None])
+        a = gt._data.xpos[body].copy()
+        gt.settled_base(uu[None])
+        moved.append((ang, np.linalg.norm(gt._data.xpos[body] - a) * 1e3))
+    print(
+        "coupling (gravity off): section 2 bent alone by "
+        + ", ".join(f"{a:.1f}" for a, _ in moved)
+        + " rad moves section 1's end disc by "
+        + ", ".join(f"{m:.2f}" for _, m in moved)
+        + " mm (CC: 0)"
+    )
+    print(f"[{time.perf_counter() - t0:.1f} s, {_load()}]")
+    if args.png:
+        os.environ.setdefault("MPLBACKEND", "Agg")
+        import matplotlib.pyplot as plt
+
+        x, e = out["gravity on"]
+        Q = cc_tip(x, u, cfg)
+        fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+        ax = axes[0]
+        ax.scatter(P_on[:, 2] * 1e3, P_on[:, 0] * 1e3, s=6, label="true (settled)")
+        ax.scatter(Q[:, 2] * 1e3, Q[:, 0] * 1e3, s=6, label="best-fit CC")
+        for a, b in zip(P_on[::4], Q[::4], strict=True):
+            ax.plot([a[2] * 1e3, b[2] * 1e3], [a[0] * 1e3, b[0] * 1e3], "k-", lw=0.4)
+        ax.set_xlabel("z (mm, along the base)")
+        ax.set_ylabel("x (mm, up: gravity is -x)")
+        ax.set_title("tip: true vs constant curvature (gravity on)")
+        ax.legend()
+        ax = axes[1]
+        for name, (_, ee) in out.items():
+            ax.hist(ee, bins=30, alpha=0.6, label=f"{name}: median {np.median(ee):.1f} mm")
+        ax.set_xlabel("held-out tip error of the best-fit CC model (mm)")
+        ax.legend()
+        ax = axes[2]
+        bend = np.linalg.norm(u[:, :3] @ _bend_rows(cfg)[0].T, axis=1)
+        ax.scatter(np.degrees(bend), s, s=6)
+        ax.set_xlabel("section 1 commanded bend (deg)")
+        ax.set_ylabel("gravity sag of the tip (mm)")
+        fig.suptitle(f"softtendon: constant curvature does not hold ({_load()})")
+        fig.tight_layout()
+        Path(args.png).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.png, dpi=100)
+        print(f"png: {args.png}")
+
+
+def _bend_rows(cfg):
+    M = cfg.feasible_set.bend_maps(list(cfg.controls))
+    return [m[:, :3] for m in M]
+
+
+def settle(args) -> None:
+    from kinlearn.collect.excitation import Excitation, ExcitationSettings
+    from kinlearn.collect.sample_schedule import SampleSchedule
 
     t0 = time.perf_counter()
-    (r,) = train_dataset(path, ground_truth=gt, **kw)
+    cfg, handle = _robot(True)
+    robot = handle.robot
+    d = robot.description
+    st = ExcitationSettings(
+        samples_per_motion=args.samples, sample_period=cfg.sample_period,
+        control_period=cfg.control_period,
+    )  # fmt: skip
+    ex = Excitation(d, st, seed=args.seed)
+    motion = ex.motion(0)
+    gt = robot.ground_truth()
+    truth = gt.settled_base(motion.sample_theta)[0]
+    r = ex.ticks_per_sample
+    print(f"one motion of {args.samples} samples, the excitation's speed:")
+    for hold_s in args.holds:
+        hold = round(hold_s / cfg.control_period)
+        sched = SampleSchedule.settled(args.samples, r, hold)
+        robot.reset(motion.theta[0])
+        robot.activate()
+        at = set(sched.sample_rows() * sched.stride)
+        tips = []
+        for k, cmd in enumerate(sched.stream(motion.theta)):
+            robot.write(cmd)
+            if k in at:
+                tips.append(robot.tip_at(np.array([robot.sim_time]))[0][0])
+        robot.deactivate()
+        e = np.linalg.norm(np.array(tips) - truth, axis=1) * 1e3
+        print(
+            f"  hold {hold_s:.2f} s: tip at the sample vs settled: median {np.median(e):.3f} mm, "
+            f"p95 {np.percentile(e, 95):.3f}, max {e.max():.3f}"
+        )
+    print(f"[{time.perf_counter() - t0:.1f} s, {_load()}]")
+
+
+def cost(args) -> None:
+    print(f"before: {_load()}")
+    cmd = [
+        sys.executable, "-m", "kinlearn.cli.main", "collect", "--robot", "softtendon", "-o",
+        args.output, "--force", "--no-progress", "--workers", str(args.workers),
+    ]  # fmt: skip
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ})
     wall = time.perf_counter() - t0
-    rep = r.meta["metrics"].get("test_ground_truth") or r.meta["metrics"]["test_measured"]
-    return r, rep, wall
+    import resource
 
-
-def cmd_heldout(a) -> int:
-    from kinlearn.data.dataset import Dataset
-    from kinlearn.hal.registry import load_robot_config, shipped_ground_truth
-
-    print(load())
-    if a.dataset:
-        path = Path(a.dataset)
-    else:
-        base = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="bench_tendon_"))
-        path = base / "data"
-        t0 = time.perf_counter()
-        subprocess.run(
-            [str(Path(sys.executable).parent / "kinlearn"), "collect", "--robot", ROBOT,
-             "-o", str(path), "--motions", str(a.motions), "--force"],
-            check=True,
-        )  # fmt: skip
-        print(f"collect: {time.perf_counter() - t0:.0f} s wall")
-    ds = Dataset.open(path)
-    config = load_robot_config(ROBOT)
-    hints = config.model_hints.settings()
-    ts = ds.training_set(smoothed=True)
-    secs = robot_seconds(ds)
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(out.stdout[-1500:], out.stderr[-500:])
     print(
-        f"dataset {path}: {len(np.unique(ts.motion))} motions, {len(ts)} samples, "
-        f"{secs:.0f} s of robot time (paper-size arm set: {ARM_ROBOT_TIME_S:.0f} s)"
-        + (f"; the robot file has model hints {hints}" if hints else "; no model hints")
+        f"wall {wall:.1f} s (target <= 180 s), CPU {ru.ru_utime + ru.ru_stime:.1f} s (user + "
+        f"system, all processes), workers {args.workers}, after: {_load()}"
     )
-    over = {"threads": str(a.threads)}
-    with shipped_ground_truth(ds.robot_identity) as gt:
-        ref = "ground truth" if gt is not None else "measured values"
-        d, drep, dwall = fit_one(path, label="default", gt=gt, overrides=over)
-        p, prep, pwall = fit_one(
-            path, label="pcc", gt=gt, overrides={**over, "architecture": "pcc"}
-        )
-        c = None
-        if not a.no_paper:
-            c, crep, cwall = fit_one(path, label="paper", gt=gt, preset="paper", overrides=over)
-    length = robot_length(config)
-    if length is None:
-        length = float(np.sum(p.model.params["length"]))
-        how = "the fitted PCC's section lengths"
-    else:
-        how = "the robot file's sections"
-    form = d.meta.get("form_selection", {})
-    print(f"robot length {length * 1e3:.0f} mm ({how}); test motions against the {ref}")
-    if form.get("selected"):
-        print(f"default form: {form['winner']} — {form['why']}")
-        for row in form["candidates"]:
-            print(
-                f"  {row['form']:48s} {row['run']:20s} validation tip "
-                f"{row['val_tip_median_mm']:8.3f} mm, {row['val_orientation_median_deg']:7.3f}°,"
-                f" score {row['score']:9.2f}, {row['seconds']:6.1f} s"
-            )
-    else:
-        print(f"default form: not selected ({form.get('why', '?')})")
-    tip, ori = drep["tip_error_mm"]["median"], drep["orientation_deg"]["median"]
-    ptip, pori = prep["tip_error_mm"]["median"], prep["orientation_deg"]["median"]
-    print(
-        f"default: median tip {tip:.3f} mm = {100 * tip / (length * 1e3):.3f} % of the length "
-        f"(p95 {drep['tip_error_mm']['p95']:.3f} mm), geodesic {ori:.3f}° (p95 "
-        f"{drep['orientation_deg']['p95']:.3f}°), Jacobian position "
-        f"{100 * drep.get('jacobian_position_rel_error', {}).get('median', float('nan')):.2f} % | "
-        f"fit {d.meta['fit_seconds_total']:.0f} s in all (selection "
-        f"{form.get('seconds', 0.0):.0f} s), {dwall:.0f} s wall"
-    )
-    print(
-        f"PCC (fitted): median tip {ptip:.3f} mm = {100 * ptip / (length * 1e3):.3f} %, "
-        f"geodesic {pori:.3f}° | fit {pwall:.1f} s; constants "
-        f"{p.meta['direct_fit']['constants']}"
-    )
-    print(f"ratio PCC / default: tip {ptip / tip:.2f}×, orientation {pori / ori:.2f}×")
-    if c is not None:
-        print(
-            f"paper cells (--preset paper, its 70/30 random split): median tip "
-            f"{crep['tip_error_mm']['median']:.3f} mm, geodesic "
-            f"{crep['orientation_deg']['median']:.3f}° | {cwall:.0f} s"
-        )
-    ok = tip <= 0.005 * length * 1e3 and ori <= 1.0 and ptip >= 5 * tip
-    print(f"targets (≤ 0.5 % and ≤ 1°, ≥ 5× below PCC): {'met' if ok else 'NOT met'}")
-    if a.keep:
-        from kinlearn.train.fitting import save_fits
-
-        save_fits(Path(a.keep) / "model-default", [d])
-        save_fits(Path(a.keep) / "model-pcc", [p])
-        print(f"models kept in {a.keep}")
-    print(load())
-    return 0
 
 
-def cmd_openloop(a) -> int:
-    from kinlearn.execute.executor import ExecuteSettings, Executor
-    from kinlearn.execute.tasks import load_path
-    from kinlearn.hal.registry import load_robot_config, open_robot, shipped_paths
-    from kinlearn.model.folder import load_model
-
-    print(load())
-    config = load_robot_config(ROBOT)
-    length = robot_length(config)
-    model = load_model(a.model)
-    paths = {k: v for k, v in shipped_paths().items() if k.startswith(ROBOT + "/")}
-    names = a.paths or [k.split("/", 1)[1] for k in paths]
-    for name in names:
-        spec = load_path(paths[f"{ROBOT}/{name}"])
-        with open_robot(ROBOT) as h:
-            ex = Executor(h, model, settings=ExecuteSettings())
-            ex.connect()
-            plan = ex.plan(spec)
-            rec = ex.run(plan)
-            ev = ex.evaluate(plan, rec)
-        e = ev["eps_p_mm"]
-        share = "" if length is None else f" = {100 * e['mean'] / (length * 1e3):.3f} % of length"
-        dur = ev.get("duration_s") or getattr(plan, "duration", None)
-        print(
-            f"{name:12s} ε_P mean {e['mean']:.3f} mm{share}, max {e['max']:.3f} mm | "
-            f"duration {dur if dur is None else f'{float(dur):.1f} s'} | {rec.status}"
-        )
-    print(load())
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
-    h = sub.add_parser("heldout")
-    h.add_argument("--dataset")
-    h.add_argument("--motions", type=int, default=20)
-    h.add_argument("--keep", help="keep the dataset and models here")
-    h.add_argument("--no-paper", action="store_true")
-    h.add_argument("--threads", type=int, default=1)
-    h.set_defaults(func=cmd_heldout)
-    o = sub.add_parser("openloop")
-    o.add_argument("--model", required=True)
-    o.add_argument("--paths", nargs="*")
-    o.set_defaults(func=cmd_openloop)
-    a = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("kinlearn.train.form_selection").setLevel(logging.INFO)
-    return a.func(a)
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="part", required=True)
+    a = sub.add_parser("sag")
+    a.add_argument("--count", type=int, default=400)
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--png", default="runs/tendon_sag.png")
+    b = sub.add_parser("settle")
+    b.add_argument("--samples", type=int, default=200)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--holds", type=float, nargs="*", default=[0.1, 0.2, 0.3, 0.5])
+    c = sub.add_parser("cost")
+    c.add_argument("--workers", type=int, default=2)
+    c.add_argument("-o", "--output", default="/tmp/softtendon-paper")
+    args = p.parse_args()
+    {"sag": sag, "settle": settle, "cost": cost}[args.part](args)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()
