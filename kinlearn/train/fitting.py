@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -343,6 +344,11 @@ def _fit_one(
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
+    if settings.min_steps and len(split["train"]):
+        n = len(split["train"])
+        per_epoch = math.ceil(n / min(settings.batch_size, n))
+        epochs = max(settings.epochs, math.ceil(settings.min_steps / per_epoch))
+        settings = replace(settings, epochs=epochs, min_steps=0)
     if getattr(objective, "direct", False):
         return _fit_direct(
             kind, objective, training_set, method=method, settings=settings, weights=weights,

@@ -14,10 +14,11 @@ the fit an arm needs anyway). If its validation medians are within the measureme
 the dataset records (the smoother's calibration ``σ`` per axis), there is nothing left
 to choose and the fit is done. Otherwise every other candidate gets a short run
 (``form_screen_steps`` optimiser steps, at most :data:`SHORT_SHARE` of a full run's, its
-own cosine schedule, the fit's split), and
-the best of them, if its short run already scores better than the first candidate's full
-run, is trained in full; the better full run wins (a later, costlier candidate by more
-than :data:`MARGIN`). A short run cannot rank the arm's form (the rank-4 chain of the
+own cosine schedule, the fit's split); the best of them and the runner-up within
+:data:`SHORT_TIE` of it (short runs favour the forms that start fast, so a near tie is
+settled by full runs), if they already score better than the first candidate's full run,
+are trained in full; the best full run wins (over the first candidate by more than
+:data:`MARGIN`). A short run cannot rank the arm's form (the rank-4 chain of the
 iiwa14 sits on a plateau for its first ~2,000 steps: 14 mm after 3,200 steps, 0.03 mm
 after 16,000), which is why the first candidate is never judged on one.
 
@@ -46,6 +47,8 @@ log = logging.getLogger(__name__)
 
 MARGIN = 0.10  # a costlier candidate must be this much (relative) better
 SHORT_SHARE = 0.15  # a short run's steps at most this share of a full run's
+FINALISTS = 2  # short-run candidates that may get a full run
+SHORT_TIE = 0.25  # … if their short score is within this (relative) of the best one
 
 
 @dataclass(frozen=True)
@@ -124,7 +127,8 @@ def choose_form(
     n_train = len(split["train"])
     steps_per_epoch = math.ceil(n_train / min(settings.batch_size, n_train))
     # a short run is never more than SHORT_SHARE of a full one (tiny fits stay tiny)
-    steps = min(settings.form_screen_steps, SHORT_SHARE * settings.epochs * steps_per_epoch)
+    full_steps = max(settings.epochs * steps_per_epoch, settings.min_steps)
+    steps = min(settings.form_screen_steps, SHORT_SHARE * full_steps)
     epochs = max(1, math.ceil(steps / steps_per_epoch))
     floor = noise_floor(ts)
     if floor is None:
@@ -137,7 +141,7 @@ def choose_form(
     def run(form: Form, *, full: int):
         s = form.apply(base, ts.control_names)
         if not full:
-            s = replace(s, epochs=epochs, eval_every=epochs)
+            s = replace(s, epochs=epochs, eval_every=epochs, min_steps=0)
         t = time.perf_counter()
         result = train(ts, method=method, settings=s, seed=seed, full=full)
         report = evaluate(result.model, val)
@@ -165,20 +169,31 @@ def choose_form(
     else:
         short = [run(form, full=0) + (form,) for form in candidates[1:]]
         rows += [r[2] for r in short]
-        best = min(short, key=lambda r: r[2]["score"]) if short else None
-        if best is not None and best[2]["score"] < row1["score"]:
-            sw, rw, roww, _ = run(best[4], full=2)
-            rows.append(roww)
-            if roww["score"] < (1 - MARGIN) * row1["score"]:
-                win = (sw, rw, roww)
-                why = f"{best[4].name}'s full run scored best on the validation motions"
-            else:
-                why = (
-                    f"{best[4].name}'s full run was not {100 * MARGIN:.0f} % better than "
-                    f"{candidates[0].name}'s"
-                )
-        else:
+        ranked = sorted(short, key=lambda r: r[2]["score"])
+        # the best short runs that beat the first candidate's full run, and every one
+        # within SHORT_TIE of the best (short runs favour the fast starters): in full
+        finals = [
+            r
+            for r in ranked[:FINALISTS]
+            if r[2]["score"] < row1["score"]
+            and r[2]["score"] <= (1 + SHORT_TIE) * ranked[0][2]["score"]
+        ]
+        best_full = None
+        for r in finals:
+            full = run(r[4], full=2)
+            rows.append(full[2])
+            if best_full is None or full[2]["score"] < best_full[2]["score"]:
+                best_full = full[:3]
+        if best_full is None:
             why = f"no short run scored better than {candidates[0].name}'s full run"
+        elif best_full[2]["score"] < (1 - MARGIN) * row1["score"]:
+            win = best_full
+            why = f"{best_full[2]['form']}'s full run scored best on the validation motions"
+        else:
+            why = (
+                f"{best_full[2]['form']}'s full run was not {100 * MARGIN:.0f} % better than "
+                f"{candidates[0].name}'s"
+            )
     record = {
         "selected": True,
         "winner": win[2]["form"],

@@ -94,6 +94,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "ensemble_members": (1, 64, True, True),
     "train_row_stride": (1, 1000, True, True),
     "form_screen_steps": (1, 1_000_000, True, True),
+    "min_steps": (0, 10_000_000, True, True),
 }
 WHOLE_NUMBERS = frozenset(
     (
@@ -109,6 +110,7 @@ WHOLE_NUMBERS = frozenset(
         "ensemble_members",
         "train_row_stride",
         "form_screen_steps",
+        "min_steps",
     )
 )
 OPTIONAL = frozenset(("w1", "w2", "rate_pitch_limit_deg"))  # None: by method / every row
@@ -222,6 +224,10 @@ class TrainSettings:
     # (kinlearn.train.form_selection); "off": train the form these settings name
     form_selection: str = "off"
     form_screen_steps: int = 1500  # optimiser steps of each candidate's short run
+    # at least this many optimiser steps in a fit (more epochs on a small training set: the
+    # optimiser needs steps, not passes); 0: the epochs as they are. An override of
+    # ``epochs`` alone sets it to 0 (a given epoch count is trained as given).
+    min_steps: int = 0
 
     def __post_init__(self):
         problems = [p for p in _range_problems(self) if p]
@@ -330,6 +336,7 @@ PRESETS: dict[str, TrainSettings] = {
         val_split="motion",
         rate_pitch_limit_deg=75.0,
         form_selection="auto",
+        min_steps=16_000,
     ),
     "paper": TrainSettings(
         position_layers=None,
@@ -390,4 +397,6 @@ def with_overrides(settings: TrainSettings, overrides: dict[str, object] | None)
         changes[key] = _parse_value(key, value, current) if isinstance(value, str) else value
     if set(changes) & FORM_KEYS and "form_selection" not in changes:
         changes["form_selection"] = "off"  # a named form is trained as named
+    if "epochs" in changes and "min_steps" not in changes:
+        changes["min_steps"] = 0  # a given epoch count is trained as given
     return dataclasses.replace(settings, **changes)

@@ -470,8 +470,9 @@ def test_small_default_fit_learns_against_ground_truth(tmp_path):
     ts = dh_training_set(motions=16, samples=50, seed=7)
     settings = with_overrides(
         preset("default"),
-        {"epochs": 2000, "batch_size": 128, "eval_every": 10, "threads": 1, "ensemble_members": 1},
-    )
+        {"epochs": 2000, "batch_size": 128, "eval_every": 10, "threads": 1, "ensemble_members": 1,
+         "form_selection": "off"},  # the preset's own form (the selection has its own tests)
+    )  # fmt: skip
     r = fit(ts, method="augnet", settings=settings, seed=0)
     assert isinstance(r.model, ChainPoseModel) and r.model.spec.rank == 4
     test = ts.subset(r.split["test"])
