@@ -110,3 +110,52 @@ def test_selection_is_off_when_the_settings_say_so_and_twice_order():
     # the constant-curvature form ψ1 ρ1 ψ1 ψ2 ρ2 ψ2 is a subsequence (other cores: identity)
     seq = iter(twice_order(("r1", "p1", "r2", "p2")))
     assert all(c in seq for c in ("p1", "r1", "p1", "p2", "r2", "p2"))
+
+
+def _cc_segment_set(motions: int = 8, samples: int = 60) -> TrainingSet:
+    """soft3cc's segment (its closed form, hints not given): controls ρ (bend), ψ (plane)."""
+    from kinlearn.robots.constant_curvature import ConstantCurvature
+
+    ident = {"name": "cc-segment", "controls": ["rho1", "psi1"], "limits_hash": "test"}
+    truth = ConstantCurvature([0.03], robot_identity=ident)
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 2 * np.pi, samples)
+    th, dth = [], []
+    for _ in range(motions):
+        a = rng.uniform(0.8, 1.2, 2) * [1.2, 1.5]
+        f, ph = rng.uniform(0.5, 1.5, 2), rng.uniform(0, 6, 2)
+        th.append(a * np.sin(f * t[:, None] + ph))
+        dth.append(a * f * np.cos(f * t[:, None] + ph) * (t[1] - t[0]))
+    theta, dtheta = np.concatenate(th), np.concatenate(dth)
+    pose, J = truth.pose_and_jacobian(theta)
+    dpose = np.einsum("nij,nj->ni", J, dtheta)
+    return TrainingSet(
+        theta=theta,
+        dtheta=dtheta,
+        position=pose[:, :3],
+        dposition=dpose[:, :3],
+        rpy=pose[:, 3:],
+        drpy=dpose[:, 3:],
+        motion=np.repeat(np.arange(motions), samples),
+        sample_period=0.1,
+        robot_identity=ident,
+        control_names=("rho1", "psi1"),
+        revolute=(True, True),
+    )
+
+
+def test_a_constant_curvature_segment_gets_psi_rho_psi_from_the_generic_list():
+    """soft3cc's segment ``Rz(ψ) A(ρ) Rz(−ψ)`` with no hints: the doubled order (which holds
+    ``ψ ρ ψ``) with second harmonics beats the arm's form."""
+    ts = _cc_segment_set()
+    settings = with_overrides(preset("default"), {**SMALL, "epochs": 600, "form_screen_steps": 90})
+    chosen, record, _ = choose_form(
+        ts,
+        method="augnet",
+        settings=settings,
+        seed=0,
+        candidates=(CANDIDATES[0], CANDIDATES[2]),
+        train=lambda ts, *, full, **kw: fit(ts, **kw),
+    )
+    assert record["winner"] == CANDIDATES[2].name, record
+    assert chosen.chain_harmonics == 2 and chosen.chain_order == ("rho1", "psi1", "rho1", "psi1")
