@@ -186,10 +186,8 @@ def _fit(args, dataset, overrides) -> int:
         return code
     for s, rep in reports:
         r = s.result
-        print(
-            f"{r.method} seed {r.seed}: {r.settings.epochs} epochs in {r.train_seconds:.1f} s"
-            f" -> {s.folder}"
-        )
+        what = "least squares" if "direct_fit" in r.meta else f"{r.settings.epochs} epochs"
+        print(f"{r.method} seed {r.seed}: {what} in {r.train_seconds:.1f} s -> {s.folder}")
         form = r.meta.get("form_selection")
         if form and form.get("selected"):
             tried = "; ".join(

@@ -132,6 +132,16 @@ def _choose(
     return choose_form(training_set, method=method, settings=settings, seed=seed, train=train)
 
 
+def with_min_steps(settings: TrainSettings, n_train: int) -> TrainSettings:
+    """``settings`` with enough epochs for ``settings.min_steps`` optimiser steps on
+    ``n_train`` rows (``min_steps`` then 0: the epochs are final)."""
+    if not settings.min_steps or n_train < 1:
+        return settings
+    per_epoch = math.ceil(n_train / min(settings.batch_size, n_train))
+    epochs = max(settings.epochs, math.ceil(settings.min_steps / per_epoch))
+    return replace(settings, epochs=epochs, min_steps=0)
+
+
 def _with_selection(result: FitResult, record: dict | None) -> FitResult:
     """The selection's record in the result's metadata (model.json ``form_selection``) and
     its seconds in the fit's total (``fit_seconds_total``)."""
@@ -163,6 +173,7 @@ def fit_ensemble(
         )
     M = settings.ensemble_members
     split = split_indices(training_set, settings, seed=seed)
+    settings = with_min_steps(settings, len(split["train"]))
     train_ts = training_set.subset(split["train"])
     spec = objective.make_spec(train_ts, settings)
     boot = bootstrap_rows(
@@ -344,11 +355,7 @@ def _fit_one(
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
-    if settings.min_steps and len(split["train"]):
-        n = len(split["train"])
-        per_epoch = math.ceil(n / min(settings.batch_size, n))
-        epochs = max(settings.epochs, math.ceil(settings.min_steps / per_epoch))
-        settings = replace(settings, epochs=epochs, min_steps=0)
+    settings = with_min_steps(settings, len(split["train"]))
     if getattr(objective, "direct", False):
         return _fit_direct(
             kind, objective, training_set, method=method, settings=settings, weights=weights,
@@ -450,6 +457,7 @@ def _fit_stack(
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
     S = len(seeds)
     splits = [split_indices(training_set, settings, seed=k) for k in seeds]
+    settings = with_min_steps(settings, len(splits[0]["train"]))  # one epoch count for all
     train_sets = [training_set.subset(sp["train"]) for sp in splits]
     specs = [objective.make_spec(t, settings) for t in train_sets]
     with torch_threads(settings.threads):
