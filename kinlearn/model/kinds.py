@@ -27,6 +27,7 @@ from kinlearn.errors import ConfigError
 KINDS: dict[str, str] = {
     "cells": "kinlearn.model.cells:KIND",
     "chain": "kinlearn.model.chain:KIND",
+    "compliant": "kinlearn.model.compliant:KIND",
     "pcc": "kinlearn.model.pcc:KIND",
     "mlp": "kinlearn.model.mlp:KIND",
 }

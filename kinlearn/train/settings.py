@@ -46,7 +46,10 @@ default stays one model until the fit is fast enough for the ensemble to cost no
 (issue #19). Cheaper members do not work here: on the iiwa14 (13,157 rows, 1 thread)
 members on every 4th row (``train_row_stride=4``, 4,000 steps each) reached 3 to 131 mm
 held out (the ensemble 34 mm, against 0.03 mm for one full model), and full-batch L-BFGS
-(``optimizer=lbfgs``, 400 iterations) 8 mm.
+(``optimizer=lbfgs``, 400 iterations) 8 mm. ``optimizer=lm`` (Adam warm start, then
+Levenberg–Marquardt, :mod:`kinlearn.train.lm`) fits one iiwa14 model as well as Adam in a
+sixth of the CPU time, but its bootstrap members generalise worse than one model on all the
+motions and some members stall (figures: README), so the default stays one Adam model.
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
@@ -64,6 +67,7 @@ from kinlearn.model import kinds
 from kinlearn.model.cells.spec import ACTIVATIONS
 
 METHODS = ("augnet", "ffnet")
+OPTIMIZERS = ("adam", "lbfgs", "lm")
 METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
 
 #: The range of every numeric setting: (low, high, low included, high included). A value
@@ -74,6 +78,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "chain_rank": (1, 128, True, True),
     "chain_columns": (1, 64, True, True),
     "chain_harmonics": (1, 8, True, True),
+    "compliance_rank": (1, 64, True, True),
+    "compliance_harmonics": (1, 8, True, True),
+    "compliance_start": (0, 1, True, False),
     "w1": (0, 1e6, True, True),
     "w2": (0, 1e6, True, True),
     "w3": (0, 1e6, True, True),
@@ -91,6 +98,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "threads": (0, 256, True, True),
     "lbfgs_history": (1, 1000, True, True),
     "lbfgs_iterations": (1, 10_000, True, True),
+    "lm_adam_epochs": (0, 1_000_000, True, True),
+    "lm_rows": (1, 1_000_000, True, True),
     "ensemble_members": (1, 64, True, True),
     "train_row_stride": (1, 1000, True, True),
     "form_screen_steps": (1, 1_000_000, True, True),
@@ -101,12 +110,16 @@ WHOLE_NUMBERS = frozenset(
         "chain_rank",
         "chain_columns",
         "chain_harmonics",
+        "compliance_rank",
+        "compliance_harmonics",
         "epochs",
         "batch_size",
         "eval_every",
         "threads",
         "lbfgs_history",
         "lbfgs_iterations",
+        "lm_adam_epochs",
+        "lm_rows",
         "ensemble_members",
         "train_row_stride",
         "form_screen_steps",
@@ -174,6 +187,13 @@ class TrainSettings:
     chain_harmonics: int = 1
     # the control of each chain core, in product order (None: each control once, in order)
     chain_order: tuple[str, ...] | None = None
+    # architecture="compliant" (kinlearn.model.compliant): the rank and harmonics of the
+    # learned potential whose gradient, times a learned compliance, deflects the joints
+    # (5: a rigid serial arm's gravity potential is a rank-5 chain product)
+    compliance_rank: int = 5
+    compliance_harmonics: int = 1
+    # ... switched on after this fraction of the steps (before: the plain chain)
+    compliance_start: float = 0.5
     position_layers: tuple[int, ...] | None = None
     angle_layers: tuple[int, ...] | None = None
     # hidden layers of the MLP pose model (architecture="mlp", kinlearn.model.mlp)
@@ -190,10 +210,13 @@ class TrainSettings:
     # residuals ruin a squared derivative loss). None: every row, the paper exactly.
     rate_pitch_limit_deg: float | None = None
     epochs: int = 2000  # with optimizer="lbfgs": lbfgs_iterations L-BFGS iterations each
-    # the step rule (kinlearn.train.job): "adam" (minibatches) or "lbfgs" (full batch)
+    # the step rule (kinlearn.train.job): "adam" (minibatches), "lbfgs" (full batch) or
+    # "lm" (lm_adam_epochs of Adam, then one Levenberg–Marquardt iteration per epoch)
     optimizer: str = "adam"
     lbfgs_history: int = 20
     lbfgs_iterations: int = 10
+    lm_adam_epochs: int = 10
+    lm_rows: int = 100  # rows drawn per LM iteration for its Gauss–Newton matrix
     # members of the ensemble a fit trains (bootstraps of whole training motions,
     # kinlearn.train.ensemble); 1: one model, no uncertainty
     ensemble_members: int = 1
@@ -237,8 +260,8 @@ class TrainSettings:
             problems.append(f"architecture: {self.architecture!r} not in {kinds.names()}")
         if self.schedule not in ("cosine", "constant"):
             problems.append(f"schedule: {self.schedule!r} not in ('cosine', 'constant')")
-        if self.optimizer not in ("adam", "lbfgs"):
-            problems.append(f"optimizer: {self.optimizer!r} not in ('adam', 'lbfgs')")
+        if self.optimizer not in OPTIMIZERS:
+            problems.append(f"optimizer: {self.optimizer!r} not in {OPTIMIZERS}")
         if (
             min(self.lbfgs_history, self.lbfgs_iterations, self.ensemble_members) < 1
             or self.train_row_stride < 1
