@@ -39,6 +39,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from kinlearn.data.training_set import TrainingSet
+from kinlearn.errors import ConfigError
 from kinlearn.train.evaluate import evaluate
 from kinlearn.train.settings import TrainSettings
 from kinlearn.train.split import split_indices
@@ -143,7 +144,14 @@ def choose_form(
         if not full:
             s = replace(s, epochs=epochs, eval_every=epochs, min_steps=0)
         t = time.perf_counter()
-        result = train(ts, method=method, settings=s, seed=seed, full=full)
+        try:
+            result = train(ts, method=method, settings=s, seed=seed, full=full)
+        except ConfigError as err:  # a form these settings cannot train (e.g. lm's size cap)
+            if not full:
+                log.info("form %s skipped: %s", form.name, err)
+                skipped.append({"form": form.name, "skipped": str(err)})
+                return None
+            raise
         report = evaluate(result.model, val)
         tip, ang = report["tip_error_mm"]["median"], report["orientation_deg"]["median"]
         row = {
@@ -161,13 +169,14 @@ def choose_form(
         return s, result, row, at_floor
 
     t0 = time.perf_counter()
+    skipped: list[dict] = []
     s1, r1, row1, at_floor = run(candidates[0], full=1)
     rows, why = [row1], ""
     win = (s1, r1, row1)
     if at_floor:
         why = f"{candidates[0].name} reached the noise floor on the validation motions"
     else:
-        short = [run(form, full=0) + (form,) for form in candidates[1:]]
+        short = [r + (form,) for form in candidates[1:] if (r := run(form, full=0))]
         rows += [r[2] for r in short]
         ranked = sorted(short, key=lambda r: r[2]["score"])
         # the best short runs that beat the first candidate's full run, and every one
@@ -199,6 +208,7 @@ def choose_form(
         "winner": win[2]["form"],
         "why": f"{why} (score: {units})",
         "candidates": rows,
+        "skipped": skipped,
         "screen_steps": epochs * steps_per_epoch,
         "validation_motions": int(len(np.unique(val.motion))),
         "noise_floor": None if floor is None else {"position_m": floor[0], "rpy_rad": floor[1]},
