@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -35,10 +37,11 @@ from kinlearn.model.pose_model import PoseModel
 from kinlearn.train.calibrate import fit_calibration, uncertainty_report
 from kinlearn.train.ensemble import MembersJob, bootstrap_rows, member_seed
 from kinlearn.train.evaluate import evaluate
+from kinlearn.train.form_selection import choose_form
 from kinlearn.train.job import SingleJob
 from kinlearn.train.loop import MemberRun, SeedProgress, run_training
 from kinlearn.train.seeds import StackJob
-from kinlearn.train.settings import TrainSettings, with_overrides
+from kinlearn.train.settings import FORM_KEYS, TrainSettings, with_overrides
 from kinlearn.train.settings import preset as get_preset
 from kinlearn.train.split import check_training_set, split_indices, split_motions
 
@@ -88,9 +91,67 @@ def fit(
     """Train one seed of ``settings.architecture`` on ``training_set``: the model and its
     test metrics. :func:`fit_seeds` trains several."""
     cb = None if progress is None else (lambda _seed, *a: progress(*a))
-    if settings.ensemble_members > 1:
-        return fit_ensemble(training_set, method=method, settings=settings, seed=seed, progress=cb)
-    return _fit_one(training_set, method=method, settings=settings, seed=seed, progress=cb)
+    record, result = None, None
+    if settings.form_selection == "auto":
+        members = settings.ensemble_members
+        settings, record, result = _choose(
+            training_set, method=method, settings=settings, seed=seed, progress=cb
+        )
+        settings = replace(settings, ensemble_members=members)
+        if members > 1:
+            result = None
+    if result is None and settings.ensemble_members > 1:
+        result = fit_ensemble(
+            training_set, method=method, settings=settings, seed=seed, progress=cb
+        )
+    elif result is None:
+        result = _fit_one(training_set, method=method, settings=settings, seed=seed, progress=cb)
+    return _with_selection(result, record)
+
+
+def _choose(
+    training_set: TrainingSet,
+    *,
+    method: str,
+    settings: TrainSettings,
+    seed: int,
+    progress: SeedProgress | None,
+):
+    """The form chosen from the data (:func:`kinlearn.train.form_selection.choose_form`):
+    ``(settings, record, the winner's one-model result or None)``."""
+    check_training_set(training_set)
+
+    def train(ts, *, method, settings, seed, full):
+        # progress for the first candidate's full run only (one bar per seed); the
+        # winner's, if another, is logged
+        cb = progress if full == 1 else None
+        if full == 2:
+            log.info("training the chosen form in full (%d epochs)", settings.epochs)
+        return _fit_one(ts, method=method, settings=settings, seed=seed, progress=cb)
+
+    return choose_form(training_set, method=method, settings=settings, seed=seed, train=train)
+
+
+def with_min_steps(settings: TrainSettings, n_train: int) -> TrainSettings:
+    """``settings`` with enough epochs for ``settings.min_steps`` optimiser steps on
+    ``n_train`` rows (``min_steps`` then 0: the epochs are final)."""
+    if not settings.min_steps or n_train < 1:
+        return settings
+    per_epoch = math.ceil(n_train / min(settings.batch_size, n_train))
+    epochs = max(settings.epochs, math.ceil(settings.min_steps / per_epoch))
+    return replace(settings, epochs=epochs, min_steps=0)
+
+
+def _with_selection(result: FitResult, record: dict | None) -> FitResult:
+    """The selection's record in the result's metadata (model.json ``form_selection``) and
+    its seconds in the fit's total (``fit_seconds_total``)."""
+    if record is not None:
+        result.meta["form_selection"] = record
+        if record.get("selected"):
+            result.meta["settings"]["form_selection"] = "auto"
+    extra = (record or {}).get("seconds", 0.0)
+    result.meta["fit_seconds_total"] = result.train_seconds + extra
+    return result
 
 
 def fit_ensemble(
@@ -105,8 +166,14 @@ def fit_ensemble(
     on one split (seeded by ``seed``), its uncertainty calibrated on the split's
     calibration motions (:mod:`kinlearn.train.calibrate`). ``progress(member seed, …)``."""
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
+    if getattr(objective, "direct", False):
+        raise ConfigError(
+            f"{settings.architecture}: a directly fitted model has no ensemble",
+            field="settings.ensemble_members",
+        )
     M = settings.ensemble_members
     split = split_indices(training_set, settings, seed=seed)
+    settings = with_min_steps(settings, len(split["train"]))
     train_ts = training_set.subset(split["train"])
     spec = objective.make_spec(train_ts, settings)
     boot = bootstrap_rows(
@@ -232,9 +299,26 @@ def fit_seeds(
         raise ValueError(f"repeated seeds in {seeds}")
     if stack_size is not None and stack_size < 1:
         raise ValueError("stack_size must be >= 1")
+    # the form is chosen once, on the first seed's split, for every seed
+    record, first = None, []
+    if settings.form_selection == "auto":
+        members = settings.ensemble_members
+        settings, record, result = _choose(
+            training_set, method=method, settings=settings, seed=seeds[0], progress=progress
+        )
+        settings = replace(settings, ensemble_members=members)
+        if members == 1 and result is not None:
+            first, seeds = [_with_selection(result, record)], seeds[1:]
+            if not seeds:
+                return first
     if settings.ensemble_members > 1:
         return [
-            fit_ensemble(training_set, method=method, settings=settings, seed=k, progress=progress)
+            _with_selection(
+                fit_ensemble(
+                    training_set, method=method, settings=settings, seed=k, progress=progress
+                ),
+                record,
+            )
             for k in seeds
         ]
     objective = kinds.kind(settings.architecture).training_objective()
@@ -259,7 +343,7 @@ def fit_seeds(
             results += _fit_stack(
                 training_set, method=method, settings=settings, seeds=chunk, progress=progress
             )
-    return results
+    return first + [_with_selection(r, record) for r in results]
 
 
 def _fit_one(
@@ -273,6 +357,12 @@ def _fit_one(
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
+    settings = with_min_steps(settings, len(split["train"]))
+    if getattr(objective, "direct", False):
+        return _fit_direct(
+            kind, objective, training_set, method=method, settings=settings, weights=weights,
+            split=split, train_ts=train_ts, seed=seed,
+        )  # fmt: skip
     spec = objective.make_spec(train_ts, settings)
     with torch_threads(settings.threads):
         torch.manual_seed(seed)
@@ -311,6 +401,52 @@ def _fit_one(
     )
 
 
+def _fit_direct(
+    kind, objective, training_set, *, method, settings, weights, split, train_ts, seed
+) -> FitResult:
+    """A kind fitted without the training loop (``objective.direct``: the PCC baseline's
+    least squares): its constants from the training rows, scored like every model."""
+    t0 = time.perf_counter()
+    spec, tensors, record = objective.fit(train_ts, settings=settings, seed=seed)
+    seconds = time.perf_counter() - t0
+    meta = {
+        **fit_meta(
+            training_set,
+            method=method,
+            seed=seed,
+            settings=settings,
+            weights=weights,
+            split=split,
+            train_seconds=seconds,
+        ),
+        "method": "least_squares",
+        "direct_fit": record,
+        "best_val_loss": None,
+    }
+    model = kind.evaluator.from_weights(
+        spec,
+        tensors,
+        robot_identity=training_set.robot_identity,
+        training_range=training_range(train_ts),
+        meta=meta,
+    )
+    if len(split["val"]):
+        model.meta["validation_measured"] = evaluate(model, training_set.subset(split["val"]))
+    test_metrics = evaluate(model, training_set.subset(split["test"]))
+    model.meta["metrics"] = {"test_measured": test_metrics}
+    return FitResult(
+        model=model,
+        method="least_squares",
+        seed=seed,
+        settings=settings,
+        history=[],
+        split=split,
+        test_metrics=test_metrics,
+        train_seconds=seconds,
+        meta=model.meta,
+    )
+
+
 def _fit_stack(
     training_set: TrainingSet,
     *,
@@ -323,6 +459,7 @@ def _fit_stack(
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
     S = len(seeds)
     splits = [split_indices(training_set, settings, seed=k) for k in seeds]
+    settings = with_min_steps(settings, len(splits[0]["train"]))  # one epoch count for all
     train_sets = [training_set.subset(sp["train"]) for sp in splits]
     specs = [objective.make_spec(t, settings) for t in train_sets]
     with torch_threads(settings.threads):
@@ -547,8 +684,18 @@ def train_dataset(
         raise DatasetError("seeds must be >= 1", field="--seeds")
     dataset = Dataset.open(dataset_path)
     hints = model_hints(dataset.meta, file=Path(dataset_path) / "meta.json")
+    auto = get_preset(preset).form_selection == "auto"
     settings = with_overrides(get_preset(preset), {**hints, **(overrides or {})})
     settings.loss_weights(method)  # validates the method name early
+    given = sorted(set(hints) | (set(overrides or {}) & FORM_KEYS))
+    given_note = None
+    if given and auto and settings.form_selection == "off":
+        # a form the robot's description or the user names is trained as given
+        given_note = {
+            "selected": False,
+            "why": "the form was given: "
+            + ", ".join(f"{k} ({'robot model_hints' if k in hints else '--set'})" for k in given),
+        }
     ts = dataset.training_set(smoothed=True)
     if not ts.checksum:
         ts = replace(ts, checksum=str(getattr(dataset, "checksum", "")))
@@ -561,6 +708,8 @@ def train_dataset(
         stack_size=stack_size,
     )
     for result in results:
+        if given_note is not None:
+            result.meta["form_selection"] = given_note
         if ground_truth is not None:
             test = ts.subset(result.split["test"])
             report = evaluate(result.model, test, ground_truth=ground_truth)

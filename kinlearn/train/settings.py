@@ -102,6 +102,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "lm_rows": (1, 1_000_000, True, True),
     "ensemble_members": (1, 64, True, True),
     "train_row_stride": (1, 1000, True, True),
+    "form_screen_steps": (1, 1_000_000, True, True),
+    "min_steps": (0, 10_000_000, True, True),
 }
 WHOLE_NUMBERS = frozenset(
     (
@@ -120,9 +122,26 @@ WHOLE_NUMBERS = frozenset(
         "lm_rows",
         "ensemble_members",
         "train_row_stride",
+        "form_screen_steps",
+        "min_steps",
     )
 )
 OPTIONAL = frozenset(("w1", "w2", "rate_pitch_limit_deg"))  # None: by method / every row
+#: settings that name a form: an override of any of them (``--set``, the robot's
+#: ``model_hints``, :func:`with_overrides`) turns ``form_selection`` off, unless
+#: ``form_selection`` itself is given
+FORM_KEYS = frozenset(
+    (
+        "architecture",
+        "chain_rank",
+        "chain_columns",
+        "chain_harmonics",
+        "chain_order",
+        "position_layers",
+        "angle_layers",
+        "mlp_layers",
+    )
+)
 MAX_LAYER_WIDTH = 1024  # per layer of an MLP cell
 MAX_LAYERS = 8  # hidden layers of an MLP cell
 
@@ -148,7 +167,7 @@ def _range_problems(s: TrainSettings):
         )
         if not inside:
             yield f"{key}: {v!r} must be a finite number in {_interval(low, high, low_in, high_in)}"
-    for key in ("position_layers", "angle_layers"):
+    for key in ("position_layers", "angle_layers", "mlp_layers"):
         v = getattr(s, key)
         if v is None:
             continue
@@ -177,6 +196,8 @@ class TrainSettings:
     compliance_start: float = 0.5
     position_layers: tuple[int, ...] | None = None
     angle_layers: tuple[int, ...] | None = None
+    # hidden layers of the MLP pose model (architecture="mlp", kinlearn.model.mlp)
+    mlp_layers: tuple[int, ...] = (128, 128, 128)
     activation: str = "silu"
     sincos_inputs: bool = True
     w1: float | None = None  # None: by method (METHOD_WEIGHTS)
@@ -221,6 +242,15 @@ class TrainSettings:
     # `--set threads=1`: with 2 threads and the other core taken, an epoch took 7-20x longer
     # (OpenMP workers spin-waiting); tools/reproduce.py runs its processes on 1 thread each.
     threads: int = 2
+    # "auto": choose the form (architecture, chain rank, harmonics, order) from the data
+    # by short runs of a generic list of candidates scored on the validation motions
+    # (kinlearn.train.form_selection); "off": train the form these settings name
+    form_selection: str = "off"
+    form_screen_steps: int = 1500  # optimiser steps of each candidate's short run
+    # at least this many optimiser steps in a fit (more epochs on a small training set: the
+    # optimiser needs steps, not passes); 0: the epochs as they are. An override of
+    # ``epochs`` alone sets it to 0 (a given epoch count is trained as given).
+    min_steps: int = 0
 
     def __post_init__(self):
         problems = [p for p in _range_problems(self) if p]
@@ -239,6 +269,8 @@ class TrainSettings:
             problems.append(
                 "lbfgs_history, lbfgs_iterations, ensemble_members, train_row_stride: >= 1"
             )
+        if self.form_selection not in ("auto", "off"):
+            problems.append(f"form_selection: {self.form_selection!r} not in ('auto', 'off')")
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
         if self.checkpoint_on not in ("value", "loss"):
@@ -326,6 +358,8 @@ PRESETS: dict[str, TrainSettings] = {
         calib_fraction=0.1,
         val_split="motion",
         rate_pitch_limit_deg=75.0,
+        form_selection="auto",
+        min_steps=16_000,
     ),
     "paper": TrainSettings(
         position_layers=None,
@@ -355,7 +389,7 @@ def _parse_value(name: str, text: str, current):
         if name == "chain_order":
             names = tuple(v for v in text.replace(" ", "").strip("[]()").split(",") if v)
             return None if text.lower() == "none" else names
-        if name in ("position_layers", "angle_layers"):
+        if name in ("position_layers", "angle_layers", "mlp_layers"):
             return tuple(int(v) for v in text.replace(" ", "").strip("[]()").split(",") if v)
         if isinstance(current, bool) or name == "sincos_inputs":
             low = text.lower()
@@ -384,4 +418,8 @@ def with_overrides(settings: TrainSettings, overrides: dict[str, object] | None)
             )
         current = getattr(settings, key)
         changes[key] = _parse_value(key, value, current) if isinstance(value, str) else value
+    if set(changes) & FORM_KEYS and "form_selection" not in changes:
+        changes["form_selection"] = "off"  # a named form is trained as named
+    if "epochs" in changes and "min_steps" not in changes:
+        changes["min_steps"] = 0  # a given epoch count is trained as given
     return dataclasses.replace(settings, **changes)
