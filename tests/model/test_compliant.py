@@ -224,3 +224,21 @@ def test_the_one_fit_trains_it_and_switches_the_deflection_on_at_compliance_star
     c = result.model.weights()["potential.c"]
     assert isinstance(result.model, CompliantPoseModel)
     assert (np.max(np.abs(c)) > 0) == (start == 0.0)
+
+
+def test_a_warm_start_from_a_chain_is_that_chain():
+    """``warm_start`` (a trained chain's tensors) makes the new net that chain exactly (c = 0)."""
+    from kinlearn.model.chain.net import ChainNet
+    from kinlearn.model.compliant.objective import CompliantObjective
+
+    ts = dh_training_set(motions=2, samples=20, seed=4)
+    objective = CompliantObjective()
+    spec = objective.make_spec(ts, TrainSettings(architecture="compliant", chain_rank=4))
+    chain = ChainNet(spec.chain_spec(), generator=torch.Generator().manual_seed(1))
+    objective.warm_start = {k: v.detach().numpy() for k, v in chain.tensors().items()}
+    net = objective.make_net(spec, generator=torch.Generator().manual_seed(2))
+    th = torch.as_tensor(ts.theta, dtype=torch.float32)
+    assert torch.equal(net(th), chain(th))
+    objective.warm_start = {**objective.warm_start, "chain.V": np.zeros((3, 3))}
+    with pytest.raises(ValueError, match="chain.V"):
+        objective.make_net(spec, generator=torch.Generator().manual_seed(2))

@@ -10,6 +10,11 @@ a chain step's cost), then the compliance and the potential refine a chain that 
 fits the rigid part. Trained jointly from the first step on, the deflection absorbs what
 the chain has not learnt yet (iiwa14-lab, 300 epochs from scratch: 258 mm, against 69 mm
 for the chain alone at the same steps).
+
+``warm_start``: a trained chain's tensors (``chain.G``, ``chain.V``, ``chain.W``, ``chain.b``,
+of the same spec) copied into each new net's chain; with ``c = 0`` the net is then that chain
+exactly, and ``compliance_start = 0`` trains only the refinement (how a form selection can
+screen this kind from the chain's full run).
 """
 
 from __future__ import annotations
@@ -58,8 +63,22 @@ class CompliantObjective(ChainObjective):
         """Switch the deflection on once ``fraction`` of the steps reach ``compliance_start``."""
         net.deflecting = fraction >= getattr(self, "_start", 0.0)
 
+    warm_start: dict[str, np.ndarray] | None = None
+
     def make_net(self, spec: CompliantSpec, *, generator: torch.Generator) -> CompliantNet:
-        return CompliantNet(spec, generator=generator)
+        net = CompliantNet(spec, generator=generator)
+        if self.warm_start is not None:
+            own = net.chain.tensors()
+            with torch.no_grad():
+                for key, tensor in own.items():
+                    value = torch.as_tensor(np.asarray(self.warm_start[key]), dtype=tensor.dtype)
+                    if value.shape != tensor.shape:
+                        raise ValueError(
+                            f"warm_start {key}: shape {list(value.shape)}, the spec needs "
+                            f"{list(tensor.shape)}"
+                        )
+                    tensor.copy_(value)
+        return net
 
     def weights(self, net: CompliantNet) -> dict[str, np.ndarray]:
         return {k: v.detach().numpy().copy() for k, v in net.tensors().items()}
