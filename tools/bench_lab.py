@@ -13,7 +13,10 @@ pose at the measured motor angles): the default learned model against the nomina
 kinematics — the published DH table handed the true registration and marker offset for
 free — and the nominal with the registration fitted (A X = Y B) on the non-test motions, the
 honest baseline. Targets: learned median ≤ 0.2 mm and ≤ 0.05°, ≥ 10× below the nominal's.
-``--set key=value`` (repeatable) changes the fit's settings as ``kinlearn fit --set`` does.
+``--set key=value`` (repeatable) changes the fit's settings as ``kinlearn fit --set`` does;
+``--warm MODEL`` starts a ``compliant`` fit from that chain model folder (fitted on the same
+dataset and split: ``--set architecture=compliant --set compliance_start=0 --set epochs=150``
+is the chain's refinement).
 
 ``clock``: for each seed a paper-size collection (seed 0: the shipped tracker; others: a
 random clock offset of 1–8 s, drift of ±50 ppm, latency of 4–12 ms, the registration and
@@ -128,6 +131,11 @@ def cmd_heldout(args) -> None:
             print(f"collect: {args.motions} motions in {wall:.1f} s wall, {cpu:.1f} s CPU")
         t0 = time.perf_counter()
         overrides = {"threads": args.threads} | dict(kv.split("=", 1) for kv in args.set)
+        if args.warm:
+            from kinlearn.model.compliant.objective import CompliantObjective
+            from kinlearn.model.folder import load_model
+
+            CompliantObjective.warm_start = load_model(args.warm).weights()
         print(f"fit overrides: {overrides}")
         saved = fit_dataset(ds_dir, Path(args.keep or tmp) / "model", overrides=overrides)
         print(f"fit: {time.perf_counter() - t0:.1f} s wall ({args.threads} thread); {load()}")
@@ -311,6 +319,7 @@ def main() -> None:
     h.add_argument("--keep", default=None, help="keep the dataset and model in this folder")
     h.add_argument("--threads", type=int, default=1, help="torch threads of the fit")
     h.add_argument("--set", action="append", default=[], help="a fit setting key=value")
+    h.add_argument("--warm", default=None, help="a chain model folder a compliant fit starts from")
     c = sub.add_parser("clock")
     c.add_argument("--seeds", type=int, default=5)
     c.add_argument("--first", type=int, default=0, help="first seed (split a run in parts)")
