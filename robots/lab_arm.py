@@ -59,6 +59,7 @@ from kinlearn.robots.lockstep_robot import LockstepRobot
 from kinlearn.robots.measurement_noise import POSE_STREAM
 from kinlearn.robots.mocap_tracker import MocapGeometry, MocapOptions, MocapTracker, TrackerClock
 from kinlearn.robots.mujoco_kinematics import load_mjcf
+from kinlearn.robots.step_history import StepHistory
 
 
 class KinematicErrors(StrictModel):
@@ -438,12 +439,9 @@ class LabArm(LockstepRobot):
         self.geometry = MocapGeometry.draw(options.tracker)
         self.clock = TrackerClock(options.tracker.clock_offset, options.tracker.clock_drift)
         self._t = float(options.clock_start)
-        self._t0 = self._t
-        # qpos and qvel after every MuJoCo step (a ring buffer), for the true pose at past
-        # instants (tracker frames, ground truth): cubic Hermite between steps
-        self._hist_len = int(math.ceil(options.history / self._dt)) + 1
-        self._hist = np.empty((self._hist_len, 2 * m.nv))
-        self._steps = 0  # MuJoCo steps since clock_start
+        # qpos and qvel after every MuJoCo step, for the true pose at past instants
+        # (tracker frames, ground truth): cubic Hermite between steps
+        self._hist = StepHistory(width=2 * m.nv, dt=self._dt, seconds=options.history, t0=self._t)
         self._truth: LabArmTruth | None = None
         self._tracker: MocapTracker | None = None
         self._place(self._theta)
@@ -474,12 +472,9 @@ class LabArm(LockstepRobot):
         d.time = 0.0
         mujoco.mj_forward(self.model, d)
         self._theta = np.array(motor, dtype=np.float64)
-        self._t0 = self._t  # the history restarts here
-        self._steps = 0
-        self._record()
+        self._record(self._hist.restart(self._t))
 
-    def _record(self) -> None:
-        row = self._hist[self._steps % self._hist_len]
+    def _record(self, row: np.ndarray) -> None:
         row[: self._nq] = self._qpos
         row[self._nq :] = self._qvel
 
@@ -510,11 +505,10 @@ class LabArm(LockstepRobot):
             if spring is not None:  # rigid transmissions: the deflection stays zero
                 self._qpos[spring] = 0.0
                 self._qvel[spring] = 0.0
-            self._steps += 1
-            self._record()
+            self._record(self._hist.next_row())
         if not math.isfinite(float(self._qpos.sum())):
             raise RuntimeError("lab arm simulation diverged (non-finite state)")
-        self._t = self._t0 + self._steps * self._dt
+        self._t = self._hist.now
         self._theta = self._qpos[self.lab.motor]
         self._tip_dirty = True
 
@@ -549,23 +543,8 @@ class LabArm(LockstepRobot):
         the first recorded instant the arm was at rest where it started. Raises for
         instants in the future or older than ``history``.
         """
-        t = np.asarray(t, dtype=np.float64)
-        x = (t - self._t0) / self._dt
-        newest = self._steps
-        oldest = max(0, newest - self._hist_len + 1)
-        if np.any(x > newest + 1e-6):
-            raise ValueError(
-                f"instant {t.max():.6f} s is after the simulation time {self._t:.6f} s"
-            )
-        if oldest > 0 and np.any(x < oldest - 1e-9):
-            raise ValueError("instant older than the kept history (backend_options.history)")
-        x = np.clip(x, 0.0, newest)
-        i0 = np.minimum(np.floor(x).astype(np.int64), max(newest - 1, 0))
-        i1 = np.minimum(i0 + 1, newest)
-        s = (x - i0)[:, None]
-        a, b = self._hist[i0 % self._hist_len], self._hist[i1 % self._hist_len]
+        a, b, s, h = self._hist.bracket(t)
         nq, lab = self._nq, self.lab
-        h = self._dt * (i1 > i0)[:, None]
         s2, s3 = s * s, s * s * s
         h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2
         q = h00 * a[:, :nq] + h10 * h * a[:, nq:] + h01 * b[:, :nq] + h11 * h * b[:, nq:]
@@ -597,4 +576,4 @@ class LabArm(LockstepRobot):
     @property
     def start_time(self) -> float:
         """Robot-clock instant the history starts at (the arm was at rest before it)."""
-        return self._t0
+        return self._hist.t0

@@ -52,6 +52,7 @@ from kinlearn.robots.lockstep_robot import LockstepRobot
 from kinlearn.robots.measurement_noise import POSE_STREAM
 from kinlearn.robots.mocap_tracker import MocapGeometry, MocapOptions, MocapTracker, TrackerClock
 from kinlearn.robots.scene_renderer import render_scene
+from kinlearn.robots.step_history import StepHistory
 from kinlearn.robots.tendon_mjcf import TendonRobotSpec, tendon_mjcf
 
 
@@ -319,10 +320,8 @@ class TendonRobot(LockstepRobot):
         self.geometry = MocapGeometry.draw(options.tracker)
         self.clock = TrackerClock(options.tracker.clock_offset, options.tracker.clock_drift)
         self._t = float(options.clock_start)
-        self._hist_len = int(math.ceil(options.history / self._dt)) + 1
-        self._hist = np.empty((self._hist_len, 7))  # tip position and quaternion per step
-        self._steps = 0
-        self._t0 = self._t
+        # the tip position and quaternion after every MuJoCo step
+        self._hist = StepHistory(width=7, dt=self._dt, seconds=options.history, t0=self._t)
         self._truth: TendonTruth | None = None
         self._tracker: MocapTracker | None = None
         self._place(self._theta)
@@ -342,13 +341,10 @@ class TendonRobot(LockstepRobot):
         d.qvel[:] = 0.0
         mujoco.mj_forward(self.model, d)
         self._theta = np.array(u, dtype=np.float64)
-        self._t0 = self._t
-        self._steps = 0
-        self._record()
+        self._record(self._hist.restart(self._t))
 
-    def _record(self) -> None:
+    def _record(self, row: np.ndarray) -> None:
         d = self._data
-        row = self._hist[self._steps % self._hist_len]
         row[:3] = d.site_xpos[self.tendon.tip]
         mujoco.mju_mat2Quat(row[3:], d.site_xmat[self.tendon.tip])
 
@@ -361,11 +357,10 @@ class TendonRobot(LockstepRobot):
         self.tendon.command(d, theta)
         for _ in range(self._substeps):
             mujoco.mj_step(m, d)
-            self._steps += 1
-            self._record()
+            self._record(self._hist.next_row())
         if not math.isfinite(float(d.qpos.sum())):
             raise RuntimeError("tendon robot simulation diverged (non-finite state)")
-        self._t = self._t0 + self._steps * self._dt
+        self._t = self._hist.now
         self._theta = np.array(theta, dtype=np.float64)
         self._tip_dirty = True
 
@@ -395,25 +390,13 @@ class TendonRobot(LockstepRobot):
     def tip_at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True tip site pose (base frame) at robot-clock instants ``t`` (linear positions,
         normalised-linear quaternions between MuJoCo steps; at rest before the start)."""
-        t = np.asarray(t, dtype=np.float64)
-        x = (t - self._t0) / self._dt
-        newest = self._steps
-        oldest = max(0, newest - self._hist_len + 1)
-        if np.any(x > newest + 1e-6):
-            raise ValueError(f"instant {t.max():.6f} s is after the simulation time {self._t:.6f}")
-        if oldest > 0 and np.any(x < oldest - 1e-9):
-            raise ValueError("instant older than the kept history (backend_options.history)")
-        x = np.clip(x, 0.0, newest)
-        i0 = np.minimum(np.floor(x).astype(np.int64), max(newest - 1, 0))
-        i1 = np.minimum(i0 + 1, newest)
-        s = (x - i0)[:, None]
-        a, b = self._hist[i0 % self._hist_len], self._hist[i1 % self._hist_len]
+        a, b, s, _ = self._hist.bracket(t)
         P = (1 - s) * a[:, :3] + s * b[:, :3]
         qb = np.where(np.sum(a[:, 3:] * b[:, 3:], axis=1, keepdims=True) < 0, -b[:, 3:], b[:, 3:])
         q = (1 - s) * a[:, 3:] + s * qb
         q /= np.linalg.norm(q, axis=1, keepdims=True)
-        R = np.empty((len(t), 9))
-        for k in range(len(t)):
+        R = np.empty((len(q), 9))
+        for k in range(len(q)):
             mujoco.mju_quat2Mat(R[k], q[k])
         return P, R.reshape(-1, 3, 3)
 
@@ -423,7 +406,7 @@ class TendonRobot(LockstepRobot):
 
     @property
     def start_time(self) -> float:
-        return self._t0
+        return self._hist.t0
 
     # -- devices ----------------------------------------------------------------------
     def ground_truth(self) -> TendonTruth:
