@@ -2,17 +2,26 @@
 :class:`~kinlearn.model.pose_model.PoseModel`, with a calibrated per-sample uncertainty.
 
 The members share one spec (architecture and normalisation) and differ in their training
-rows (bootstraps of whole training motions) and their initialisation. The pose is the
-members' mean: the mean tip position and the chordal mean of their rotations (the mean
-matrix projected onto SO(3) by SVD), read as ZYX angles; the Jacobian is the members' mean
-Jacobian (exact for the position rows; for the angle rows it differs from the derivative
-of the mean pose by terms of the order of the members' spread squared).
+rows (bootstraps of whole training motions) and their initialisation. The point
+prediction (``point``) is either
+
+- ``"anchor"``: member 0, trained on all the training motions; its pose and Jacobian are
+  the model's, exactly. The other members (bootstraps) only give the spread, measured
+  around the anchor. A bootstrap member sees ~63 % of the motions and generalises worse
+  than one model on all of them, so their mean is a worse point prediction (README);
+- ``"mean"`` (ensembles saved without ``point``): the members' mean, the mean tip position
+  and the chordal mean of their rotations (the mean matrix projected onto SO(3) by SVD),
+  read as ZYX angles; the Jacobian is the members' mean Jacobian (exact for the position
+  rows; for the angle rows it differs from the derivative of the mean pose by terms of the
+  order of the members' spread squared).
 
 Uncertainty. With ``M`` members at ``θ``, the raw spreads per axis
 
     s_P = √( Σ_m ‖P_m − P̄‖² / (3 (M − 1)) ),    s_R = √( Σ_m ω_m² / (3 (M − 1)) )
 
-(``ω_m`` the geodesic angle between member ``m``'s rotation and the mean) estimate the
+(``ω_m`` the geodesic angle between member ``m``'s rotation and the mean; with
+``point="anchor"``, ``P̄`` and the mean rotation are the anchor's and the sums run over
+the ``M − 1`` bootstrap members) estimate the
 model's own (epistemic) disagreement. The error of the mean is modelled as an isotropic
 3-D Gaussian per axis ``σ``, with
 
@@ -42,6 +51,7 @@ DISTRIBUTION = "maxwell: |e| of an isotropic 3-D Gaussian, chi with 3 degrees of
 K68 = float(chi(3).ppf(0.682689492))  # 1.8785
 K95 = float(chi(3).ppf(0.95))  # 2.7955
 K50 = float(chi(3).ppf(0.5))  # 1.5382, the median of |e| / σ
+POINTS = ("anchor", "mean")  # the point prediction: member 0, or the members' mean
 OUTPUTS = ("tip", "angle")  # σ of the tip position (m) and of the rotation angle (rad)
 
 
@@ -77,7 +87,8 @@ def calibrated_sigma(spread: np.ndarray, params: dict | None) -> np.ndarray:
 
 
 class EnsemblePoseModel(TrainedPoseModel):
-    """The mean pose of ``members`` and its calibrated uncertainty (module docstring)."""
+    """The pose of ``members`` (the anchor's or their mean, ``point``) and its calibrated
+    uncertainty (module docstring)."""
 
     def __init__(
         self,
@@ -87,9 +98,13 @@ class EnsemblePoseModel(TrainedPoseModel):
         training_range: tuple[np.ndarray, np.ndarray],
         calibration: dict | None = None,
         meta: dict | None = None,
+        point: str = "mean",
     ) -> None:
         if len(members) < 2:
             raise ValueError("an ensemble needs at least 2 members")
+        if point not in POINTS:
+            raise ValueError(f"point {point!r} not in {POINTS}")
+        self.point = point
         super().__init__(
             members[0].spec,
             robot_identity=robot_identity,
@@ -132,12 +147,24 @@ class EnsemblePoseModel(TrainedPoseModel):
         mean[:, 3:] = rpy_from_matrix(Rm)
         return mean, Rm
 
+    def _centre(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(M, N, 6)`` → the point pose ``(N, 6)``, its rotations ``(N, 3, 3)`` and the
+        poses the spread is taken over (the bootstraps for the anchor, all for the mean)."""
+        if self.point == "anchor":
+            return poses[0], matrix_from_rpy(poses[0, :, 3:]), poses[1:]
+        mean, Rm = self._mean(poses)
+        return mean, Rm, poses
+
     def pose(self, theta: np.ndarray) -> np.ndarray:
+        if self.point == "anchor":
+            return self.members[0].pose(theta)
         th, single = self._check(theta)
         mean, _ = self._mean(self.member_poses(th))
         return mean[0] if single else mean
 
     def pose_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.point == "anchor":
+            return self.members[0].pose_and_jacobian(theta)
         th, single = self._check(theta)
         if single:
             parts = [m.pose_and_jacobian(th[0]) for m in self.members]
@@ -154,13 +181,12 @@ class EnsemblePoseModel(TrainedPoseModel):
     def spread(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Raw per-axis spreads ``(s_P (N,) m, s_R (N,) rad)`` of the members."""
         th, _ = self._check(theta)
-        poses = self.member_poses(th)
-        mean, Rm = self._mean(poses)
-        M = poses.shape[0]
-        dp = np.sum((poses[..., :3] - mean[:, :3]) ** 2, axis=(0, 2))
-        w = geodesic_angle(matrix_from_rpy(poses[..., 3:]), Rm[None])
+        centre, Rc, others = self._centre(self.member_poses(th))
+        dof = 3 * (len(self.members) - 1)  # M - 1 deviations from the mean, or bootstraps
+        dp = np.sum((others[..., :3] - centre[:, :3]) ** 2, axis=(0, 2))
+        w = geodesic_angle(matrix_from_rpy(others[..., 3:]), Rc[None])
         dr = np.sum(w**2, axis=0)
-        return np.sqrt(dp / (3 * (M - 1))), np.sqrt(dr / (3 * (M - 1)))
+        return np.sqrt(dp / dof), np.sqrt(dr / dof)
 
     def uncertainty(self, theta: np.ndarray, *, batch: int = 8192) -> Uncertainty:
         """Calibrated σ of the tip position (m) and rotation (rad) per configuration."""

@@ -19,7 +19,9 @@ Format 2 adds ensembles (:class:`~kinlearn.model.ensemble.EnsemblePoseModel`): o
 the members' tensors under ``member<k>.<name>`` (one shared architecture and
 normalisation), and ``ensemble: {members, calibration, …}`` in model.json (the
 uncertainty calibration: the distribution assumed and, per output, the fitted scale and
-floor). A format-1 folder (one model, no ``ensemble``) still loads.
+floor), and ``point`` (``"anchor"``: member 0 is the point prediction, the others give the
+spread; optional, its absence meaning ``"mean"``, the ensembles saved before it). A
+format-1 folder (one model, no ``ensemble``) still loads.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from kinlearn.fileio import (
 )
 from kinlearn.hal.description import check_identity
 from kinlearn.model import kinds
-from kinlearn.model.ensemble import EnsemblePoseModel, member_prefix
+from kinlearn.model.ensemble import POINTS, EnsemblePoseModel, member_prefix
 from kinlearn.model.trained import TrainedPoseModel
 
 log = logging.getLogger(__name__)
@@ -105,6 +107,7 @@ def save_model(folder: str | Path, model: TrainedPoseModel, *, meta: dict) -> Pa
     if ensemble:
         doc["ensemble"] = {
             "members": model.size,
+            "point": model.point,
             "calibration": model.calibration,
             "member_meta": meta.get("ensemble_members", []),
         }
@@ -227,6 +230,9 @@ def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> Tra
                 spec, mine, robot_identity=identity, training_range=(lo, hi), meta=doc["meta"]
             )
         )
+    point = ens.get("point", "mean")
+    if point not in POINTS:
+        raise ModelError(f"{point!r} not in {list(POINTS)}", file=jpath, field="ensemble.point")
     calibration = ens.get("calibration")
     if calibration is not None and not isinstance(calibration, dict):
         raise ModelError("not an object", file=jpath, field="ensemble.calibration")
@@ -236,4 +242,5 @@ def load_model(folder: str | Path, *, robot_identity: dict | None = None) -> Tra
         training_range=(lo, hi),
         calibration=calibration,
         meta=doc["meta"],
+        point=point,
     )

@@ -3,10 +3,17 @@ the one loop (:func:`kinlearn.train.loop.run_training`).
 
 Member ``k`` trains on a bootstrap of the training motions: as many motions as there are,
 drawn with replacement (a motion drawn twice enters twice, one never drawn is left out),
-seeded by ``(seed, k)``; every member sees the same validation motions (its checkpoints)
-and none sees the calibration or test motions. Whole motions, not rows: neighbouring rows
-of one motion are nearly the same sample, and a bootstrap of rows would give every member
-almost the same data (too little spread where data are missing).
+seeded by ``(seed, k)``; with ``anchor`` (``settings.ensemble_point="anchor"``) member 0
+trains on all of them once (the point prediction, :mod:`kinlearn.model.ensemble`);
+every member sees the same validation motions (its checkpoints) and none sees the
+calibration or test motions. Whole motions, not rows: neighbouring rows of one motion are
+nearly the same sample, and a bootstrap of rows would give every member almost the same
+data (too little spread where data are missing).
+
+A member whose final training loss is far above the others' (:func:`stalled`) has failed
+to optimise (LM sometimes sits on a plateau): :func:`kinlearn.train.fitting.fit_ensemble`
+restarts it once from another initialisation and keeps the better run; a bootstrap member
+still stalled is dropped (the spread of a failed fit is not the model's uncertainty).
 
 The members train as :class:`MembersJob`: one :class:`~kinlearn.train.job.SingleJob` per
 member (its own step rule, Adam or L-BFGS), stepped in turn inside the one loop, which
@@ -26,16 +33,37 @@ import numpy as np
 from kinlearn.data.training_set import TrainingSet
 from kinlearn.train.job import least_squares
 
+#: a member whose final training loss is above this many times the members' median has
+#: stalled (an optimisation failure, not the bootstrap: converged members of one ensemble
+#: end within a few per cent of each other, stalled LM members 1,000-50,000x above)
+STALL_RATIO = 10.0
 
-def member_seed(seed: int, k: int) -> int:
-    """The seed of member ``k`` of the ensemble of fit seed ``seed``."""
-    return 1000 * int(seed) + int(k)
+
+def member_seed(seed: int, k: int, *, attempt: int = 0) -> int:
+    """The seed of member ``k`` (< 64) of the ensemble of fit seed ``seed``; ``attempt`` > 0:
+    its restart after a stall."""
+    return 1000 * int(seed) + int(k) + 100 * int(attempt)
+
+
+def stalled(final_losses: Sequence[float]) -> list[int]:
+    """Indices of the members whose final training loss is above :data:`STALL_RATIO` times
+    the median (or not finite)."""
+    x = np.asarray(final_losses, dtype=np.float64)
+    med = float(np.median(x[np.isfinite(x)])) if np.isfinite(x).any() else np.inf
+    return [i for i, v in enumerate(x) if not np.isfinite(v) or v > STALL_RATIO * med]
 
 
 def bootstrap_rows(
-    ts: TrainingSet, train_rows: np.ndarray, *, members: int, seed: int, stride: int = 1
+    ts: TrainingSet,
+    train_rows: np.ndarray,
+    *,
+    members: int,
+    seed: int,
+    stride: int = 1,
+    anchor: bool = False,
 ) -> list[tuple[np.ndarray, list[int]]]:
     """Per member: (its training rows into ``ts``, the motions drawn, with repeats).
+    ``anchor``: member 0 gets every motion once (and every row: no stride).
 
     ``stride > 1``: member ``k`` keeps every ``stride``-th row of each motion drawn,
     starting at row ``k mod stride``."""
@@ -45,11 +73,13 @@ def bootstrap_rows(
     out = []
     for k in range(members):
         rng = np.random.default_rng([int(seed), int(k), 0xB007])
-        if members == 1:
+        whole = members == 1 or (anchor and k == 0)
+        if whole:
             drawn = [int(m) for m in motions]
         else:
             drawn = sorted(int(m) for m in rng.choice(motions, size=len(motions), replace=True))
-        keep = [by_motion[m][k % stride :: stride] for m in drawn]
+        step = 1 if anchor and k == 0 else stride
+        keep = [by_motion[m][k % step :: step] for m in drawn]
         out.append((np.concatenate(keep), drawn))
     return out
 

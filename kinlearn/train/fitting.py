@@ -33,7 +33,7 @@ from kinlearn.model import kinds
 from kinlearn.model.ensemble import EnsemblePoseModel
 from kinlearn.model.pose_model import PoseModel
 from kinlearn.train.calibrate import fit_calibration, uncertainty_report
-from kinlearn.train.ensemble import MembersJob, bootstrap_rows, member_seed
+from kinlearn.train.ensemble import MembersJob, bootstrap_rows, member_seed, stalled
 from kinlearn.train.evaluate import evaluate
 from kinlearn.train.job import SingleJob
 from kinlearn.train.loop import MemberRun, SeedProgress, run_training
@@ -109,19 +109,23 @@ def fit_ensemble(
     split = split_indices(training_set, settings, seed=seed)
     train_ts = training_set.subset(split["train"])
     spec = objective.make_spec(train_ts, settings)
+    anchor = settings.ensemble_point == "anchor"
     boot = bootstrap_rows(
-        training_set, split["train"], members=M, seed=seed, stride=settings.train_row_stride
+        training_set,
+        split["train"],
+        members=M,
+        seed=seed,
+        stride=settings.train_row_stride,
+        anchor=anchor,
     )
-    seeds = [member_seed(seed, k) for k in range(M)]
     rate = _rate_mode(settings, weights)
-    with torch_threads(settings.threads):
-        torch.manual_seed(seed)
-        val = None
-        if len(split["val"]):
-            val = objective.targets(training_set.subset(split["val"]), spec, settings)
+    val = None
+
+    def train(ks: list[int], attempt: int):
+        """Train members ``ks`` as one job: their runs, tensors and final training losses."""
         jobs = []
-        for k in range(M):
-            gen = torch.Generator().manual_seed(seeds[k])
+        for k in ks:
+            gen = torch.Generator().manual_seed(member_seed(seed, k, attempt=attempt))
             net = objective.make_net(spec, generator=gen)
             rows = objective.targets(training_set.subset(boot[k][0]), spec, settings)
             jobs.append(
@@ -130,23 +134,54 @@ def fit_ensemble(
                     net,
                     rows,
                     val,
-                    seed=seeds[k],
+                    seed=member_seed(seed, k, attempt=attempt),
                     settings=settings,
                     weights=weights,
                     rate=rate,
                     generator=gen,
                 )
             )
-        runs, seconds = run_training(
-            MembersJob(jobs, settings=settings), settings=settings, progress=progress
-        )
-        tensors = [objective.weights(job.net) for job in jobs]
+        job = jobs[0] if len(jobs) == 1 else MembersJob(jobs, settings=settings)
+        runs, secs = run_training(job, settings=settings, progress=progress)
+        final = [run.history[-1]["train_loss"] for run in runs]
+        return runs, [objective.weights(j.net) for j in jobs], final, secs, jobs[0].train
+
+    with torch_threads(settings.threads):
+        torch.manual_seed(seed)
+        if len(split["val"]):
+            val = objective.targets(training_set.subset(split["val"]), spec, settings)
+        runs, tensors, final, seconds, train0 = train(list(range(M)), 0)
+        # a stalled member (its optimisation failed: the LM step rule sometimes sits on a
+        # plateau) restarts once from another initialisation; still stalled, a bootstrap
+        # member is dropped, a stalled anchor kept with a warning (kinlearn.train.ensemble)
+        status = ["trained"] * M
+        bad = stalled(final)
+        if bad:
+            log.warning("ensemble members %s stalled; restarting them", [runs[k].seed for k in bad])
+            r2, t2, f2, s2, _ = train(bad, 1)
+            seconds += s2
+            for i, k in enumerate(bad):
+                if f2[i] < final[k]:
+                    runs[k], tensors[k], final[k] = r2[i], t2[i], f2[i]
+                status[k] = "restarted"
+            for k in stalled(final):
+                status[k] = "stalled"
+    drop = [k for k in range(M) if status[k] == "stalled" and not (anchor and k == 0)]
+    if drop and M - len(drop) >= 2:
+        log.warning("ensemble members %s stalled twice: dropped", [runs[k].seed for k in drop])
+        for k in drop:
+            status[k] = "dropped"
+    elif drop:
+        log.warning("ensemble members %s stalled twice (kept: too few left)", drop)
+    if status[0] == "stalled":
+        log.warning("the ensemble's first member stalled twice: its pose is poor")
+    keep = [k for k in range(M) if status[k] != "dropped"]
     trange = training_range(train_ts)
     members = [
         kind.evaluator.from_weights(
-            spec, t, robot_identity=training_set.robot_identity, training_range=trange
+            spec, tensors[k], robot_identity=training_set.robot_identity, training_range=trange
         )
-        for t in tensors
+        for k in keep
     ]
     meta = {
         **fit_meta(
@@ -158,33 +193,29 @@ def fit_ensemble(
             split=split,
             train_seconds=seconds,
         ),
-        **objective.fit_meta(train_ts, spec, jobs[0].train, settings),
+        **objective.fit_meta(train_ts, spec, train0, settings),
         "best_val_loss": objective.best_val_loss(runs[0].best),
         "ensemble_members": [
             {
-                "seed": run.seed,
+                "seed": runs[k].seed,
                 "bootstrap_motions": boot[k][1],
-                "best_val_loss": objective.best_val_loss(run.best),
+                "best_val_loss": objective.best_val_loss(runs[k].best),
+                "final_train_loss": final[k],
+                "status": status[k],
+                **({"anchor": True} if anchor and k == 0 else {}),
             }
-            for k, run in enumerate(runs)
+            for k in keep
+        ],
+        "ensemble_dropped": [
+            {"seed": runs[k].seed, "final_train_loss": final[k]} for k in range(M) if k not in keep
         ],
     }
-    scores = [objective.best_val_loss(run.best) for run in runs]
-    finite = [v for v in scores if v is not None]
-    if finite:
-        worst = [
-            run.seed
-            for run, v in zip(runs, scores, strict=True)
-            if v is not None and v > 10 * min(finite)
-        ]
-        if worst:
-            log.warning(
-                "ensemble members %s validate more than 10x worse than the best one (an "
-                "optimisation failure widens the predicted uncertainty); more epochs may help",
-                worst,
-            )
     model = EnsemblePoseModel(
-        members, robot_identity=training_set.robot_identity, training_range=trange, meta=meta
+        members,
+        robot_identity=training_set.robot_identity,
+        training_range=trange,
+        meta=meta,
+        point=settings.ensemble_point,
     )
     if len(split["calib"]):
         model.calibration = fit_calibration(model, training_set.subset(split["calib"]))
@@ -195,7 +226,7 @@ def fit_ensemble(
     model.meta["metrics"] = {"test_measured": test_metrics}
     if len(test):
         model.meta["metrics"]["uncertainty_test_measured"] = uncertainty_report(model, test)
-    history = [dict(h, member=run.seed) for run in runs for h in run.history]
+    history = [dict(h, member=runs[k].seed) for k in keep for h in runs[k].history]
     return FitResult(
         model=model,
         method=method,

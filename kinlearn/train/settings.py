@@ -199,6 +199,10 @@ class TrainSettings:
     # members of the ensemble a fit trains (bootstraps of whole training motions,
     # kinlearn.train.ensemble); 1: one model, no uncertainty
     ensemble_members: int = 1
+    # the ensemble's point prediction: "anchor" (member 0 trains on all training motions,
+    # the bootstraps give the spread around it) or "mean" (every member a bootstrap, the
+    # pose their mean; kinlearn.model.ensemble)
+    ensemble_point: str = "anchor"
     # an ensemble member trains on every k-th row of its motions (member m starts at row
     # m mod k: the members see different rows); rows 100 ms apart are nearly repeats
     train_row_stride: int = 1
@@ -239,6 +243,8 @@ class TrainSettings:
             problems.append(
                 "lbfgs_history, lbfgs_iterations, ensemble_members, train_row_stride: >= 1"
             )
+        if self.ensemble_point not in ("anchor", "mean"):
+            problems.append(f"ensemble_point: {self.ensemble_point!r} not in ('anchor', 'mean')")
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
         if self.checkpoint_on not in ("value", "loss"):

@@ -24,13 +24,14 @@ def perturbed(base: ChainPoseModel, scale: float, seed: int) -> ChainPoseModel:
     )
 
 
-def ensemble(scale=1e-4, members=4, calibration=None) -> EnsemblePoseModel:
+def ensemble(scale=1e-4, members=4, calibration=None, point="mean") -> EnsemblePoseModel:
     base = dh_chain_model()
     return EnsemblePoseModel(
         [perturbed(base, scale, k) for k in range(members)],
         robot_identity=base.robot_identity,
         training_range=base.training_range,
         calibration=calibration,
+        point=point,
     )
 
 
@@ -103,3 +104,52 @@ def test_scale_and_floor_are_recovered_and_intervals_cover(a, b):
     fitted = np.sqrt((fit["scale"] * s) ** 2 + fit["floor"] ** 2)
     assert np.mean(e <= K68 * fitted) == pytest.approx(0.6827, abs=0.02)
     assert np.mean(e <= K95 * fitted) == pytest.approx(0.95, abs=0.01)
+
+
+def test_anchor_point_is_member_0_and_the_spread_is_around_it():
+    th = np.random.default_rng(3).uniform(-1.5, 1.5, (40, 7))
+    ens = ensemble(scale=1e-3, members=4, point="anchor")
+    anchor = ens.members[0]
+    np.testing.assert_array_equal(ens.pose(th), anchor.pose(th))
+    for q in (th[0], th[:3]):  # pose and Jacobian: the anchor's, exactly
+        for got, want in zip(ens.pose_and_jacobian(q), anchor.pose_and_jacobian(q), strict=True):
+            np.testing.assert_array_equal(got, want)
+    poses = ens.member_poses(th)
+    sp, sr = ens.spread(th)
+    dev = np.sum((poses[1:, :, :3] - poses[0, :, :3]) ** 2, axis=(0, 2))
+    np.testing.assert_allclose(sp, np.sqrt(dev / 9), rtol=1e-12)  # 3 bootstraps x 3 axes
+    assert np.all(sr > 0)
+    with pytest.raises(ValueError, match="point"):
+        ensemble(point="median")
+
+
+def _strip_point(folder):
+    """Rewrite ``folder`` as an ensemble saved before ``ensemble.point`` existed."""
+    from safetensors.numpy import load_file, save
+
+    from kinlearn.fileio import json_text, sha256_bytes
+
+    doc = json.loads((folder / "model.json").read_text())
+    del doc["ensemble"]["point"]
+    del doc["weights_sha256"]
+    w = save(
+        load_file(str(folder / "model.safetensors")),
+        metadata={model_folder._META_HASH_KEY: model_folder._canonical_hash(doc)},
+    )
+    doc["weights_sha256"] = sha256_bytes(w)
+    (folder / "model.safetensors").write_bytes(w)
+    (folder / "model.json").write_text(json_text(doc, indent=1))
+
+
+def test_point_is_saved_and_an_ensemble_without_it_is_the_mean(tmp_path):
+    th = np.random.default_rng(4).uniform(-1, 1, (10, 7))
+    ens = ensemble(scale=1e-3, members=3, point="anchor")
+    save_model(tmp_path / "a", ens, meta={"dataset_checksum": "x"})
+    assert json.loads((tmp_path / "a" / "model.json").read_text())["ensemble"]["point"] == "anchor"
+    back = load_model(tmp_path / "a")
+    assert back.point == "anchor"
+    np.testing.assert_allclose(back.pose(th), ens.members[0].pose(th), atol=1e-6)
+    _strip_point(tmp_path / "a")
+    old = load_model(tmp_path / "a")
+    assert old.point == "mean"
+    np.testing.assert_allclose(old.pose(th)[:, :3], old.member_poses(th)[..., :3].mean(0))

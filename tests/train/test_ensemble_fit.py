@@ -8,7 +8,8 @@ import pytest
 from dh_arm import dh_training_set
 
 from kinlearn.model.ensemble import EnsemblePoseModel
-from kinlearn.train.ensemble import bootstrap_rows
+from kinlearn.train import fitting
+from kinlearn.train.ensemble import bootstrap_rows, stalled
 from kinlearn.train.fitting import fit
 from kinlearn.train.settings import preset, with_overrides
 from kinlearn.train.split import split_indices
@@ -27,6 +28,45 @@ def test_bootstrap_draws_whole_training_motions_only():
         assert len(rows) == 10 * len(drawn)  # every 2nd of 20 rows, a repeat counts twice
         assert np.all(rows % 20 % 2 == k % 2)  # member k starts at row k mod stride
     assert bootstrap_rows(ts, split["train"], members=4, seed=3, stride=2)[1][1] == list(draws[1])
+
+
+def test_the_anchor_member_trains_on_every_training_row_once():
+    ts = dh_training_set(motions=10, samples=20)
+    split = split_indices(ts, preset("default"), seed=3)
+    plain = bootstrap_rows(ts, split["train"], members=3, seed=3, stride=2)
+    boots = bootstrap_rows(ts, split["train"], members=3, seed=3, stride=2, anchor=True)
+    np.testing.assert_array_equal(np.sort(boots[0][0]), np.sort(split["train"]))
+    assert boots[0][1] == sorted(set(boots[0][1]))  # each motion once
+    for k in (1, 2):  # the bootstraps are those of an ensemble without an anchor
+        np.testing.assert_array_equal(boots[k][0], plain[k][0])
+
+
+def test_stalled_members_are_far_above_the_median_training_loss():
+    assert stalled([4.1e-6, 4.3e-6, 0.2, 4.0e-6, 4.2e-6]) == [2]
+    assert stalled([4.1e-6, 6e-3, 4.0e-6, float("nan")]) == [1, 3]
+    assert stalled([1.0, 1.5, 3.0]) == []  # a bootstrap's ordinary differences
+
+
+def test_a_member_that_stalls_twice_is_restarted_then_dropped(monkeypatch):
+    calls = []
+
+    def flag_member_1(losses):
+        calls.append(list(losses))
+        return [1]
+
+    monkeypatch.setattr(fitting, "stalled", flag_member_1)
+    ts = dh_training_set(motions=8, samples=30, seed=2)
+    settings = with_overrides(
+        preset("default"),
+        {"ensemble_members": 3, "optimizer": "lbfgs", "epochs": 2, "threads": 1},
+    )
+    r = fit(ts, settings=settings, seed=0)
+    assert len(calls) == 2 and len(calls[0]) == 3  # after the first pass and the restart
+    status = [m["status"] for m in r.meta["ensemble_members"]]
+    assert r.model.size == 2 and status == ["trained", "trained"]
+    assert r.meta["ensemble_members"][0]["anchor"] and r.model.point == "anchor"
+    # the better of its two runs (its own seed or its restart's) is the one recorded
+    assert [d["seed"] in (1, 101) for d in r.meta["ensemble_dropped"]] == [True]
 
 
 @pytest.fixture(scope="module")
