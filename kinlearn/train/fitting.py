@@ -36,6 +36,7 @@ from kinlearn.train.calibrate import fit_calibration, uncertainty_report
 from kinlearn.train.ensemble import MembersJob, bootstrap_rows, member_seed, stalled
 from kinlearn.train.evaluate import evaluate
 from kinlearn.train.job import SingleJob
+from kinlearn.train.lm import MAX_PARAMETERS
 from kinlearn.train.loop import MemberRun, SeedProgress, run_training
 from kinlearn.train.seeds import StackJob
 from kinlearn.train.settings import TrainSettings, with_overrides
@@ -77,6 +78,25 @@ def training_range(train_ts: TrainingSet) -> tuple[np.ndarray, np.ndarray]:
     return np.min(train_ts.theta, axis=0), np.max(train_ts.theta, axis=0)
 
 
+def resolve_optimizer(training_set: TrainingSet, settings: TrainSettings) -> TrainSettings:
+    """``optimizer="auto"`` made concrete: ``"lm"`` for ``min(epochs, lm_adam_epochs +
+    lm_iterations)`` epochs where the kind gives residuals and its network has at most
+    :data:`~kinlearn.train.lm.MAX_PARAMETERS` parameters (the iiwa14 chain: 200), else
+    ``"adam"`` for ``epochs`` (the cells, the soft robot's rank-16 chain); other rules as
+    given."""
+    if settings.optimizer != "auto":
+        return settings
+    check_training_set(training_set)
+    objective = kinds.kind(settings.architecture).training_objective()
+    if hasattr(objective, "residuals"):
+        spec = objective.make_spec(training_set, settings)
+        net = objective.make_net(spec, generator=torch.Generator().manual_seed(0))
+        if sum(p.numel() for p in net.parameters()) <= MAX_PARAMETERS:
+            epochs = min(settings.epochs, settings.lm_adam_epochs + settings.lm_iterations)
+            return replace(settings, optimizer="lm", epochs=epochs)
+    return replace(settings, optimizer="adam")
+
+
 def fit(
     training_set: TrainingSet,
     *,
@@ -88,6 +108,7 @@ def fit(
     """Train one seed of ``settings.architecture`` on ``training_set``: the model and its
     test metrics. :func:`fit_seeds` trains several."""
     cb = None if progress is None else (lambda _seed, *a: progress(*a))
+    settings = resolve_optimizer(training_set, settings)
     if settings.ensemble_members > 1:
         return fit_ensemble(training_set, method=method, settings=settings, seed=seed, progress=cb)
     return _fit_one(training_set, method=method, settings=settings, seed=seed, progress=cb)
@@ -104,6 +125,7 @@ def fit_ensemble(
     """An ensemble of ``settings.ensemble_members`` members (:mod:`kinlearn.train.ensemble`)
     on one split (seeded by ``seed``), its uncertainty calibrated on the split's
     calibration motions (:mod:`kinlearn.train.calibrate`). ``progress(member seed, …)``."""
+    settings = resolve_optimizer(training_set, settings)
     kind, objective, weights = _prepare(training_set, method=method, settings=settings)
     M = settings.ensemble_members
     split = split_indices(training_set, settings, seed=seed)
@@ -263,6 +285,7 @@ def fit_seeds(
         raise ValueError(f"repeated seeds in {seeds}")
     if stack_size is not None and stack_size < 1:
         raise ValueError("stack_size must be >= 1")
+    settings = resolve_optimizer(training_set, settings)
     if settings.ensemble_members > 1:
         return [
             fit_ensemble(training_set, method=method, settings=settings, seed=k, progress=progress)

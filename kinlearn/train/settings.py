@@ -67,7 +67,7 @@ from kinlearn.model import kinds
 from kinlearn.model.cells.spec import ACTIVATIONS
 
 METHODS = ("augnet", "ffnet")
-OPTIMIZERS = ("adam", "lbfgs", "lm")
+OPTIMIZERS = ("adam", "lbfgs", "lm", "auto")
 METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
 
 #: The range of every numeric setting: (low, high, low included, high included). A value
@@ -100,6 +100,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "lbfgs_iterations": (1, 10_000, True, True),
     "lm_adam_epochs": (0, 1_000_000, True, True),
     "lm_rows": (1, 1_000_000, True, True),
+    "lm_iterations": (1, 1_000_000, True, True),
     "ensemble_members": (1, 64, True, True),
     "train_row_stride": (1, 1000, True, True),
 }
@@ -118,6 +119,7 @@ WHOLE_NUMBERS = frozenset(
         "lbfgs_iterations",
         "lm_adam_epochs",
         "lm_rows",
+        "lm_iterations",
         "ensemble_members",
         "train_row_stride",
     )
@@ -190,12 +192,16 @@ class TrainSettings:
     rate_pitch_limit_deg: float | None = None
     epochs: int = 2000  # with optimizer="lbfgs": lbfgs_iterations L-BFGS iterations each
     # the step rule (kinlearn.train.job): "adam" (minibatches), "lbfgs" (full batch) or
-    # "lm" (lm_adam_epochs of Adam, then one Levenberg–Marquardt iteration per epoch)
+    # "lm" (lm_adam_epochs of Adam, then one Levenberg–Marquardt iteration per epoch), or
+    # "auto": "lm" for min(epochs, lm_adam_epochs + lm_iterations) epochs where the kind
+    # gives residuals and is small enough for LM, else "adam" for `epochs`
+    # (kinlearn.train.fitting.resolve_optimizer; model.json records the rule it chose)
     optimizer: str = "adam"
     lbfgs_history: int = 20
     lbfgs_iterations: int = 10
     lm_adam_epochs: int = 10
     lm_rows: int = 100  # rows drawn per LM iteration for its Gauss–Newton matrix
+    lm_iterations: int = 80  # optimizer="auto": LM iterations after the Adam warm start
     # members of the ensemble a fit trains (bootstraps of whole training motions,
     # kinlearn.train.ensemble); 1: one model, no uncertainty
     ensemble_members: int = 1

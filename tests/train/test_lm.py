@@ -120,3 +120,19 @@ def test_lm_refuses_a_model_too_large_for_its_matrix():
     s = with_overrides(preset("default"), {"optimizer": "lm", "chain_rank": 16, "threads": 1})
     with pytest.raises(ConfigError, match="lm takes at most 4096 parameters"):
         fit(TS, settings=s, seed=0)
+
+
+def test_auto_is_lm_for_a_small_chain_and_adam_otherwise():
+    from kinlearn.train.fitting import resolve_optimizer
+
+    auto = with_overrides(preset("default"), {"optimizer": "auto", "epochs": 1000})
+    lm = resolve_optimizer(TS, auto)
+    assert lm.optimizer == "lm" and lm.epochs == auto.lm_adam_epochs + auto.lm_iterations
+    assert resolve_optimizer(TS, with_overrides(auto, {"epochs": 3})).epochs == 3  # a cap
+    big = resolve_optimizer(TS, with_overrides(auto, {"chain_rank": 32}))  # > 4,096 parameters
+    assert big.optimizer == "adam" and big.epochs == 1000
+    cells = resolve_optimizer(TS, with_overrides(auto, {"architecture": "cells"}))
+    assert cells.optimizer == "adam"
+    r = fit(TS, settings=with_overrides(auto, {"epochs": 4, "lm_adam_epochs": 1, "threads": 1,
+                                              "ensemble_members": 1}), seed=0)  # fmt: skip
+    assert r.settings.optimizer == "lm" and r.meta["settings"]["optimizer"] == "lm"
