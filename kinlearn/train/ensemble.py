@@ -34,9 +34,9 @@ from kinlearn.data.training_set import TrainingSet
 from kinlearn.train.job import least_squares
 
 #: a member whose final training loss is above this many times the members' median has
-#: stalled (an optimisation failure, not the bootstrap: converged members of one ensemble
-#: end within a few per cent of each other, stalled LM members 1,000-50,000x above)
-STALL_RATIO = 10.0
+#: stalled (an optimisation failure, not the bootstrap: converged LM members of one iiwa14
+#: ensemble ended within 20 % of each other, 4.0-4.8e-6; stalled ones 5x to 50,000x above)
+STALL_RATIO = 3.0
 
 
 def member_seed(seed: int, k: int, *, attempt: int = 0) -> int:

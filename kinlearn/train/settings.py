@@ -39,17 +39,18 @@ Every numeric setting is finite and inside its range (:data:`RANGES`, checked wh
 ``TrainSettings`` is made, so also for ``--set``): a value outside is a ``ConfigError``
 naming the setting (exit 2) before anything trains.
 
-``--set ensemble_members=5`` trains an ensemble (:mod:`kinlearn.train.ensemble`: bootstraps
-of whole training motions, each trained as one model is), its uncertainty calibrated on the
-calibration motions (:mod:`kinlearn.train.calibrate`): five times one model's steps, so the
-default stays one model until the fit is fast enough for the ensemble to cost nothing extra
-(issue #19). Cheaper members do not work here: on the iiwa14 (13,157 rows, 1 thread)
-members on every 4th row (``train_row_stride=4``, 4,000 steps each) reached 3 to 131 mm
-held out (the ensemble 34 mm, against 0.03 mm for one full model), and full-batch L-BFGS
-(``optimizer=lbfgs``, 400 iterations) 8 mm. ``optimizer=lm`` (Adam warm start, then
-Levenberg–Marquardt, :mod:`kinlearn.train.lm`) fits one iiwa14 model as well as Adam in a
-sixth of the CPU time, but its bootstrap members generalise worse than one model on all the
-motions and some members stall (figures: README), so the default stays one Adam model.
+The default fit is an ensemble of 5 (``ensemble_members``; 1: one model, no uncertainty;
+:mod:`kinlearn.train.ensemble`): an anchor member on all the training motions is the point
+prediction, 4 bootstraps of whole training motions give the spread around it, calibrated
+on the calibration motions (:mod:`kinlearn.train.calibrate`). The step rule is ``auto``:
+Levenberg–Marquardt after a 10-epoch Adam warm start (90 epochs in all,
+:mod:`kinlearn.train.lm`) where the model is a small least-squares problem (the iiwa14
+chain), else Adam for ``epochs`` (the soft robot's rank-16 chain, the cells: five times one
+model's cost there). Why the anchor: a bootstrap member sees ~63 % of the motions, and the
+members' mean was 0.043 mm held out on the iiwa14 against 0.027 mm for one model; the
+anchor is one model (figures: README). A member whose training loss stalls restarts once.
+(Cheaper members do not work: members on every 4th row, ``train_row_stride=4``, reached
+3 to 131 mm; full-batch L-BFGS, ``optimizer=lbfgs``, 8 mm.)
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
@@ -329,6 +330,8 @@ PRESETS: dict[str, TrainSettings] = {
         activation="silu",
         sincos_inputs=True,
         epochs=1000,
+        optimizer="auto",
+        ensemble_members=5,
         batch_size=512,
         lr=3e-3,
         schedule="cosine",

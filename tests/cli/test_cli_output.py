@@ -22,7 +22,7 @@ def test_no_progress_bar_off_a_terminal_but_a_line_per_stage(tmp_path, capsys):
     assert "\r" not in err and "%|" not in err, err  # no bar redrawn into a log
     assert err.splitlines() == [f"collect: motion {i}/3 recorded (20 samples)" for i in (1, 2, 3)]
     fit = ["fit", str(tmp_path / "d"), "-o", str(tmp_path / "m"), "--epochs", "8"]
-    fit += ["--set", "threads=1"]
+    fit += ["--set", "threads=1", "--set", "ensemble_members=1"]
     assert main(fit) == 0
     err = capsys.readouterr().err
     assert "\r" not in err and "%|" not in err, err

@@ -13,7 +13,9 @@ from kinlearn.cli.main import main
 from kinlearn.model.folder import load_model, save_model
 
 torch.set_num_threads(1)
+# one model unless a test asks for the default's ensemble (a later --set wins)
 FAST = ["--set", "position_layers=16", "--set", "angle_layers=16", "--set", "threads=1"]
+FAST += ["--set", "ensemble_members=1"]
 
 
 @pytest.fixture(scope="module")
