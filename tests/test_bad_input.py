@@ -288,7 +288,16 @@ CASES: list[Case] = [
             ("batch_size=0", r"batch_size: 0 must be a finite number in \[1, 1e\+06\]$", "9 held"),
             ("threads=-1", r"threads: -1 must be a finite number in \[0, 256\]$", "9"),
             ("lm_rows=0", r"lm_rows: 0 must be a finite number in \[1, 1e\+06\]$", "19"),
-            ("optimizer=newton", r"optimizer: 'newton' not in \('adam', 'lbfgs', 'lm'\)$", "19"),
+            (
+                "optimizer=newton",
+                r"optimizer: 'newton' not in \('adam', 'lbfgs', 'lm', 'auto'\)$",
+                "19",
+            ),
+            (
+                "ensemble_point=median",
+                r"ensemble_point: 'median' not in \('anchor', 'mean'\)$",
+                "19",
+            ),
             (
                 "position_layers=100000",
                 r"position_layers: \[100000\]: needs 1..8 layers of 1..1024 units$",

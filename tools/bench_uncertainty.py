@@ -59,8 +59,8 @@ def _load():
     return "load avg {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
-#: the ensemble these benchmarks measure (the default fit is one model until the fit is fast
-#: enough; --set ensemble_members=N overrides)
+#: the ensemble these benchmarks measure (the default fit's size; --set ensemble_members=N
+#: overrides)
 ENSEMBLE = {"ensemble_members": "5"}
 
 
