@@ -81,7 +81,7 @@ def training_range(train_ts: TrainingSet) -> tuple[np.ndarray, np.ndarray]:
 def resolve_optimizer(training_set: TrainingSet, settings: TrainSettings) -> TrainSettings:
     """``optimizer="auto"`` made concrete: ``"lm"`` for ``min(epochs, lm_adam_epochs +
     lm_iterations)`` epochs where the kind gives residuals and its network has at most
-    :data:`~kinlearn.train.lm.MAX_PARAMETERS` parameters (the iiwa14 chain: 200), else
+    :data:`~kinlearn.train.lm.MAX_PARAMETERS` parameters (the iiwa14 chain: 556), else
     ``"adam"`` for ``epochs`` (the cells, the soft robot's rank-16 chain); other rules as
     given."""
     if settings.optimizer != "auto":
