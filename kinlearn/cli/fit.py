@@ -34,7 +34,13 @@ def register(sub) -> None:
     p.add_argument("--method", choices=("augnet", "ffnet"), default="augnet")
     p.add_argument("--preset", choices=("default", "paper"), default="default")
     p.add_argument("--seeds", type=int, default=1, help="independent trainings (seed 0..N-1)")
-    p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="override the preset's epochs (with optimizer=auto and LM: at most "
+        "lm_adam_epochs + lm_iterations, 90 by default)",
+    )
     p.add_argument(
         "--set",
         action="append",
