@@ -39,17 +39,18 @@ Every numeric setting is finite and inside its range (:data:`RANGES`, checked wh
 ``TrainSettings`` is made, so also for ``--set``): a value outside is a ``ConfigError``
 naming the setting (exit 2) before anything trains.
 
-``--set ensemble_members=5`` trains an ensemble (:mod:`kinlearn.train.ensemble`: bootstraps
-of whole training motions, each trained as one model is), its uncertainty calibrated on the
-calibration motions (:mod:`kinlearn.train.calibrate`): five times one model's steps, so the
-default stays one model until the fit is fast enough for the ensemble to cost nothing extra
-(issue #19). Cheaper members do not work here: on the iiwa14 (13,157 rows, 1 thread)
-members on every 4th row (``train_row_stride=4``, 4,000 steps each) reached 3 to 131 mm
-held out (the ensemble 34 mm, against 0.03 mm for one full model), and full-batch L-BFGS
-(``optimizer=lbfgs``, 400 iterations) 8 mm. ``optimizer=lm`` (Adam warm start, then
-Levenberg–Marquardt, :mod:`kinlearn.train.lm`) fits one iiwa14 model as well as Adam in a
-sixth of the CPU time, but its bootstrap members generalise worse than one model on all the
-motions and some members stall (figures: README), so the default stays one Adam model.
+The default fit is an ensemble of 5 (``ensemble_members``; 1: one model, no uncertainty;
+:mod:`kinlearn.train.ensemble`): an anchor member on all the training motions is the point
+prediction, 4 bootstraps of whole training motions give the spread around it, calibrated
+on the calibration motions (:mod:`kinlearn.train.calibrate`). The step rule is ``auto``:
+Levenberg–Marquardt after a 10-epoch Adam warm start (90 epochs in all,
+:mod:`kinlearn.train.lm`) where the model is a small least-squares problem (the iiwa14
+chain), else Adam for ``epochs`` (the soft robot's rank-16 chain, the cells: five times one
+model's cost there). Why the anchor: a bootstrap member sees ~63 % of the motions, and the
+members' mean was 0.043 mm held out on the iiwa14 against 0.027 mm for one model; the
+anchor is one model (figures: README). A member whose training loss stalls restarts once.
+(Cheaper members do not work: members on every 4th row, ``train_row_stride=4``, reached
+3 to 131 mm; full-batch L-BFGS, ``optimizer=lbfgs``, 8 mm.)
 
 Loss weights: AugNet w1 = 0.1, w2 = 1; FFNet w1 = 1, w2 = 0 (eq. 4); the
 unit-circle penalty w3 = 1e-2 on (s² + c² − 1)² (eq. 5, read as a squared penalty).
@@ -67,7 +68,7 @@ from kinlearn.model import kinds
 from kinlearn.model.cells.spec import ACTIVATIONS
 
 METHODS = ("augnet", "ffnet")
-OPTIMIZERS = ("adam", "lbfgs", "lm")
+OPTIMIZERS = ("adam", "lbfgs", "lm", "auto")
 METHOD_WEIGHTS = {"augnet": (0.1, 1.0), "ffnet": (1.0, 0.0)}
 
 #: The range of every numeric setting: (low, high, low included, high included). A value
@@ -100,6 +101,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "lbfgs_iterations": (1, 10_000, True, True),
     "lm_adam_epochs": (0, 1_000_000, True, True),
     "lm_rows": (1, 1_000_000, True, True),
+    "lm_iterations": (1, 1_000_000, True, True),
     "ensemble_members": (1, 64, True, True),
     "train_row_stride": (1, 1000, True, True),
     "form_screen_steps": (1, 1_000_000, True, True),
@@ -120,6 +122,7 @@ WHOLE_NUMBERS = frozenset(
         "lbfgs_iterations",
         "lm_adam_epochs",
         "lm_rows",
+        "lm_iterations",
         "ensemble_members",
         "train_row_stride",
         "form_screen_steps",
@@ -211,15 +214,23 @@ class TrainSettings:
     rate_pitch_limit_deg: float | None = None
     epochs: int = 2000  # with optimizer="lbfgs": lbfgs_iterations L-BFGS iterations each
     # the step rule (kinlearn.train.job): "adam" (minibatches), "lbfgs" (full batch) or
-    # "lm" (lm_adam_epochs of Adam, then one Levenberg–Marquardt iteration per epoch)
+    # "lm" (lm_adam_epochs of Adam, then one Levenberg–Marquardt iteration per epoch), or
+    # "auto": "lm" for min(epochs, lm_adam_epochs + lm_iterations) epochs where the kind
+    # gives residuals and is small enough for LM, else "adam" for `epochs`
+    # (kinlearn.train.fitting.resolve_optimizer; model.json records the rule it chose)
     optimizer: str = "adam"
     lbfgs_history: int = 20
     lbfgs_iterations: int = 10
     lm_adam_epochs: int = 10
     lm_rows: int = 100  # rows drawn per LM iteration for its Gauss–Newton matrix
+    lm_iterations: int = 80  # optimizer="auto": LM iterations after the Adam warm start
     # members of the ensemble a fit trains (bootstraps of whole training motions,
     # kinlearn.train.ensemble); 1: one model, no uncertainty
     ensemble_members: int = 1
+    # the ensemble's point prediction: "anchor" (member 0 trains on all training motions,
+    # the bootstraps give the spread around it) or "mean" (every member a bootstrap, the
+    # pose their mean; kinlearn.model.ensemble)
+    ensemble_point: str = "anchor"
     # an ensemble member trains on every k-th row of its motions (member m starts at row
     # m mod k: the members see different rows); rows 100 ms apart are nearly repeats
     train_row_stride: int = 1
@@ -271,6 +282,8 @@ class TrainSettings:
             )
         if self.form_selection not in ("auto", "off"):
             problems.append(f"form_selection: {self.form_selection!r} not in ('auto', 'off')")
+        if self.ensemble_point not in ("anchor", "mean"):
+            problems.append(f"ensemble_point: {self.ensemble_point!r} not in ('anchor', 'mean')")
         if self.rate_mode not in ("tangent", "jvp"):
             problems.append(f"rate_mode: {self.rate_mode!r} not in ('tangent', 'jvp')")
         if self.checkpoint_on not in ("value", "loss"):
@@ -349,6 +362,8 @@ PRESETS: dict[str, TrainSettings] = {
         activation="silu",
         sincos_inputs=True,
         epochs=1000,
+        optimizer="auto",
+        ensemble_members=5,
         batch_size=512,
         lr=3e-3,
         schedule="cosine",
