@@ -282,7 +282,13 @@ def _backwards(model, path, tracker, limits, home, dt, settings, plan, prune) ->
     )  # fmt: skip
     tr = reversed_track(tr)
     if not starts_at_rest(tr, tracker.limits, tracker.settings.limit_fraction):
-        log.info("plan: the backward search's track does not start from rest; not used")
+        h = float(tr.times[1] - tr.times[0])
+        need = np.max(np.abs(tr.theta[1] - tr.theta[0]) / (tracker.limits.acceleration * h * h))
+        log.info(
+            "plan: the backward search's track (max %.3g mm) does not start from rest (first "
+            "step %.3g x the acceleration limit's); not used",
+            np.max(tr.position_error) * 1e3, need,
+        )  # fmt: skip
         return []
     T = float(tr.times[-1])
     return _candidates([tr], tr.theta[:1], [(T - t, c) for t, c in changes], plan)
