@@ -406,13 +406,29 @@ def _iiwa_learned(models):
     return load_model(models["iiwa14"])
 
 
+class _RPYOnly:
+    """A model with the PoseModel protocol only (pose and RPY Jacobian), as a learned one."""
+
+    def __init__(self, gt) -> None:
+        self.gt = gt
+        self.robot_identity = gt.robot_identity
+
+    def pose(self, theta):
+        return self.gt.pose(theta)
+
+    def pose_and_jacobian(self, theta):
+        return self.gt.pose_and_jacobian(theta)
+
+
 def bench_step(models) -> None:
     import torch
 
     torch.set_num_threads(1)
-    model = _iiwa_learned(models)
     with open_robot("iiwa14") as h:
         d = h.robot.configure()
+        gt = h.robot.ground_truth()
+    # without --model: the exact model behind the RPY-only interface a learned model has
+    model = _iiwa_learned(models) if "iiwa14" in models else _RPYOnly(gt)
     from kinlearn.execute.ik import length_scale
     from kinlearn.execute.ik_qp import QPTracker
     from kinlearn.execute.tasks import load_path
@@ -424,7 +440,8 @@ def bench_step(models) -> None:
     )
     tracker = QPTracker(model, limits=lim)
     th0 = start.theta[0]
-    print(f"[step] IK step, learned iiwa14 model, one thread ({_load()}):")
+    which = "learned" if "iiwa14" in models else "exact (RPY interface)"
+    print(f"[step] IK step, {which} iiwa14 model, one thread ({_load()}):")
     print(_us("model pose + Jacobian", _timeit(lambda: model.pose_and_jacobian(th0), 3000)))
     from kinlearn.execute.ik_qp import _PathData, _Run
 
@@ -595,7 +612,7 @@ def main() -> None:
         bench_variants(robots, args.count, args.seed, args.jobs, args.variants_first, out)
     if "learned" in parts and models:
         bench_learned(models, args.count, args.seed, args.jobs, out, args.learned_first)
-    if "step" in parts and models:
+    if "step" in parts:
         bench_step(models)
     if "plan" in parts and models:
         bench_plan(models, args.count, args.seed)
