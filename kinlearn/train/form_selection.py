@@ -119,11 +119,21 @@ def choose_form(
     runs are one-model fits (``ensemble_members = 1``); the caller trains the ensemble of
     the winner.
     """
-    base = replace(settings, form_selection="off", ensemble_members=1)
+    # every candidate under one step rule: Adam's where the fit's own is chosen per form
+    # (``optimizer="auto"``: LM for a small chain, Adam otherwise), so that no form wins by
+    # its optimiser; the winner's settings get the fit's rule back
+    rule = settings.optimizer
+    base = replace(
+        settings,
+        form_selection="off",
+        ensemble_members=1,
+        optimizer="adam" if rule == "auto" else rule,
+    )
     split = split_indices(ts, base, seed=seed)
     if not len(split["val"]):
         s1 = candidates[0].apply(base, ts.control_names)
-        return s1, {"selected": False, "why": "no validation motions to choose on"}, None
+        why = {"selected": False, "why": "no validation motions to choose on"}
+        return replace(s1, optimizer=rule), why, None
     val = ts.subset(split["val"])
     n_train = len(split["train"])
     steps_per_epoch = math.ceil(n_train / min(settings.batch_size, n_train))
@@ -215,4 +225,4 @@ def choose_form(
         # the seconds the selection added to the winner's own training
         "seconds": time.perf_counter() - t0 - win[1].train_seconds,
     }
-    return win[0], record, win[1]
+    return replace(win[0], optimizer=rule), record, win[1]
