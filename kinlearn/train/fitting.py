@@ -119,8 +119,8 @@ def fit(
             training_set, method=method, settings=settings, seed=seed, progress=cb
         )
         settings = replace(settings, ensemble_members=members)
-        if members > 1:
-            result = None
+        if members > 1 or not _same_rule(training_set, settings, result):
+            result = None  # trained again: as an ensemble, or with the fit's own step rule
     if result is None and settings.ensemble_members > 1:
         result = fit_ensemble(
             training_set, method=method, settings=settings, seed=seed, progress=cb
@@ -151,6 +151,14 @@ def _choose(
         return _fit_one(ts, method=method, settings=settings, seed=seed, progress=cb)
 
     return choose_form(training_set, method=method, settings=settings, seed=seed, train=train)
+
+
+def _same_rule(training_set: TrainingSet, settings: TrainSettings, result) -> bool:
+    """Whether the selection's full run of the winner (``result``) used the step rule the
+    fit itself would (selection compares every form under Adam's, see form_selection)."""
+    if result is None:
+        return False
+    return resolve_optimizer(training_set, settings).optimizer == result.settings.optimizer
 
 
 def with_min_steps(settings: TrainSettings, n_train: int) -> TrainSettings:
@@ -360,7 +368,7 @@ def fit_seeds(
             training_set, method=method, settings=settings, seed=seeds[0], progress=progress
         )
         settings = replace(settings, ensemble_members=members)
-        if members == 1 and result is not None:
+        if members == 1 and _same_rule(training_set, settings, result):
             first, seeds = [_with_selection(result, record)], seeds[1:]
             if not seeds:
                 return first

@@ -133,6 +133,8 @@ def test_auto_is_lm_for_a_small_chain_and_adam_otherwise():
     assert big.optimizer == "adam" and big.epochs == 1000
     cells = resolve_optimizer(TS, with_overrides(auto, {"architecture": "cells"}))
     assert cells.optimizer == "adam"
+    # the rank-4 chain itself (form selection off: it may pick a form too big for LM)
     r = fit(TS, settings=with_overrides(auto, {"epochs": 4, "lm_adam_epochs": 1, "threads": 1,
-                                              "ensemble_members": 1}), seed=0)  # fmt: skip
+                                              "ensemble_members": 1, "form_selection": "off"}),
+            seed=0)  # fmt: skip
     assert r.settings.optimizer == "lm" and r.meta["settings"]["optimizer"] == "lm"
