@@ -120,7 +120,10 @@ def fit(
         )
         settings = replace(settings, ensemble_members=members)
         if members > 1 or not _same_rule(training_set, settings, result):
-            result = None  # trained again: as an ensemble, or with the fit's own step rule
+            # trained again (as an ensemble, or with the fit's own step rule): the
+            # selection's run of the winner is part of the selection's cost
+            record = _retrained(record, result)
+            result = None
     if result is None and settings.ensemble_members > 1:
         result = fit_ensemble(
             training_set, method=method, settings=settings, seed=seed, progress=cb
@@ -151,6 +154,13 @@ def _choose(
         return _fit_one(ts, method=method, settings=settings, seed=seed, progress=cb)
 
     return choose_form(training_set, method=method, settings=settings, seed=seed, train=train)
+
+
+def _retrained(record: dict, result) -> dict:
+    """The selection's record when its run of the winner is not the model kept."""
+    if result is None:
+        return record
+    return {**record, "seconds": record["seconds"] + result.train_seconds}
 
 
 def _same_rule(training_set: TrainingSet, settings: TrainSettings, result) -> bool:
@@ -368,7 +378,9 @@ def fit_seeds(
             training_set, method=method, settings=settings, seed=seeds[0], progress=progress
         )
         settings = replace(settings, ensemble_members=members)
-        if members == 1 and _same_rule(training_set, settings, result):
+        if not (members == 1 and _same_rule(training_set, settings, result)):
+            record = _retrained(record, result)
+        else:
             first, seeds = [_with_selection(result, record)], seeds[1:]
             if not seeds:
                 return first
