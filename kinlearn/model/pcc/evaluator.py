@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+import kinlearn.model.pcc.arcs as arcs
 from kinlearn.geometry.rotations import rpy_from_matrix, wrap_angle
-from kinlearn.model.pcc import arcs
 from kinlearn.model.pcc.spec import PCCSpec
 from kinlearn.model.trained import TrainedPoseModel
 
