@@ -55,7 +55,13 @@ import numpy as np
 
 from kinlearn.execute.ik import RegulationResult, Regulator, solve_within
 from kinlearn.execute.ik_qp import JointLimits, QPRegulator, QPSettings, QPTrack, QPTracker
-from kinlearn.execute.ik_search import reversed_path, reversed_track, search, starts_at_rest
+from kinlearn.execute.ik_search import (
+    farthest_points,
+    reversed_path,
+    reversed_track,
+    search,
+    starts_at_rest,
+)
 from kinlearn.model.pose_model import PoseModel
 
 log = logging.getLogger(__name__)
@@ -184,17 +190,8 @@ def start_solutions(
 
 def _farthest(theta: np.ndarray, lim: JointLimits, k: int, distinct: float) -> list[int]:
     """Farthest-point selection in ``u = (θ − mid)/half`` (max-norm), from the largest margin."""
-    u = (theta - lim.mid) / lim.half
-    first = int(np.argmax(lim.margin(theta).min(axis=1)))
-    picked = [first]
-    dist = np.max(np.abs(u - u[first]), axis=1)
-    while len(picked) < k:
-        i = int(np.argmax(dist))
-        if dist[i] < distinct:
-            break
-        picked.append(i)
-        dist = np.minimum(dist, np.max(np.abs(u - u[i]), axis=1))
-    return picked
+    margin = lim.margin(theta).min(axis=1)
+    return farthest_points(theta, lim, first=int(np.argmax(margin)), k=k, distinct=distinct)
 
 
 def plan_path(

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from kinlearn.execute.ik import length_scale
-from kinlearn.execute.ik_qp import QPTrack, QPTracker, _PathData, _Run
+from kinlearn.execute.ik_qp import JointLimits, QPTrack, QPTracker, _PathData, _Run
 from kinlearn.execute.tasks import DesiredPath
 
 
@@ -105,12 +105,19 @@ def _spread(runs: list[_Run], k: int, lim, beam: int, distinct: float) -> list[i
     """Up to ``beam`` of ``runs`` by farthest-point selection of ``θ_k`` in ``u`` (max-norm),
     the first the one with the largest limit margin so far."""
     th = np.stack([r.theta[k] for r in runs])
-    u = (th - lim.mid) / lim.half
     margin = [float(np.min(lim.margin(r.theta[: k + 1]))) for r in runs]
-    first = int(np.argmax(margin))
+    return farthest_points(th, lim, first=int(np.argmax(margin)), k=beam, distinct=distinct)
+
+
+def farthest_points(
+    theta: np.ndarray, lim: JointLimits, *, first: int, k: int, distinct: float
+) -> list[int]:
+    """Up to ``k`` rows of ``theta`` by farthest-point selection in ``u = (θ − mid)/half``
+    (max-norm) from row ``first``, stopping where the farthest is nearer than ``distinct``."""
+    u = (theta - lim.mid) / lim.half
     picked = [first]
     dist = np.max(np.abs(u - u[first]), axis=1)
-    while len(picked) < beam:
+    while len(picked) < k:
         i = int(np.argmax(dist))
         if dist[i] < distinct:
             break
