@@ -62,6 +62,29 @@ class DHArm(GroundTruth):
         return Jp, Jw
 
 
+def exact_training_set(
+    truth, theta, dtheta, motion, *, identity: dict, revolute, period: float = 0.1
+) -> TrainingSet:
+    """A training set of ``truth``'s exact poses at ``theta`` and same-instant rates
+    ``Δy = J(θ)·Δθ`` (``dtheta``: per sample), rows labelled by ``motion``."""
+    pose, J = truth.pose_and_jacobian(theta)
+    dpose = np.einsum("nij,nj->ni", J, dtheta)
+    return TrainingSet(
+        theta=theta,
+        dtheta=dtheta,
+        position=pose[:, :3],
+        dposition=dpose[:, :3],
+        rpy=pose[:, 3:],
+        drpy=dpose[:, 3:],
+        motion=motion,
+        sample_period=period,
+        robot_identity=identity,
+        control_names=tuple(identity["controls"]),
+        revolute=tuple(revolute),
+        checksum="sha256:test",
+    )
+
+
 def dh_training_set(
     *, motions: int = 6, samples: int = 200, period: float = 0.1, seed: int = 0, span=0.8
 ) -> TrainingSet:
@@ -89,22 +112,10 @@ def dh_training_set(
         mids.append(np.full(samples, m))
     theta = np.concatenate(thetas)
     dtheta = np.concatenate(rates) * period
-    pose, J = arm.pose_and_jacobian(theta)
-    dpose = np.einsum("nij,nj->ni", J, dtheta)
-    return TrainingSet(
-        theta=theta,
-        dtheta=dtheta,
-        position=pose[:, :3],
-        dposition=dpose[:, :3],
-        rpy=pose[:, 3:],
-        drpy=dpose[:, 3:],
-        motion=np.concatenate(mids),
-        sample_period=period,
-        robot_identity=IIWA_IDENTITY,
-        control_names=tuple(IIWA_IDENTITY["controls"]),
-        revolute=(True,) * 7,
-        checksum="sha256:test",
-    )
+    return exact_training_set(
+        arm, theta, dtheta, np.concatenate(mids), identity=IIWA_IDENTITY,
+        revolute=(True,) * 7, period=period,
+    )  # fmt: skip
 
 
 def fd_pose_jacobian(model, theta, h=1e-6):

@@ -7,6 +7,7 @@ On the test path: ``from pcc_robot import pcc_training_set``.
 from __future__ import annotations
 
 import numpy as np
+from dh_arm import exact_training_set
 
 from kinlearn.data.training_set import TrainingSet
 from kinlearn.model.pcc.evaluator import PCCPoseModel
@@ -52,19 +53,7 @@ def pcc_training_set(
         thetas.append(k * raw)
         rates.append(k * draw * 0.1)
     theta, dtheta = np.concatenate(thetas), np.concatenate(rates)
-    pose, J = model.pose_and_jacobian(theta)
-    dpose = np.einsum("nij,nj->ni", J, dtheta)
-    return TrainingSet(
-        theta=theta,
-        dtheta=dtheta,
-        position=pose[:, :3],
-        dposition=dpose[:, :3],
-        rpy=pose[:, 3:],
-        drpy=dpose[:, 3:],
-        motion=np.repeat(np.arange(motions), samples),
-        sample_period=0.1,
-        robot_identity=IDENTITY,
-        control_names=tuple(IDENTITY["controls"]),
-        revolute=(False,) * 9,
-        checksum="sha256:test",
+    motion = np.repeat(np.arange(motions), samples)
+    return exact_training_set(
+        model, theta, dtheta, motion, identity=IDENTITY, revolute=(False,) * 9
     )

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from dh_arm import dh_training_set
+from dh_arm import dh_training_set, exact_training_set
 
 from kinlearn.data.training_set import TrainingSet
 from kinlearn.geometry.rotations import rpy_from_matrix
@@ -127,21 +127,8 @@ def _cc_segment_set(motions: int = 8, samples: int = 60) -> TrainingSet:
         th.append(a * np.sin(f * t[:, None] + ph))
         dth.append(a * f * np.cos(f * t[:, None] + ph) * (t[1] - t[0]))
     theta, dtheta = np.concatenate(th), np.concatenate(dth)
-    pose, J = truth.pose_and_jacobian(theta)
-    dpose = np.einsum("nij,nj->ni", J, dtheta)
-    return TrainingSet(
-        theta=theta,
-        dtheta=dtheta,
-        position=pose[:, :3],
-        dposition=dpose[:, :3],
-        rpy=pose[:, 3:],
-        drpy=dpose[:, 3:],
-        motion=np.repeat(np.arange(motions), samples),
-        sample_period=0.1,
-        robot_identity=ident,
-        control_names=("rho1", "psi1"),
-        revolute=(True, True),
-    )
+    motion = np.repeat(np.arange(motions), samples)
+    return exact_training_set(truth, theta, dtheta, motion, identity=ident, revolute=(True, True))
 
 
 def test_a_constant_curvature_segment_gets_psi_rho_psi_from_the_generic_list():
