@@ -54,6 +54,15 @@ from torch import nn
 from kinlearn.model.chain.spec import OUTPUTS, ChainSpec
 
 
+def near_identity_cores(n: int, F: int, r: int, harmonics: int, randn) -> torch.Tensor:
+    """``n`` trigonometric cores of ``F`` features, ``r × r``: the constant feature near the
+    identity (so the n-fold product stays O(1) at the start, with no blow-up or vanishing with
+    depth), the harmonics small and random. ``randn(*shape)``: the caller's seeded draw."""
+    G = 0.3 * randn(n, F, r, r) / math.sqrt(r * harmonics)
+    G[:, 0] = torch.eye(r, dtype=G.dtype) + 0.05 * randn(n, r, r)
+    return G
+
+
 class ChainNet(nn.Module):
     """``y(θ)`` (normalised ``[P̃; R]``) and its rate ``J(θ)·Δθ``."""
 
@@ -71,11 +80,7 @@ class ChainNet(nn.Module):
         def randn(*shape):
             return torch.randn(*shape, generator=generator, dtype=dtype)
 
-        # Near-identity cores keep the n-fold product O(1) at the start (no blow-up or
-        # vanishing with depth); the harmonics start small and random.
-        G = 0.3 * randn(n, F, r, r) / math.sqrt(r * spec.harmonics)
-        G[:, 0] = torch.eye(r, dtype=dtype) + 0.05 * randn(n, r, r)
-        self.G = nn.Parameter(G)
+        self.G = nn.Parameter(near_identity_cores(n, F, r, spec.harmonics, randn))
         self.V = nn.Parameter(randn(r, q) / math.sqrt(r))
         bound = 1.0 / math.sqrt(r * q)
 

@@ -35,7 +35,7 @@ import math
 import torch
 from torch import nn
 
-from kinlearn.model.chain.net import ChainNet
+from kinlearn.model.chain.net import ChainNet, near_identity_cores
 from kinlearn.model.compliant.spec import CompliantSpec
 
 COMPLIANCE_SCALE = 1e-2
@@ -59,9 +59,7 @@ class CompliantNet(nn.Module):
         def randn(*shape):
             return torch.randn(*shape, generator=generator, dtype=dtype)
 
-        E = 0.3 * randn(n, F, r, r) / math.sqrt(r * spec.potential_harmonics)
-        E[:, 0] = torch.eye(r, dtype=dtype) + 0.05 * randn(n, r, r)
-        self.E = nn.Parameter(E)
+        self.E = nn.Parameter(near_identity_cores(n, F, r, spec.potential_harmonics, randn))
         self.a = nn.Parameter(randn(r) / math.sqrt(r))
         self.v = nn.Parameter(randn(r) / math.sqrt(r))
         self.c = nn.Parameter(torch.zeros(n, dtype=dtype))
